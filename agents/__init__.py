@@ -1,0 +1,1 @@
+"""RL agents and rule baselines (``ctt_rl.agents``)."""

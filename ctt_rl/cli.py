@@ -1,0 +1,213 @@
+"""The ``ctt-rl`` command line.
+
+Subcommands::
+
+    ctt-rl generate --scenario merge --episodes 20 --out DIR [--seed K] [--workers 2]
+    ctt-rl import-commonroad FILE.xml ... --out DIR
+    ctt-rl dataset-stats DIR [--json]
+    ctt-rl modes FILE.xml|DIR [--json]
+    ctt-rl demo [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from ctt_rl.data.highway import TrafficConfig
+    from ctt_rl.data.windows import WindowConfig
+    from ctt_rl.train.generate import GenerateConfig, generate_dataset
+
+    cfg = GenerateConfig(
+        scenario=args.scenario,
+        episodes=args.episodes,
+        seed=args.seed,
+        episodes_per_shard=args.episodes_per_shard,
+        traffic=TrafficConfig(duration=args.duration),
+        window=WindowConfig(stride_sec=args.stride),
+    )
+    t = time.perf_counter()
+    manifest = generate_dataset(cfg, args.out, workers=args.workers, progress=not args.quiet)
+    wall = time.perf_counter() - t
+    windows = sum(r["windows"] for r in manifest["shards"])
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "scenario": args.scenario,
+                "episodes": args.episodes,
+                "shards": len(manifest["shards"]),
+                "windows": windows,
+                "wall_s": round(wall, 2),
+            }
+        )
+    )
+    return 0
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from ctt_rl.train.generate import import_commonroad
+
+    manifest = import_commonroad(args.files, args.out, progress=not args.quiet)
+    windows = sum(r["windows"] for r in manifest["shards"])
+    print(json.dumps({"out": str(args.out), "files": len(args.files), "windows": windows}))
+    return 0
+
+
+def _cmd_stats(args: argparse.Namespace) -> int:
+    from ctt_rl.data.dataset import SceneDataset
+    from ctt_rl.data.stats import dataset_stats
+
+    ds = SceneDataset(args.dir)
+    stats = dataset_stats(ds.iter_shards(), radius=args.radius)
+    stats["shards"] = ds.num_shards
+    stats["kind"] = ds.manifest.get("kind")
+    if args.json:
+        print(json.dumps(stats))
+    else:
+        width = max(len(k) for k in stats)
+        for k, v in stats.items():
+            print(f"{k:<{width}}  {v}")
+    return 0
+
+
+def _load_windows(src: str, stride: float) -> object:
+    from ctt_rl.data.dataset import SceneDataset
+    from ctt_rl.data.windows import WindowConfig, cut_windows
+    from ctt_rl.scene import collate
+
+    if os.path.isdir(src):
+        return SceneDataset(src).load_all()
+    from ctt_rl.data.commonroad import load_commonroad
+
+    rec = load_commonroad(src)
+    scenes = cut_windows(rec, WindowConfig(min_fut_sec=0.6, stride_sec=stride))
+    if not scenes:
+        raise ValueError(f"{src}: recording too short for any window")
+    return collate(scenes)
+
+
+def _cmd_modes(args: argparse.Namespace) -> int:
+    from ctt_rl.data.stats import window_report
+
+    batch = _load_windows(args.source, args.stride)
+    report = {"source": args.source, "windows": window_report(batch, radius=args.radius)}
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    for w in report["windows"]:
+        print(f"t0={w['t0']:.1f}s ego={w['ego']}")
+        for a in w["agents"]:
+            print(
+                f"  agent {a['id']:>6}: final lane {a['final_lane']} (source {a['final_source']})"
+            )
+        for p in w["pairs"]:
+            print(f"  pair {p['i']}-{p['j']}: {p['mode']} (theta {p['theta']:+.2f} rad)")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from ctt_rl.data.dataset import SceneDataset
+    from ctt_rl.data.stats import dataset_stats
+    from ctt_rl.language import describe_scene_mode
+    from ctt_rl.modes import label_scene_modes
+    from ctt_rl.train.generate import GenerateConfig, generate_dataset
+
+    out = Path(args.out)
+    cfg = GenerateConfig(scenario="merge", episodes=args.episodes, seed=0, episodes_per_shard=2)
+    print(f"[demo] simulating {cfg.episodes} merge episodes (highway-env IDM/MOBIL) -> {out}")
+    generate_dataset(cfg, out, workers=args.workers)
+    ds = SceneDataset(out)
+    stats = dataset_stats(ds.iter_shards())
+    print("[demo] dataset statistics:")
+    print(json.dumps(stats, indent=1))
+    batch = ds.shard(0)
+    modes = label_scene_modes(batch)
+    k = int(modes.final_valid.sum(-1).argmax())
+    scene, n = batch[k], int(batch.agent_valid[k, :, batch.current].sum())
+    print(f"[demo] ground-truth scene mode of window {k} ({n} agents), as text:")
+    print(
+        describe_scene_mode(
+            modes.final_lane[k, :n],
+            modes.a2a[k, :n, :n],
+            scene.lane_id,
+            start_lane=modes.current_lane[k, :n],
+            lane_relation=scene.lane_relation,
+            sep="\n",
+        )
+    )
+    print(f"[demo] done; dataset in {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``ctt-rl``."""
+    from ctt_rl.data.highway import SCENARIOS
+
+    p = argparse.ArgumentParser(prog="ctt-rl", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    g = sub.add_parser("generate", help="simulate highway-env traffic logs into a dataset")
+    g.add_argument("--scenario", required=True, choices=SCENARIOS)
+    g.add_argument("--episodes", type=int, default=20)
+    g.add_argument("--out", required=True, type=Path)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    g.add_argument("--episodes-per-shard", type=int, default=5)
+    g.add_argument("--duration", type=float, default=40.0, help="seconds per episode")
+    g.add_argument("--stride", type=float, default=1.0, help="seconds between windows")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.set_defaults(fn=_cmd_generate)
+
+    i = sub.add_parser("import-commonroad", help="import CommonRoad XML files as a dataset")
+    i.add_argument("files", nargs="+")
+    i.add_argument("--out", required=True, type=Path)
+    i.add_argument("--quiet", action="store_true")
+    i.set_defaults(fn=_cmd_import)
+
+    s = sub.add_parser("dataset-stats", help="scene-mode statistics of a dataset")
+    s.add_argument("dir", type=Path)
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--radius", type=float, default=20.0, help="close-pair radius [m]")
+    s.set_defaults(fn=_cmd_stats)
+
+    m = sub.add_parser("modes", help="label the scene modes of a CommonRoad file or dataset")
+    m.add_argument("source", help="a CommonRoad XML file or a dataset directory")
+    m.add_argument("--json", action="store_true")
+    m.add_argument("--radius", type=float, default=20.0, help="close-pair radius [m]")
+    m.add_argument("--stride", type=float, default=1.0, help="seconds between windows")
+    m.set_defaults(fn=_cmd_modes)
+
+    d = sub.add_parser("demo", help="the main job (for now: generate, label, summarise)")
+    d.add_argument("--out", type=Path, default=Path("out/demo"))
+    d.add_argument("--episodes", type=int, default=4)
+    d.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    d.set_defaults(fn=_cmd_demo)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``ctt-rl``; expected errors print one line and exit with status 2."""
+    from ctt_rl.data.dataset import DatasetError
+    from ctt_rl.data.recording import RecordingError
+    from ctt_rl.language import LanguageError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.fn(args) or 0)
+    except (DatasetError, RecordingError, LanguageError, FileNotFoundError, ValueError) as e:
+        print(f"ctt-rl {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

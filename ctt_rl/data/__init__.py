@@ -1,0 +1,1 @@
+"""Driving-log sources (highway-env, CommonRoad), windowing and sharded datasets."""

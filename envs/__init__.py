@@ -1,0 +1,1 @@
+"""Environments: batched simulator, traffic policies, Gymnasium/PettingZoo adapters."""

@@ -1,0 +1,1 @@
+"""Runnable pipelines: data generation, training, benchmarks (``ctt_rl.train``)."""

@@ -1,0 +1,274 @@
+"""Dataset pipelines: simulate highway-env logs, import CommonRoad files, as shards.
+
+Both write the same format (:mod:`ctt_rl.data.dataset`). A generation run is split into
+jobs of ``episodes_per_shard`` episodes, one shard each; every episode is seeded from
+``(seed, scenario, episode)``, so the data do not depend on the number of workers or on
+interruptions. Rerunning the same command resumes: finished shards are verified and
+kept, the rest are produced.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from ctt_rl.data.dataset import DatasetError, read_manifest, read_shard, write_manifest, write_shard
+from ctt_rl.data.highway import SCENARIOS, TrafficConfig, check_scenario, simulate_episode
+from ctt_rl.data.windows import WindowConfig, cut_windows
+from ctt_rl.scene import SceneBatch, collate
+
+__all__ = ["GenerateConfig", "generate_dataset", "import_commonroad", "episode_seed"]
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateConfig:
+    """One simulated dataset.
+
+    Attributes:
+        scenario: one of :data:`~ctt_rl.data.highway.SCENARIOS`.
+        episodes: number of episodes.
+        seed: base seed.
+        episodes_per_shard: episodes per shard file (the unit of resumption).
+        lane_points: points per lane segment.
+        max_segment_length: longest lane segment [m].
+        traffic: traffic randomisation.
+        window: window cutting.
+    """
+
+    scenario: str
+    episodes: int = 20
+    seed: int = 0
+    episodes_per_shard: int = 5
+    lane_points: int = 20
+    max_segment_length: float = 50.0
+    traffic: TrafficConfig = TrafficConfig()
+    window: WindowConfig = WindowConfig()
+
+    def __post_init__(self) -> None:
+        check_scenario(self.scenario)
+        if self.episodes < 1 or self.episodes_per_shard < 1:
+            raise ValueError("episodes and episodes_per_shard must be >= 1")
+
+    def settings(self) -> dict:
+        """What determines the data (everything but the episode count)."""
+        d = dataclasses.asdict(self)
+        d.pop("episodes")
+        d["traffic"].pop("extra", None)
+        return d
+
+
+def episode_seed(seed: int, scenario: str, episode: int) -> np.random.SeedSequence:
+    """The seed of one episode, independent of workers and of the other episodes."""
+    return np.random.SeedSequence([int(seed), SCENARIOS.index(scenario), int(episode)])
+
+
+def _pad(batch: SceneBatch, window: WindowConfig) -> SceneBatch:
+    return batch.pad(N=window.max_agents, M=window.max_lanes)
+
+
+def _run_job(args: tuple[GenerateConfig, int, str]) -> dict:
+    cfg, job, out = args
+    first = job * cfg.episodes_per_shard
+    episodes = range(first, min(cfg.episodes, first + cfg.episodes_per_shard))
+    scenes, vehicles, crashes = [], 0, 0
+    for ep in episodes:
+        rec, info = simulate_episode(
+            cfg.scenario,
+            episode_seed(cfg.seed, cfg.scenario, ep),
+            cfg.traffic,
+            num_points=cfg.lane_points,
+            max_segment_length=cfg.max_segment_length,
+            name=f"{cfg.scenario}/seed{cfg.seed}/episode{ep}",
+        )
+        scenes += cut_windows(rec, cfg.window)
+        vehicles += info["vehicles"]
+        crashes += info["crashes"]
+    if not scenes:
+        raise RuntimeError(f"job {job}: episodes {list(episodes)} produced no window")
+    batch = _pad(collate(scenes), cfg.window)
+    return write_shard(
+        Path(out) / f"shard-{job:05d}.pt",
+        batch,
+        {"job": job, "episodes": list(episodes), "vehicles": vehicles, "crashes": crashes},
+    )
+
+
+def _existing(out: Path, settings: dict, kind: str) -> dict[int, dict]:
+    """Verified shards of an earlier run with the same settings (for resuming)."""
+    if not (out / "manifest.json").exists():
+        return {}
+    manifest = read_manifest(out)
+    if manifest.get("kind") != kind or manifest.get("settings") != settings:
+        raise DatasetError(
+            f"{out}: holds a dataset made with other settings; choose another --out or "
+            "delete it first"
+        )
+    done = {}
+    for r in manifest.get("shards", []):
+        try:
+            read_shard(out / r["file"], r)
+        except DatasetError as e:
+            print(f"warning: {e}; it will be regenerated", file=sys.stderr)
+            continue
+        done[r["job"]] = r
+    return done
+
+
+def generate_dataset(
+    cfg: GenerateConfig, out: str | os.PathLike, *, workers: int = 1, progress: bool = True
+) -> dict:
+    """Simulate ``cfg.episodes`` episodes and write them as a dataset (resumable).
+
+    Args:
+        cfg: what to generate.
+        out: the dataset directory (created; resumed when it holds the same settings).
+        workers: processes (``> 1`` uses a process pool).
+        progress: show a progress bar on stderr.
+
+    Returns:
+        The final manifest.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = cfg.settings()
+    jobs = -(-cfg.episodes // cfg.episodes_per_shard)
+    done = _existing(out, settings, "highway-env")
+    # drop shards of a larger earlier run, and partial last shards of a smaller one
+    done = {
+        j: r
+        for j, r in done.items()
+        if j < jobs
+        and r["episodes"]
+        == list(
+            range(j * cfg.episodes_per_shard, min(cfg.episodes, (j + 1) * cfg.episodes_per_shard))
+        )
+    }
+    todo = [j for j in range(jobs) if j not in done]
+
+    def save(complete: bool) -> dict:
+        manifest = {
+            "kind": "highway-env",
+            "settings": settings,
+            "episodes": cfg.episodes,
+            "planned_shards": jobs,
+            "complete": complete,
+            "shards": [done[j] for j in sorted(done)],
+        }
+        write_manifest(out, manifest)
+        return manifest
+
+    save(complete=not todo)
+    bar = tqdm(
+        total=jobs,
+        initial=jobs - len(todo),
+        desc=f"generate {cfg.scenario}",
+        unit="shard",
+        disable=not progress,
+    )
+    args = [(cfg, j, str(out)) for j in todo]
+    if workers > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+            for record in pool.map(_run_job, args):
+                done[record["job"]] = record
+                save(complete=len(done) == jobs)
+                bar.update(1)
+                bar.set_postfix(windows=sum(r["windows"] for r in done.values()))
+    else:
+        for a in args:
+            record = _run_job(a)
+            done[record["job"]] = record
+            save(complete=len(done) == jobs)
+            bar.update(1)
+            bar.set_postfix(windows=sum(r["windows"] for r in done.values()))
+    bar.close()
+    return save(complete=True)
+
+
+def import_commonroad(
+    files: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    window: WindowConfig | None = None,
+    *,
+    lane_points: int = 20,
+    max_segment_length: float = 50.0,
+    progress: bool = True,
+) -> dict:
+    """Import CommonRoad scenarios as a dataset, one shard per file.
+
+    Recordings shorter than a full window keep whatever future they have (at least
+    ``window.min_fut_sec``, default 0.6 s); missing frames are padded invalid.
+
+    Raises:
+        FileNotFoundError / CommonRoadError: naming the bad file, before anything is
+            written.
+        DatasetError: if a file yields no window at all.
+    """
+    from ctt_rl.data.commonroad import load_commonroad
+
+    window = window or WindowConfig(min_fut_sec=0.6)
+    out = Path(out)
+    files = [str(f) for f in files]
+    if not files:
+        raise ValueError("import_commonroad() needs at least one file")
+    settings: dict[str, Any] = {
+        "files": [os.path.basename(f) for f in files],
+        "window": dataclasses.asdict(window),
+        "lane_points": lane_points,
+        "max_segment_length": max_segment_length,
+    }
+    recs = [
+        load_commonroad(f, num_points=lane_points, max_segment_length=max_segment_length)
+        for f in tqdm(files, desc="read commonroad", unit="file", disable=not progress)
+    ]
+    out.mkdir(parents=True, exist_ok=True)
+    done = _existing(out, settings, "commonroad")
+    for j, rec in enumerate(recs):
+        if j in done:
+            continue
+        scenes = cut_windows(rec, window)
+        if not scenes:
+            raise DatasetError(
+                f"{files[j]}: recording of {rec.num_steps * rec.dt:.1f} s is too short for a "
+                f"window of {window.hist_sec} s history + {window.min_fut_sec} s future"
+            )
+        done[j] = write_shard(
+            out / f"shard-{j:05d}.pt",
+            _pad(collate(scenes), window),
+            {"job": j, "source": os.path.basename(files[j])},
+        )
+        write_manifest(
+            out,
+            {
+                "kind": "commonroad",
+                "settings": settings,
+                "planned_shards": len(files),
+                "complete": False,
+                "shards": [done[k] for k in sorted(done)],
+            },
+        )
+    manifest = {
+        "kind": "commonroad",
+        "settings": settings,
+        "planned_shards": len(files),
+        "complete": True,
+        "shards": [done[k] for k in sorted(done)],
+    }
+    write_manifest(out, manifest)
+    return manifest
+
+
+def manifest_summary(manifest: dict) -> str:
+    """One line saying what a manifest holds."""
+    windows = sum(r["windows"] for r in manifest["shards"])
+    return json.dumps(
+        {"kind": manifest["kind"], "shards": len(manifest["shards"]), "windows": windows}
+    )
