@@ -206,8 +206,17 @@ def _float(state: Any, name: str) -> float | None:
     return None
 
 
-def _tracks(scenario: Any, path: str) -> dict[str, np.ndarray]:
-    """Stack every dynamic obstacle's states on the common time grid ``0 .. S-1``."""
+def _tracks(scenario: Any, path: str, speed_source: str = "positions") -> dict[str, np.ndarray]:
+    """Stack every dynamic obstacle's states on the common time grid ``0 .. S-1``.
+
+    ``speed_source="positions"`` takes the speed from the motion of the positions
+    (central differences), ``"file"`` the states' recorded velocity. The NGSIM files'
+    recorded velocities are 15-30 % above the speed at which the positions move (ratio
+    0.71-0.83 in 12 of the 16 files), so the default keeps speeds consistent with the
+    trajectories that the model and the labels see.
+    """
+    if speed_source not in ("positions", "file"):
+        raise ValueError(f"speed_source must be 'positions' or 'file', got {speed_source!r}")
     from commonroad.scenario.state import PMState
 
     obstacles = list(scenario.dynamic_obstacles)
@@ -254,7 +263,7 @@ def _tracks(scenario: Any, path: str) -> dict[str, np.ndarray]:
                 heading[k] = h
         speed = np.empty(len(states))
         for k, s in enumerate(states):
-            sv = _float(s, "velocity")
+            sv = _float(s, "velocity") if speed_source == "file" else None
             if sv is None:
                 speed[k] = np.linalg.norm(vel[k])
             elif isinstance(s, PMState):  # point mass: velocity, velocity_y = x, y parts
@@ -275,6 +284,7 @@ def load_commonroad(
     *,
     num_points: int = 20,
     max_segment_length: float = 50.0,
+    speed_source: str = "positions",
 ) -> Recording:
     """Load one CommonRoad XML scenario (2018b or 2020a) as a :class:`Recording`.
 
@@ -282,12 +292,15 @@ def load_commonroad(
         path: the ``.xml`` file.
         num_points: ``P``, points per lane segment.
         max_segment_length: longest lane segment [m]; longer lanelets are cut.
+        speed_source: ``"positions"`` (default: speed of the positions' motion) or
+            ``"file"`` (the recorded velocities, which in these NGSIM files run 15-30 %
+            above the positions' speed).
 
     Returns:
         :class:`Recording` with ``V`` = number of dynamic obstacles and ``S`` = last
         time step of any obstacle + 1: ``xy`` ``(V, S, 2)`` [m] box centres, ``heading``
-        ``(V, S)`` [rad], ``speed`` ``(V, S)`` [m/s] (finite-differenced from positions
-        where the file has none), ``valid`` ``(V, S)`` where the obstacle has a state,
+        ``(V, S)`` [rad], ``speed`` ``(V, S)`` [m/s] (see ``speed_source``; positions
+        are differenced where the file has no velocity), ``valid`` ``(V, S)`` where the obstacle has a state,
         ``length`` / ``width`` ``(V,)`` [m], ``agent_id`` the obstacle ids, ``dt`` the
         scenario step [s], ``name`` the path as given and ``ego=None``. The lane map has
         one source lane per lanelet (``source_id`` = lanelet id).
@@ -302,7 +315,7 @@ def load_commonroad(
     lane_map = _lane_map(
         scenario, name, num_points=num_points, max_segment_length=max_segment_length
     )
-    tracks = _tracks(scenario, name)
+    tracks = _tracks(scenario, name, speed_source)
     return Recording(**tracks, dt=float(scenario.dt), lane_map=lane_map, name=name, ego=None)
 
 

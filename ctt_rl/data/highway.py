@@ -121,8 +121,9 @@ def lane_map_from_network(
 
     Each highway-env lane ``(from, to, id)`` becomes a source lane, sampled every metre
     and cut into segments of at most ``max_segment_length``. ``NEXT`` links follow the
-    graph (lane ``(a, b, i)`` to lanes ``(b, c, j)`` whose start lies within 2 m of its
-    end); ``LEFT`` / ``RIGHT`` links join neighbouring lanes of the same road, the side
+    graph (lane ``(a, b, i)`` to the lanes ``(b, c, j)`` whose start lies within 2 m of its
+    end, or to the closest one within 8 m, as highway-env's ``next_lane`` picks it; never
+    a turn of more than 60 degrees, so the dead ends of the map do not U-turn); ``LEFT`` / ``RIGHT`` links join neighbouring lanes of the same road, the side
     decided geometrically after mirroring.
 
     Returns:
@@ -142,8 +143,16 @@ def lane_map_from_network(
     for (a, b, i), lane in lanes.items():
         end = lane.position(lane.length, 0.0)
         for c, nxt in network.graph.get(b, {}).items():
-            for j, other in enumerate(nxt):
-                if np.linalg.norm(other.position(0.0, 0.0) - end) < 2.0:
+            gaps = [float(np.linalg.norm(o.position(0.0, 0.0) - end)) for o in nxt]
+            turn = [
+                abs(math.remainder(o.heading_at(0.0) - lane.heading_at(lane.length), math.tau))
+                for o in nxt
+            ]
+            gaps = [g if t < math.pi / 3 else math.inf for g, t in zip(gaps, turn, strict=True)]
+            for j, gap in enumerate(gaps):
+                # highway-env's own rule: same id, or the closest lane of the next road
+                # (roundabout entries and exits join the ring with a gap of a few metres)
+                if gap < 2.0 or (j == int(np.argmin(gaps)) and gap < 8.0):
                     relations.append((index[(a, b, i)], index[(b, c, j)], LaneRelation.NEXT))
         road = network.graph[a][b]
         if i + 1 < len(road):

@@ -75,6 +75,8 @@ def test_every_file_loads(recordings: dict[str, Recording], path: Path) -> None:
 
 def test_tracks_match_commonroad(recordings: dict[str, Recording], scenarios: dict) -> None:
     rec, sc = recordings[US101], scenarios[US101]
+    rec_file = load_commonroad(DATA / US101, speed_source="file")
+    np.testing.assert_array_equal(rec_file.xy, rec.xy)
     obstacles = sc.dynamic_obstacles
     assert rec.agent_id.tolist() == [o.obstacle_id for o in obstacles]
     last = max(s.time_step for o in obstacles for s in o.prediction.trajectory.state_list)
@@ -87,7 +89,7 @@ def test_tracks_match_commonroad(recordings: dict[str, Recording], scenarios: di
             assert rec.valid[i, t]
             np.testing.assert_allclose(rec.xy[i, t], s.position)
             assert rec.heading[i, t] == pytest.approx(s.orientation)
-            assert rec.speed[i, t] == pytest.approx(s.velocity)
+            assert rec_file.speed[i, t] == pytest.approx(s.velocity)
         assert rec.valid[i].sum() == 1 + len(o.prediction.trajectory.state_list)
 
 
@@ -199,12 +201,14 @@ def test_us101_speeds_plausible(recordings: dict[str, Recording], path: Path) ->
     speed = rec.speed[rec.valid]
     assert 2.0 < np.median(speed) < 40.0
     assert speed.max() < 45.0
-    # Speeds roughly agree with the displacement between consecutive states. In most of
-    # these files the stated velocity is 15-25 % above the displacement rate (a quirk of
-    # the data, not of the loader), so only a gross unit error (ft/s, km/h) fails here.
+    # The default speeds follow the positions' motion. (In most of these files the
+    # recorded velocity is 15-25 % above the displacement rate, a quirk of the data;
+    # speed_source="file" keeps it, and is still the right unit.)
     both = rec.valid[:, 1:] & rec.valid[:, :-1]
     fd = np.linalg.norm(np.diff(rec.xy, axis=1), axis=2)[both] / rec.dt
-    assert 0.7 < np.median(fd) / np.median(rec.speed[:, 1:][both]) < 1.1
+    assert 0.95 < np.median(fd) / np.median(rec.speed[:, 1:][both]) < 1.05
+    rec_file = load_commonroad(path, speed_source="file")
+    assert 0.65 < np.median(fd) / np.median(rec_file.speed[:, 1:][both]) < 1.1
 
 
 def test_speed_from_positions_when_file_has_none(tmp_path: Path) -> None:
@@ -214,7 +218,8 @@ def test_speed_from_positions_when_file_has_none(tmp_path: Path) -> None:
             state.remove(v)
     path = tmp_path / "no_velocity.xml"
     tree.write(path)
-    ref, rec = load_commonroad(DATA / US101), load_commonroad(path)
+    ref = load_commonroad(DATA / US101, speed_source="file")
+    rec = load_commonroad(path, speed_source="file")
     np.testing.assert_array_equal(rec.valid, ref.valid)
     np.testing.assert_allclose(rec.xy, ref.xy)
     m = rec.valid.copy()

@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+import torch
+
+from ctt_rl.data.highway import scenario_lane_map
+from ctt_rl.data.recording import Recording, RecordingError
+from ctt_rl.data.windows import WindowConfig, cut_windows, select_lanes
+
+
+def recording(steps=80, n=5, ego=0, spacing=15.0, nan=False):
+    t = np.arange(steps) * 0.1
+    xy = np.zeros((n, steps, 2))
+    for k in range(n):
+        xy[k, :, 0] = 100 + k * spacing + 20 * t
+        xy[k, :, 1] = -4.0 * (k % 2)
+    if nan:
+        xy[1, 10, 0] = np.nan
+    return Recording(
+        xy=xy,
+        heading=np.zeros((n, steps)),
+        speed=np.full((n, steps), 20.0),
+        valid=np.ones((n, steps), dtype=bool),
+        length=np.full(n, 5.0),
+        width=np.full(n, 2.0),
+        agent_type=np.zeros(n, dtype=np.int64),
+        agent_id=np.arange(n) + 10,
+        dt=0.1,
+        lane_map=scenario_lane_map("highway"),
+        name="synthetic",
+        ego=ego,
+    )
+
+
+def test_window_frames_and_agents():
+    rec = recording()
+    ws = cut_windows(rec, WindowConfig(max_agents=3, agent_radius=40.0))
+    # current frames from 1.0 s to 8.0 - 0.1 - 4.0 s, every 1 s
+    assert len(ws) == 3
+    w = ws[0]
+    assert w.num_frames == 26 and w.num_hist == 6 and w.dt == pytest.approx(0.2)
+    assert float(w.t0) == pytest.approx(1.0)
+    assert w.agent_id.tolist() == [10, 11, 12]  # ego first, then by distance, capped at 3
+    np.testing.assert_allclose(w.agent_xy[0, w.current].numpy(), rec.xy[0, 10], atol=1e-4)
+    np.testing.assert_allclose(w.agent_xy[0, -1].numpy(), rec.xy[0, 50], atol=1e-4)
+    np.testing.assert_allclose(w.agent_xy[0, 0].numpy(), rec.xy[0, 0], atol=1e-4)
+    assert w.num_lanes == 32
+    ws = cut_windows(rec, WindowConfig(agent_radius=20.0))
+    assert ws[0].agent_id.tolist() == [10, 11]  # 15 m away in, 30 m away out
+
+
+def test_short_logs_pad_the_future_invalid():
+    rec = recording(steps=25)
+    assert cut_windows(rec) == []
+    ws = cut_windows(rec, WindowConfig(min_fut_sec=0.6))
+    assert len(ws) == 1
+    w = ws[0]
+    # current frame at step 10, the log ends at step 24: future frames 12..24 -> 7 valid
+    assert w.agent_valid[0].sum() == 6 + 7 and not w.agent_valid[0, 6 + 7 :].any()
+    assert (w.agent_xy[0, 6 + 7 :] == 0).all()
+
+
+def test_lanes_are_the_nearest_segments():
+    lanes = torch.tensor([[[0.0, y], [50.0, y]] for y in (0.0, 4.0, 8.0, 30.0)])
+    assert select_lanes(lanes, torch.tensor([[10.0, 7.5]]), 3).tolist() == [2, 1, 0]
+    assert select_lanes(lanes, torch.tensor([[10.0, 7.5], [10.0, 29.0]]), 2).tolist() == [2, 3]
+    rec = recording()
+    w = cut_windows(rec, WindowConfig(max_lanes=4))[0]
+    assert w.num_lanes == 4
+    # ids and relations are carried over from the map
+    lm = rec.lane_map
+    ids = w.lane_id.numpy()
+    np.testing.assert_array_equal(w.lane_relation.numpy(), lm.relation[np.ix_(ids, ids)])
+    np.testing.assert_allclose(w.lane_xy.numpy(), lm.points[ids], atol=1e-4)
+
+
+def test_egoless_logs_pick_the_busiest_vehicle():
+    rec = recording(ego=None)
+    object.__setattr__(rec, "ego", None)
+    ws = cut_windows(rec, WindowConfig(agent_radius=20.0, egos_per_time=2))
+    assert len(ws) == 6
+    assert int(ws[0].agent_id[0]) in (11, 12, 13)  # interior vehicles have two neighbours
+
+
+def test_bad_logs_name_the_source():
+    with pytest.raises(RecordingError, match="synthetic: non-finite xy"):
+        recording(nan=True)
+    with pytest.raises(RecordingError, match="not a multiple"):
+        cut_windows(recording(), WindowConfig(step_sec=0.15))
