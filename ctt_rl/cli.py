@@ -90,9 +90,9 @@ def _load_windows(src: str, stride: float) -> object:
     from ctt_rl.data.commonroad import load_commonroad
 
     rec = load_commonroad(src)
-    scenes = cut_windows(rec, WindowConfig(min_fut_sec=0.6, stride_sec=stride))
+    scenes = cut_windows(rec, WindowConfig(min_fut_sec=0.4, stride_sec=stride))
     if not scenes:
-        raise ValueError(f"{src}: recording too short for any window")
+        raise ValueError(f"{src}: recording too short for any window (1 s history + 0.4 s)")
     return collate(scenes)
 
 
@@ -108,7 +108,7 @@ def _cmd_modes(args: argparse.Namespace) -> int:
         print(f"t0={w['t0']:.1f}s ego={w['ego']}")
         for a in w["agents"]:
             print(
-                f"  agent {a['id']:>6}: final lane {a['final_lane']} (source {a['final_source']})"
+                f"  agent {a['id']:>6}: final lane {a['final_lane']} (segment {a['final_segment']})"
             )
         for p in w["pairs"]:
             print(f"  pair {p['i']}-{p['j']}: {p['mode']} (theta {p['theta']:+.2f} rad)")

@@ -63,7 +63,7 @@ class GenerateConfig:
         d = dataclasses.asdict(self)
         d.pop("episodes")
         d["traffic"].pop("extra", None)
-        return d
+        return json.loads(json.dumps(d))  # the form it takes in the manifest (no tuples)
 
 
 def episode_seed(seed: int, scenario: str, episode: int) -> np.random.SeedSequence:
@@ -205,7 +205,8 @@ def import_commonroad(
     """Import CommonRoad scenarios as a dataset, one shard per file.
 
     Recordings shorter than a full window keep whatever future they have (at least
-    ``window.min_fut_sec``, default 0.6 s); missing frames are padded invalid.
+    ``window.min_fut_sec``, default 0.4 s: two model steps); missing frames are padded
+    invalid.
 
     Raises:
         FileNotFoundError / CommonRoadError: naming the bad file, before anything is
@@ -214,7 +215,7 @@ def import_commonroad(
     """
     from ctt_rl.data.commonroad import load_commonroad
 
-    window = window or WindowConfig(min_fut_sec=0.6)
+    window = window or WindowConfig(min_fut_sec=0.4)
     out = Path(out)
     files = [str(f) for f in files]
     if not files:
@@ -237,7 +238,7 @@ def import_commonroad(
         scenes = cut_windows(rec, window)
         if not scenes:
             raise DatasetError(
-                f"{files[j]}: recording of {rec.num_steps * rec.dt:.1f} s is too short for a "
+                f"{files[j]}: recording of {(rec.num_steps - 1) * rec.dt:.1f} s is too short for a "
                 f"window of {window.hist_sec} s history + {window.min_fut_sec} s future"
             )
         done[j] = write_shard(

@@ -300,7 +300,8 @@ def load_commonroad(
         :class:`Recording` with ``V`` = number of dynamic obstacles and ``S`` = last
         time step of any obstacle + 1: ``xy`` ``(V, S, 2)`` [m] box centres, ``heading``
         ``(V, S)`` [rad], ``speed`` ``(V, S)`` [m/s] (see ``speed_source``; positions
-        are differenced where the file has no velocity), ``valid`` ``(V, S)`` where the obstacle has a state,
+        are differenced where the file has no velocity), ``valid`` ``(V, S)`` where the
+        obstacle has a state,
         ``length`` / ``width`` ``(V,)`` [m], ``agent_id`` the obstacle ids, ``dt`` the
         scenario step [s], ``name`` the path as given and ``ego=None``. The lane map has
         one source lane per lanelet (``source_id`` = lanelet id).

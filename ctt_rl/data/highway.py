@@ -121,10 +121,11 @@ def lane_map_from_network(
 
     Each highway-env lane ``(from, to, id)`` becomes a source lane, sampled every metre
     and cut into segments of at most ``max_segment_length``. ``NEXT`` links follow the
-    graph (lane ``(a, b, i)`` to the lanes ``(b, c, j)`` whose start lies within 2 m of its
-    end, or to the closest one within 8 m, as highway-env's ``next_lane`` picks it; never
-    a turn of more than 60 degrees, so the dead ends of the map do not U-turn); ``LEFT`` / ``RIGHT`` links join neighbouring lanes of the same road, the side
-    decided geometrically after mirroring.
+    graph: lane ``(a, b, i)`` to the lanes ``(b, c, j)`` whose start lies within 2 m of its
+    end, or to the closest one within 8 m (as highway-env's ``next_lane`` picks it), never
+    through a turn of more than 60 degrees (so the map's dead ends do not U-turn).
+    ``LEFT`` / ``RIGHT`` links join neighbouring lanes of the same road, the side decided
+    geometrically after mirroring.
 
     Returns:
         The :class:`LaneMap` and the source id of every highway-env lane index.

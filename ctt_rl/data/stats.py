@@ -87,9 +87,9 @@ def dataset_stats(batches: Iterable[SceneBatch], radius: float = 20.0) -> dict:
 def window_report(batch: SceneBatch, radius: float = 20.0) -> list[dict]:
     """Per window: each agent's final lane and the homotopy of each close pair.
 
-    Lanes are reported by segment id (``final_lane``) and by source lane
-    (``final_source``: the CommonRoad lanelet or highway-env lane); agents by their id in
-    the source log. ``None`` means the null lane (or no valid future).
+    Lanes are reported by source lane (``final_lane``: the CommonRoad lanelet id, or the
+    highway-env lane's index in the map) and by segment id (``final_segment``); agents
+    by their id in the source log. ``None`` means the null lane (or no valid future).
     """
     modes = label_scene_modes(batch)
     pairs = close_pairs(batch, modes, radius)
@@ -103,8 +103,8 @@ def window_report(batch: SceneBatch, radius: float = 20.0) -> list[dict]:
             agents.append(
                 {
                     "id": int(batch.agent_id[b, i]),
-                    "final_lane": int(batch.lane_id[b, fl]) if ok else None,
-                    "final_source": int(batch.lane_source_id[b, fl]) if ok else None,
+                    "final_lane": int(batch.lane_source_id[b, fl]) if ok else None,
+                    "final_segment": int(batch.lane_id[b, fl]) if ok else None,
                 }
             )
         plist = [

@@ -47,6 +47,11 @@ def assert_same_data(a: Path, b: Path) -> None:
             assert torch.equal(v, sb.tensors()[k]), k
 
 
+def content(manifest: dict) -> dict:
+    """A manifest without the format tag that only the file carries."""
+    return {k: v for k, v in manifest.items() if k not in ("format", "version")}
+
+
 def no_temp_files(root: Path) -> bool:
     return not [p for p in root.iterdir() if p.name.startswith(".")]
 
@@ -145,7 +150,7 @@ def test_resume_after_interruption_regenerates_the_missing_shard(copy_of_base: P
     after = generate_dataset(cfg(), out, progress=False)
     assert after["complete"] is True
     assert after["shards"] == before["shards"]  # same sha256 for the regenerated shard
-    assert read_manifest(out) == after
+    assert content(read_manifest(out)) == after
     for name, mtime in kept.items():
         assert (out / name).stat().st_mtime_ns == mtime, f"{name} was rewritten"
     ds = SceneDataset(out)
@@ -192,7 +197,7 @@ def test_rerun_of_a_finished_run_changes_nothing(copy_of_base: Path) -> None:
     out = copy_of_base
     before = read_manifest(out)
     mtimes = {f.name: f.stat().st_mtime_ns for f in shard_files(out)}
-    assert generate_dataset(cfg(), out, progress=False) == before
+    assert generate_dataset(cfg(), out, progress=False) == content(before)
     assert {f.name: f.stat().st_mtime_ns for f in shard_files(out)} == mtimes
 
 

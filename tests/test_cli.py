@@ -1,0 +1,191 @@
+"""Tests of the ``ctt-rl`` command line, run in-process through ``main(argv)``."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ctt_rl.cli import main
+from ctt_rl.data.highway import SCENARIOS
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "commonroad"
+US101 = DATA / "USA_US101-1_1_T-1.xml"
+SUBCOMMANDS = ("generate", "import-commonroad", "dataset-stats", "modes", "demo")
+MODES = {"S", "CW", "CCW"}
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory) -> tuple[Path, int, str, str]:
+    """``ctt-rl generate`` of 2 tiny merge episodes: (dir, exit code, stdout, stderr)."""
+    out = tmp_path_factory.mktemp("cli") / "merge"
+    argv = ["generate", "--scenario", "merge", "--episodes", "2", "--duration", "8"]
+    argv += ["--out", str(out), "--seed", "3", "--workers", "1", "--quiet"]
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        rc = main(argv)
+    return out, rc, stdout.getvalue(), stderr.getvalue()
+
+
+def one_json(text: str) -> dict:
+    lines = text.strip().splitlines()
+    assert len(lines) == 1, text
+    return json.loads(lines[0])
+
+
+def test_generate_prints_one_json_line(generated) -> None:
+    out, rc, stdout, stderr = generated
+    assert rc == 0
+    summary = one_json(stdout)
+    assert summary["out"] == str(out)
+    assert summary["scenario"] == "merge" and summary["episodes"] == 2
+    assert summary["shards"] == 1  # default --episodes-per-shard 5
+    assert summary["windows"] > 0
+    assert summary["wall_s"] >= 0
+    assert "generate merge" not in stderr  # --quiet: no progress bar
+    assert (out / "manifest.json").is_file()
+
+
+def test_dataset_stats_json(generated, capsys) -> None:
+    out, _, stdout, _ = generated
+    assert main(["dataset-stats", str(out), "--json"]) == 0
+    stats = one_json(capsys.readouterr().out)
+    for key in (
+        "windows",
+        "agents_per_window",
+        "lanes_per_window",
+        "a2l_change_rate",
+        "a2a_hist",
+        "null_lane_rate",
+    ):
+        assert key in stats
+    assert stats["windows"] == one_json(stdout)["windows"]
+    assert set(stats["a2a_hist"]) == MODES
+    assert sum(stats["a2a_hist"].values()) == stats["a2a_pairs"]
+    assert 1 <= stats["agents_per_window"] <= 16
+    assert 0 < stats["lanes_per_window"] <= 32
+    assert 0 <= stats["a2l_change_rate"] <= 1 and 0 <= stats["null_lane_rate"] <= 1
+    assert stats["shards"] == 1 and stats["kind"] == "highway-env"
+
+
+def test_dataset_stats_text(generated, capsys) -> None:
+    out, _, stdout, _ = generated
+    assert main(["dataset-stats", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    rows = {line.split()[0]: line.split(None, 1)[1] for line in lines}
+    assert int(rows["windows"]) == one_json(stdout)["windows"]
+    assert rows["kind"] == "highway-env"
+
+
+def test_modes_of_a_commonroad_file_json(capsys) -> None:
+    assert main(["modes", str(US101), "--json"]) == 0
+    report = one_json(capsys.readouterr().out)
+    assert report["source"] == str(US101)
+    windows = report["windows"]
+    # 6 s log at 1 s stride: current frames at 1..5 s
+    assert [w["t0"] for w in windows] == pytest.approx([1.0, 2.0, 3.0, 4.0, 5.0])
+    for w in windows:
+        assert w["agents"], w
+        ids = [a["id"] for a in w["agents"]]
+        assert len(set(ids)) == len(ids) and w["ego"] == ids[0]
+        for a in w["agents"]:
+            assert set(a) >= {"id", "final_lane"}
+            assert a["final_lane"] is None or isinstance(a["final_lane"], int)
+        for p in w["pairs"]:
+            assert set(p) >= {"i", "j", "mode"}
+            assert p["mode"] in MODES
+            assert p["i"] in ids and p["j"] in ids and p["i"] != p["j"]
+    assert any(a["final_lane"] is not None for w in windows for a in w["agents"])
+
+
+def test_modes_of_a_dataset_dir(generated, capsys) -> None:
+    out, _, stdout, _ = generated
+    assert main(["modes", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.count("t0=") == one_json(stdout)["windows"]
+    assert "agent" in text
+
+
+def test_modes_of_a_missing_file(tmp_path: Path, capsys) -> None:
+    missing = tmp_path / "nothing.xml"
+    assert main(["modes", str(missing), "--json"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.startswith("ctt-rl modes: error: ")
+    assert str(missing) in captured.err
+    assert len(captured.err.strip().splitlines()) == 1
+
+
+def test_dataset_stats_of_a_non_dataset_dir(tmp_path: Path, capsys) -> None:
+    (tmp_path / "notes.txt").write_text("not a dataset\n")
+    assert main(["dataset-stats", str(tmp_path), "--json"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.startswith("ctt-rl dataset-stats: error: ")
+    assert "missing manifest" in captured.err and str(tmp_path) in captured.err
+    assert main(["dataset-stats", str(tmp_path / "nope")]) == 2
+    assert "no such dataset directory" in capsys.readouterr().err
+
+
+def test_import_commonroad_of_a_missing_file(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "cr"
+    missing = tmp_path / "nothing.xml"
+    assert main(["import-commonroad", str(US101), str(missing), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ctt-rl import-commonroad: error: ") and str(missing) in err
+    assert not (out / "manifest.json").exists()
+
+
+def test_rerunning_the_same_generate_command_resumes(generated, capsys) -> None:
+    out, _, stdout, _ = generated
+    before = {f.name: f.read_bytes() for f in out.glob("shard-*.pt")}
+    argv = ["generate", "--scenario", "merge", "--episodes", "2", "--duration", "8"]
+    argv += ["--out", str(out), "--seed", "3", "--workers", "1", "--quiet"]
+    assert main(argv) == 0, capsys.readouterr().err
+    again = one_json(capsys.readouterr().out)
+    assert again["windows"] == one_json(stdout)["windows"]
+    assert {f.name: f.read_bytes() for f in out.glob("shard-*.pt")} == before
+
+
+def test_generate_into_a_dir_of_other_settings(generated, capsys) -> None:
+    out = generated[0]
+    before = (out / "manifest.json").read_bytes()
+    argv = ["generate", "--scenario", "merge", "--episodes", "2", "--duration", "8"]
+    argv += ["--out", str(out), "--seed", "4", "--workers", "1", "--quiet"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ctt-rl generate: error: ") and "other settings" in err
+    assert (out / "manifest.json").read_bytes() == before
+
+
+def test_generate_unknown_scenario_is_a_usage_error(tmp_path: Path, capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["generate", "--scenario", "nowhere", "--out", str(tmp_path / "x")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "nowhere" in err
+    for name in SCENARIOS:
+        assert name in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_missing_subcommand_is_a_usage_error(capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        main([])
+    assert e.value.code == 2
+    assert "usage: ctt-rl" in capsys.readouterr().err
+
+
+def test_console_script_help() -> None:
+    exe = Path(sys.executable).parent / "ctt-rl"
+    assert exe.is_file(), f"console script not installed next to {sys.executable}"
+    res = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith("usage: ctt-rl")
+    for cmd in SUBCOMMANDS:
+        assert cmd in res.stdout
