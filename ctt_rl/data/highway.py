@@ -259,6 +259,8 @@ class _Sim:
         self.tracks: dict[int, dict[int, tuple[float, float, float, float]]] = {}
         self.sizes: dict[int, tuple[float, float]] = {}
         self.crashes = 0
+        self.crash_step: dict[int, int] = {}
+        self.step_index = 0
         self.ego = None
         self.urban = scenario in ("roundabout", "intersection")
         # roundabout rings jam (and IDM vehicles crash there) at highway densities
@@ -424,6 +426,7 @@ class _Sim:
         for v in self.road.vehicles:
             if v.crashed:
                 self.crashes += 1
+                self.crash_step[self.ids[id(v)]] = self.step_index
                 if v is self.ego:
                     self.ego_crashed = True
                 continue
@@ -446,6 +449,7 @@ class _Sim:
         self.setup()
         self.ego_crashed = False
         for t in range(steps):
+            self.step_index = t
             self.record(t)
             self.road.act()
             self.road.step(self.cfg.dt)
@@ -511,5 +515,6 @@ def simulate_episode(
         lane_map=lane_map,
         name=name or f"{scenario}/{seed}",
         ego=ids.index(ego_id),
+        crash_step=np.array([sim.crash_step.get(i, -1) for i in ids], dtype=np.int64),
     )
     return rec, {"vehicles": v, "crashes": sim.crashes, "ego_crashed": sim.ego_crashed}

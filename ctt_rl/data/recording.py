@@ -220,6 +220,8 @@ class Recording:
         lane_map: the map.
         name: where it came from (file or scenario/episode), used in error messages.
         ego: index of the designated ego vehicle, or ``None`` (windows then pick one).
+        crash_step: ``(V,)`` int64 step at which each vehicle collided (``-1``: never), or
+            ``None`` when unknown (real logs).
     """
 
     xy: np.ndarray
@@ -234,6 +236,7 @@ class Recording:
     lane_map: LaneMap
     name: str
     ego: int | None = None
+    crash_step: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         v, s = self.valid.shape if self.valid.ndim == 2 else (-1, -1)
@@ -262,6 +265,8 @@ class Recording:
             raise RecordingError(f"{self.name}: non-finite vehicle size")
         if not self.dt > 0:
             raise RecordingError(f"{self.name}: dt={self.dt} must be positive")
+        if self.crash_step is not None and self.crash_step.shape != (v,):
+            raise RecordingError(f"{self.name}: crash_step must have shape ({v},)")
         if self.ego is not None and not 0 <= self.ego < v:
             raise RecordingError(f"{self.name}: ego index {self.ego} out of range")
 

@@ -31,6 +31,8 @@ class WindowConfig:
             frames past the end of the log are padded invalid.
         egos_per_time: for logs without a designated ego, how many vehicles become the
             ego of a window at each current frame (those with most neighbours first).
+        drop_crashes: leave out windows in which one of their agents collides (logs that
+            record collisions: simulated traffic), so the data teach collision-free driving.
     """
 
     hist_sec: float = 1.0
@@ -42,6 +44,7 @@ class WindowConfig:
     max_lanes: int = 32
     min_fut_sec: float | None = None
     egos_per_time: int = 1
+    drop_crashes: bool = True
 
     def __post_init__(self) -> None:
         for name in ("hist_sec", "fut_sec", "step_sec", "stride_sec", "agent_radius"):
@@ -95,7 +98,8 @@ def cut_windows(rec: Recording, cfg: WindowConfig = WindowConfig()) -> list[Scen
 
     The ego is agent 0: the recording's designated ego, or (``rec.ego is None``) the
     ``egos_per_time`` vehicles with most neighbours within ``agent_radius`` at each
-    current frame. Agents must be valid at the current frame; lanes are the segments
+    current frame. Agents must be valid at the current frame. With ``drop_crashes``, a
+    window is skipped when one of its agents collides within it. Lanes are the segments
     nearest to the agents' current positions and their constant-velocity positions at
     half and full horizon (no future information is used to choose them).
 
@@ -136,6 +140,10 @@ def cut_windows(rec: Recording, cfg: WindowConfig = WindowConfig()) -> list[Scen
             cand = np.flatnonzero(near[ego])
             cand = cand[np.argsort(dist[ego, cand], kind="stable")]
             cand = np.concatenate([[ego], cand[cand != ego]])[: cfg.max_agents]
+            if cfg.drop_crashes and rec.crash_step is not None:
+                cs = rec.crash_step[cand]
+                if ((cs >= frames[0]) & (cs <= frames[-1])).any():
+                    continue
             valid = rec.valid[cand][:, fr] & inside[None]
             xy = np.where(valid[..., None], rec.xy[cand][:, fr], 0.0)
             heading = np.where(valid, rec.heading[cand][:, fr], 0.0)

@@ -86,3 +86,16 @@ def test_bad_logs_name_the_source():
         recording(nan=True)
     with pytest.raises(RecordingError, match="not a multiple"):
         cut_windows(recording(), WindowConfig(step_sec=0.15))
+
+
+def test_windows_with_a_collision_are_dropped():
+    rec = recording(steps=100)
+    crash = np.full(rec.num_vehicles, -1)
+    crash[1] = 75
+    object.__setattr__(rec, "crash_step", crash)
+    assert len(cut_windows(rec, WindowConfig(drop_crashes=False))) == 5
+    kept = cut_windows(rec)
+    assert [round(float(w.t0), 1) for w in kept] == [1.0, 2.0, 3.0]
+    # a collision of a vehicle outside every window does not matter
+    crash[1], crash[4] = -1, 75
+    assert len(cut_windows(rec, WindowConfig(agent_radius=20.0))) == 5
