@@ -189,3 +189,12 @@ def test_console_script_help() -> None:
     assert res.stdout.startswith("usage: ctt-rl")
     for cmd in SUBCOMMANDS:
         assert cmd in res.stdout
+
+
+def test_demo_runs_and_explains_a_scene_mode(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--episodes", "1", "--workers", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "dataset statistics" in text and '"a2a_hist"' in text
+    assert "Ego ends on" in text or "Ego ends on no lane" in text
+    assert (out / "manifest.json").is_file()

@@ -62,7 +62,6 @@ class GenerateConfig:
         """What determines the data (everything but the episode count)."""
         d = dataclasses.asdict(self)
         d.pop("episodes")
-        d["traffic"].pop("extra", None)
         return json.loads(json.dumps(d))  # the form it takes in the manifest (no tuples)
 
 
@@ -73,6 +72,13 @@ def episode_seed(seed: int, scenario: str, episode: int) -> np.random.SeedSequen
 
 def _pad(batch: SceneBatch, window: WindowConfig) -> SceneBatch:
     return batch.pad(N=window.max_agents, M=window.max_lanes)
+
+
+def _init_worker() -> None:
+    """One intra-op thread per worker process: the pool already fills the cores."""
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def _run_job(args: tuple[GenerateConfig, int, str]) -> dict:
@@ -176,7 +182,9 @@ def generate_dataset(
     )
     args = [(cfg, j, str(out)) for j in todo]
     if workers > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+        with ProcessPoolExecutor(
+            max_workers=min(workers, len(todo)), initializer=_init_worker
+        ) as pool:
             for record in pool.map(_run_job, args):
                 done[record["job"]] = record
                 save(complete=len(done) == jobs)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import functools
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -225,7 +225,6 @@ class TrafficConfig:
     max_braking_imposed: tuple[float, float] = (1.0, 4.0)
     keep_radius: float = 160.0
     highway_lanes: int = 4
-    extra: dict = field(default_factory=dict, compare=False, repr=False)
 
 
 def _u(rng: np.random.Generator, rng_pair: tuple[float, float]) -> float:
@@ -392,9 +391,7 @@ class _Sim:
             cands = list(self.road.vehicles)
         if not cands:
             raise RuntimeError(f"{sc}: no vehicle could be spawned")
-        ego_pos = np.mean([v.position for v in cands], axis=0)
-        # the candidate nearest the middle of its group becomes the ego
-        self.ego = min(cands, key=lambda v: float(np.linalg.norm(v.position - ego_pos)))
+        self.ego = cands[int(rng.integers(len(cands)))]
 
     def step_inflow(self) -> None:
         rng, sc = self.rng, self.scenario

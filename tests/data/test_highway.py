@@ -115,3 +115,13 @@ def test_simulated_episode_is_seeded_and_plausible():
     moving = m & (np.linalg.norm(d, axis=-1) > 0.5)
     err = np.abs(np.angle(np.exp(1j * (np.arctan2(d[..., 1], d[..., 0]) - a.heading[:, :-1]))))
     assert np.median(err[moving]) < math.radians(5)
+
+
+def test_ramp_vehicles_merge():
+    rec, _ = simulate_episode("merge", 3, TrafficConfig(duration=25.0))
+    first = rec.valid.argmax(1)
+    last = rec.num_steps - 1 - rec.valid[:, ::-1].argmax(1)
+    rows = np.arange(rec.num_vehicles)
+    on_ramp = rec.xy[rows, first, 1] < -10.0  # the ramp runs at y = -14.5
+    merged = on_ramp & (rec.xy[rows, last, 0] > 320.0) & (rec.xy[rows, last, 1] > -6.0)
+    assert merged.sum() >= 1
