@@ -116,9 +116,11 @@ def _cmd_modes(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    import torch
+
     from ctt_rl.data.dataset import SceneDataset
-    from ctt_rl.data.stats import dataset_stats
-    from ctt_rl.language import describe_scene_mode
+    from ctt_rl.data.stats import close_pairs, dataset_stats
+    from ctt_rl.language import describe_scene_mode, parse_scene_mode
     from ctt_rl.modes import label_scene_modes
     from ctt_rl.train.generate import GenerateConfig, generate_dataset
 
@@ -132,19 +134,32 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print(json.dumps(stats, indent=1))
     batch = ds.shard(0)
     modes = label_scene_modes(batch)
-    k = int(modes.final_valid.sum(-1).argmax())
+    pairs = close_pairs(batch, modes)
+    k = int(pairs.flatten(1).sum(-1).argmax())  # the most interactive window
     scene, n = batch[k], int(batch.agent_valid[k, :, batch.current].sum())
-    print(f"[demo] ground-truth scene mode of window {k} ({n} agents), as text:")
-    print(
-        describe_scene_mode(
-            modes.final_lane[k, :n],
-            modes.a2a[k, :n, :n],
-            scene.lane_id,
-            start_lane=modes.current_lane[k, :n],
-            lane_relation=scene.lane_relation,
-            sep="\n",
-        )
+    print(f"[demo] ground-truth scene mode of window {k} ({n} agents, pairs within 20 m):")
+    text = describe_scene_mode(
+        modes.final_lane[k, :n],
+        modes.a2a[k, :n, :n],
+        scene.lane_id,
+        start_lane=modes.current_lane[k, :n],
+        lane_relation=scene.lane_relation,
+        pairs=[tuple(p) for p in torch.nonzero(pairs[k, :n, :n]).tolist()],
+        sep="\n",
     )
+    print(text)
+    back = parse_scene_mode(
+        text,
+        scene.lane_id,
+        num_agents=n,
+        start_lane=modes.current_lane[k, :n],
+        lane_relation=scene.lane_relation,
+    )
+    lanes, a2a = back.to_factors(n, scene.num_lanes)
+    same = torch.equal(lanes, modes.final_lane[k, :n]) and bool(
+        (a2a[pairs[k, :n, :n]] == modes.a2a[k, :n, :n][pairs[k, :n, :n]]).all()
+    )
+    print(f"[demo] parsed back into the same factors: {same}")
     print(f"[demo] done; dataset in {out}")
     return 0
 

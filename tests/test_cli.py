@@ -48,6 +48,7 @@ def test_generate_prints_one_json_line(generated) -> None:
     assert summary["windows"] > 0
     assert summary["wall_s"] >= 0
     assert "generate merge" not in stderr  # --quiet: no progress bar
+    assert "parsed back into the same factors: True" in text
     assert (out / "manifest.json").is_file()
 
 
@@ -197,4 +198,5 @@ def test_demo_runs_and_explains_a_scene_mode(tmp_path: Path, capsys) -> None:
     text = capsys.readouterr().out
     assert "dataset statistics" in text and '"a2a_hist"' in text
     assert "Ego ends on" in text or "Ego ends on no lane" in text
+    assert "parsed back into the same factors: True" in text
     assert (out / "manifest.json").is_file()
