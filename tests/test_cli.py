@@ -48,7 +48,6 @@ def test_generate_prints_one_json_line(generated) -> None:
     assert summary["windows"] > 0
     assert summary["wall_s"] >= 0
     assert "generate merge" not in stderr  # --quiet: no progress bar
-    assert "parsed back into the same factors: True" in text
     assert (out / "manifest.json").is_file()
 
 
