@@ -1,0 +1,430 @@
+"""Evaluation metrics of the CTT paper, accumulated batch by batch.
+
+* :func:`relabel` labels the scene modes of predicted trajectories (the decoded futures
+  replace the scene's future frames), for consistency metrics;
+* :func:`constant_velocity` is the constant-velocity baseline as a :class:`Prediction`;
+* :func:`collisions` is a batched oriented-box (separating-axis) collision check;
+* :class:`MetricAccumulator` accumulates every metric over batches (definitions in its
+  docstring).
+
+Shapes: ``B`` scenes, ``K`` modes, ``N`` agents, ``M`` lanes, ``Tf`` future frames (the
+scene's frames after the current one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from ctt_rl.model.types import Prediction
+from ctt_rl.modes import DEFAULT_THRESHOLDS, ModeThresholds, SceneModes, label_scene_modes
+from ctt_rl.scene import SceneBatch
+
+__all__ = [
+    "METRIC_KEYS",
+    "MetricAccumulator",
+    "collisions",
+    "constant_velocity",
+    "relabel",
+]
+
+METRIC_KEYS: tuple[str, ...] = (
+    "ml_ade",
+    "min_ade",
+    "ml_fde",
+    "min_fde",
+    "a2l_acc",
+    "a2a_acc",
+    "sm_acc",
+    "sm_ml_correct",
+    "sm_cover",
+    "a2l_ml_correct",
+    "a2l_cover",
+    "a2a_ml_correct",
+    "a2a_cover",
+    "a2l_consistency",
+    "a2a_consistency",
+    "collision_ml",
+    "collision_all",
+    "diversity",
+    "distinct_modes",
+    "scenes",
+)
+"""The keys of :meth:`MetricAccumulator.compute`, in order."""
+
+
+# ---------------------------------------------------------------------------- relabel
+def relabel(
+    batch: SceneBatch,
+    xy: torch.Tensor,
+    heading: torch.Tensor,
+    speed: torch.Tensor,
+    th: ModeThresholds = DEFAULT_THRESHOLDS,
+    history: bool = True,
+) -> SceneModes:
+    """Scene-mode labels of predicted futures.
+
+    Every agent valid at the current frame gets the predicted future (valid at every
+    future frame); agents not valid now get no future (positions zeroed, invalid), so
+    their ``final_valid`` is false and their pairs are invalid. The history is the
+    scene's. With ``K`` modes, ``K`` is folded into the batch (each scene repeated ``K``
+    times) and unfolded again in the result.
+
+    Args:
+        batch: the scenes, ``B`` of them with ``Tf = batch.num_fut >= 1``.
+        xy: ``(B, N, Tf, 2)`` or ``(B, K, N, Tf, 2)`` predicted positions [m].
+        heading: ``(B, [K,] N, Tf)`` [rad].
+        speed: ``(B, [K,] N, Tf)`` [m/s].
+        th: label thresholds.
+        history: label every history frame (``a2l_hist*`` of ``Th`` frames, as
+            :func:`~ctt_rl.modes.label_scene_modes`); ``False`` keeps only the current
+            frame as history (``a2l_hist*`` then have one frame; the final-lane, current
+            lane and a2a labels are the same), which is cheaper.
+
+    Returns:
+        :class:`~ctt_rl.modes.SceneModes` with leading ``(B,)`` or ``(B, K)``;
+        differentiable in the predicted trajectories through the margins.
+
+    Raises:
+        ValueError: if the trajectories do not match the batch's ``B``, ``N``, ``Tf``.
+    """
+    b, n, c, tf = batch.batch_size, batch.num_agents, batch.current, batch.num_fut
+    folded = xy.dim() == 5
+    k = xy.shape[1] if folded else 1
+    want = (b, k, n, tf, 2) if folded else (b, n, tf, 2)
+    if tuple(xy.shape) != want:
+        raise ValueError(f"xy has shape {tuple(xy.shape)}, expected {want}")
+    if heading.shape != xy.shape[:-1] or speed.shape != xy.shape[:-1]:
+        raise ValueError("heading and speed must have the shape of xy without its last dim")
+    if folded:
+        xy, heading, speed = (x.flatten(0, 1) for x in (xy, heading, speed))
+        scenes = batch.map_tensors(lambda t: t.repeat_interleave(k, 0))
+    else:
+        scenes = batch
+    start = 0 if history else c
+    now = scenes.agent_valid[:, :, c]  # (BK, N)
+    fut_valid = now[:, :, None].expand(-1, -1, tf)
+    xy, heading, speed = (x.to(torch.float32) for x in (xy, heading, speed))
+    xy = torch.where(fut_valid[..., None], xy, torch.zeros_like(xy))
+    heading = torch.where(fut_valid, heading, torch.zeros_like(heading))
+    speed = torch.where(fut_valid, speed, torch.zeros_like(speed))
+    hist = slice(start, c + 1)
+    scenes = scenes.replace(
+        agent_xy=torch.cat([scenes.agent_xy[:, :, hist], xy], 2),
+        agent_heading=torch.cat([scenes.agent_heading[:, :, hist], heading], 2),
+        agent_speed=torch.cat([scenes.agent_speed[:, :, hist], speed], 2),
+        agent_valid=torch.cat([scenes.agent_valid[:, :, hist], fut_valid], 2),
+        num_hist=c + 1 - start,
+    )
+    modes = label_scene_modes(scenes, th)
+    if not folded:
+        return modes
+    return SceneModes(
+        **{
+            f.name: getattr(modes, f.name).unflatten(0, (b, k))
+            for f in dataclasses.fields(SceneModes)
+        }
+    )
+
+
+# ---------------------------------------------------------------------------- baseline
+def constant_velocity(batch: SceneBatch, th: ModeThresholds = DEFAULT_THRESHOLDS) -> Prediction:
+    """Constant-velocity baseline: one mode, every agent keeps its current speed and heading.
+
+    ``xy_k = xy_0 + v_0 (k dt) [cos psi_0, sin psi_0]`` for future frame ``k = 1..Tf``
+    (agents not valid now are zero). The factors are the labels of these trajectories
+    (:func:`relabel`), so the prediction is trivially consistent; ``log_prob = 0``, the
+    marginals are one-hot of the factors.
+
+    Args:
+        batch: ``B`` scenes with at least one future frame.
+        th: label thresholds.
+
+    Returns:
+        :class:`~ctt_rl.model.types.Prediction` with ``K = 1``.
+    """
+    c, tf, dt = batch.current, batch.num_fut, batch.dt
+    now = batch.agent_valid[:, :, c]  # (B, N)
+    xy0 = batch.agent_xy[:, :, c]
+    h0 = torch.where(now, batch.agent_heading[:, :, c], torch.zeros_like(now, dtype=torch.float32))
+    v0 = torch.where(now, batch.agent_speed[:, :, c], torch.zeros_like(h0))
+    k = torch.arange(1, tf + 1, device=xy0.device, dtype=xy0.dtype) * dt  # (Tf,)
+    direction = torch.stack([torch.cos(h0), torch.sin(h0)], -1)  # (B, N, 2)
+    xy = xy0[:, :, None] + (v0[:, :, None] * k)[..., None] * direction[:, :, None]
+    xy = torch.where(now[:, :, None, None], xy, torch.zeros_like(xy))[:, None]  # (B,1,N,Tf,2)
+    heading = h0[:, None, :, None].expand(-1, -1, -1, tf)
+    speed = v0[:, None, :, None].expand(-1, -1, -1, tf)
+    modes = relabel(batch, xy, heading, speed, th, history=False)
+    m = batch.num_lanes
+    b = batch.batch_size
+    return Prediction(
+        final_lane=modes.final_lane,
+        a2a=modes.a2a,
+        log_prob=xy0.new_zeros(b, 1),
+        mode_valid=torch.ones(b, 1, dtype=torch.bool, device=xy0.device),
+        xy=xy,
+        heading=heading,
+        speed=speed,
+        a2l_marginal=torch.nn.functional.one_hot(modes.final_lane[:, 0], m + 1).float(),
+        a2a_marginal=torch.nn.functional.one_hot(modes.a2a[:, 0], 3).float(),
+    )
+
+
+# ---------------------------------------------------------------------------- collisions
+def collisions(
+    xy: torch.Tensor,
+    heading: torch.Tensor,
+    length: torch.Tensor,
+    width: torch.Tensor,
+    valid: torch.Tensor,
+) -> torch.Tensor:
+    """Which agents overlap another valid agent at some frame (oriented boxes).
+
+    Separating-axis test of the two rectangles at every frame: the boxes are disjoint iff
+    their projections on one of the four box axes are disjoint (touching counts as
+    disjoint).
+
+    Args:
+        xy: ``(..., N, Tf, 2)`` box centres [m].
+        heading: ``(..., N, Tf)`` [rad].
+        length: ``(..., N)`` box lengths [m] (along the heading).
+        width: ``(..., N)`` box widths [m].
+        valid: ``(..., N)`` bool per agent, or ``(..., N, Tf)`` per frame.
+
+    Returns:
+        ``(..., N)`` bool, the agent is valid and overlaps another valid agent at some
+        frame where both are valid.
+    """
+    n, tf = xy.shape[-3], xy.shape[-2]
+    if valid.dim() == heading.dim() - 1:
+        valid = valid[..., None]
+    valid = valid.expand(heading.shape)
+    off_diag = ~torch.eye(n, dtype=torch.bool, device=xy.device)
+    half = torch.stack([length, width], -1)[..., None, :, None, :] / 2  # (..., 1, N, 1, 2)
+    half_i = half.transpose(-4, -3)  # (..., N, 1, 1, 2)
+    hit = torch.zeros(valid.shape[:-1] + (n,), dtype=torch.bool, device=xy.device)
+    for t in range(tf):
+        p, h = xy[..., t, :], heading[..., t]
+        cos, sin = torch.cos(h), torch.sin(h)
+        frame = torch.stack([torch.stack([cos, sin], -1), torch.stack([-sin, cos], -1)], -2)
+        f_i = frame[..., :, None, :, :]  # (..., N, 1, 2, 2): axes of i (rows)
+        f_j = frame[..., None, :, :, :]  # (..., 1, N, 2, 2)
+        axes = torch.cat(torch.broadcast_tensors(f_i, f_j), -2)  # (..., N, N, 4, 2)
+        d = p[..., None, :, :] - p[..., :, None, :]  # (..., N, N, 2): p_j - p_i
+        dist = (axes * d[..., None, :]).sum(-1).abs()  # (..., N, N, 4)
+        # radius of each box along each axis: sum over its own axes of half-size * |cos|
+        r_i = ((axes[..., :, None, :] * f_i[..., None, :, :]).sum(-1).abs() * half_i).sum(-1)
+        r_j = ((axes[..., :, None, :] * f_j[..., None, :, :]).sum(-1).abs() * half).sum(-1)
+        overlap = ~(dist >= r_i + r_j).any(-1)
+        v = valid[..., t]
+        hit |= overlap & v[..., :, None] & v[..., None, :] & off_diag
+    return hit.any(-1)
+
+
+# ---------------------------------------------------------------------------- accumulator
+def _gather_k(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x[b, index[b]]`` for ``x`` of shape ``(B, K, ...)``."""
+    idx = index.view(-1, 1, *([1] * (x.dim() - 2))).expand(-1, 1, *x.shape[2:])
+    return torch.gather(x, 1, idx)[:, 0]
+
+
+class MetricAccumulator:
+    """Accumulates the paper's metrics over batches; :meth:`compute` returns the averages.
+
+    Notation: *agents valid now* are valid at the current frame; *valid modes* have
+    ``mode_valid``; the *ML mode* is the valid mode with the largest ``log_prob``;
+    *GT-valid factors* are the a2l factors of agents with ``gt.final_valid`` and the a2a
+    factors of pairs ``i < j`` with ``gt.a2a_valid``. A mode *matches GT* on a factor when
+    its factor equals the GT label. Ratios are (sum of hits) / (count) over everything
+    accumulated; a metric with nothing to count is ``nan``.
+
+    Keys of :meth:`compute` (:data:`METRIC_KEYS`):
+
+    * ``ml_ade``, ``min_ade``, ``ml_fde``, ``min_fde`` [m]: an agent's ADE is its mean
+      displacement over the future frames where its GT is valid, its FDE the displacement
+      at its last GT-valid future frame; per scene and mode, the mean over the scene's
+      agents valid now with some GT-valid future frame. ``ml_*`` take the ML mode,
+      ``min_*`` the minimum over valid modes (joint, scene level); both are averaged
+      over scenes with such agents (so with ``K = 1`` ``ml_* == min_*``).
+    * ``a2l_acc``: ``argmax`` of ``a2l_marginal`` equals the GT final lane, over GT-valid
+      a2l factors. ``a2a_acc``: the same for ``a2a_marginal`` over GT-valid pairs.
+    * ``sm_acc``: per scene, the marginal argmaxes match GT on every GT-valid factor.
+      ``sm_ml_correct``: the ML mode matches GT on every GT-valid factor. ``sm_cover``:
+      some valid mode does. Averaged over scenes with a GT-valid factor and a valid mode.
+    * ``a2l_ml_correct`` / ``a2l_cover``: the ML mode's final lane / some valid mode's
+      final lane equals GT, over GT-valid a2l factors; ``a2a_ml_correct`` /
+      ``a2a_cover``: the same over GT-valid pairs.
+    * ``a2l_consistency``: over valid modes × agents valid now, the final lane of the
+      relabelled decoded trajectories (:func:`relabel`) equals the mode's ``final_lane``.
+      ``a2a_consistency``: over valid modes × pairs ``i < j`` valid in the relabelled
+      output (both agents valid now), the relabelled homotopy equals the mode's ``a2a``.
+    * ``collision_ml``: fraction of agents valid now whose decoded box overlaps another
+      one (:func:`collisions`, boxes of the agents valid now, every future frame) in the
+      ML mode. ``collision_all``: the same over valid modes × agents valid now.
+    * ``diversity`` [m]: per scene, the mean over pairs of valid modes of their FDE
+      distance (displacement at the last future frame, averaged over agents valid now);
+      0 with fewer than two valid modes; averaged over all scenes.
+    * ``distinct_modes``: per scene, the number of distinct factor assignments (final
+      lanes of agents valid now, a2a of pairs ``i < j`` of agents valid now) among the
+      valid modes; averaged over all scenes.
+    * ``scenes``: the number of scenes accumulated.
+
+    Args:
+        th: label thresholds (for the GT labels when not given, and for relabelling).
+    """
+
+    _RATIOS = METRIC_KEYS[:-1]
+
+    def __init__(self, th: ModeThresholds = DEFAULT_THRESHOLDS) -> None:
+        self.th = th
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything accumulated."""
+        self._sum = dict.fromkeys(self._RATIOS, 0.0)
+        self._count = dict.fromkeys(self._RATIOS, 0.0)
+        self._scenes = 0
+
+    def _add(self, key: str, values: torch.Tensor, mask: torch.Tensor) -> None:
+        """Accumulate ``values`` (bool or float) where ``mask``."""
+        values = values.to(torch.float64)
+        mask = mask.expand_as(values)
+        self._sum[key] += float(torch.where(mask, values, torch.zeros_like(values)).sum())
+        self._count[key] += float(mask.sum())
+
+    @torch.no_grad()
+    def update(self, batch: SceneBatch, pred: Prediction, gt: SceneModes | None = None) -> None:
+        """Accumulate one batch.
+
+        Args:
+            batch: ``B`` scenes (ground-truth futures in their future frames,
+                ``Tf = batch.num_fut >= 1``).
+            pred: the prediction for ``batch`` (``Tf`` future frames).
+            gt: the GT labels of ``batch`` (``label_scene_modes(batch)`` when ``None``).
+
+        Raises:
+            ValueError: if the prediction's shape does not match the batch.
+        """
+        b, n, c, tf = batch.batch_size, batch.num_agents, batch.current, batch.num_fut
+        k = pred.num_modes
+        if tuple(pred.xy.shape) != (b, k, n, tf, 2):
+            raise ValueError(
+                f"prediction xy {tuple(pred.xy.shape)} does not match (B, K, N, Tf, 2) = "
+                f"{(b, k, n, tf, 2)}"
+            )
+        if gt is None:
+            gt = label_scene_modes(batch, self.th)
+        dev = batch.agent_xy.device
+        self._scenes += b
+        now = batch.agent_valid[:, :, c]  # (B, N)
+        mv = pred.mode_valid  # (B, K)
+        has_mode = mv.any(-1)  # (B,)
+        log_prob = pred.log_prob.masked_fill(~mv, -math.inf)
+        ml = log_prob.argmax(-1)  # (B,)
+        tri = torch.ones(n, n, dtype=torch.bool, device=dev).triu(1)
+
+        # ---- displacement errors
+        fv = batch.agent_valid[:, :, c + 1 :] & now[:, :, None]  # (B, N, Tf)
+        gt_xy = batch.agent_xy[:, :, c + 1 :].double()
+        dist = (pred.xy.double() - gt_xy[:, None]).norm(dim=-1)  # (B, K, N, Tf)
+        fv_k = fv[:, None].expand_as(dist)
+        dist = torch.where(fv_k, dist, torch.zeros_like(dist))
+        n_frames = fv.sum(-1)  # (B, N)
+        ade = dist.sum(-1) / n_frames.clamp_min(1)[:, None]  # (B, K, N)
+        t_idx = torch.arange(tf, device=dev).expand_as(fv)
+        last = torch.where(fv, t_idx, torch.full_like(t_idx, -1)).amax(-1).clamp_min(0)
+        fde = torch.gather(dist, -1, last[:, None, :, None].expand(b, k, n, 1))[..., 0]
+        evaluable = n_frames > 0  # (B, N)
+        n_eval = evaluable.sum(-1).clamp_min(1)[:, None]  # (B, 1)
+        scene_ade = torch.where(evaluable[:, None], ade, torch.zeros_like(ade)).sum(-1) / n_eval
+        scene_fde = torch.where(evaluable[:, None], fde, torch.zeros_like(fde)).sum(-1) / n_eval
+        scored = evaluable.any(-1) & has_mode  # (B,)
+        for name, err in (("ade", scene_ade), ("fde", scene_fde)):
+            self._add(f"ml_{name}", _gather_k(err, ml), scored)
+            best = err.masked_fill(~mv, math.inf).amin(-1)
+            self._add(f"min_{name}", best, scored)
+
+        # ---- factor accuracy / correctness / coverage
+        l_valid = gt.final_valid  # (B, N)
+        p_valid = gt.a2a_valid & tri  # (B, N, N)
+        marg_l = pred.a2l_marginal.argmax(-1) == gt.final_lane
+        marg_a = pred.a2a_marginal.argmax(-1) == gt.a2a
+        self._add("a2l_acc", marg_l, l_valid)
+        self._add("a2a_acc", marg_a, p_valid)
+        l_match = pred.final_lane == gt.final_lane[:, None]  # (B, K, N)
+        a_match = pred.a2a == gt.a2a[:, None]  # (B, K, N, N)
+        l_ok = l_match | ~l_valid[:, None]
+        a_ok = (a_match | ~p_valid[:, None]).flatten(-2)
+        mode_all = l_ok.all(-1) & a_ok.all(-1)  # (B, K)
+        marg_all = (marg_l | ~l_valid).all(-1) & (marg_a | ~p_valid).flatten(-2).all(-1)
+        sm_scene = (l_valid.any(-1) | p_valid.flatten(-2).any(-1)) & has_mode
+        self._add("sm_acc", marg_all, sm_scene)
+        self._add("sm_ml_correct", _gather_k(mode_all, ml), sm_scene)
+        self._add("sm_cover", (mode_all & mv).any(-1), sm_scene)
+        l_scored = l_valid & has_mode[:, None]
+        p_scored = p_valid & has_mode[:, None, None]
+        self._add("a2l_ml_correct", _gather_k(l_match, ml), l_scored)
+        self._add("a2l_cover", (l_match & mv[:, :, None]).any(1), l_scored)
+        self._add("a2a_ml_correct", _gather_k(a_match, ml), p_scored)
+        self._add("a2a_cover", (a_match & mv[:, :, None, None]).any(1), p_scored)
+
+        # ---- consistency of the decoded trajectories with their modes
+        rel = relabel(batch, pred.xy, pred.heading, pred.speed, self.th, history=False)
+        self._add(
+            "a2l_consistency", rel.final_lane == pred.final_lane, rel.final_valid & mv[:, :, None]
+        )
+        self._add(
+            "a2a_consistency", rel.a2a == pred.a2a, rel.a2a_valid & tri & mv[:, :, None, None]
+        )
+
+        # ---- collisions
+        now_k = now[:, None].expand(b, k, n)
+        col = collisions(
+            pred.xy,
+            pred.heading,
+            batch.agent_length[:, None].expand(b, k, n),
+            batch.agent_width[:, None].expand(b, k, n),
+            now_k,
+        )  # (B, K, N)
+        self._add("collision_ml", _gather_k(col, ml), now & has_mode[:, None])
+        self._add("collision_all", col, now_k & mv[:, :, None])
+
+        # ---- diversity and distinct modes
+        final = pred.xy[:, :, :, -1].double()  # (B, K, N, 2)
+        pair_d = (final[:, :, None] - final[:, None]).norm(dim=-1)  # (B, K, K, N)
+        now_kk = now[:, None, None].expand_as(pair_d)
+        pair_d = torch.where(now_kk, pair_d, torch.zeros_like(pair_d)).sum(-1)
+        pair_d = pair_d / now.sum(-1).clamp_min(1)[:, None, None]  # (B, K, K)
+        k_tri = torch.ones(k, k, dtype=torch.bool, device=dev).triu(1)
+        mode_pairs = mv[:, :, None] & mv[:, None, :] & k_tri
+        n_pairs = mode_pairs.flatten(1).sum(-1)
+        div = torch.where(mode_pairs, pair_d, torch.zeros_like(pair_d)).flatten(1).sum(-1)
+        div = div / n_pairs.clamp_min(1)
+        self._add("diversity", div, torch.ones_like(has_mode))
+        fl = torch.where(now[:, None], pred.final_lane, torch.full_like(pred.final_lane, -1))
+        pair_now = now[:, :, None] & now[:, None, :] & tri  # (B, N, N)
+        fa = torch.where(pair_now[:, None], pred.a2a, torch.full_like(pred.a2a, -1))
+        factors = torch.cat([fl, fa.flatten(-2)], -1)  # (B, K, N + N²)
+        same = torch.stack(
+            [(factors == factors[:, j : j + 1]).all(-1) for j in range(k)], -1
+        )  # (B, K, K): [b, i, j] modes i and j agree
+        earlier = torch.ones(k, k, dtype=torch.bool, device=dev).tril(-1)  # j < i
+        duplicate = (same & earlier & mv[:, None, :]).any(-1)  # (B, K)
+        distinct = (mv & ~duplicate).sum(-1)
+        self._add("distinct_modes", distinct, torch.ones_like(has_mode))
+
+    def compute(self) -> dict[str, float]:
+        """The metrics accumulated so far (keys :data:`METRIC_KEYS`, see the class doc).
+
+        Returns:
+            ``{key: value}``; ratios with nothing counted are ``nan``, ``scenes`` is the
+            number of scenes accumulated.
+        """
+        out = {
+            key: self._sum[key] / self._count[key] if self._count[key] > 0 else math.nan
+            for key in self._RATIOS
+        }
+        out["scenes"] = float(self._scenes)
+        return out

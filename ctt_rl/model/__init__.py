@@ -1,0 +1,1 @@
+"""The Categorical Traffic Transformer: network, sampler, decoder, losses (DESIGN §3)."""

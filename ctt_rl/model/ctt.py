@@ -1,0 +1,918 @@
+"""The Categorical Traffic Transformer (DESIGN §3).
+
+Pipeline: relative features → encoder (factorised edge-augmented attention over time,
+agents and lanes, interleaved with GNN edge and node updates) → marginal mode heads
+(a2l with a fixed null logit, a2a symmetrised) → importance sampler (enumerates the most
+uncertain factors near the ego, keeps the top ``K``) → energy-based joint scorer ``g(SM)``
+→ decoder conditioned on the scene mode through its edges (one-shot with ``R``
+refinement rounds, or autoregressive) → unicycle dynamics.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ctt_rl.geometry import project_to_polyline, rotate
+from ctt_rl.model.config import CTTConfig
+from ctt_rl.model.dynamics import DynamicsBounds, rollout
+from ctt_rl.model.features import (
+    A2A_FEATURES,
+    A2L_FEATURES,
+    AGENT_FEATURES,
+    L2L_FEATURES,
+    a2a_edges,
+    a2l_edges,
+    agent_features,
+    l2l_edges,
+    lane_feature_size,
+    lane_features,
+)
+from ctt_rl.model.layers import MLP, AttnPool, EdgeAttention, EdgeUpdate, masked_mean
+from ctt_rl.model.types import Prediction
+from ctt_rl.modes import Homotopy, final_lane_mode, homotopy, label_scene_modes
+from ctt_rl.scene import LaneRelation, SceneBatch
+
+__all__ = ["CTT", "Encoded", "Candidates"]
+
+NEG = -1e9
+
+
+@dataclass
+class Encoded:
+    """Encoder outputs of a batch (``Th`` history frames).
+
+    Attributes:
+        x_a: ``(B, N, Th, D)`` agent tokens.
+        x_l: ``(B, M, D)`` lane tokens.
+        e_aa: ``(B, Th, N, N, E)`` a2a edges; ``m_aa`` their mask.
+        e_al: ``(B, Th, N, M, E)`` a2l edges; ``m_al`` their mask.
+        valid_now: ``(B, N)`` agents valid at the current frame.
+        a2l_logits: ``(B, N, M + 1)`` marginal final-lane logits (null last, fixed 0).
+        a2a_logits: ``(B, N, N, 3)`` symmetric marginal homotopy logits.
+        pooled_al: ``(B, N, M, 2E)``; pooled_aa: ``(B, N, N, 2E)`` time-pooled edges.
+    """
+
+    x_a: torch.Tensor
+    x_l: torch.Tensor
+    e_aa: torch.Tensor
+    m_aa: torch.Tensor
+    e_al: torch.Tensor
+    m_al: torch.Tensor
+    valid_now: torch.Tensor
+    a2l_logits: torch.Tensor
+    a2a_logits: torch.Tensor
+    pooled_al: torch.Tensor
+    pooled_aa: torch.Tensor
+
+
+@dataclass
+class Candidates:
+    """``K`` candidate scene modes per scene.
+
+    Attributes:
+        final_lane: ``(B, K, N)`` int64 (``M`` = null).
+        a2a: ``(B, K, N, N)`` int64, symmetric, diagonal ``S``.
+        valid: ``(B, K)`` bool.
+        marginal_logp: ``(B, K)`` sum of marginal log-probabilities of the factors.
+    """
+
+    final_lane: torch.Tensor
+    a2a: torch.Tensor
+    valid: torch.Tensor
+    marginal_logp: torch.Tensor
+
+
+class _Block(nn.Module):
+    """One encoder block: T, A, L, A→L, L→A attention; GNN edge and node updates."""
+
+    def __init__(self, cfg: CTTConfig):
+        super().__init__()
+        d, e, h = cfg.d_model, cfg.d_edge, cfg.heads
+        self.t_att = EdgeAttention(d, 0, h, cfg.dropout)
+        self.aa_att = EdgeAttention(d, e, h, cfg.dropout)
+        self.ll_att = EdgeAttention(d, e, h, cfg.dropout)
+        self.al_att = EdgeAttention(d, e, h, cfg.dropout)
+        self.la_att = EdgeAttention(d, e, h, cfg.dropout)
+        self.aa_upd = EdgeUpdate(d, e)
+        self.al_upd = EdgeUpdate(d, e)
+        self.al_pool = AttnPool(d, e, h)
+
+    def forward(self, enc: dict, masks: dict) -> dict:
+        x_a, x_l, e_aa, e_al, e_ll = enc["x_a"], enc["x_l"], enc["e_aa"], enc["e_al"], enc["e_ll"]
+        x_a = self.t_att(x_a, x_a, masks["tt"])  # (B, N, Th, D) over time
+        xt = x_a.transpose(1, 2)  # (B, Th, N, D)
+        xt = self.aa_att(xt, xt, masks["aa"], e_aa)
+        x_l = self.ll_att(x_l, x_l, masks["ll"], e_ll)
+        xt = self.al_att(xt, x_l[:, None], masks["al"], e_al)
+        x_l = self.la_att(
+            x_l, xt[:, -1], masks["al"][:, -1].transpose(1, 2), e_al[:, -1].transpose(1, 2)
+        )
+        e_aa = self.aa_upd(xt, xt, e_aa)
+        th = xt.shape[1]
+        e_al = self.al_upd(xt, x_l[:, None].expand(-1, th, -1, -1), e_al)
+        xt = self.al_pool(xt, e_al, masks["al"])
+        return {"x_a": xt.transpose(1, 2), "x_l": x_l, "e_aa": e_aa, "e_al": e_al, "e_ll": e_ll}
+
+
+class CTT(nn.Module):
+    """The Categorical Traffic Transformer.
+
+    Args:
+        cfg: architecture and loss settings.
+        lane_points: ``P``, points per lane segment of the data.
+        num_hist: history frames of the data.
+        num_fut: future frames of the data.
+        dt: frame step [s].
+    """
+
+    def __init__(
+        self,
+        cfg: CTTConfig | None = None,
+        lane_points: int = 20,
+        num_hist: int = 6,
+        num_fut: int = 20,
+        dt: float = 0.2,
+    ):
+        super().__init__()
+        cfg = cfg or CTTConfig()
+        self.cfg, self.lane_points, self.num_hist, self.num_fut, self.dt = (
+            cfg,
+            lane_points,
+            num_hist,
+            num_fut,
+            dt,
+        )
+        d, e, h = cfg.d_model, cfg.d_edge, cfg.heads
+        self.bounds = DynamicsBounds()
+        # encoder
+        self.agent_in = MLP(AGENT_FEATURES, d)
+        self.lane_in = MLP(lane_feature_size(lane_points), d)
+        self.hist_time = nn.Parameter(torch.randn(num_hist, d) * 0.02)
+        self.aa_in = MLP(A2A_FEATURES, e)
+        self.al_in = MLP(A2L_FEATURES, e)
+        self.ll_in = MLP(L2L_FEATURES, e)
+        self.blocks = nn.ModuleList([_Block(cfg) for _ in range(cfg.enc_blocks)])
+        # marginal heads (the no-mode baseline trains them as unused probes: none)
+        self.a2l_head = MLP(2 * d + 2 * e, 1, d)
+        self.a2a_head = MLP(2 * d + 2 * e, len(Homotopy), d)
+        if cfg.mode_supervision:
+            # joint scorer g(SM): edge updates between rounds, so rounds - 1 of them
+            rounds = cfg.scorer_rounds
+            self.g_al = nn.Linear(2 * e + 1, e)
+            self.g_aa = nn.Linear(2 * e + len(Homotopy), e)
+            self.g_null = nn.Parameter(torch.zeros(d))
+            self.g_pool_aa = nn.ModuleList([AttnPool(d, e, h) for _ in range(rounds)])
+            self.g_pool_al = nn.ModuleList([AttnPool(d, e, h) for _ in range(rounds)])
+            self.g_upd_aa = nn.ModuleList([EdgeUpdate(d, e) for _ in range(rounds - 1)])
+            self.g_upd_al = nn.ModuleList([EdgeUpdate(d, e) for _ in range(rounds - 1)])
+            self.g_out = MLP(d, 1)
+        else:
+            self.latent = nn.Parameter(torch.randn(cfg.num_modes, d) * 0.1)
+            self.latent_head = MLP(d, cfg.num_modes)
+        # decoder
+        self.num_keys = math.ceil(num_fut / cfg.dec_stride)
+        self.fut_time = nn.Parameter(torch.randn(self.num_keys, d) * 0.02)
+        self.dec_in = MLP(2 * d + 1, d)
+        self.dec_aa = MLP(A2A_FEATURES + len(Homotopy) + 1, e)
+        self.dec_al = MLP(A2L_FEATURES + 2, e)
+        self.dec_t = nn.ModuleList([EdgeAttention(d, 0, h) for _ in range(cfg.dec_layers)])
+        self.dec_a = nn.ModuleList([EdgeAttention(d, e, h) for _ in range(cfg.dec_layers)])
+        self.dec_l = nn.ModuleList([EdgeAttention(d, e, h) for _ in range(cfg.dec_layers)])
+        self.dec_out = MLP(d, 2 * cfg.dec_stride)
+
+    # ------------------------------------------------------------------ encoder
+    def check_batch(self, batch: SceneBatch) -> None:
+        """Raise ``ValueError`` if the batch does not match the model's data settings."""
+        got = (batch.lane_xysc.shape[-2], batch.num_hist, batch.num_fut, round(batch.dt, 6))
+        want = (self.lane_points, self.num_hist, self.num_fut, round(self.dt, 6))
+        if got != want:
+            raise ValueError(
+                f"batch has (lane points, history, future, dt) = {got}; the model was built for "
+                f"{want}"
+            )
+
+    def encode(self, batch: SceneBatch) -> Encoded:
+        """Run the encoder and the marginal heads."""
+        self.check_batch(batch)
+        th = batch.num_hist
+        valid_h = batch.agent_valid[..., :th]
+        x_a = self.agent_in(agent_features(batch)) + self.hist_time
+        x_a = x_a * valid_h[..., None]
+        x_l = self.lane_in(lane_features(batch))
+        e_aa, m_aa = a2a_edges(
+            batch.agent_xy[..., :th, :],
+            batch.agent_heading[..., :th],
+            batch.agent_speed[..., :th],
+            valid_h,
+            batch.agent_length,
+            batch.agent_width,
+        )
+        e_al, m_al = a2l_edges(
+            batch.agent_xy[..., :th, :],
+            batch.agent_heading[..., :th],
+            valid_h,
+            batch.lane_xy,
+            batch.lane_valid,
+        )
+        e_ll, m_ll = l2l_edges(batch)
+        tt = valid_h[..., :, None] & valid_h[..., None, :]
+        masks = {"tt": tt, "aa": m_aa, "al": m_al, "ll": m_ll}
+        enc = {
+            "x_a": x_a,
+            "x_l": x_l,
+            "e_aa": self.aa_in(e_aa),
+            "e_al": self.al_in(e_al),
+            "e_ll": self.ll_in(e_ll),
+        }
+        for blk in self.blocks:
+            enc = blk(enc, masks)
+        x_a, x_l, e_aa, e_al = enc["x_a"], enc["x_l"], enc["e_aa"], enc["e_al"]
+        pooled_al = torch.cat([masked_mean(e_al, m_al, 1), e_al[:, -1]], -1)
+        pooled_aa = torch.cat([masked_mean(e_aa, m_aa, 1), e_aa[:, -1]], -1)
+        x_now = x_a[:, :, -1]
+        n, m = x_now.shape[1], x_l.shape[1]
+        lane_logit = self.a2l_head(
+            torch.cat(
+                [
+                    x_now[:, :, None].expand(-1, -1, m, -1),
+                    x_l[:, None].expand(-1, n, -1, -1),
+                    pooled_al,
+                ],
+                -1,
+            )
+        )[..., 0]
+        lane_logit = lane_logit.masked_fill(~batch.lane_valid[:, None], NEG)
+        a2l_logits = torch.cat([lane_logit, torch.zeros_like(lane_logit[..., :1])], -1)
+        hh = self.a2a_head(
+            torch.cat(
+                [
+                    x_now[:, :, None].expand(-1, -1, n, -1),
+                    x_now[:, None].expand(-1, n, -1, -1),
+                    pooled_aa,
+                ],
+                -1,
+            )
+        )
+        a2a_logits = (hh + hh.transpose(1, 2)) / 2
+        return Encoded(
+            x_a,
+            x_l,
+            e_aa,
+            m_aa,
+            e_al,
+            m_al,
+            batch.agent_valid[..., th - 1],
+            a2l_logits,
+            a2a_logits,
+            pooled_al,
+            pooled_aa,
+        )
+
+    # ------------------------------------------------------------------ sampler
+    @torch.no_grad()
+    def sample_modes(
+        self,
+        batch: SceneBatch,
+        enc: Encoded,
+        k: int,
+        condition: tuple[torch.Tensor, torch.Tensor] | None = None,
+        gt: tuple[torch.Tensor, torch.Tensor] | None = None,
+        diverse_lanes: bool = False,
+    ) -> Candidates:
+        """Importance-sample ``k`` candidate scene modes per scene.
+
+        Factors are scored by closeness to the ego, agent-lane (or agent-agent) distance
+        and the entropy of their marginal; the ``free_factors`` best are enumerated over
+        their ``values_per_factor`` most likely values, every other factor takes its
+        argmax (or its condition), and the ``k`` combinations with the largest sum of
+        marginal log-probabilities are kept.
+
+        Args:
+            batch: the scenes.
+            enc: their encoding.
+            k: candidates per scene.
+            condition: ``(final_lane (B, N), a2a (B, N, N))`` int64, ``-1`` = free; every
+                candidate honours the fixed factors.
+            gt: ground-truth factors, put at index 0 (training); samples equal to it are
+                dropped.
+            diverse_lanes: give the GT lane's left/right neighbours its probability.
+
+        Returns:
+            :class:`Candidates`.
+        """
+        b, n = enc.valid_now.shape
+        m = enc.a2l_logits.shape[-1] - 1
+        dev = enc.valid_now.device
+        lp_l = enc.a2l_logits.float().log_softmax(-1)  # (B, N, M+1)
+        lp_h = enc.a2a_logits.float().log_softmax(-1)  # (B, N, N, 3)
+        if diverse_lanes and gt is not None and m > 0:
+            gl = gt[0].clamp(max=m)
+            rel = F.pad(batch.lane_relation, (0, 1, 0, 1))  # null row/col: NONE
+            side = rel.gather(1, gl[..., None].expand(-1, -1, m + 1))  # (B, N, M+1)
+            side = (side == LaneRelation.LEFT) | (side == LaneRelation.RIGHT)
+            glp = lp_l.gather(-1, gl[..., None])
+            lp_l = torch.where(side, torch.maximum(lp_l, glp), lp_l)
+        # factor list: N agent factors then the N(N-1)/2 pairs i < j
+        iu, ju = torch.triu_indices(n, n, 1, device=dev)
+        v = self.cfg.values_per_factor
+        va = min(v, m + 1)
+        vh = min(v, len(Homotopy))
+        top_l = lp_l.topk(va, -1)  # (B, N, va)
+        pair_lp = lp_h[:, iu, ju]  # (B, P, 3)
+        top_h = pair_lp.topk(vh, -1)
+        w = max(va, vh)
+        vals = torch.cat(
+            [F.pad(top_l.indices, (0, w - va)), F.pad(top_h.indices, (0, w - vh))], 1
+        )  # (B, F_all, w)
+        lps = torch.cat(
+            [
+                F.pad(top_l.values, (0, w - va), value=NEG),
+                F.pad(top_h.values, (0, w - vh), value=NEG),
+            ],
+            1,
+        )
+        # scores: uncertainty x proximity to the ego (x agent-lane / agent-agent proximity)
+        xy = batch.agent_xy[:, :, batch.current]
+        d_ego = (xy - xy[:, :1]).norm(dim=-1)  # (B, N)
+        ent_l = -(lp_l.exp() * lp_l).sum(-1)
+        ent_h = -(pair_lp.exp() * pair_lp).sum(-1)
+        proj = project_to_polyline(xy[:, :, None], batch.lane_xy[:, None])  # (B, N, M)
+        d_lane = proj.distance.masked_fill(~batch.lane_valid[:, None], 1e6).amin(-1)
+        d_lane = torch.where(torch.isfinite(d_lane), d_lane, torch.full_like(d_lane, 1e6))
+        d_pair = (xy[:, iu] - xy[:, ju]).norm(dim=-1)
+        score_a = ent_l * torch.exp(-d_ego / 30.0) * torch.exp(-d_lane.clamp(max=50) / 10.0)
+        near = torch.minimum(d_ego[:, iu], d_ego[:, ju])
+        score_p = ent_h * torch.exp(-near / 30.0) * torch.exp(-d_pair / 20.0)
+        score = torch.cat([score_a, score_p], 1)
+        ok = torch.cat([enc.valid_now, enc.valid_now[:, iu] & enc.valid_now[:, ju]], 1)
+        if condition is not None:
+            c_l, c_h = condition
+            fixed = torch.cat([c_l >= 0, c_h[:, iu, ju] >= 0], 1)
+            ok = ok & ~fixed
+        score = score.masked_fill(~ok, -1.0)
+        nf = min(self.cfg.free_factors, score.shape[1])
+        free = score.topk(nf, -1).indices  # (B, nf)
+        free_ok = score.gather(1, free) >= 0
+        # base assignment: argmax, or the condition
+        base_l = lp_l.argmax(-1)
+        base_h = pair_lp.argmax(-1)
+        if condition is not None:
+            base_l = torch.where(c_l >= 0, c_l, base_l)
+            cp = c_h[:, iu, ju]
+            base_h = torch.where(cp >= 0, cp, base_h)
+        base = torch.cat([base_l, base_h], 1)  # (B, F_all)
+        # enumerate the free factors' values
+        grid = torch.cartesian_prod(*[torch.arange(w, device=dev)] * nf) if nf else None
+        if grid is None or nf == 0:
+            grid = torch.zeros(1, 0, dtype=torch.int64, device=dev)
+        elif nf == 1:
+            grid = grid[:, None]
+        fv = vals.gather(1, free[..., None].expand(-1, -1, w))  # (B, nf, w)
+        fl = lps.gather(1, free[..., None].expand(-1, -1, w))
+        fl = torch.where(
+            free_ok[..., None], fl, torch.where(torch.arange(w, device=dev) == 0, 0.0, NEG)
+        )
+        combo_lp = (
+            fl[:, torch.arange(nf, device=dev)[None, :], grid].sum(-1)
+            if nf
+            else torch.zeros(b, 1, device=dev)
+        )
+        combo_lp = combo_lp.reshape(b, -1)  # (B, C)
+        kk = min(k, combo_lp.shape[1])
+        top = combo_lp.topk(kk, -1)
+        pick = grid[top.indices]  # (B, kk, nf)
+        assign = base[:, None].expand(-1, kk, -1).clone()  # (B, kk, F_all)
+        if nf:
+            chosen = fv[
+                torch.arange(b, device=dev)[:, None, None], torch.arange(nf, device=dev), pick
+            ]
+            use = free_ok[:, None].expand(-1, kk, -1)
+            cur = assign.gather(2, free[:, None].expand(-1, kk, -1))
+            assign.scatter_(2, free[:, None].expand(-1, kk, -1), torch.where(use, chosen, cur))
+        cvalid = top.values > NEG / 2
+        cand_l = assign[..., :n]
+        cand_h = self._pairs_to_matrix(assign[..., n:], n, iu, ju)
+        # the marginal log-probability of every factor of each candidate
+        cand_lp = lp_l[:, None].expand(-1, kk, -1, -1).gather(-1, cand_l[..., None])[..., 0]
+        cand_lp = (cand_lp * enc.valid_now[:, None]).sum(-1)
+        ph = pair_lp[:, None].expand(-1, kk, -1, -1).gather(-1, assign[..., n:, None])[..., 0]
+        pv = (enc.valid_now[:, iu] & enc.valid_now[:, ju])[:, None]
+        cand_lp = cand_lp + (ph * pv).sum(-1)
+        # invalid agents: null lane, S
+        cand_l = torch.where(enc.valid_now[:, None], cand_l, torch.full_like(cand_l, m))
+        pair_valid = enc.valid_now[:, :, None] & enc.valid_now[:, None, :]
+        cand_h = torch.where(pair_valid[:, None], cand_h, torch.zeros_like(cand_h))
+        if gt is not None:
+            g_l, g_h = gt
+            same = (cand_l == g_l[:, None]).all(-1) & (cand_h == g_h[:, None]).flatten(2).all(-1)
+            cvalid = cvalid & ~same
+            cand_l = torch.cat([g_l[:, None], cand_l], 1)[:, :k]
+            cand_h = torch.cat([g_h[:, None], cand_h], 1)[:, :k]
+            g_lp = (lp_l.gather(-1, g_l[..., None])[..., 0] * enc.valid_now).sum(-1)
+            cand_lp = torch.cat([g_lp[:, None], cand_lp], 1)[:, :k]
+            cvalid = torch.cat([torch.ones_like(cvalid[:, :1]), cvalid], 1)[:, :k]
+        return Candidates(cand_l, cand_h, cvalid, cand_lp)
+
+    @staticmethod
+    def _pairs_to_matrix(
+        pairs: torch.Tensor, n: int, iu: torch.Tensor, ju: torch.Tensor
+    ) -> torch.Tensor:
+        out = pairs.new_zeros(*pairs.shape[:-1], n, n)
+        out[..., iu, ju] = pairs
+        out[..., ju, iu] = pairs
+        return out
+
+    # ------------------------------------------------------------------ joint scorer
+    def score_modes(self, batch: SceneBatch, enc: Encoded, cand: Candidates) -> torch.Tensor:
+        """Unnormalised joint log-likelihood ``g(SM)`` of each candidate.
+
+        Returns:
+            ``(B, K)``; ``-1e9`` for invalid candidates.
+        """
+        b, k, n = cand.final_lane.shape
+        m = batch.num_lanes
+        onehot = F.one_hot(cand.final_lane, m + 1)[..., :m].float()  # (B, K, N, M)
+        e_al = self.g_al(
+            torch.cat([enc.pooled_al[:, None].expand(-1, k, -1, -1, -1), onehot[..., None]], -1)
+        )
+        e_aa = self.g_aa(
+            torch.cat(
+                [enc.pooled_aa[:, None].expand(-1, k, -1, -1, -1), F.one_hot(cand.a2a, 3).float()],
+                -1,
+            )
+        )
+        x = enc.x_a[:, None, :, -1].expand(-1, k, -1, -1)
+        x = x + self.g_null * (cand.final_lane == m)[..., None]
+        x_l = enc.x_l[:, None].expand(-1, k, -1, -1)
+        m_aa = (enc.valid_now[:, :, None] & enc.valid_now[:, None, :])[:, None]
+        m_al = (enc.valid_now[:, :, None] & batch.lane_valid[:, None, :])[:, None]
+        for r in range(self.cfg.scorer_rounds):
+            x = self.g_pool_aa[r](x, e_aa, m_aa)
+            x = self.g_pool_al[r](x, e_al, m_al)
+            if r < self.cfg.scorer_rounds - 1:
+                e_aa = self.g_upd_aa[r](x, x, e_aa)
+                e_al = self.g_upd_al[r](x, x_l, e_al)
+        g = masked_mean(self.g_out(x), enc.valid_now[:, None], 2)[..., 0]
+        return g.masked_fill(~cand.valid, NEG)
+
+    # ------------------------------------------------------------------ decoder
+    def _current_state(self, batch: SceneBatch) -> tuple[torch.Tensor, ...]:
+        c = batch.current
+        return batch.agent_xy[:, :, c], batch.agent_heading[:, :, c], batch.agent_speed[:, :, c]
+
+    def _constant_velocity(self, batch: SceneBatch, k: int) -> tuple[torch.Tensor, ...]:
+        xy0, h0, v0 = self._current_state(batch)
+        t = torch.arange(1, self.num_fut + 1, device=xy0.device, dtype=xy0.dtype) * self.dt
+        d = (
+            torch.stack([torch.cos(h0), torch.sin(h0)], -1)[..., None, :]
+            * (v0[..., None] * t)[..., None]
+        )
+        xy = xy0[..., None, :] + d
+        h = h0[..., None].expand(-1, -1, self.num_fut)
+        v = v0[..., None].expand(-1, -1, self.num_fut)
+        return tuple(z[:, None].expand(-1, k, *z.shape[1:]) for z in (xy, h, v))
+
+    def decode(
+        self,
+        batch: SceneBatch,
+        enc: Encoded,
+        final_lane: torch.Tensor | None,
+        a2a: torch.Tensor | None,
+        latent: torch.Tensor | None = None,
+        autoregressive: bool = False,
+    ) -> dict[str, torch.Tensor]:
+        """Decode every agent's future under each of ``K`` scene modes.
+
+        Args:
+            batch: the scenes.
+            enc: their encoding.
+            final_lane: ``(B, K, N)`` final-lane factors (``None`` with ``latent``).
+            a2a: ``(B, K, N, N)`` homotopy factors (``None`` with ``latent``).
+            latent: ``(B, K, D)`` latent codes of the no-mode baseline.
+            autoregressive: decode key frame by key frame instead of one-shot.
+
+        Returns:
+            ``xy (B, K, N, Tf, 2)``, ``heading``, ``speed``, ``accel``, ``yaw_rate``
+            ``(B, K, N, Tf)``.
+        """
+        cfg = self.cfg
+        b, n = enc.valid_now.shape
+        k = final_lane.shape[1] if final_lane is not None else latent.shape[1]
+        m = batch.num_lanes
+        dev = enc.x_l.device
+        xy0, h0, v0 = self._current_state(batch)
+        valid = enc.valid_now[:, None].expand(-1, k, -1)
+        # the lanes each agent sees: the nearest ones, its chosen lane always included
+        proj = project_to_polyline(xy0[:, :, None], batch.lane_xy[:, None])
+        dist = proj.distance.masked_fill(~batch.lane_valid[:, None], 1e6)[:, None].expand(
+            -1, k, -1, -1
+        )
+        nl = min(cfg.dec_lanes, m)
+        if final_lane is not None and m > 0:
+            chosen = F.one_hot(final_lane, m + 1)[..., :m].bool()
+            dist = dist.masked_fill(chosen, -1.0)
+        lane_idx = (
+            dist.topk(nl, -1, largest=False).indices
+            if nl
+            else torch.zeros(b, k, n, 0, dtype=torch.long, device=dev)
+        )
+        bi = torch.arange(b, device=dev)[:, None, None, None]
+        sel_xy = batch.lane_xy[bi, lane_idx]  # (B, K, N, L, P, 2)
+        sel_valid = batch.lane_valid[bi, lane_idx] & valid[..., None]
+        sel_tok = enc.x_l[bi, lane_idx]  # (B, K, N, L, D)
+        if final_lane is not None and m > 0:
+            is_chosen = (lane_idx == final_lane[..., None]).float()
+            lane_tok = enc.x_l[bi[..., 0], final_lane.clamp(max=m - 1)]
+            null = (final_lane == m)[..., None].float()
+            lane_tok = lane_tok * (1 - null)
+        else:
+            is_chosen = torch.zeros(lane_idx.shape, device=dev)
+            lane_tok = torch.zeros(b, k, n, cfg.d_model, device=dev)
+            null = torch.ones(b, k, n, 1, device=dev)
+        x_now = enc.x_a[:, None, :, -1].expand(-1, k, -1, -1)
+        y0 = self.dec_in(torch.cat([x_now, lane_tok, null], -1))
+        if latent is not None:
+            y0 = y0 + latent[:, :, None]
+        y0 = y0[..., None, :] + self.fut_time  # (B, K, N, Tk, D)
+        hist = enc.x_a[:, None].expand(-1, k, -1, -1, -1)  # (B, K, N, Th, D)
+        h_onehot = (
+            F.one_hot(a2a, 3).float() if a2a is not None else torch.zeros(b, k, n, n, 3, device=dev)
+        )
+        aux = self._constant_velocity(batch, k)
+        tk, s = self.num_keys, cfg.dec_stride
+        key_frames = torch.clamp(torch.arange(tk, device=dev) * s + s - 1, max=self.num_fut - 1)
+        th = enc.x_a.shape[2]
+        mask_hist = (
+            enc.x_a.new_ones(b, k, n, tk, th, dtype=torch.bool)
+            & (batch.agent_valid[:, None, :, None, :th])
+        )
+        steps = range(tk) if autoregressive else range(cfg.refine_rounds)
+        controls = torch.zeros(b, k, n, tk, 2 * s, device=dev)
+        for r in steps:
+            y = y0
+            if autoregressive:
+                causal = (
+                    torch.arange(tk, device=dev)[None, :] <= torch.arange(tk, device=dev)[:, None]
+                )
+            else:
+                causal = torch.ones(tk, tk, dtype=torch.bool, device=dev)
+            mask_t = torch.cat([mask_hist, causal.expand(b, k, n, tk, tk)], -1)
+            a_xy, a_h, a_v = (
+                z[..., key_frames, :] if z.dim() == 5 else z[..., key_frames] for z in aux
+            )
+            e_aa, m_aa = a2a_edges(
+                a_xy.flatten(0, 1),
+                a_h.flatten(0, 1),
+                a_v.flatten(0, 1),
+                valid.flatten(0, 1)[..., None].expand(-1, -1, tk),
+                batch.agent_length.repeat_interleave(k, 0),
+                batch.agent_width.repeat_interleave(k, 0),
+            )
+            e_aa = e_aa.unflatten(0, (b, k))  # (B, K, Tk, N, N, F)
+            m_aa = m_aa.unflatten(0, (b, k))
+            hom_m = homotopy(
+                torch.cat([xy0[:, None, :, None].expand(-1, k, -1, -1, -1), aux[0]], 3),
+                valid[..., None].expand(-1, -1, -1, self.num_fut + 1),
+            )[1]
+            hom_m = hom_m.gather(
+                -1,
+                (a2a if a2a is not None else torch.zeros(b, k, n, n, dtype=torch.long, device=dev))[
+                    ..., None
+                ],
+            )
+            e_aa = self.dec_aa(
+                torch.cat(
+                    [
+                        e_aa,
+                        h_onehot[:, :, None].expand(-1, -1, tk, -1, -1, -1),
+                        hom_m[:, :, None].expand(-1, -1, tk, -1, -1, -1).clamp(-3, 3),
+                    ],
+                    -1,
+                )
+            )
+            e_al, m_al = a2l_edges(
+                a_xy, a_h, valid[..., None].expand(-1, -1, -1, tk), sel_xy, sel_valid
+            )
+            # e_al: (B, K, Tk, N, L, F) -> per agent (B, K, N, Tk, L, F)
+            fin = project_to_polyline(aux[0][..., -1, None, :], sel_xy)  # (B, K, N, L)
+            on_margin = torch.minimum(
+                (1.8 - fin.lateral.abs()) / 1.8, (fin.length - fin.s) / 30.0
+            ).clamp(-3, 3)
+            e_al = e_al.transpose(2, 3)
+            m_al = m_al.transpose(2, 3)
+            e_al = self.dec_al(
+                torch.cat(
+                    [
+                        e_al,
+                        is_chosen[:, :, :, None, :, None].expand(*e_al.shape[:-1], 1),
+                        on_margin[:, :, :, None, :, None].expand(*e_al.shape[:-1], 1),
+                    ],
+                    -1,
+                )
+            )
+            for li in range(cfg.dec_layers):
+                ctx = torch.cat([hist, y], 3)
+                y = self.dec_t[li](y, ctx, mask_t)
+                yt = y.transpose(2, 3)  # (B, K, Tk, N, D)
+                yt = self.dec_a[li](yt, yt, m_aa, e_aa)
+                y = yt.transpose(2, 3)
+                y = self.dec_l[li](y, sel_tok, m_al, e_al)
+            out = self.dec_out(y)  # (B, K, N, Tk, 2s)
+            if autoregressive:
+                controls = torch.where((torch.arange(tk, device=dev) == r)[:, None], out, controls)
+            else:
+                controls = out
+            traj = self._integrate(controls, xy0, h0, v0, k)
+            aux = tuple(z.detach() for z in traj[:3])
+        xy, heading, speed, accel, yaw = traj
+        return {"xy": xy, "heading": heading, "speed": speed, "accel": accel, "yaw_rate": yaw}
+
+    def _integrate(self, controls: torch.Tensor, xy0, h0, v0, k: int) -> tuple[torch.Tensor, ...]:
+        b, _, n, tk, _ = controls.shape
+        c = controls.unflatten(-1, (self.cfg.dec_stride, 2)).flatten(3, 4)[..., : self.num_fut, :]
+        start = (z[:, None].expand(-1, k, *z.shape[1:]) for z in (xy0, h0, v0))
+        xy0k, h0k, v0k = start
+        if self.cfg.use_dynamics:
+            lo, hi = self.bounds.accel
+            accel = (lo + hi) / 2 + (hi - lo) / 2 * torch.tanh(c[..., 0])
+            yaw = torch.tanh(c[..., 1])  # scaled to the speed-dependent limit in rollout
+            yaw = yaw * 0.5
+            xy, heading, speed = rollout(xy0k, h0k, v0k, accel, yaw, self.dt, self.bounds)
+            return xy, heading, speed, accel, yaw
+        # ablation: position increments in the agent's current frame
+        d = rotate(c * 2.0, h0k[..., None])
+        xy = xy0k[..., None, :] + d.cumsum(-2)
+        step = torch.cat(
+            [xy[..., :1, :] - xy0k[..., None, :], xy[..., 1:, :] - xy[..., :-1, :]], -2
+        )
+        heading = torch.atan2(step[..., 1], step[..., 0])
+        speed = step.norm(dim=-1) / self.dt
+        zeros = torch.zeros_like(speed)
+        return xy, heading, speed, zeros, zeros
+
+    # ------------------------------------------------------------------ losses
+    def ground_truth(self, batch: SceneBatch) -> tuple[torch.Tensor, ...]:
+        """GT factors ``(final_lane (B, N), a2a (B, N, N), final_valid (B, N), a2a_valid)``."""
+        modes = label_scene_modes(batch)
+        m = batch.num_lanes
+        fl = torch.where(modes.final_valid, modes.final_lane, torch.full_like(modes.final_lane, m))
+        return fl, modes.a2a, modes.final_valid, modes.a2a_valid
+
+    def loss(self, batch: SceneBatch) -> tuple[torch.Tensor, dict[str, float]]:
+        """Total training loss and every term by name.
+
+        Terms: ``a2l``, ``a2a`` (marginal cross-entropy), ``sm`` (joint scorer
+        cross-entropy over the candidates, GT at index 0), ``xy``, ``yaw``
+        (reconstruction under the GT mode), ``a2l_con``, ``a2a_con`` (ReLU of minus the
+        margin of the conditioned class, over the decoded modes), ``effort``, ``jerk``,
+        ``collision`` (regularisation). The no-mode baseline has ``xy``, ``yaw``,
+        ``latent`` and the regularisers.
+        """
+        if not self.cfg.mode_supervision:
+            return self._latent_loss(batch)
+        cfg = self.cfg
+        enc = self.encode(batch)
+        gl, gh, fvalid, hvalid = self.ground_truth(batch)
+        n = gl.shape[1]
+        upper = torch.triu(torch.ones(n, n, dtype=torch.bool, device=gl.device), 1)
+        pv = hvalid & upper
+        terms: dict[str, torch.Tensor] = {}
+        terms["a2l"] = _masked_ce(enc.a2l_logits, gl, fvalid)
+        terms["a2a"] = _masked_ce(enc.a2a_logits, gh, pv)
+        cand = self.sample_modes(
+            batch, enc, cfg.train_modes, gt=(gl, gh), diverse_lanes=cfg.diverse_lane_samples
+        )
+        g = self.score_modes(batch, enc, cand)
+        terms["sm"] = F.cross_entropy(g, torch.zeros(g.shape[0], dtype=torch.long, device=g.device))
+        kd = min(1 + cfg.decode_train_modes, cand.final_lane.shape[1])
+        dec = self.decode(batch, enc, cand.final_lane[:, :kd], cand.a2a[:, :kd])
+        dec_valid = cand.valid[:, :kd]
+        terms.update(self._trajectory_terms(batch, enc, dec, 0))
+        con_l, con_h = self._consistency(
+            batch, enc, dec, cand.final_lane[:, :kd], cand.a2a[:, :kd], dec_valid
+        )
+        terms["a2l_con"], terms["a2a_con"] = con_l, con_h
+        total = (
+            cfg.w_a2l * terms["a2l"]
+            + cfg.w_a2a * terms["a2a"]
+            + cfg.w_sm * terms["sm"]
+            + cfg.w_xy * terms["xy"]
+            + cfg.w_yaw * terms["yaw"]
+            + cfg.w_con * (terms["a2l_con"] + terms["a2a_con"])
+            + cfg.w_effort * terms["effort"]
+            + cfg.w_jerk * terms["jerk"]
+            + cfg.w_collision * terms["collision"]
+        )
+        return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    def _trajectory_terms(
+        self, batch: SceneBatch, enc: Encoded, dec: dict, k: int | torch.Tensor
+    ) -> dict:
+        """Reconstruction of mode ``k`` (an int, or ``(B,)`` indices) and the regularisers."""
+        c = batch.current
+        b = batch.batch_size
+        idx = torch.as_tensor(k, device=dec["xy"].device).expand(b)
+        bi = torch.arange(b, device=idx.device)
+        xy, head = dec["xy"][bi, idx], dec["heading"][bi, idx]
+        gt_xy, gt_h = batch.agent_xy[:, :, c + 1 :], batch.agent_heading[:, :, c + 1 :]
+        fv = batch.agent_valid[:, :, c + 1 :] & enc.valid_now[..., None]
+        err = F.smooth_l1_loss(xy, gt_xy, reduction="none").sum(-1)
+        from ctt_rl.geometry import wrap_angle
+
+        yaw_err = wrap_angle(head - gt_h).abs()
+        cnt = fv.sum().clamp_min(1)
+        terms = {"xy": (err * fv).sum() / cnt, "yaw": (yaw_err * fv).sum() / cnt}
+        now = enc.valid_now[:, None, :, None]
+        cnt_all = (now.expand_as(dec["accel"])).sum().clamp_min(1)
+        terms["effort"] = ((dec["accel"] / 3) ** 2 + (dec["yaw_rate"] / 0.5) ** 2).mul(
+            now
+        ).sum() / cnt_all
+        jerk = (dec["accel"][..., 1:] - dec["accel"][..., :-1]) / self.dt / 10
+        terms["jerk"] = (jerk**2).mul(now).sum() / cnt_all
+        # soft collision penalty between the decoded agents of mode k (discs of half width)
+        d = (xy[:, :, None] - xy[:, None]).norm(dim=-1)  # (B, N, N, Tf)
+        r = (batch.agent_width[:, :, None] + batch.agent_width[:, None]) / 2 + 0.5
+        n = xy.shape[1]
+        pair = (
+            enc.valid_now[:, :, None]
+            & enc.valid_now[:, None]
+            & ~torch.eye(n, dtype=torch.bool, device=xy.device)
+        )
+        pen = F.relu(r[..., None] - d) * pair[..., None]
+        terms["collision"] = pen.sum() / pair.sum().clamp_min(1) / self.num_fut
+        return terms
+
+    def _consistency(
+        self, batch, enc, dec, final_lane, a2a, mode_valid
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """ReLU(-margin) of each decoded mode's conditioned a2l and a2a classes."""
+        from ctt_rl.modes import A2L, a2l_margins
+
+        c = batch.current
+        xy, head = dec["xy"], dec["heading"]
+        lanes = batch.lane_xy[:, None]
+        on = a2l_margins(xy[..., -1:, :], head[..., -1:], lanes, batch.lane_valid[:, None])[
+            ..., 0, :, A2L.ON
+        ]
+        _, lm = final_lane_mode(on)  # (B, K, N, M+1)
+        ml = lm.gather(-1, final_lane[..., None])[..., 0]
+        now = enc.valid_now[:, None] & mode_valid[..., None]
+        con_l = (F.relu(-ml) * now).sum() / now.sum().clamp_min(1)
+        k = xy.shape[1]
+        full = torch.cat([batch.agent_xy[:, None, :, c : c + 1].expand(-1, k, -1, -1, -1), xy], 3)
+        fvalid = enc.valid_now[:, None, :, None].expand(-1, k, -1, full.shape[3])
+        _, hm, _, _ = homotopy(full, fvalid)
+        mh = hm.gather(-1, a2a[..., None])[..., 0]
+        n = xy.shape[2]
+        upper = torch.triu(torch.ones(n, n, dtype=torch.bool, device=xy.device), 1)
+        pv = (
+            (enc.valid_now[:, :, None] & enc.valid_now[:, None])[:, None]
+            & upper
+            & mode_valid[..., None, None]
+        )
+        con_h = (F.relu(-mh) * pv).sum() / pv.sum().clamp_min(1)
+        return con_l, con_h
+
+    def _latent_loss(self, batch: SceneBatch) -> tuple[torch.Tensor, dict[str, float]]:
+        """No-mode baseline: min-over-K reconstruction of K learned latent codes."""
+        cfg = self.cfg
+        enc = self.encode(batch)
+        b = batch.batch_size
+        lat = self.latent[None].expand(b, -1, -1)
+        dec = self.decode(batch, enc, None, None, latent=lat)
+        c = batch.current
+        fv = batch.agent_valid[:, :, c + 1 :] & enc.valid_now[..., None]
+        err = (dec["xy"] - batch.agent_xy[:, None, :, c + 1 :]).norm(dim=-1)  # (B, K, N, Tf)
+        scene_err = (err * fv[:, None]).sum((2, 3)) / fv[:, None].sum((2, 3)).clamp_min(1)
+        best = scene_err.argmin(-1)
+        terms = self._trajectory_terms(batch, enc, dec, best)
+        logits = self.latent_head(masked_mean(enc.x_a[:, :, -1], enc.valid_now, 1))
+        terms["latent"] = F.cross_entropy(logits, best)
+        total = (
+            cfg.w_xy * terms["xy"]
+            + cfg.w_yaw * terms["yaw"]
+            + terms["latent"]
+            + cfg.w_effort * terms["effort"]
+            + cfg.w_jerk * terms["jerk"]
+            + cfg.w_collision * terms["collision"]
+        )
+        return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    # ------------------------------------------------------------------ prediction
+    def _check_condition(
+        self, batch: SceneBatch, enc: Encoded, condition: tuple[torch.Tensor, torch.Tensor] | None
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        if condition is None:
+            return None
+        b, n = enc.valid_now.shape
+        m = batch.num_lanes
+        fl, hh = (torch.as_tensor(x, dtype=torch.long, device=enc.x_l.device) for x in condition)
+        if fl.shape != (b, n) or hh.shape != (b, n, n):
+            raise ValueError(
+                f"condition must be (final_lane ({b}, {n}), a2a ({b}, {n}, {n})), got "
+                f"{tuple(fl.shape)}, {tuple(hh.shape)}"
+            )
+        if ((fl < -1) | (fl > m)).any() or ((hh < -1) | (hh > 2)).any():
+            raise ValueError("condition values must be -1 (free), a lane index in [0, M], or 0..2")
+        if ((fl >= 0) & ~enc.valid_now).any() or (
+            ((hh >= 0).any(-1) | (hh >= 0).any(-2)) & ~enc.valid_now
+        ).any():
+            raise ValueError("condition fixes a factor of an agent that is not present now")
+        lane_ok = F.pad(batch.lane_valid, (0, 1), value=True).gather(1, fl.clamp_min(0))
+        if ((fl >= 0) & ~lane_ok).any():
+            raise ValueError("condition names a padded lane")
+        if not torch.equal(hh, hh.transpose(1, 2)):
+            raise ValueError("condition a2a must be symmetric")
+        return fl, hh
+
+    @torch.no_grad()
+    def predict(
+        self,
+        batch: SceneBatch,
+        num_modes: int | None = None,
+        condition: tuple[torch.Tensor, torch.Tensor] | None = None,
+        autoregressive: bool = False,
+        chunk: int = 10,
+    ) -> Prediction:
+        """``K`` scene modes, their probabilities and everyone's decoded futures.
+
+        Deterministic: the sampler enumerates, it does not draw.
+
+        Args:
+            batch: scenes (as built by :mod:`ctt_rl.data`).
+            num_modes: ``K`` (default ``cfg.num_modes``).
+            condition: ``(final_lane (B, N), a2a (B, N, N))`` int64 with ``-1`` for free
+                factors (:meth:`ctt_rl.language.ModeConstraints.to_factors` builds it);
+                every returned mode honours the fixed ones.
+            autoregressive: use the autoregressive decoder.
+            chunk: modes decoded at once (memory).
+
+        Returns:
+            :class:`~ctt_rl.model.types.Prediction`.
+        """
+        k = num_modes or self.cfg.num_modes
+        enc = self.encode(batch)
+        b, n = enc.valid_now.shape
+        if self.cfg.mode_supervision:
+            cond = self._check_condition(batch, enc, condition)
+            cand = self.sample_modes(batch, enc, k, condition=cond)
+            g = self.score_modes(batch, enc, cand)
+            logp = g.log_softmax(-1).masked_fill(~cand.valid, -math.inf)
+            parts = [
+                self.decode(
+                    batch,
+                    enc,
+                    cand.final_lane[:, i : i + chunk],
+                    cand.a2a[:, i : i + chunk],
+                    autoregressive=autoregressive,
+                )
+                for i in range(0, cand.final_lane.shape[1], chunk)
+            ]
+            dec = {key: torch.cat([p[key] for p in parts], 1) for key in parts[0]}
+            return Prediction(
+                final_lane=cand.final_lane,
+                a2a=cand.a2a,
+                log_prob=logp,
+                mode_valid=cand.valid,
+                xy=dec["xy"],
+                heading=dec["heading"],
+                speed=dec["speed"],
+                a2l_marginal=enc.a2l_logits.softmax(-1),
+                a2a_marginal=enc.a2a_logits.softmax(-1),
+            )
+        if condition is not None:
+            raise ValueError("the no-mode baseline cannot be conditioned on scene modes")
+        k = min(k, self.cfg.num_modes)
+        lat = self.latent[None, :k].expand(b, -1, -1)
+        dec = self.decode(batch, enc, None, None, latent=lat, autoregressive=autoregressive)
+        logits = self.latent_head(masked_mean(enc.x_a[:, :, -1], enc.valid_now, 1))[:, :k]
+        from ctt_rl.metrics import relabel
+
+        modes = relabel(batch, dec["xy"], dec["heading"], dec["speed"])
+        m = batch.num_lanes
+        prob = logits.softmax(-1)
+        a2l_m = (F.one_hot(modes.final_lane, m + 1).float() * prob[..., None, None]).sum(1)
+        a2a_m = (F.one_hot(modes.a2a, 3).float() * prob[..., None, None, None]).sum(1)
+        return Prediction(
+            final_lane=modes.final_lane,
+            a2a=modes.a2a,
+            log_prob=logits.log_softmax(-1),
+            mode_valid=torch.ones(b, k, dtype=torch.bool, device=logits.device),
+            xy=dec["xy"],
+            heading=dec["heading"],
+            speed=dec["speed"],
+            a2l_marginal=a2l_m,
+            a2a_marginal=a2a_m,
+        )
+
+
+def _masked_ce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy over the masked entries (0 when there are none)."""
+    ce = F.cross_entropy(logits.flatten(0, -2), target.flatten(), reduction="none")
+    m = mask.flatten().to(ce.dtype)
+    return (ce * m).sum() / m.sum().clamp_min(1)

@@ -1,0 +1,139 @@
+"""Building blocks: MLPs, edge-augmented attention, GNN edge update, attention pooling."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+__all__ = ["MLP", "EdgeAttention", "EdgeUpdate", "AttnPool", "masked_mean"]
+
+
+class MLP(nn.Sequential):
+    """``Linear -> LayerNorm -> ReLU -> Linear`` (two layers)."""
+
+    def __init__(self, d_in: int, d_out: int, d_hidden: int | None = None):
+        d_hidden = d_hidden or max(d_in, d_out)
+        super().__init__(
+            nn.Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(), nn.Linear(d_hidden, d_out)
+        )
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
+    """Mean of ``x`` over ``dim`` where ``mask`` (broadcast on the last dim of ``x``)."""
+    m = mask[..., None].to(x.dtype)
+    return (x * m).sum(dim) / m.sum(dim).clamp_min(1.0)
+
+
+def _softmax(logits: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
+    """Softmax over ``dim`` where ``mask``; rows without any valid entry give zeros."""
+    logits = logits.masked_fill(~mask, -1e9)
+    w = torch.softmax(logits, dim)
+    return w * mask.any(dim, keepdim=True).to(w.dtype) * mask.to(w.dtype)
+
+
+class EdgeAttention(nn.Module):
+    """Multi-head attention with edge-augmented keys and values.
+
+    ``q_i = W_q x_i``, ``k_ij = W_k [x_j ; e_ij]``, ``v_ij = W_v [x_j ; e_ij]`` (the
+    neighbour's token ``x_j``, as the paper writes it), then a residual update and a
+    feed-forward block, both pre-norm.
+
+    Args:
+        d: token width.
+        d_edge: edge width (0 for plain attention).
+        heads: attention heads.
+        dropout: feed-forward dropout.
+    """
+
+    def __init__(self, d: int, d_edge: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.h, self.dh = heads, d // heads
+        self.norm_q, self.norm_k = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.q = nn.Linear(d, d)
+        self.kv_x = nn.Linear(d, 2 * d)
+        self.kv_e = nn.Linear(d_edge, 2 * d, bias=False) if d_edge else None
+        self.out = nn.Linear(d, d)
+        self.ff = nn.Sequential(
+            nn.LayerNorm(d),
+            nn.Linear(d, 2 * d),
+            nn.ReLU(),
+            nn.Dropout(dropout),
+            nn.Linear(2 * d, d),
+        )
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        ctx: torch.Tensor,
+        mask: torch.Tensor,
+        edge: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Update queries ``x`` from neighbours ``ctx``.
+
+        Args:
+            x: ``(..., Q, d)`` query tokens.
+            ctx: ``(..., K, d)`` neighbour tokens.
+            mask: ``(..., Q, K)`` bool, which neighbours each query sees.
+            edge: ``(..., Q, K, d_edge)`` edge tokens (``e_ij``: ``j`` seen from ``i``).
+
+        Returns:
+            ``(..., Q, d)`` updated queries.
+        """
+        q = self.q(self.norm_q(x)).unflatten(-1, (self.h, self.dh))  # (..., Q, H, dh)
+        kv = self.kv_x(self.norm_k(ctx))[..., None, :, :]  # (..., 1, K, 2d)
+        if edge is not None and self.kv_e is not None:
+            kv = kv + self.kv_e(edge)  # (..., Q, K, 2d)
+        k, v = kv.unflatten(-1, (2, self.h, self.dh)).unbind(-3)  # (..., Q|1, K, H, dh)
+        logits = (q[..., None, :, :] * k).sum(-1) / math.sqrt(self.dh)  # (..., Q, K, H)
+        w = _softmax(logits, mask[..., None], dim=-2)
+        att = (w[..., None] * v).sum(-3).flatten(-2)  # (..., Q, d)
+        x = x + self.out(att)
+        return x + self.ff(x)
+
+
+class EdgeUpdate(nn.Module):
+    """GNN edge update ``e_ij += MLP[x_i, x_j, e_ij]``."""
+
+    def __init__(self, d: int, d_edge: int):
+        super().__init__()
+        self.mlp = MLP(2 * d + d_edge, d_edge)
+        self.norm = nn.LayerNorm(d_edge)
+
+    def forward(self, xi: torch.Tensor, xj: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        """Args: ``xi (..., Q, d)``, ``xj (..., K, d)``, ``e (..., Q, K, d_edge)``."""
+        q, k = xi.shape[-2], xj.shape[-2]
+        lead = e.shape[:-3]
+        feats = torch.cat(
+            [
+                xi[..., :, None, :].expand(*lead, q, k, -1),
+                xj[..., None, :, :].expand(*lead, q, k, -1),
+                self.norm(e),
+            ],
+            -1,
+        )
+        return e + self.mlp(feats)
+
+
+class AttnPool(nn.Module):
+    """GNN node update ``x_i += AttnPool_j MLP[x_i, e_ij]`` with a learned query per head."""
+
+    def __init__(self, d: int, d_edge: int, heads: int):
+        super().__init__()
+        self.h, self.dh = heads, d // heads
+        self.value = MLP(d + d_edge, d)
+        self.query = nn.Parameter(torch.randn(heads, self.dh) / math.sqrt(self.dh))
+        self.key = nn.Linear(d, d)
+        self.out = nn.Linear(d, d)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, x: torch.Tensor, e: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Args: ``x (..., Q, d)``, ``e (..., Q, K, d_edge)``, ``mask (..., Q, K)``."""
+        xn = self.norm(x)
+        val = self.value(torch.cat([xn[..., None, :].expand(*e.shape[:-1], -1), e], -1))
+        keys = self.key(val).unflatten(-1, (self.h, self.dh))  # (..., Q, K, H, dh)
+        logits = (keys * self.query).sum(-1) / math.sqrt(self.dh)
+        w = _softmax(logits, mask[..., None], dim=-2)
+        pooled = (w[..., None] * val.unflatten(-1, (self.h, self.dh))).sum(-3).flatten(-2)
+        return x + self.out(pooled)
