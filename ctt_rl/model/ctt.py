@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ctt_rl.geometry import project_to_polyline, rotate
+from ctt_rl.geometry import project_to_polyline, rotate, wrap_angle
 from ctt_rl.model.config import CTTConfig
 from ctt_rl.model.dynamics import DynamicsBounds, rollout
 from ctt_rl.model.features import (
@@ -52,8 +52,10 @@ class Encoded:
         e_aa: ``(B, Th, N, N, E)`` a2a edges; ``m_aa`` their mask.
         e_al: ``(B, Th, N, M, E)`` a2l edges; ``m_al`` their mask.
         valid_now: ``(B, N)`` agents valid at the current frame.
-        a2l_logits: ``(B, N, M + 1)`` marginal final-lane logits (null last, fixed 0).
-        a2a_logits: ``(B, N, N, 3)`` symmetric marginal homotopy logits.
+        a2l_logits: ``(B, N, M + 1)`` marginal final-lane logits (null last, fixed 0;
+            uniform in the no-mode baseline).
+        a2a_logits: ``(B, N, N, 3)`` symmetric marginal homotopy logits (uniform in the
+            no-mode baseline).
         pooled_al: ``(B, N, M, 2E)``; pooled_aa: ``(B, N, N, 2E)`` time-pooled edges.
     """
 
@@ -88,9 +90,13 @@ class Candidates:
 
 
 class _Block(nn.Module):
-    """One encoder block: T, A, L, A→L, L→A attention; GNN edge and node updates."""
+    """One encoder block: T, A, L, A→L, L→A attention; GNN edge and node updates.
 
-    def __init__(self, cfg: CTTConfig):
+    ``update_aa=False`` drops the a2a edge update (the no-mode baseline's last block:
+    nothing reads its updated a2a edges there, so its weights would never train).
+    """
+
+    def __init__(self, cfg: CTTConfig, update_aa: bool = True):
         super().__init__()
         d, e, h = cfg.d_model, cfg.d_edge, cfg.heads
         self.t_att = EdgeAttention(d, 0, h, cfg.dropout)
@@ -98,7 +104,7 @@ class _Block(nn.Module):
         self.ll_att = EdgeAttention(d, e, h, cfg.dropout)
         self.al_att = EdgeAttention(d, e, h, cfg.dropout)
         self.la_att = EdgeAttention(d, e, h, cfg.dropout)
-        self.aa_upd = EdgeUpdate(d, e)
+        self.aa_upd = EdgeUpdate(d, e) if update_aa else None
         self.al_upd = EdgeUpdate(d, e)
         self.al_pool = AttnPool(d, e, h)
 
@@ -112,7 +118,8 @@ class _Block(nn.Module):
         x_l = self.la_att(
             x_l, xt[:, -1], masks["al"][:, -1].transpose(1, 2), e_al[:, -1].transpose(1, 2)
         )
-        e_aa = self.aa_upd(xt, xt, e_aa)
+        if self.aa_upd is not None:
+            e_aa = self.aa_upd(xt, xt, e_aa)
         th = xt.shape[1]
         e_al = self.al_upd(xt, x_l[:, None].expand(-1, th, -1, -1), e_al)
         xt = self.al_pool(xt, e_al, masks["al"])
@@ -156,11 +163,19 @@ class CTT(nn.Module):
         self.aa_in = MLP(A2A_FEATURES, e)
         self.al_in = MLP(A2L_FEATURES, e)
         self.ll_in = MLP(L2L_FEATURES, e)
-        self.blocks = nn.ModuleList([_Block(cfg) for _ in range(cfg.enc_blocks)])
-        # marginal heads (the no-mode baseline trains them as unused probes: none)
-        self.a2l_head = MLP(2 * d + 2 * e, 1, d)
-        self.a2a_head = MLP(2 * d + 2 * e, len(Homotopy), d)
+        # The no-mode baseline reads neither the marginal heads nor the last block's
+        # a2a edges (its decoder rebuilds its own edges): it has neither, so every
+        # parameter of either model is trained.
+        self.blocks = nn.ModuleList(
+            [
+                _Block(cfg, update_aa=cfg.mode_supervision or i < cfg.enc_blocks - 1)
+                for i in range(cfg.enc_blocks)
+            ]
+        )
         if cfg.mode_supervision:
+            # marginal heads
+            self.a2l_head = MLP(2 * d + 2 * e, 1, d)
+            self.a2a_head = MLP(2 * d + 2 * e, len(Homotopy), d)
             # joint scorer g(SM): edge updates between rounds, so rounds - 1 of them
             rounds = cfg.scorer_rounds
             self.g_al = nn.Linear(2 * e + 1, e)
@@ -234,31 +249,9 @@ class CTT(nn.Module):
         x_a, x_l, e_aa, e_al = enc["x_a"], enc["x_l"], enc["e_aa"], enc["e_al"]
         pooled_al = torch.cat([masked_mean(e_al, m_al, 1), e_al[:, -1]], -1)
         pooled_aa = torch.cat([masked_mean(e_aa, m_aa, 1), e_aa[:, -1]], -1)
-        x_now = x_a[:, :, -1]
-        n, m = x_now.shape[1], x_l.shape[1]
-        lane_logit = self.a2l_head(
-            torch.cat(
-                [
-                    x_now[:, :, None].expand(-1, -1, m, -1),
-                    x_l[:, None].expand(-1, n, -1, -1),
-                    pooled_al,
-                ],
-                -1,
-            )
-        )[..., 0]
-        lane_logit = lane_logit.masked_fill(~batch.lane_valid[:, None], NEG)
-        a2l_logits = torch.cat([lane_logit, torch.zeros_like(lane_logit[..., :1])], -1)
-        hh = self.a2a_head(
-            torch.cat(
-                [
-                    x_now[:, :, None].expand(-1, -1, n, -1),
-                    x_now[:, None].expand(-1, n, -1, -1),
-                    pooled_aa,
-                ],
-                -1,
-            )
+        a2l_logits, a2a_logits = self._marginal_logits(
+            batch, x_a[:, :, -1], x_l, pooled_al, pooled_aa
         )
-        a2a_logits = (hh + hh.transpose(1, 2)) / 2
         return Encoded(
             x_a,
             x_l,
@@ -272,6 +265,49 @@ class CTT(nn.Module):
             pooled_al,
             pooled_aa,
         )
+
+    def _marginal_logits(
+        self,
+        batch: SceneBatch,
+        x_now: torch.Tensor,
+        x_l: torch.Tensor,
+        pooled_al: torch.Tensor,
+        pooled_aa: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Marginal heads: ``(B, N, M + 1)`` a2l logits, ``(B, N, N, 3)`` symmetric a2a.
+
+        The no-mode baseline has no heads: uniform logits (padded lanes excluded).
+        """
+        n, m = x_now.shape[1], x_l.shape[1]
+        if not self.cfg.mode_supervision:
+            lane_logit = x_now.new_zeros(x_now.shape[0], n, m)
+            lane_logit = lane_logit.masked_fill(~batch.lane_valid[:, None], NEG)
+            a2l_logits = _append_null(lane_logit)
+            return a2l_logits, x_now.new_zeros(x_now.shape[0], n, n, len(Homotopy))
+        lane_logit = self.a2l_head(
+            torch.cat(
+                [
+                    x_now[:, :, None].expand(-1, -1, m, -1),
+                    x_l[:, None].expand(-1, n, -1, -1),
+                    pooled_al,
+                ],
+                -1,
+            )
+        )[..., 0]
+        lane_logit = lane_logit.masked_fill(~batch.lane_valid[:, None], NEG)
+        a2l_logits = _append_null(lane_logit)
+        hh = self.a2a_head(
+            torch.cat(
+                [
+                    x_now[:, :, None].expand(-1, -1, n, -1),
+                    x_now[:, None].expand(-1, n, -1, -1),
+                    pooled_aa,
+                ],
+                -1,
+            )
+        )
+        a2a_logits = (hh + hh.transpose(1, 2)) / 2
+        return a2l_logits, a2a_logits
 
     # ------------------------------------------------------------------ sampler
     @torch.no_grad()
@@ -295,7 +331,8 @@ class CTT(nn.Module):
         Args:
             batch: the scenes.
             enc: their encoding.
-            k: candidates per scene.
+            k: candidates per scene (always ``k``; invalid copies pad a scene with fewer
+                combinations).
             condition: ``(final_lane (B, N), a2a (B, N, N))`` int64, ``-1`` = free; every
                 candidate honours the fixed factors.
             gt: ground-truth factors, put at index 0 (training); samples equal to it are
@@ -342,7 +379,8 @@ class CTT(nn.Module):
         ent_l = -(lp_l.exp() * lp_l).sum(-1)
         ent_h = -(pair_lp.exp() * pair_lp).sum(-1)
         proj = project_to_polyline(xy[:, :, None], batch.lane_xy[:, None])  # (B, N, M)
-        d_lane = proj.distance.masked_fill(~batch.lane_valid[:, None], 1e6).amin(-1)
+        d_lane = proj.distance.masked_fill(~batch.lane_valid[:, None], 1e6)
+        d_lane = F.pad(d_lane, (0, 1), value=1e6).amin(-1)  # 1e6 also when M = 0
         d_lane = torch.where(torch.isfinite(d_lane), d_lane, torch.full_like(d_lane, 1e6))
         d_pair = (xy[:, iu] - xy[:, ju]).norm(dim=-1)
         score_a = ent_l * torch.exp(-d_ego / 30.0) * torch.exp(-d_lane.clamp(max=50) / 10.0)
@@ -384,8 +422,14 @@ class CTT(nn.Module):
         )
         combo_lp = combo_lp.reshape(b, -1)  # (B, C)
         kk = min(k, combo_lp.shape[1])
-        top = combo_lp.topk(kk, -1)
-        pick = grid[top.indices]  # (B, kk, nf)
+        top_lp, top_idx = combo_lp.topk(kk, -1)
+        if kk < k:
+            # fewer combinations than k (few agents / lanes): always return k candidates,
+            # padded with invalid copies of the best one (Prediction: (B, K) mode_valid)
+            top_idx = torch.cat([top_idx, top_idx[:, :1].expand(-1, k - kk)], 1)
+            top_lp = F.pad(top_lp, (0, k - kk), value=NEG)
+            kk = k
+        pick = grid[top_idx]  # (B, kk, nf)
         assign = base[:, None].expand(-1, kk, -1).clone()  # (B, kk, F_all)
         if nf:
             chosen = fv[
@@ -394,7 +438,7 @@ class CTT(nn.Module):
             use = free_ok[:, None].expand(-1, kk, -1)
             cur = assign.gather(2, free[:, None].expand(-1, kk, -1))
             assign.scatter_(2, free[:, None].expand(-1, kk, -1), torch.where(use, chosen, cur))
-        cvalid = top.values > NEG / 2
+        cvalid = top_lp > NEG / 2
         cand_l = assign[..., :n]
         cand_h = self._pairs_to_matrix(assign[..., n:], n, iu, ju)
         # the marginal log-probability of every factor of each candidate
@@ -640,18 +684,34 @@ class CTT(nn.Module):
         if self.cfg.use_dynamics:
             lo, hi = self.bounds.accel
             accel = (lo + hi) / 2 + (hi - lo) / 2 * torch.tanh(c[..., 0])
-            yaw = torch.tanh(c[..., 1])  # scaled to the speed-dependent limit in rollout
-            yaw = yaw * 0.5
-            xy, heading, speed = rollout(xy0k, h0k, v0k, accel, yaw, self.dt, self.bounds)
-            return xy, heading, speed, accel, yaw
+            # [-0.5, 0.5] rad/s, then clamped to the speed-dependent limit in rollout
+            yaw = 0.5 * torch.tanh(c[..., 1])
+            # Integrate the displacement from the origin and add the (possibly large,
+            # hundreds of metres) start position once: accumulating the steps onto world
+            # coordinates rounds at every step (float32 ulp ~6e-5 m at 1 km) and breaks
+            # the rigid-motion invariance of the outputs.
+            rel, heading, speed = rollout(
+                torch.zeros_like(xy0k), h0k, v0k, accel, yaw, self.dt, self.bounds
+            )
+            return xy0k[..., None, :] + rel, heading, speed, accel, yaw
         # ablation: position increments in the agent's current frame
-        d = rotate(c * 2.0, h0k[..., None])
-        xy = xy0k[..., None, :] + d.cumsum(-2)
-        step = torch.cat(
-            [xy[..., :1, :] - xy0k[..., None, :], xy[..., 1:, :] - xy[..., :-1, :]], -2
-        )
-        heading = torch.atan2(step[..., 1], step[..., 0])
+        step = rotate(c * 2.0, h0k[..., None])
+        xy = xy0k[..., None, :] + step.cumsum(-2)
+        # headings and speeds from the increments themselves, not from differences of
+        # the (large) world positions, which cancel in float32
         speed = step.norm(dim=-1) / self.dt
+        # A (near-)zero increment has no direction: atan2(0, 0) = 0 would be a world-frame
+        # heading (e.g. the undecoded keys of the autoregressive decoder, whose controls
+        # are still 0), breaking invariance, and its gradient is NaN. Such steps keep the
+        # previous heading (the current one at the start).
+        moving = speed > 1e-3
+        safe = torch.where(moving[..., None], step, torch.ones_like(step))
+        raw = torch.atan2(safe[..., 1], safe[..., 0])
+        prev, hs = h0k, []
+        for t in range(raw.shape[-1]):
+            prev = torch.where(moving[..., t], raw[..., t], prev)
+            hs.append(prev)
+        heading = wrap_angle(torch.stack(hs, -1))
         zeros = torch.zeros_like(speed)
         return xy, heading, speed, zeros, zeros
 
@@ -661,7 +721,13 @@ class CTT(nn.Module):
         modes = label_scene_modes(batch)
         m = batch.num_lanes
         fl = torch.where(modes.final_valid, modes.final_lane, torch.full_like(modes.final_lane, m))
-        return fl, modes.a2a, modes.final_valid, modes.a2a_valid
+        # Only pairs of agents present now are modelled (the sampler gives the others S,
+        # the encoder has no current token for them); an agent that appears later would
+        # otherwise get a homotopy label and a2a loss from its future alone.
+        now = batch.agent_valid[:, :, batch.current]
+        hvalid = modes.a2a_valid & now[:, :, None] & now[:, None, :]
+        gh = torch.where(hvalid, modes.a2a, torch.zeros_like(modes.a2a))
+        return fl, gh, modes.final_valid, hvalid
 
     def loss(self, batch: SceneBatch) -> tuple[torch.Tensor, dict[str, float]]:
         """Total training loss and every term by name.
@@ -722,7 +788,6 @@ class CTT(nn.Module):
         gt_xy, gt_h = batch.agent_xy[:, :, c + 1 :], batch.agent_heading[:, :, c + 1 :]
         fv = batch.agent_valid[:, :, c + 1 :] & enc.valid_now[..., None]
         err = F.smooth_l1_loss(xy, gt_xy, reduction="none").sum(-1)
-        from ctt_rl.geometry import wrap_angle
 
         yaw_err = wrap_angle(head - gt_h).abs()
         cnt = fv.sum().clamp_min(1)
@@ -807,27 +872,52 @@ class CTT(nn.Module):
     def _check_condition(
         self, batch: SceneBatch, enc: Encoded, condition: tuple[torch.Tensor, torch.Tensor] | None
     ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Validate a ``(final_lane (B, N), a2a (B, N, N))`` condition; ``ValueError`` if bad."""
         if condition is None:
             return None
         b, n = enc.valid_now.shape
         m = batch.num_lanes
-        fl, hh = (torch.as_tensor(x, dtype=torch.long, device=enc.x_l.device) for x in condition)
+        if not isinstance(condition, (tuple, list)) or len(condition) != 2:
+            raise ValueError("condition must be a pair (final_lane (B, N), a2a (B, N, N))")
+        raw = [torch.as_tensor(x, device=enc.x_l.device) for x in condition]
+        for name, x in zip(("final_lane", "a2a"), raw, strict=True):
+            if x.is_floating_point() and not torch.equal(x, x.round()):
+                raise ValueError(f"condition {name} must hold integers, got {x.dtype} fractions")
+        fl, hh = (x.long() for x in raw)
         if fl.shape != (b, n) or hh.shape != (b, n, n):
             raise ValueError(
                 f"condition must be (final_lane ({b}, {n}), a2a ({b}, {n}, {n})), got "
                 f"{tuple(fl.shape)}, {tuple(hh.shape)}"
             )
-        if ((fl < -1) | (fl > m)).any() or ((hh < -1) | (hh > 2)).any():
-            raise ValueError("condition values must be -1 (free), a lane index in [0, M], or 0..2")
-        if ((fl >= 0) & ~enc.valid_now).any() or (
-            ((hh >= 0).any(-1) | (hh >= 0).any(-2)) & ~enc.valid_now
-        ).any():
-            raise ValueError("condition fixes a factor of an agent that is not present now")
+        if ((fl < -1) | (fl > m)).any():
+            raise ValueError(
+                f"condition final_lane values must be -1 (free) or a lane index in [0, {m}] "
+                f"({m} = null), got {sorted(set(fl[(fl < -1) | (fl > m)].tolist()))}"
+            )
+        if ((hh < -1) | (hh > len(Homotopy) - 1)).any():
+            raise ValueError(
+                "condition a2a values must be -1 (free) or a Homotopy class 0..2 (S, CW, CCW), "
+                f"got {sorted(set(hh[(hh < -1) | (hh > 2)].tolist()))}"
+            )
+        absent = ((fl >= 0) | (hh >= 0).any(-1) | (hh >= 0).any(-2)) & ~enc.valid_now
+        if absent.any():
+            bi, ai = (int(i) for i in absent.nonzero()[0])
+            raise ValueError(
+                f"condition fixes a factor of agent {ai} of scene {bi}, which is not present "
+                "at the current frame"
+            )
         lane_ok = F.pad(batch.lane_valid, (0, 1), value=True).gather(1, fl.clamp_min(0))
         if ((fl >= 0) & ~lane_ok).any():
-            raise ValueError("condition names a padded lane")
+            bi, ai = (int(i) for i in ((fl >= 0) & ~lane_ok).nonzero()[0])
+            raise ValueError(
+                f"condition final_lane of agent {ai} of scene {bi} names lane {int(fl[bi, ai])}, "
+                "a padded (invalid) lane"
+            )
         if not torch.equal(hh, hh.transpose(1, 2)):
-            raise ValueError("condition a2a must be symmetric")
+            raise ValueError("condition a2a must be symmetric (a2a[b, i, j] == a2a[b, j, i])")
+        diag = hh.diagonal(dim1=1, dim2=2)
+        if ((diag != -1) & (diag != Homotopy.S)).any():
+            raise ValueError("condition a2a diagonal must be -1 or S (an agent with itself)")
         return fl, hh
 
     @torch.no_grad()
@@ -909,6 +999,12 @@ class CTT(nn.Module):
             a2l_marginal=a2l_m,
             a2a_marginal=a2a_m,
         )
+
+
+def _append_null(lane_logit: torch.Tensor) -> torch.Tensor:
+    """Append the fixed null logit 0 to ``(..., M)`` lane logits (also for ``M = 0``)."""
+    # not zeros_like(lane_logit[..., :1]): that slice is empty when there are no lanes
+    return torch.cat([lane_logit, lane_logit.new_zeros(*lane_logit.shape[:-1], 1)], -1)
 
 
 def _masked_ce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

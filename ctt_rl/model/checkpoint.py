@@ -1,0 +1,300 @@
+"""CTT checkpoints: the network's config, data settings and weights, plus training state.
+
+A checkpoint is one ``torch.save`` file, written atomically (temporary file, fsync,
+rename), holding::
+
+    format, version     "ctt-rl-checkpoint", 1
+    config              CTTConfig.to_dict()
+    settings            the data settings the network was built for:
+                        lane_points, num_hist, num_fut, dt
+    model               the state_dict
+    optimizer, scheduler  their state_dicts (or None)
+    step                optimisation steps done
+    epoch_state         the data position (JSON-like dict)
+    rng_state           random generator states (see :func:`capture_rng_state`)
+    meta                anything JSON-like (the training config, ...)
+
+It is read with ``weights_only=True`` (tensors and plain containers only), so a file
+cannot run code when loaded. Loading weights into a network whose config or data
+settings differ from the stored ones is a :class:`CheckpointError` naming the file and
+the differing keys, never a silently half-loaded model.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ctt_rl.data.dataset import atomic_write_bytes
+from ctt_rl.model.config import CTTConfig
+from ctt_rl.model.ctt import CTT
+
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "CheckpointError",
+    "capture_rng_state",
+    "restore_rng_state",
+    "model_settings",
+    "checkpoint_bytes",
+    "save_checkpoint",
+    "load_checkpoint",
+    "check_compatible",
+    "load_into",
+    "load_model",
+]
+
+FORMAT = "ctt-rl-checkpoint"
+VERSION = 1
+SETTINGS = ("lane_points", "num_hist", "num_fut", "dt")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, corrupt, or does not match the network it is loaded into."""
+
+
+def _unwrap(model: nn.Module) -> CTT:
+    """The :class:`CTT` inside a (DistributedDataParallel / loss) wrapper."""
+    while not isinstance(model, CTT) and hasattr(model, "module"):
+        model = model.module
+    if not isinstance(model, CTT):
+        raise TypeError(f"expected a CTT model, got {type(model).__name__}")
+    return model
+
+
+def model_settings(model: nn.Module) -> dict[str, Any]:
+    """The data settings a network was built for: lane_points, num_hist, num_fut, dt."""
+    m = _unwrap(model)
+    return {
+        "lane_points": int(m.lane_points),
+        "num_hist": int(m.num_hist),
+        "num_fut": int(m.num_fut),
+        "dt": float(m.dt),
+    }
+
+
+# ---------------------------------------------------------------------------- RNG state
+def capture_rng_state(generators: dict[str, torch.Generator] | None = None) -> dict:
+    """The Python, NumPy and torch (CPU and CUDA) global RNG states, plus ``generators``.
+
+    Returns:
+        A dict of tensors, ints and lists only (loadable with ``weights_only=True``).
+    """
+    version, internal, gauss = random.getstate()
+    npst = np.random.get_state(legacy=False)
+    state: dict[str, Any] = {
+        "python": [int(version), [int(x) for x in internal], gauss],
+        "numpy": {
+            "bit_generator": str(npst["bit_generator"]),
+            "key": torch.from_numpy(np.asarray(npst["state"]["key"], dtype=np.int64)),
+            "pos": int(npst["state"]["pos"]),
+            "has_gauss": int(npst["has_gauss"]),
+            "gauss": float(npst["gauss"]),
+        },
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "generators": {k: g.get_state() for k, g in (generators or {}).items()},
+    }
+    return state
+
+
+def restore_rng_state(state: dict, generators: dict[str, torch.Generator] | None = None) -> None:
+    """Inverse of :func:`capture_rng_state` (``generators`` are restored by name).
+
+    An empty ``state`` (a checkpoint saved without RNG states) changes nothing.
+    """
+    if not state:
+        return
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    n = state["numpy"]
+    np.random.set_state(
+        {
+            "bit_generator": n["bit_generator"],
+            "state": {"key": n["key"].numpy().astype(np.uint32), "pos": n["pos"]},
+            "has_gauss": n["has_gauss"],
+            "gauss": n["gauss"],
+        }
+    )
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    for k, g in (generators or {}).items():
+        if k in state.get("generators", {}):
+            g.set_state(state["generators"][k])
+
+
+# ---------------------------------------------------------------------------- save
+def checkpoint_bytes(
+    model: nn.Module,
+    *,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any | None = None,
+    step: int,
+    epoch_state: dict,
+    rng_state: dict,
+    meta: dict,
+) -> bytes:
+    """The serialised checkpoint (what :func:`save_checkpoint` writes)."""
+    m = _unwrap(model)
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": m.cfg.to_dict(),
+        "settings": model_settings(m),
+        "model": {k: v.detach().cpu() for k, v in m.state_dict().items()},
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None,
+        "step": int(step),
+        "epoch_state": dict(epoch_state),
+        "rng_state": dict(rng_state),
+        "meta": dict(meta),
+    }
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    return buf.getvalue()
+
+
+def save_checkpoint(
+    path: str | os.PathLike,
+    model: nn.Module,
+    *,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any | None = None,
+    step: int,
+    epoch_state: dict,
+    rng_state: dict,
+    meta: dict,
+) -> Path:
+    """Write a checkpoint atomically (a crash leaves the old file or the new one).
+
+    Args:
+        path: the file.
+        model: a :class:`CTT` (or a wrapper of one, e.g. DistributedDataParallel).
+        optimizer: its state is stored when given.
+        scheduler: an LR scheduler; its state is stored when given.
+        step: optimisation steps done.
+        epoch_state: the data position.
+        rng_state: from :func:`capture_rng_state`.
+        meta: JSON-like extras (the training config, metrics, ...).
+
+    Returns:
+        ``path``.
+    """
+    path = Path(path)
+    data = checkpoint_bytes(
+        model,
+        optimizer=optimizer,
+        scheduler=scheduler,
+        step=step,
+        epoch_state=epoch_state,
+        rng_state=rng_state,
+        meta=meta,
+    )
+    atomic_write_bytes(path, data)
+    return path
+
+
+# ---------------------------------------------------------------------------- load
+def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict:
+    """Read and validate a checkpoint file.
+
+    Raises:
+        CheckpointError: naming the file, if it is missing, unreadable, corrupt or not a
+            ctt-rl checkpoint of this version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file is missing")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot read checkpoint ({e})") from e
+    try:
+        payload = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise CheckpointError(f"{path}: corrupt checkpoint, cannot be read ({e})") from e
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a {FORMAT} file")
+    if payload.get("version") != VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint version {payload.get('version')}, this code reads {VERSION}"
+        )
+    for key in ("config", "settings", "model"):
+        if not isinstance(payload.get(key), dict):
+            raise CheckpointError(f"{path}: corrupt checkpoint (no {key!r})")
+    return payload
+
+
+def _differences(stored: dict, current: dict) -> list[str]:
+    out = []
+    for k in sorted(set(stored) | set(current)):
+        a, b = stored.get(k, "<absent>"), current.get(k, "<absent>")
+        if isinstance(a, float) and isinstance(b, float):
+            same = round(a, 6) == round(b, 6)
+        else:
+            same = a == b
+        if not same:
+            out.append(f"{k} (checkpoint {a!r}, model {b!r})")
+    return out
+
+
+def check_compatible(model: nn.Module, payload: dict, path: str | os.PathLike = "<checkpoint>"):
+    """Raise :class:`CheckpointError` if ``payload`` was made for another network.
+
+    Compares the model's ``cfg.to_dict()`` and data settings with the stored ones.
+    """
+    m = _unwrap(model)
+    diff = _differences(payload["config"], m.cfg.to_dict())
+    diff += _differences(payload["settings"], model_settings(m))
+    if diff:
+        raise CheckpointError(
+            f"{path}: checkpoint does not match the model; differing keys: " + ", ".join(diff)
+        )
+
+
+def load_into(model: nn.Module, path: str | os.PathLike, map_location: Any = "cpu") -> dict:
+    """Load a checkpoint's weights into ``model`` after checking config and data settings.
+
+    Returns:
+        The whole checkpoint (optimizer, scheduler, step, ... for resuming).
+
+    Raises:
+        CheckpointError: naming the file and the differing keys, or a bad file.
+    """
+    payload = load_checkpoint(path, map_location=map_location)
+    check_compatible(model, payload, path)
+    try:
+        _unwrap(model).load_state_dict(payload["model"])
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: weights do not fit the model ({e})") from e
+    return payload
+
+
+def load_model(path: str | os.PathLike, map_location: Any = "cpu") -> CTT:
+    """Build the network a checkpoint describes and load its weights (in eval mode).
+
+    Raises:
+        CheckpointError: naming the file, for a missing, corrupt or inconsistent file.
+    """
+    payload = load_checkpoint(path, map_location=map_location)
+    try:
+        cfg = CTTConfig.from_dict(payload["config"])
+        s = payload["settings"]
+        model = CTT(cfg, int(s["lane_points"]), int(s["num_hist"]), int(s["num_fut"]), s["dt"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: checkpoint config cannot build a CTT ({e})") from e
+    try:
+        model.load_state_dict(payload["model"])
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: weights do not fit the stored config ({e})") from e
+    if isinstance(map_location, (str, torch.device)):
+        model.to(map_location)
+    return model.eval()
