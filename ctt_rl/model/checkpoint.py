@@ -13,6 +13,7 @@ rename), holding::
     epoch_state         the data position (JSON-like dict)
     rng_state           random generator states (see :func:`capture_rng_state`)
     meta                anything JSON-like (the training config, ...)
+    code_version        ctt_rl.__version__ of the writer
 
 It is read with ``weights_only=True`` (tensors and plain containers only), so a file
 cannot run code when loaded. Loading weights into a network whose config or data
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
+import ctt_rl
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.model.config import CTTConfig
 from ctt_rl.model.ctt import CTT
@@ -47,6 +49,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "check_compatible",
+    "load_weights",
     "load_into",
     "load_model",
 ]
@@ -150,6 +153,7 @@ def checkpoint_bytes(
         "config": m.cfg.to_dict(),
         "settings": model_settings(m),
         "model": {k: v.detach().cpu() for k, v in m.state_dict().items()},
+        "code_version": ctt_rl.__version__,
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "scheduler": scheduler.state_dict() if scheduler is not None else None,
         "step": int(step),
@@ -260,6 +264,39 @@ def check_compatible(model: nn.Module, payload: dict, path: str | os.PathLike = 
         )
 
 
+def load_weights(model: CTT, payload: dict, path: str | os.PathLike) -> None:
+    """``load_state_dict``, with a short message when the weights do not fit."""
+    state, own = payload["model"], model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = sorted(
+        k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape)
+    )
+    if missing or unexpected or shapes:
+
+        def some(keys: list[str]) -> str:
+            return ", ".join(keys[:3]) + (", ..." if len(keys) > 3 else "")
+
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing ({some(missing)})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected ({some(unexpected)})")
+        if shapes:
+            k = shapes[0]
+            parts.append(
+                f"{len(shapes)} of another shape ({k}: checkpoint {tuple(state[k].shape)}, "
+                f"model {tuple(own[k].shape)})"
+            )
+        raise CheckpointError(
+            f"{path}: the weights do not fit this version of the CTT network (same config, "
+            f"other layers): {'; '.join(parts)} parameter tensors. It was written by ctt-rl "
+            f"{payload.get('code_version', '?')}; retrain it, or load it with the code that "
+            "wrote it"
+        )
+    model.load_state_dict(state)
+
+
 def load_into(model: nn.Module, path: str | os.PathLike, map_location: Any = "cpu") -> dict:
     """Load a checkpoint's weights into ``model`` after checking config and data settings.
 
@@ -271,10 +308,7 @@ def load_into(model: nn.Module, path: str | os.PathLike, map_location: Any = "cp
     """
     payload = load_checkpoint(path, map_location=map_location)
     check_compatible(model, payload, path)
-    try:
-        _unwrap(model).load_state_dict(payload["model"])
-    except RuntimeError as e:
-        raise CheckpointError(f"{path}: weights do not fit the model ({e})") from e
+    load_weights(_unwrap(model), payload, path)
     return payload
 
 
@@ -291,10 +325,7 @@ def load_model(path: str | os.PathLike, map_location: Any = "cpu") -> CTT:
         model = CTT(cfg, int(s["lane_points"]), int(s["num_hist"]), int(s["num_fut"]), s["dt"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: checkpoint config cannot build a CTT ({e})") from e
-    try:
-        model.load_state_dict(payload["model"])
-    except RuntimeError as e:
-        raise CheckpointError(f"{path}: weights do not fit the stored config ({e})") from e
+    load_weights(model, payload, path)
     if isinstance(map_location, (str, torch.device)):
         model.to(map_location)
     return model.eval()

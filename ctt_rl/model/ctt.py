@@ -178,13 +178,11 @@ class CTT(nn.Module):
             self.a2a_head = MLP(2 * d + 2 * e, len(Homotopy), d)
             # joint scorer g(SM): edge updates between rounds, so rounds - 1 of them
             rounds = cfg.scorer_rounds
-            self.g_al = nn.Linear(2 * e + 1, e)
+            self.g_al = MLP(2 * e + d, d)
             self.g_aa = nn.Linear(2 * e + len(Homotopy), e)
             self.g_null = nn.Parameter(torch.zeros(d))
             self.g_pool_aa = nn.ModuleList([AttnPool(d, e, h) for _ in range(rounds)])
-            self.g_pool_al = nn.ModuleList([AttnPool(d, e, h) for _ in range(rounds)])
             self.g_upd_aa = nn.ModuleList([EdgeUpdate(d, e) for _ in range(rounds - 1)])
-            self.g_upd_al = nn.ModuleList([EdgeUpdate(d, e) for _ in range(rounds - 1)])
             self.g_out = MLP(d, 1)
         else:
             self.latent = nn.Parameter(torch.randn(cfg.num_modes, d) * 0.1)
@@ -480,27 +478,30 @@ class CTT(nn.Module):
         """
         b, k, n = cand.final_lane.shape
         m = batch.num_lanes
-        onehot = F.one_hot(cand.final_lane, m + 1)[..., :m].float()  # (B, K, N, M)
-        e_al = self.g_al(
-            torch.cat([enc.pooled_al[:, None].expand(-1, k, -1, -1, -1), onehot[..., None]], -1)
-        )
+        # a2l factors: each agent's chosen lane enters through its (pooled) agent-lane edge
+        # and lane token; the null lane through a learned embedding. Only the chosen
+        # lane's edge differs between candidates, so the other M - 1 are not rebuilt.
+        null = (cand.final_lane == m)[..., None]
+        if m > 0:
+            li = cand.final_lane.clamp(max=m - 1)
+            bi = torch.arange(b, device=li.device)[:, None, None]
+            ni = torch.arange(n, device=li.device)[None, None, :]
+            chosen = torch.cat([enc.pooled_al[bi, ni, li], enc.x_l[bi, li]], -1)
+            lane_in = self.g_al(chosen).masked_fill(null, 0.0)
+        else:
+            lane_in = 0.0
+        x = enc.x_a[:, None, :, -1].expand(-1, k, -1, -1) + lane_in + self.g_null * null
         e_aa = self.g_aa(
             torch.cat(
                 [enc.pooled_aa[:, None].expand(-1, k, -1, -1, -1), F.one_hot(cand.a2a, 3).float()],
                 -1,
             )
         )
-        x = enc.x_a[:, None, :, -1].expand(-1, k, -1, -1)
-        x = x + self.g_null * (cand.final_lane == m)[..., None]
-        x_l = enc.x_l[:, None].expand(-1, k, -1, -1)
         m_aa = (enc.valid_now[:, :, None] & enc.valid_now[:, None, :])[:, None]
-        m_al = (enc.valid_now[:, :, None] & batch.lane_valid[:, None, :])[:, None]
         for r in range(self.cfg.scorer_rounds):
             x = self.g_pool_aa[r](x, e_aa, m_aa)
-            x = self.g_pool_al[r](x, e_al, m_al)
             if r < self.cfg.scorer_rounds - 1:
                 e_aa = self.g_upd_aa[r](x, x, e_aa)
-                e_al = self.g_upd_al[r](x, x_l, e_al)
         g = masked_mean(self.g_out(x), enc.valid_now[:, None], 2)[..., 0]
         return g.masked_fill(~cand.valid, NEG)
 
