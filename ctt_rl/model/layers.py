@@ -72,24 +72,35 @@ class EdgeAttention(nn.Module):
     ) -> torch.Tensor:
         """Update queries ``x`` from neighbours ``ctx``.
 
+        The edge part of keys and values is never materialised per edge and head:
+        ``q_i . W_k^e e_ij = (W_k^e^T q_i) . e_ij`` and
+        ``sum_j w_ij W_v^e e_ij = W_v^e (sum_j w_ij e_ij)``, which equal the
+        concatenated form exactly at a fraction of the memory traffic.
+
         Args:
             x: ``(..., Q, d)`` query tokens.
-            ctx: ``(..., K, d)`` neighbour tokens.
+            ctx: ``(..., K, d)`` neighbour tokens (leading dims broadcast with ``x``).
             mask: ``(..., Q, K)`` bool, which neighbours each query sees.
             edge: ``(..., Q, K, d_edge)`` edge tokens (``e_ij``: ``j`` seen from ``i``).
 
         Returns:
             ``(..., Q, d)`` updated queries.
         """
-        q = self.q(self.norm_q(x)).unflatten(-1, (self.h, self.dh))  # (..., Q, H, dh)
-        kv = self.kv_x(self.norm_k(ctx))[..., None, :, :]  # (..., 1, K, 2d)
-        if edge is not None and self.kv_e is not None:
-            kv = kv + self.kv_e(edge)  # (..., Q, K, 2d)
-        k, v = kv.unflatten(-1, (2, self.h, self.dh)).unbind(-3)  # (..., Q|1, K, H, dh)
-        logits = (q[..., None, :, :] * k).sum(-1) / math.sqrt(self.dh)  # (..., Q, K, H)
-        w = _softmax(logits, mask[..., None], dim=-2)
-        att = (w[..., None] * v).sum(-3).flatten(-2)  # (..., Q, d)
-        x = x + self.out(att)
+        scale = 1.0 / math.sqrt(self.dh)
+        q = self.q(self.norm_q(x)).unflatten(-1, (self.h, self.dh)) * scale  # (..., Q, H, dh)
+        k_x, v_x = self.kv_x(self.norm_k(ctx)).unflatten(-1, (2, self.h, self.dh)).unbind(-3)
+        logits = torch.einsum("...qhd,...khd->...qkh", q, k_x)
+        use_edge = edge is not None and self.kv_e is not None
+        if use_edge:
+            w_k, w_v = self.kv_e.weight.unflatten(0, (2, self.h, self.dh)).unbind(0)  # (H, dh, E)
+            q_e = torch.einsum("...qhd,hde->...qhe", q, w_k)
+            logits = logits + torch.einsum("...qhe,...qke->...qkh", q_e, edge)
+        w = _softmax(logits, mask[..., None], dim=-2)  # (..., Q, K, H)
+        att = torch.einsum("...qkh,...khd->...qhd", w, v_x)
+        if use_edge:
+            agg = torch.einsum("...qkh,...qke->...qhe", w, edge)
+            att = att + torch.einsum("...qhe,hde->...qhd", agg, w_v)
+        x = x + self.out(att.flatten(-2))
         return x + self.ff(x)
 
 
