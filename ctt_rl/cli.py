@@ -7,6 +7,8 @@ Subcommands::
     ctt-rl dataset-stats DIR [--json]
     ctt-rl modes FILE.xml|DIR [--json]
     ctt-rl demo [--out DIR]
+    ctt-rl train-ctt --data DIR [DIR ...] [--val DIR ...] --out OUT --steps N [--resume]
+    ctt-rl eval-ctt [--ckpt C] --data DIR [DIR ...] [--baseline-ckpt C2] [--json]
 """
 
 from __future__ import annotations
@@ -164,6 +166,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_ctt(args: argparse.Namespace) -> int:
+    from ctt_rl.train.train_ctt import run_from_args
+
+    return run_from_args(args)
+
+
+def _cmd_eval_ctt(args: argparse.Namespace) -> int:
+    from ctt_rl.train.eval_ctt import run_from_args
+
+    return run_from_args(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ctt-rl``."""
     from ctt_rl.data.highway import SCENARIOS
@@ -207,6 +221,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--episodes", type=int, default=4)
     d.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     d.set_defaults(fn=_cmd_demo)
+
+    from ctt_rl.train.eval_ctt import add_eval_arguments
+    from ctt_rl.train.train_ctt import add_train_arguments
+
+    t = sub.add_parser("train-ctt", help="train the CTT (resumable; torchrun for processes)")
+    add_train_arguments(t)
+    t.set_defaults(fn=_cmd_train_ctt)
+
+    e = sub.add_parser("eval-ctt", help="evaluate a CTT checkpoint against the baselines")
+    add_eval_arguments(e)
+    e.set_defaults(fn=_cmd_eval_ctt)
     return p
 
 

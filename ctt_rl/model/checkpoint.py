@@ -265,7 +265,12 @@ def check_compatible(model: nn.Module, payload: dict, path: str | os.PathLike = 
 
 
 def load_weights(model: CTT, payload: dict, path: str | os.PathLike) -> None:
-    """``load_state_dict``, with a short message when the weights do not fit."""
+    """``model.load_state_dict(payload["model"])``, strictly.
+
+    Raises:
+        CheckpointError: naming the file and counting the missing, unexpected and
+            mis-shaped tensors (a checkpoint of another version of the network code).
+    """
     state, own = payload["model"], model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))

@@ -1,0 +1,189 @@
+"""Tests of CTT evaluation: metrics over every window, the baselines, the ``eval-ctt``
+JSON report, latency timing and the missing-checkpoint errors."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+import ctt_rl.pretrained
+from ctt_rl.cli import main
+from ctt_rl.data.dataset import SceneDataset
+from ctt_rl.data.highway import TrafficConfig
+from ctt_rl.metrics import METRIC_KEYS
+from ctt_rl.model.checkpoint import load_model
+from ctt_rl.model.config import CTTConfig
+from ctt_rl.model.ctt import CTT
+from ctt_rl.pretrained import load_pretrained
+from ctt_rl.train.eval_ctt import eval_report, evaluate, predict_latency
+from ctt_rl.train.generate import GenerateConfig, generate_dataset
+from ctt_rl.train.train_ctt import TrainConfig, train
+
+torch.set_num_threads(1)
+
+TINY = CTTConfig(
+    d_model=16,
+    d_edge=8,
+    heads=2,
+    enc_blocks=1,
+    refine_rounds=1,
+    num_modes=4,
+    train_modes=4,
+    decode_train_modes=1,
+    free_factors=2,
+    values_per_factor=2,
+)
+REQUIRED = (
+    "ml_ade",
+    "min_ade",
+    "ml_fde",
+    "min_fde",
+    "a2l_acc",
+    "a2a_acc",
+    "sm_acc",
+    "a2l_consistency",
+    "a2a_consistency",
+    "collision_ml",
+    "collision_all",
+    "sm_ml_correct",
+    "sm_cover",
+)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("eval_data") / "merge"
+    cfg = GenerateConfig(
+        scenario="merge", episodes=2, episodes_per_shard=1, traffic=TrafficConfig(duration=8.0)
+    )
+    generate_dataset(cfg, out, workers=1, progress=False)
+    return out
+
+
+def _train(data: Path, out: Path, model: CTTConfig) -> Path:
+    cfg = TrainConfig(
+        data=(str(data),), out=str(out), steps=2, batch_size=2, warmup=1, num_threads=1, model=model
+    )
+    train(cfg, progress=False)
+    return out / "ckpt_last.pt"
+
+
+@pytest.fixture(scope="module")
+def ckpts(data, tmp_path_factory) -> tuple[Path, Path]:
+    """(CTT checkpoint, no-mode baseline checkpoint), 2 training steps each."""
+    root = tmp_path_factory.mktemp("eval_ckpts")
+    ctt = _train(data, root / "ctt", TINY)
+    nomode = _train(data, root / "nomode", dataclasses.replace(TINY, mode_supervision=False))
+    return ctt, nomode
+
+
+def run_cli(argv: list[str]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def test_eval_ctt_json_report(data, ckpts) -> None:
+    ctt, nomode = ckpts
+    argv = ["eval-ctt", "--ckpt", str(ctt), "--data", str(data), "--json", "--quiet"]
+    rc, out, err = run_cli(argv + ["--baseline-ckpt", str(nomode), "--modes", "3"])
+    assert rc == 0, err
+    lines = out.strip().splitlines()
+    assert len(lines) == 1
+    report = json.loads(lines[0])  # strict JSON: NaN would have been written as null
+    assert set(REQUIRED) <= set(report) and set(METRIC_KEYS) <= set(report)
+    assert report["num_modes"] == 3 and report["scenes"] == 6.0
+    base = report["baselines"]
+    assert set(base) == {"constant_velocity", "no_mode_latent"}
+    for name in ("constant_velocity", "no_mode_latent"):
+        assert set(METRIC_KEYS) <= set(base[name]), name
+        assert base[name]["scenes"] == 6.0
+    cv = base["constant_velocity"]
+    assert cv["ml_ade"] == pytest.approx(cv["min_ade"])  # one mode
+    assert cv["a2l_consistency"] == 1.0  # its factors are its own labels
+    assert report["min_ade"] <= report["ml_ade"] + 1e-9
+
+
+def test_eval_ctt_without_baseline_and_autoregressive(data, ckpts) -> None:
+    ctt, _ = ckpts
+    argv = ["eval-ctt", "--ckpt", str(ctt), "--data", str(data), "--json", "--quiet"]
+    rc, out, err = run_cli(argv + ["--autoregressive", "--max-batches", "1", "--batch-size", "2"])
+    assert rc == 0, err
+    report = json.loads(out)
+    assert report["baselines"]["no_mode_latent"] is None
+    assert report["autoregressive"] is True and report["scenes"] == 2.0
+    rc, out, _ = run_cli(["eval-ctt", "--ckpt", str(ctt), "--data", str(data), "--quiet"])
+    assert rc == 0 and "ml_ade" in out and "const-vel" in out
+
+
+def test_baseline_must_be_a_no_mode_model(data, ckpts) -> None:
+    ctt, _ = ckpts
+    argv = ["eval-ctt", "--ckpt", str(ctt), "--data", str(data), "--json", "--quiet"]
+    rc, _, err = run_cli(argv + ["--baseline-ckpt", str(ctt)])
+    assert rc == 2 and "no-mode" in err and str(ctt) in err
+
+
+def test_missing_checkpoint_errors(data, tmp_path: Path, monkeypatch) -> None:
+    missing = tmp_path / "missing.pt"
+    rc, _, err = run_cli(["eval-ctt", "--ckpt", str(missing), "--data", str(data), "--json"])
+    assert rc == 2 and str(missing) in err and "missing" in err
+    monkeypatch.setattr(ctt_rl.pretrained, "PRETRAINED_PATH", tmp_path / "none" / "ctt.pt")
+    rc, _, err = run_cli(["eval-ctt", "--data", str(data), "--json"])
+    assert rc == 2 and "no shipped checkpoint at" in err and "train-ctt" in err
+    assert len(err.strip().splitlines()) == 1
+    with pytest.raises(FileNotFoundError, match="no shipped checkpoint"):
+        load_pretrained()
+
+
+def test_load_pretrained_loads_a_given_file(ckpts) -> None:
+    ctt, _ = ckpts
+    assert load_pretrained(ctt).cfg == TINY
+
+
+def test_evaluate_covers_every_window(data, ckpts) -> None:
+    model = load_model(ckpts[0])
+    full = evaluate(model, [data], num_modes=2, batch_size=4, progress=False)
+    assert full["scenes"] == float(len(SceneDataset(data))) == 6.0
+    assert set(full) == set(METRIC_KEYS)
+    assert all(isinstance(v, float) for v in full.values())
+    part = evaluate(model, [data], num_modes=2, batch_size=2, max_batches=1, progress=False)
+    assert part["scenes"] == 2.0
+    # batch size does not change the metrics (per-window accumulation)
+    other = evaluate(model, [data], num_modes=2, batch_size=1, progress=False)
+    for k in full:
+        assert (math.isnan(full[k]) and math.isnan(other[k])) or full[k] == pytest.approx(other[k])
+
+
+def test_evaluate_pads_shorter_windows(data) -> None:
+    """A model predicting further than the data (e.g. short recordings) scores what exists."""
+    torch.manual_seed(0)
+    model = CTT(TINY, lane_points=20, num_hist=6, num_fut=25, dt=0.2)
+    res = evaluate(model, [data], num_modes=2, progress=False)
+    assert res["scenes"] == 6.0 and math.isfinite(res["ml_ade"])
+
+
+def test_evaluate_names_an_incompatible_dataset(data) -> None:
+    model = CTT(TINY, lane_points=20, num_hist=6, num_fut=10, dt=0.2)
+    with pytest.raises(ValueError, match="merge") as e:
+        evaluate(model, [data], progress=False)
+    assert "future" in str(e.value)
+
+
+def test_eval_report_and_latency(data, ckpts) -> None:
+    ctt, nomode = ckpts
+    rep = eval_report(ctt, [data], nomode, num_modes=2, max_batches=1, batch_size=3, latency=True)
+    assert rep["baselines"]["no_mode_latent"]["num_modes"] == 2
+    lat = rep["latency"]
+    assert lat["one_shot_s"] > 0 and lat["autoregressive_s"] > 0 and lat["batch_size"] == 3
+    batch = SceneDataset(data).shard(0)[:2]
+    lat = predict_latency(load_model(ctt), batch, repeats=2, num_modes=2, warmup=0)
+    assert set(lat) >= {"one_shot_s", "autoregressive_s", "one_shot_min_s", "repeats"}
+    assert lat["one_shot_min_s"] <= lat["one_shot_s"]
