@@ -125,7 +125,6 @@ def test_run_writes_checkpoints_and_jsonl(run) -> None:
 
 
 def test_run_writes_tensorboard_scalars(run) -> None:
-    pytest.importorskip("tensorboard")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     cfg, _ = run
