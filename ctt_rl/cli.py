@@ -57,9 +57,13 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
+    from ctt_rl.data.windows import WindowConfig
     from ctt_rl.train.generate import import_commonroad
 
-    manifest = import_commonroad(args.files, args.out, progress=not args.quiet)
+    window = WindowConfig(
+        min_fut_sec=0.4, stride_sec=args.stride, egos_per_time=args.egos_per_time
+    )
+    manifest = import_commonroad(args.files, args.out, window, progress=not args.quiet)
     windows = sum(r["windows"] for r in manifest["shards"])
     print(json.dumps({"out": str(args.out), "files": len(args.files), "windows": windows}))
     return 0
@@ -200,6 +204,10 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("import-commonroad", help="import CommonRoad XML files as a dataset")
     i.add_argument("files", nargs="+")
     i.add_argument("--out", required=True, type=Path)
+    i.add_argument("--stride", type=float, default=1.0, help="seconds between windows")
+    i.add_argument(
+        "--egos-per-time", type=int, default=1, help="windows per time, centred on different cars"
+    )
     i.add_argument("--quiet", action="store_true")
     i.set_defaults(fn=_cmd_import)
 

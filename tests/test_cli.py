@@ -199,3 +199,13 @@ def test_demo_runs_and_explains_a_scene_mode(tmp_path: Path, capsys) -> None:
     assert "Ego ends on" in text or "Ego ends on no lane" in text
     assert "parsed back into the same factors: True" in text
     assert (out / "manifest.json").is_file()
+
+
+def test_import_commonroad_with_more_egos_and_a_shorter_stride(tmp_path: Path, capsys) -> None:
+    f = str(DATA / "USA_US101-4_1_T-1.xml")
+    assert main(["import-commonroad", f, "--out", str(tmp_path / "a"), "--quiet"]) == 0
+    one = json.loads(capsys.readouterr().out)["windows"]
+    args = ["--stride", "0.5", "--egos-per-time", "3", "--quiet"]
+    assert main(["import-commonroad", f, "--out", str(tmp_path / "b"), *args]) == 0
+    many = json.loads(capsys.readouterr().out)["windows"]
+    assert one >= 1 and many >= 5 * one

@@ -334,3 +334,22 @@ def load_model(path: str | os.PathLike, map_location: Any = "cpu") -> CTT:
     if isinstance(map_location, (str, torch.device)):
         model.to(map_location)
     return model.eval()
+
+
+def export_weights(
+    src: str | os.PathLike, dst: str | os.PathLike, meta: dict | None = None
+) -> Path:
+    """Write a weights-only copy of a training checkpoint (what the package ships).
+
+    The optimizer, scheduler, data position and RNG states are dropped; the step and
+    ``meta`` (merged over the source's) are kept.
+
+    Raises:
+        CheckpointError: naming ``src`` if it cannot be read.
+    """
+    payload = load_checkpoint(src)
+    model = load_model(src)
+    merged = {**payload.get("meta", {}), **(meta or {}), "exported_from": os.fspath(src)}
+    return save_checkpoint(
+        dst, model, step=int(payload.get("step", 0)), epoch_state={}, rng_state={}, meta=merged
+    )

@@ -331,3 +331,18 @@ def test_torchrun_two_processes(data, tmp_path: Path) -> None:
     ckpt = load_checkpoint(out / "ckpt_last.pt")
     assert ckpt["step"] == 3 and ckpt["meta"]["world_size"] == 2
     assert [r["step"] for r in records(out) if r["kind"] == "train"] == [1, 2, 3]
+
+
+def test_export_weights_drops_training_state(run, tmp_path: Path) -> None:
+    from ctt_rl.model.checkpoint import export_weights, load_checkpoint, load_model
+
+    cfg, _ = run
+    src = Path(cfg.out) / "ckpt_last.pt"
+    dst = export_weights(src, tmp_path / "ship.pt", {"note": "x"})
+    payload = load_checkpoint(dst)
+    assert payload["optimizer"] is None and payload["scheduler"] is None
+    assert payload["meta"]["note"] == "x" and payload["step"] == load_checkpoint(src)["step"]
+    assert dst.stat().st_size < src.stat().st_size
+    a, b = load_model(src), load_model(dst)
+    for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert ka == kb and torch.equal(va, vb)

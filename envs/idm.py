@@ -1,0 +1,262 @@
+"""Rule-based traffic: the Intelligent Driver Model (IDM) with lane keeping, in torch.
+
+:func:`idm_accel` is the IDM longitudinal law (Treiber, Hennecke, Helbing 2000)
+
+``a = a_max [1 - (v / v0)^delta - (s* / s)^2]``,
+``s* = s0 + max(0, v T + v dv / (2 sqrt(a_max b_comf)))``,
+
+with ``s`` the bumper-to-bumper gap to the leader and ``dv = v - v_leader``; without a
+leader the interaction term is dropped. :class:`IDMPolicy` adds lateral control: pure
+pursuit to a point ahead along the nearest lane aligned with the heading. Everything is
+batched over ``(B, N)`` (pairs ``(B, N, N)``), no Python loop over agents or scenes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+
+from ctt_rl.envs.sim import (
+    SimState,
+    lane_projection,
+    pairwise_frame,
+    point_along_polyline,
+    pure_pursuit_yaw_rate,
+)
+from ctt_rl.geometry import wrap_angle
+from ctt_rl.scene import LaneRelation
+
+__all__ = ["IDMParams", "IDMPolicy", "Leader", "find_leader", "idm_accel", "idm_equilibrium_gap"]
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """IDM parameters (defaults: the usual IDM values).
+
+    Attributes:
+        desired_speed: ``v0`` [m/s], a float or a ``(B, N)`` tensor (per agent). ``0``
+            means "stop": brake at ``a_max`` while moving.
+        time_headway: ``T`` [s].
+        min_gap: ``s0`` [m], bumper-to-bumper gap at standstill.
+        a_max: maximum acceleration [m/s²].
+        b_comf: comfortable deceleration [m/s²] (positive).
+        delta: acceleration exponent.
+        lateral_margin: an agent is in the follower's corridor when its lateral offset
+            is below ``(w_i + w_j) / 2 + lateral_margin`` [m].
+    """
+
+    desired_speed: float | torch.Tensor = 25.0
+    time_headway: float = 1.5
+    min_gap: float = 2.0
+    a_max: float = 1.5
+    b_comf: float = 2.0
+    delta: float = 4.0
+    lateral_margin: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("time_headway", "a_max", "b_comf", "delta"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"IDMParams.{name}={getattr(self, name)} must be positive")
+        if self.min_gap < 0 or self.lateral_margin < 0:
+            raise ValueError("IDMParams.min_gap and lateral_margin must be non-negative")
+        v0 = torch.as_tensor(self.desired_speed)
+        if not bool(torch.isfinite(v0).all()) or bool((v0 < 0).any()):
+            raise ValueError("IDMParams.desired_speed must be finite and non-negative")
+
+
+class Leader(NamedTuple):
+    """Each agent's leader (all ``(B, N)``).
+
+    Attributes:
+        index: index of the leader along ``N`` (int64, ``-1`` without leader).
+        gap: bumper-to-bumper gap ``dx - (l_i + l_j) / 2`` [m] (``inf`` without leader;
+            may be negative when the boxes overlap longitudinally).
+        speed: the leader's speed along the follower's heading [m/s] (0 without leader).
+        exists: bool.
+    """
+
+    index: torch.Tensor
+    gap: torch.Tensor
+    speed: torch.Tensor
+    exists: torch.Tensor
+
+
+def find_leader(state: SimState, lateral_margin: float = 0.5) -> Leader:
+    """The nearest valid agent ahead in each agent's corridor.
+
+    Candidates ``j`` of follower ``i``: valid, ``j != i``, centre ahead (``dx > 0`` in
+    ``i``'s frame) and ``|dy| < (w_i + w_j) / 2 + lateral_margin``; the leader is the one
+    with the smallest ``dx``. Crashed agents are candidates (obstacles).
+
+    Args:
+        state: the state.
+        lateral_margin: corridor margin [m].
+
+    Returns:
+        :class:`Leader`; invalid agents have no leader.
+    """
+    pf = pairwise_frame(state)
+    wi, wj = state.width[:, :, None], state.width[:, None, :]
+    cand = pf.mask & (pf.dx > 0) & (pf.dy.abs() < (wi + wj) / 2 + lateral_margin)
+    dx = torch.where(cand, pf.dx, math.inf)
+    if state.num_agents == 0:
+        empty = torch.zeros_like(state.speed)
+        return Leader(empty.long(), empty, empty, empty.bool())
+    best, index = dx.min(-1)
+    exists = cand.any(-1)
+    lj = torch.gather(state.length, 1, index)
+    gap = torch.where(exists, best - (state.length + lj) / 2, math.inf)
+    speed = torch.where(exists, torch.gather(pf.speed_along, 2, index[..., None])[..., 0], 0.0)
+    return Leader(torch.where(exists, index, -1), gap, speed, exists)
+
+
+def _per_agent(value: float | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A float or tensor parameter as a tensor broadcastable to ``like``."""
+    return torch.as_tensor(value, dtype=like.dtype, device=like.device)
+
+
+def idm_accel(state: SimState, params: IDMParams, dt: float | None = None) -> torch.Tensor:
+    """IDM acceleration of every agent (module doc).
+
+    The gap is floored at ``0.01`` m (overlapping boxes brake as hard as the bounds
+    allow), speeds below zero count as zero in the free-road term.
+
+    Args:
+        state: the state.
+        params: IDM parameters.
+        dt: if given, the acceleration is floored at ``-max(v, 0) / dt`` so that one step
+            of ``dt`` brakes at most to a standstill (IDM never reverses).
+
+    Returns:
+        ``(B, N)`` [m/s²], zero for invalid agents.
+    """
+    v = state.speed
+    vp = v.clamp_min(0)
+    v0 = _per_agent(params.desired_speed, v).expand_as(v)
+    ratio = (vp / v0.clamp_min(1e-6)) ** params.delta
+    free = torch.where(v0 > 1e-6, 1 - ratio, torch.where(vp > 0, -1.0, 0.0))
+    lead = find_leader(state, params.lateral_margin)
+    dv = v - lead.speed
+    sqrt_ab = math.sqrt(params.a_max * params.b_comf)
+    s_star = params.min_gap + (v * params.time_headway + v * dv / (2 * sqrt_ab)).clamp_min(0)
+    gap = torch.where(lead.exists, lead.gap, 1.0).clamp_min(1e-2)
+    interaction = torch.where(lead.exists, (s_star / gap) ** 2, 0.0)
+    accel = params.a_max * (free - interaction)
+    if dt is not None:
+        accel = torch.maximum(accel, -vp / dt)
+    return torch.where(state.valid, accel, 0.0)
+
+
+def idm_equilibrium_gap(speed: float, params: IDMParams) -> float:
+    """Steady-state gap of a follower behind a leader at constant ``speed``.
+
+    ``s_eq = (s0 + v T) / sqrt(1 - (v / v0)^delta)`` (needs a float ``desired_speed``
+    above ``speed``).
+
+    Args:
+        speed: common speed [m/s].
+        params: IDM parameters.
+
+    Returns:
+        Gap [m].
+
+    Raises:
+        ValueError: if ``desired_speed`` is not a float above ``speed``.
+    """
+    if isinstance(params.desired_speed, torch.Tensor) or not params.desired_speed > speed:
+        raise ValueError("idm_equilibrium_gap needs a float desired_speed above speed")
+    frac = (speed / params.desired_speed) ** params.delta
+    return (params.min_gap + speed * params.time_headway) / math.sqrt(1 - frac)
+
+
+class IDMPolicy:
+    """IDM longitudinal control plus pure-pursuit lane keeping.
+
+    Lane keeping: every agent is projected onto every valid lane; among the lanes whose
+    heading at the projection is within ``max_lane_angle`` of the agent's heading the
+    nearest is followed: the yaw rate is ``lane_keep_gain`` times the pure-pursuit yaw
+    rate to the point ``lookahead`` metres further along that lane, continuing onto its
+    ``NEXT`` successors (the lowest-index one at a fork) for up to ``max_hops``
+    segments and extrapolating past the last one. Without an aligned lane the yaw rate
+    is 0.
+
+    Args:
+        params: IDM parameters.
+        lane_keep_gain: multiplier of the pure-pursuit yaw rate (1 = plain pure pursuit).
+        lookahead: pure-pursuit lookahead along the lane [m].
+        max_lane_angle: alignment threshold [rad] (default 45°).
+        dt: simulation step [s]; IDM braking is floored so one step never reverses.
+        max_hops: ``NEXT`` links followed to place the lookahead point.
+    """
+
+    def __init__(
+        self,
+        params: IDMParams | None = None,
+        lane_keep_gain: float = 1.0,
+        lookahead: float = 10.0,
+        max_lane_angle: float = math.pi / 4,
+        dt: float | None = 0.1,
+        max_hops: int = 4,
+    ) -> None:
+        if lookahead <= 0:
+            raise ValueError(f"lookahead={lookahead} must be positive")
+        self.params = IDMParams() if params is None else params
+        self.lane_keep_gain = lane_keep_gain
+        self.lookahead = lookahead
+        self.max_lane_angle = max_lane_angle
+        self.dt = dt
+        self.max_hops = max_hops
+
+    def act(self, state: SimState) -> tuple[torch.Tensor, torch.Tensor]:
+        """Controls for every agent.
+
+        Args:
+            state: the state.
+
+        Returns:
+            ``(accel, yaw_rate)``: ``(B, N)`` [m/s²] and ``(B, N)`` [rad/s], zero for
+            invalid agents.
+        """
+        accel = idm_accel(state, self.params, self.dt)
+        yaw_rate = self.lane_keep_gain * self.lane_keep_yaw_rate(state)
+        return accel, torch.where(state.valid, yaw_rate, 0.0)
+
+    __call__ = act
+
+    def lane_keep_yaw_rate(self, state: SimState) -> torch.Tensor:
+        """Pure-pursuit yaw rate along the nearest aligned lane (class doc), unscaled.
+
+        Args:
+            state: the state.
+
+        Returns:
+            ``(B, N)`` [rad/s].
+        """
+        if state.num_lanes == 0 or state.num_agents == 0:
+            return torch.zeros_like(state.speed)
+        b = state.batch_size
+        proj = lane_projection(state.xy, state.lane_xy)  # (B, N, M)
+        aligned = wrap_angle(proj.heading - state.heading[..., None]).abs() < self.max_lane_angle
+        ok = aligned & state.lane_valid[:, None]
+        dist = torch.where(ok, proj.distance, math.inf)
+        lane = dist.argmin(-1)  # (B, N)
+        has_lane = ok.any(-1)
+        rows = torch.arange(b, device=lane.device)[:, None]
+        s = torch.gather(proj.s, 2, lane[..., None])[..., 0] + self.lookahead
+        # successor of every lane (lowest index with a NEXT link to a valid lane)
+        nxt_mask = (state.lane_relation == LaneRelation.NEXT) & state.lane_valid[:, None]
+        has_next = nxt_mask.any(-1)  # (B, M)
+        nxt = nxt_mask.to(torch.float32).argmax(-1)  # first True
+        seg_len = (state.lane_xy[:, :, 1:] - state.lane_xy[:, :, :-1]).norm(dim=-1)
+        lane_len = seg_len.sum(-1)  # (B, M)
+        for _ in range(self.max_hops):
+            length = lane_len[rows, lane]
+            move = (s > length) & has_next[rows, lane]
+            s = torch.where(move, s - length, s)
+            lane = torch.where(move, nxt[rows, lane], lane)
+        aim = point_along_polyline(state.lane_xy[rows, lane], s)  # (B, N, 2)
+        yaw_rate = pure_pursuit_yaw_rate(state.xy, state.heading, state.speed, aim)
+        return torch.where(has_lane, yaw_rate, 0.0)
