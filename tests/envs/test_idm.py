@@ -1,0 +1,182 @@
+import math
+
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+from ctt_rl.envs.idm import (  # noqa: E402
+    IDMParams,
+    IDMPolicy,
+    find_leader,
+    idm_accel,
+    idm_equilibrium_gap,
+)
+from ctt_rl.envs.sim import SimState, step  # noqa: E402
+from ctt_rl.scene import LaneRelation  # noqa: E402
+
+DT = 0.1
+
+
+def straight(ys=(0.0,), x0=-50.0, x1=2000.0, points=60, reverse=()) -> torch.Tensor:
+    """``(1, M, P, 2)`` lanes along x (eastbound unless listed in ``reverse``)."""
+    x = torch.linspace(x0, x1, points)
+    lanes = []
+    for m, y in enumerate(ys):
+        lane = torch.stack([x, torch.full_like(x, y)], -1)
+        lanes.append(lane.flip(0) if m in reverse else lane)
+    return torch.stack(lanes)[None]
+
+
+def make(xy, speed, heading=0.0, lanes=None, **kw) -> SimState:
+    xy = torch.as_tensor(xy, dtype=torch.float32)[None]
+    n = xy.shape[1]
+    heading = torch.as_tensor(heading, dtype=torch.float32).expand(1, n)
+    speed = torch.as_tensor(speed, dtype=torch.float32).expand(1, n)
+    return SimState.create(xy, heading, speed, lane_xy=straight() if lanes is None else lanes, **kw)
+
+
+def simulate(state: SimState, policy: IDMPolicy, steps: int) -> list[SimState]:
+    out = [state]
+    for _ in range(steps):
+        a, w = policy.act(out[-1])
+        out.append(step(out[-1], a, w, DT))
+    return out
+
+
+def gap(st: SimState, i: int = 0, j: int = 1) -> float:
+    return float(st.xy[0, j, 0] - st.xy[0, i, 0]) - 4.5
+
+
+# ---------------------------------------------------------------------------- IDM law
+def test_idm_formula_known_values():
+    p = IDMParams(desired_speed=20.0)
+    free = make([[0.0, 0.0]], 0.0)
+    assert float(idm_accel(free, p)[0, 0]) == pytest.approx(1.5)
+    at_v0 = make([[0.0, 0.0]], 20.0)
+    assert float(idm_accel(at_v0, p)[0, 0]) == pytest.approx(0.0, abs=1e-5)
+    # follower 10 m/s, leader 8 m/s, centres 30 m apart: s = 25.5, dv = 2
+    s = make([[0.0, 0.0], [30.0, 0.0]], torch.tensor([[10.0, 8.0]]))
+    s_star = 2.0 + 10 * 1.5 + 10 * 2 / (2 * math.sqrt(1.5 * 2.0))
+    want = 1.5 * (1 - (10 / 20) ** 4 - (s_star / 25.5) ** 2)
+    assert float(idm_accel(s, p)[0, 0]) == pytest.approx(want, rel=1e-5)
+    lead = find_leader(s)
+    assert lead.index.tolist() == [[1, -1]] and lead.exists.tolist() == [[True, False]]
+    assert float(lead.gap[0, 0]) == pytest.approx(25.5) and math.isinf(float(lead.gap[0, 1]))
+    assert float(lead.speed[0, 0]) == pytest.approx(8.0)
+
+
+def test_leader_corridor_and_direction():
+    # corridor half-width (1.8 + 1.8) / 2 + 0.5 = 2.3 m
+    near = make([[0.0, 0.0], [30.0, 2.0]], 10.0)
+    far = make([[0.0, 0.0], [30.0, 2.5]], 10.0)
+    behind = make([[0.0, 0.0], [-10.0, 0.0]], 10.0)
+    assert bool(find_leader(near).exists[0, 0])
+    assert not bool(find_leader(far).exists[0, 0])
+    assert not bool(find_leader(behind).exists[0, 0])
+    assert bool(find_leader(behind).exists[0, 1])
+    # the nearest of two candidates, ignoring an invalid one
+    valid = torch.tensor([[True, True, True, False]])
+    s = make([[0.0, 0.0], [50.0, 0.0], [25.0, 0.3], [10.0, 0.0]], 10.0, valid=valid)
+    assert int(find_leader(s).index[0, 0]) == 2
+    p = IDMParams(desired_speed=10.0)
+    assert float(idm_accel(s, p)[0, 3]) == 0.0  # invalid agents get no control
+
+
+def test_params_validated():
+    with pytest.raises(ValueError):
+        IDMParams(time_headway=0.0)
+    with pytest.raises(ValueError):
+        IDMParams(desired_speed=-1.0)
+    with pytest.raises(ValueError):
+        idm_equilibrium_gap(30.0, IDMParams(desired_speed=20.0))
+
+
+# ---------------------------------------------------------------------------- closed loop
+def test_free_road_reaches_desired_speed():
+    policy = IDMPolicy(IDMParams(desired_speed=20.0), dt=DT)
+    states = simulate(make([[0.0, 0.0]], 5.0), policy, 300)
+    speeds = torch.tensor([float(st.speed[0, 0]) for st in states])
+    assert abs(float(speeds[-1]) - 20.0) < 0.5
+    assert (speeds[-50:] - 20.0).abs().max() < 0.5  # and stays there
+    assert speeds.max() <= 20.0 + 1e-4  # IDM approaches v0 from below
+    assert (speeds[1:] >= speeds[:-1] - 1e-5).all()
+    assert abs(float(states[-1].xy[0, 0, 1])) < 1e-3  # lane kept
+
+
+def test_car_following_converges_to_equilibrium_gap():
+    v_lead = 10.0
+    p = IDMParams(desired_speed=torch.tensor([[20.0, v_lead]]))
+    s_eq = idm_equilibrium_gap(v_lead, IDMParams(desired_speed=20.0))
+    assert s_eq == pytest.approx((2.0 + 10 * 1.5) / math.sqrt(1 - 0.5**4))
+    start = make([[0.0, 0.0], [40.0, 0.0]], torch.tensor([[12.0, v_lead]]))
+    states = simulate(start, IDMPolicy(p, dt=DT), 600)
+    final = states[-1]
+    assert abs(gap(final) - s_eq) < 0.1
+    assert float(final.speed[0, 0]) == pytest.approx(v_lead, abs=0.05)
+    assert float(final.speed[0, 1]) == pytest.approx(v_lead, abs=1e-4)  # leader unaffected
+    assert not any(bool(st.crashed.any()) for st in states)
+
+
+def test_stops_behind_stopped_car():
+    p = IDMParams(desired_speed=torch.tensor([[15.0, 0.0]]))  # leader wants to stand still
+    start = make([[0.0, 0.0], [60.0, 0.0]], torch.tensor([[15.0, 0.0]]))
+    states = simulate(start, IDMPolicy(p, dt=DT), 400)
+    speeds = torch.tensor([float(st.speed[0, 0]) for st in states])
+    gaps = torch.tensor([gap(st) for st in states])
+    assert not any(bool(st.crashed.any()) for st in states)
+    assert (speeds >= 0).all()  # never reverses
+    assert float(speeds[-1]) < 0.05
+    assert float(gaps.min()) > 1.0 and float(gaps[-1]) < 2.5
+    assert torch.equal(states[-1].xy[0, 1], start.xy[0, 1])  # the stopped car stays
+
+
+def circle_lanes(radius: float = 50.0, segments: int = 8, points: int = 20) -> tuple:
+    """A counterclockwise circular road cut into segments linked by NEXT."""
+    lanes = []
+    for k in range(segments):
+        a = torch.linspace(k, k + 1, points) * (2 * math.pi / segments)
+        lanes.append(torch.stack([radius * torch.cos(a), radius * torch.sin(a)], -1))
+    rel = torch.zeros(segments, segments, dtype=torch.int64)
+    for k in range(segments):
+        rel[k, (k + 1) % segments] = LaneRelation.NEXT
+        rel[(k + 1) % segments, k] = LaneRelation.PREVIOUS
+    return torch.stack(lanes)[None], rel[None]
+
+
+def test_lane_keeping_on_circle():
+    lanes, rel = circle_lanes()
+    start = make([[50.3, 0.0]], 10.0, heading=math.pi / 2, lanes=lanes, lane_relation=rel)
+    states = simulate(start, IDMPolicy(IDMParams(desired_speed=10.0), dt=DT), 400)
+    lateral = torch.tensor([float(st.xy[0, 0].norm()) - 50.0 for st in states])
+    assert lateral.abs().max() < 0.5
+    assert lateral[-100:].abs().max() < 0.1
+    assert float(states[-1].progress[0, 0]) > 380.0  # more than a full lap (314 m)
+    assert not any(bool(st.off_road.any()) for st in states)
+
+
+def test_lane_keeping_picks_aligned_lane():
+    # eastbound lane at y = 0, westbound lane at y = 2; the agent at y = 1.2 drives east
+    lanes = straight(ys=(0.0, 2.0), reverse=(1,))
+    start = make([[0.0, 1.2]], 10.0, lanes=lanes)
+    states = simulate(start, IDMPolicy(IDMParams(desired_speed=10.0), dt=DT), 100)
+    assert abs(float(states[-1].xy[0, 0, 1])) < 0.1
+    # without any aligned lane the policy steers straight
+    west = make([[0.0, 1.2]], 10.0, heading=math.pi, lanes=straight(ys=(0.0,)))
+    assert float(IDMPolicy().act(west)[1][0, 0]) == 0.0
+
+
+def test_policy_batched_and_invalid():
+    lanes = straight(ys=(0.0, 3.5)).expand(2, -1, -1, -1)
+    xy = torch.tensor([[[0.0, 0.3], [30.0, 3.5]], [[5.0, 3.0], [0.0, 0.0]]])
+    valid = torch.tensor([[True, True], [True, False]])
+    s = SimState.create(xy, torch.zeros(2, 2), torch.full((2, 2), 8.0), valid=valid, lane_xy=lanes)
+    policy = IDMPolicy(IDMParams(desired_speed=12.0))
+    a, w = policy.act(s)
+    assert a.shape == (2, 2) and w.shape == (2, 2)
+    assert float(a[1, 1]) == 0.0 and float(w[1, 1]) == 0.0
+    for b in range(2):
+        ab, wb = policy.act(s.index(b))
+        assert torch.allclose(ab, a[b : b + 1], atol=1e-6)
+        assert torch.allclose(wb, w[b : b + 1], atol=1e-6)
+    assert float(w[0, 0]) < 0 and float(w[1, 0]) > 0  # towards y = 0 and y = 3.5
