@@ -60,9 +60,7 @@ def _cmd_import(args: argparse.Namespace) -> int:
     from ctt_rl.data.windows import WindowConfig
     from ctt_rl.train.generate import import_commonroad
 
-    window = WindowConfig(
-        min_fut_sec=0.4, stride_sec=args.stride, egos_per_time=args.egos_per_time
-    )
+    window = WindowConfig(min_fut_sec=0.4, stride_sec=args.stride, egos_per_time=args.egos_per_time)
     manifest = import_commonroad(args.files, args.out, window, progress=not args.quiet)
     windows = sum(r["windows"] for r in manifest["shards"])
     print(json.dumps({"out": str(args.out), "files": len(args.files), "windows": windows}))
