@@ -800,16 +800,22 @@ class CTT(nn.Module):
         ).sum() / cnt_all
         jerk = (dec["accel"][..., 1:] - dec["accel"][..., :-1]) / self.dt / 10
         terms["jerk"] = (jerk**2).mul(now).sum() / cnt_all
-        # soft collision penalty between the decoded agents of mode k (discs of half width)
-        d = (xy[:, :, None] - xy[:, None]).norm(dim=-1)  # (B, N, N, Tf)
-        r = (batch.agent_width[:, :, None] + batch.agent_width[:, None]) / 2 + 0.5
+        # soft collision penalty between the decoded agents of mode k: each box is covered
+        # by three discs of half its width along its length (one disc per car missed
+        # nose-to-tail overlaps of 5 m cars)
+        width, length = batch.agent_width, batch.agent_length
+        off = ((length - width).clamp_min(0) / 2)[..., None] * xy.new_tensor([-1.0, 0.0, 1.0])
+        u = torch.stack([torch.cos(head), torch.sin(head)], -1)  # (B, N, Tf, 2)
+        discs = xy[:, :, None] + off[..., None, None] * u[:, :, None]  # (B, N, 3, Tf, 2)
+        d = (discs[:, :, :, None, None] - discs[:, None, None]).norm(dim=-1)  # (B,N,3,N,3,Tf)
+        r = (width[:, :, None] + width[:, None]) / 2 + 0.2  # (B, N, N)
         n = xy.shape[1]
         pair = (
             enc.valid_now[:, :, None]
             & enc.valid_now[:, None]
             & ~torch.eye(n, dtype=torch.bool, device=xy.device)
         )
-        pen = F.relu(r[..., None] - d) * pair[..., None]
+        pen = F.relu(r[:, :, None, :, None, None] - d).amax((2, 4)) * pair[..., None]
         terms["collision"] = pen.sum() / pair.sum().clamp_min(1) / self.num_fut
         return terms
 
