@@ -187,3 +187,15 @@ def test_eval_report_and_latency(data, ckpts) -> None:
     lat = predict_latency(load_model(ctt), batch, repeats=2, num_modes=2, warmup=0)
     assert set(lat) >= {"one_shot_s", "autoregressive_s", "one_shot_min_s", "repeats"}
     assert lat["one_shot_min_s"] <= lat["one_shot_s"]
+
+
+def test_latency_script_times_one_and_64_scenes(data, ckpts, capsys) -> None:
+    from ctt_rl.train.latency_ctt import main as latency_main
+
+    ctt, _ = ckpts
+    argv = ["--ckpt", str(ctt), "--data", str(data), "--repeats", "1", "--threads", "1"]
+    assert latency_main([*argv, "--modes", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"b1", "b64"}
+    assert out["b64"]["batch_size"] == 64 and out["b1"]["batch_size"] == 1
+    assert out["b64"]["one_shot_s"] > 0 and out["b64"]["autoregressive_s"] > 0
