@@ -36,3 +36,14 @@ def test_wheel_has_only_the_ctt_rl_namespace(tmp_path):
     for mod in ("envs", "agents", "train", "data"):
         assert f"ctt_rl/{mod}/__init__.py" in names
     assert "ctt_rl/train/generate.py" in names
+    assert "ctt_rl/checkpoints/ctt_default.pt" in names
+    assert "ctt_rl/checkpoints/MODEL_CARD.md" in names
+
+
+def test_shipped_checkpoint_loads_and_is_in_the_wheel(tmp_path):
+    from ctt_rl.pretrained import PRETRAINED_PATH, load_pretrained
+
+    assert PRETRAINED_PATH.is_file() and PRETRAINED_PATH.stat().st_size < 10_000_000
+    model = load_pretrained()
+    assert not model.training and model.cfg.mode_supervision
+    assert (PRETRAINED_PATH.parent / "MODEL_CARD.md").is_file()
