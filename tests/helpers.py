@@ -95,3 +95,21 @@ def rigid(scene: Scene, angle: float, shift: tuple[float, float]) -> Scene:
         [tf(scene.lane_xy), torch.sin(lane_h)[..., None], torch.cos(lane_h)[..., None]], -1
     )
     return scene.replace(agent_xy=xy, agent_heading=head, lane_xysc=lanes)
+
+
+def tiny_ctt_config():
+    """A CTT configuration small enough for unit tests of the training pipelines."""
+    from ctt_rl.model.config import CTTConfig
+
+    return CTTConfig(
+        d_model=16,
+        d_edge=8,
+        heads=2,
+        enc_blocks=1,
+        refine_rounds=1,
+        num_modes=4,
+        train_modes=4,
+        decode_train_modes=1,
+        free_factors=2,
+        values_per_factor=2,
+    )

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import tiny_ctt_config
 
 import ctt_rl.pretrained
 from ctt_rl.cli import main
@@ -28,18 +29,7 @@ from ctt_rl.train.train_ctt import TrainConfig, train
 
 torch.set_num_threads(1)
 
-TINY = CTTConfig(
-    d_model=16,
-    d_edge=8,
-    heads=2,
-    enc_blocks=1,
-    refine_rounds=1,
-    num_modes=4,
-    train_modes=4,
-    decode_train_modes=1,
-    free_factors=2,
-    values_per_factor=2,
-)
+TINY = tiny_ctt_config()
 REQUIRED = (
     "ml_ade",
     "min_ade",

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import tiny_ctt_config
 
 from ctt_rl.data.highway import TrafficConfig
 from ctt_rl.metrics import METRIC_KEYS
@@ -26,25 +27,13 @@ from ctt_rl.model.checkpoint import (
     load_model,
     save_checkpoint,
 )
-from ctt_rl.model.config import CTTConfig
 from ctt_rl.model.ctt import CTT
 from ctt_rl.train.generate import GenerateConfig, generate_dataset
 from ctt_rl.train.train_ctt import TrainConfig, load_windows, lr_factor, train
 
 torch.set_num_threads(1)
 
-TINY = CTTConfig(
-    d_model=16,
-    d_edge=8,
-    heads=2,
-    enc_blocks=1,
-    refine_rounds=1,
-    num_modes=4,
-    train_modes=4,
-    decode_train_modes=1,
-    free_factors=2,
-    values_per_factor=2,
-)
+TINY = tiny_ctt_config()
 TINY_ARGS = "--d-model 16 --d-edge 8 --heads 2 --enc-blocks 1 --refine-rounds 1 --num-modes 4"
 TINY_ARGS += " --train-modes 4 --decode-train-modes 1 --free-factors 2 --values-per-factor 2"
 
