@@ -113,3 +113,15 @@ def tiny_ctt_config():
         free_factors=2,
         values_per_factor=2,
     )
+
+
+def tiny_merge_dataset(out):
+    """Generate 2 merge episodes of 8 s (a few windows in 2 shards) into ``out``."""
+    from ctt_rl.data.highway import TrafficConfig
+    from ctt_rl.train.generate import GenerateConfig, generate_dataset
+
+    cfg = GenerateConfig(
+        scenario="merge", episodes=2, episodes_per_shard=1, traffic=TrafficConfig(duration=8.0)
+    )
+    generate_dataset(cfg, out, workers=1, progress=False)
+    return out

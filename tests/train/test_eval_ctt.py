@@ -12,19 +12,17 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import tiny_ctt_config
+from helpers import tiny_ctt_config, tiny_merge_dataset
 
 import ctt_rl.pretrained
 from ctt_rl.cli import main
 from ctt_rl.data.dataset import SceneDataset
-from ctt_rl.data.highway import TrafficConfig
 from ctt_rl.metrics import METRIC_KEYS
 from ctt_rl.model.checkpoint import load_model
 from ctt_rl.model.config import CTTConfig
 from ctt_rl.model.ctt import CTT
 from ctt_rl.pretrained import load_pretrained
 from ctt_rl.train.eval_ctt import eval_report, evaluate, predict_latency
-from ctt_rl.train.generate import GenerateConfig, generate_dataset
 from ctt_rl.train.train_ctt import TrainConfig, train
 
 torch.set_num_threads(1)
@@ -50,11 +48,7 @@ REQUIRED = (
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("eval_data") / "merge"
-    cfg = GenerateConfig(
-        scenario="merge", episodes=2, episodes_per_shard=1, traffic=TrafficConfig(duration=8.0)
-    )
-    generate_dataset(cfg, out, workers=1, progress=False)
-    return out
+    return tiny_merge_dataset(out)
 
 
 def _train(data: Path, out: Path, model: CTTConfig) -> Path:

@@ -15,9 +15,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import tiny_ctt_config
+from helpers import tiny_ctt_config, tiny_merge_dataset
 
-from ctt_rl.data.highway import TrafficConfig
 from ctt_rl.metrics import METRIC_KEYS
 from ctt_rl.model.checkpoint import (
     CheckpointError,
@@ -28,7 +27,6 @@ from ctt_rl.model.checkpoint import (
     save_checkpoint,
 )
 from ctt_rl.model.ctt import CTT
-from ctt_rl.train.generate import GenerateConfig, generate_dataset
 from ctt_rl.train.train_ctt import TrainConfig, load_windows, lr_factor, train
 
 torch.set_num_threads(1)
@@ -42,11 +40,7 @@ TINY_ARGS += " --train-modes 4 --decode-train-modes 1 --free-factors 2 --values-
 def data(tmp_path_factory) -> Path:
     """2 merge episodes of 8 s: 6 windows in 2 shards."""
     out = tmp_path_factory.mktemp("ctt_data") / "merge"
-    cfg = GenerateConfig(
-        scenario="merge", episodes=2, episodes_per_shard=1, traffic=TrafficConfig(duration=8.0)
-    )
-    generate_dataset(cfg, out, workers=1, progress=False)
-    return out
+    return tiny_merge_dataset(out)
 
 
 def config(data: Path, out: Path, **kw) -> TrainConfig:
