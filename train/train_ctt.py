@@ -59,6 +59,7 @@ from ctt_rl.model.checkpoint import (
     check_compatible,
     checkpoint_bytes,
     load_checkpoint,
+    load_into,
     load_weights,
     restore_rng_state,
 )
@@ -118,6 +119,9 @@ class TrainConfig:
         val_modes: modes predicted in validation (default ``model.num_modes``).
         num_threads: ``torch.set_num_threads`` (``None``: leave it).
         device: ``"cpu"`` or ``"cuda"`` (under torchrun: the local rank's GPU, NCCL).
+        init: warm-start from this checkpoint's weights (same network config, checked);
+            the optimizer, schedule and data order start fresh. Used to continue a
+            shipped checkpoint with a new schedule and to fine-tune on other data.
         model: the network.
     """
 
@@ -140,6 +144,7 @@ class TrainConfig:
     val_modes: int | None = None
     num_threads: int | None = None
     device: str = "cpu"
+    init: str | None = None
     model: CTTConfig = CTTConfig()
 
     def __post_init__(self) -> None:
@@ -166,6 +171,8 @@ class TrainConfig:
             raise ValueError("num_threads must be >= 1")
         if isinstance(self.model, dict):
             object.__setattr__(self, "model", CTTConfig.from_dict(self.model))
+        if self.init is not None:
+            object.__setattr__(self, "init", str(self.init))
 
     def to_dict(self) -> dict:
         """Plain JSON-like dict (stored in checkpoints)."""
@@ -507,6 +514,8 @@ def _train(
         sampler.load(payload["epoch_state"], last)
         step = int(payload["step"])
         restore_rng_state(payload["rng_state"])
+    elif cfg.init is not None:
+        load_into(model, cfg.init)  # CheckpointError names the differing config keys
     start_step = step
     model.train()
     net: nn.Module = _LossModule(model)
@@ -655,6 +664,11 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     p.add_argument("--device", choices=("cpu", "cuda"), default=d.device)
     p.add_argument("--resume", action="store_true", help="continue OUT/ckpt_last.pt")
+    p.add_argument(
+        "--init",
+        default=None,
+        help="warm-start from this checkpoint's weights (same model config); fresh optimizer",
+    )
     p.add_argument("--stop-after", type=int, default=None, help="stop (checkpointed) after N steps")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("model (CTTConfig; defaults as there)")
@@ -705,6 +719,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         val_modes=args.val_modes,
         num_threads=args.threads,
         device=args.device,
+        init=args.init,
         model=dataclasses.replace(CTTConfig(), **model),
     )
 

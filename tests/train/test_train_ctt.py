@@ -260,6 +260,22 @@ def test_resume_and_restart_refusals(data, run, tmp_path: Path) -> None:
     assert again["steps_run"] == 0 and again["step"] == 20
 
 
+def test_init_warm_starts_from_weights_only(data, run, tmp_path: Path) -> None:
+    cfg, _ = run
+    src = Path(cfg.out) / "ckpt_last.pt"
+    warm = config(data, tmp_path / "warm", steps=1, lr=1e-12, warmup=0, init=str(src))
+    train(warm, progress=False)
+    before = load_checkpoint(src)["model"]
+    after = load_checkpoint(tmp_path / "warm" / "ckpt_last.pt")
+    assert after["step"] == 1  # a fresh schedule, not the source's step 20
+    for k, v in before.items():  # lr ~0: one step leaves the source weights
+        torch.testing.assert_close(after["model"][k], v, atol=1e-6, rtol=0)
+    wide = dataclasses.replace(TINY, d_model=32)
+    other = config(data, tmp_path / "wide", init=str(src), model=wide)
+    with pytest.raises(CheckpointError, match="d_model"):
+        train(other, progress=False)
+
+
 # ---------------------------------------------------------------------------- CLI
 def test_cli_train_ctt(data, tmp_path: Path) -> None:
     from ctt_rl.cli import main
