@@ -43,6 +43,7 @@ from ctt_rl.scene import Scene, SceneBatch, collate
 __all__ = [
     "DEFAULT_SIM_CONFIG",
     "PairFrame",
+    "Scripted",
     "SimConfig",
     "SimState",
     "SimStateValidationError",
@@ -604,12 +605,31 @@ def step_unicycle(
     return p[..., 0, :], h[..., 0], v[..., 0]
 
 
+class Scripted(NamedTuple):
+    """Agents whose next pose is given (log replay), all ``(B, N)`` (``xy`` ``(B, N, 2)``).
+
+    Attributes:
+        mask: bool, the agent is scripted this step (its controls are ignored).
+        xy: its pose after the step [m].
+        heading: [rad].
+        speed: [m/s].
+        valid: bool, it exists after the step (a log that ends makes the agent invalid).
+    """
+
+    mask: torch.Tensor
+    xy: torch.Tensor
+    heading: torch.Tensor
+    speed: torch.Tensor
+    valid: torch.Tensor
+
+
 def step(
     state: SimState,
     accel: torch.Tensor,
     yaw_rate: torch.Tensor,
     dt: float,
     config: SimConfig = DEFAULT_SIM_CONFIG,
+    scripted: Scripted | None = None,
 ) -> SimState:
     """Advance every scene by one step (pure function).
 
@@ -627,6 +647,11 @@ def step(
         yaw_rate: ``(B, N)`` requested yaw rate [rad/s].
         dt: step [s], positive.
         config: simulator settings.
+        scripted: agents that take a given pose instead of integrating their controls
+            (non-reactive log replay). They move even when crashed (a log does not
+            react), their ``progress`` grows by the distance moved and ``accel`` is their
+            speed difference over ``dt``; collisions and off-road are checked at the
+            scripted poses like everyone else's.
 
     Returns:
         The next state.
@@ -653,18 +678,35 @@ def step(
     speed = torch.where(active, v1, torch.where(stopped, 0.0, state.speed))
     applied = torch.where(active, (v1 - state.speed) / dt, torch.where(stopped, 0.0, state.accel))
     progress = state.progress + torch.where(active, 0.5 * (state.speed + v1) * dt, 0.0)
-    hit = collisions(xy[:, :, None], heading[:, :, None], state.length, state.width, state.valid)
+    valid = state.valid
+    if scripted is not None:
+        m = scripted.mask & (state.valid | scripted.valid)
+        moved = (scripted.xy - state.xy).norm(dim=-1)
+        keep = m & scripted.valid
+        progress = torch.where(keep & state.valid, state.progress + moved, progress)
+        applied = torch.where(keep, (scripted.speed - state.speed) / dt, applied)
+        applied = torch.where(keep & ~state.valid, 0.0, applied)
+        xy = torch.where(keep[..., None], scripted.xy.to(dtype), xy)
+        heading = torch.where(keep, scripted.heading.to(dtype), heading)
+        speed = torch.where(keep, scripted.speed.to(dtype), speed)
+        valid = torch.where(m, scripted.valid, state.valid)
+        zero = torch.zeros_like(speed)
+        xy = torch.where(valid[..., None], xy, 0.0)
+        heading, speed = torch.where(valid, heading, zero), torch.where(valid, speed, zero)
+        applied = torch.where(valid, applied, zero)
+    hit = collisions(xy[:, :, None], heading[:, :, None], state.length, state.width, valid)
     away = _off_road(
-        xy, state.valid, state.lane_xy, state.lane_width, state.lane_valid, config.off_road_margin
+        xy, valid, state.lane_xy, state.lane_width, state.lane_valid, config.off_road_margin
     )
     return state.replace(
+        valid=valid,
         xy=xy,
         heading=heading,
         speed=speed,
         accel=applied,
         progress=progress,
         t=state.t + 1,
-        crashed=state.crashed | hit,
+        crashed=(state.crashed | hit) & valid,
         off_road=away,
     )
 

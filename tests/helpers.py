@@ -125,3 +125,83 @@ def tiny_merge_dataset(out):
     )
     generate_dataset(cfg, out, workers=1, progress=False)
     return out
+
+
+def straight_road_start(
+    cars: list[tuple[float, float, float]],
+    lanes_y: tuple[float, ...] = (0.0, 3.5),
+    length: float = 600.0,
+    segment: float = 50.0,
+    dt: float = 0.2,
+    num_fut: int = 100,
+):
+    """A hand-built environment start on a straight eastbound road.
+
+    Args:
+        cars: ``(x, y, speed)`` of every car at the start [m, m, m/s]; car 0 is the ego.
+            Each has driven at constant speed for the 1 s history, and its logged future
+            (``traffic="replay"``) keeps that speed.
+        lanes_y: lane centre ``y`` [m]; lane ``i + 1`` is left of lane ``i``.
+        length: road length [m], from ``x = -100``.
+        segment: lane segment length [m] (consecutive segments are ``NEXT``).
+        dt: frame step [s].
+        num_fut: logged future frames.
+
+    Returns:
+        :class:`ctt_rl.envs.scenarios.Start`.
+    """
+    import numpy as np
+
+    from ctt_rl.envs.core import NUM_HIST
+    from ctt_rl.envs.scenarios import Start
+
+    nseg = int(length // segment)
+    xysc, width, ids = [], [], []
+    for li, y in enumerate(lanes_y):
+        for k in range(nseg):
+            x = np.linspace(-100 + k * segment, -100 + (k + 1) * segment, 20)
+            xysc.append(np.stack([x, np.full(20, y), np.zeros(20), np.ones(20)], -1))
+            width.append(3.5)
+            ids.append(li * nseg + k)
+    m = len(ids)
+    rel = np.zeros((m, m), dtype=np.int64)
+    for li in range(len(lanes_y)):
+        for k in range(nseg):
+            i = li * nseg + k
+            if k + 1 < nseg:
+                rel[i, i + 1] = LaneRelation.NEXT
+                rel[i + 1, i] = LaneRelation.PREVIOUS
+            if li + 1 < len(lanes_y):
+                rel[i, i + nseg] = LaneRelation.LEFT
+                rel[i + nseg, i] = LaneRelation.RIGHT
+    n = len(cars)
+    t_hist = (np.arange(NUM_HIST) - (NUM_HIST - 1)) * dt
+    t_fut = np.arange(1, num_fut + 1) * dt
+    x0 = np.array([c[0] for c in cars])[:, None]
+    y0 = np.array([c[1] for c in cars])[:, None]
+    v0 = np.array([c[2] for c in cars])[:, None]
+
+    def xy(t):
+        return np.stack([x0 + v0 * t[None], np.broadcast_to(y0, (n, len(t)))], -1)
+
+    f32 = np.float32
+    return Start(
+        name="straight_road",
+        hist_xy=xy(t_hist).astype(f32),
+        hist_heading=np.zeros((n, NUM_HIST), f32),
+        hist_speed=np.broadcast_to(v0, (n, NUM_HIST)).astype(f32),
+        hist_valid=np.ones((n, NUM_HIST), bool),
+        length=np.full(n, 4.5, f32),
+        width=np.full(n, 1.8, f32),
+        agent_id=np.arange(n),
+        fut_xy=xy(t_fut).astype(f32),
+        fut_heading=np.zeros((n, num_fut), f32),
+        fut_speed=np.broadcast_to(v0, (n, num_fut)).astype(f32),
+        fut_valid=np.ones((n, num_fut), bool),
+        lane_xysc=np.stack(xysc).astype(f32),
+        lane_width=np.array(width, f32),
+        lane_relation=rel,
+        lane_id=np.array(ids),
+        lane_source_id=np.array(ids),
+        goal_m=1000.0,
+    )

@@ -935,6 +935,7 @@ class CTT(nn.Module):
         condition: tuple[torch.Tensor, torch.Tensor] | None = None,
         autoregressive: bool = False,
         chunk: int = 10,
+        encoded: Encoded | None = None,
     ) -> Prediction:
         """``K`` scene modes, their probabilities and everyone's decoded futures.
 
@@ -948,12 +949,14 @@ class CTT(nn.Module):
                 every returned mode honours the fixed ones.
             autoregressive: use the autoregressive decoder.
             chunk: modes decoded at once (memory).
+            encoded: ``self.encode(batch)`` when the caller already has it (the
+                environment encodes once per decision for the observation and reuses it).
 
         Returns:
             :class:`~ctt_rl.model.types.Prediction`.
         """
         k = num_modes or self.cfg.num_modes
-        enc = self.encode(batch)
+        enc = self.encode(batch) if encoded is None else encoded
         b, n = enc.valid_now.shape
         if self.cfg.mode_supervision:
             cond = self._check_condition(batch, enc, condition)

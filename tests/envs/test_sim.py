@@ -9,6 +9,7 @@ from helpers import NUM_HIST, make_scene, straight_lanes, track  # noqa: E402
 
 from ctt_rl.envs.sim import (  # noqa: E402
     DEFAULT_SIM_CONFIG,
+    Scripted,
     SimConfig,
     SimState,
     SimStateValidationError,
@@ -365,3 +366,29 @@ def test_ttc_known_values():
     # overlapping boxes: zero
     s3 = state_of([[0.0, 0.0], [3.0, 0.0]], 0.0, 0.0)
     assert float(ttc(s3)[0, 0]) == 0.0
+
+
+def test_scripted_agents_follow_their_script_and_collide():
+    """A replayed agent takes its logged pose (controls ignored), keeps moving when hit,
+    and disappears when its log ends; collisions are checked at the scripted poses."""
+    s = state_of([[0.0, 0.0], [30.0, 0.0]], torch.tensor([[0.0, 0.0]]), 0.0)  # both parked
+    mask = torch.tensor([[False, True]])
+    states = [s]
+    for t in range(1, 8):
+        x = 30.0 - 5.0 * t  # the scripted car backs into the parked one at 25 m/s
+        script = Scripted(
+            mask=mask,
+            xy=torch.tensor([[[0.0, 0.0], [x, 0.0]]]),
+            heading=torch.zeros(1, 2),
+            speed=torch.tensor([[0.0, -25.0]]),
+            valid=torch.tensor([[True, t < 7]]),
+        )
+        accel = torch.tensor([[0.0, 9.0]])  # ignored for the scripted car
+        states.append(step(states[-1], accel, zeros(s), 0.2, scripted=script))
+    xs = [float(st.xy[0, 1, 0]) for st in states[1:6]]
+    assert xs == [25.0, 20.0, 15.0, 10.0, 5.0]  # the requested accel of 9 m/s² is ignored
+    assert float(states[1].progress[0, 1]) == pytest.approx(5.0)
+    # boxes of 4.5 m overlap once the centres are closer than 4.5 m: at x = 0 (t = 6)
+    assert not states[5].crashed.any() and states[6].crashed[0].all()
+    assert not bool(states[7].valid[0, 1]) and not bool(states[7].crashed[0, 1])
+    assert float(states[7].xy[0, 0, 0]) == 0.0  # the parked car stays

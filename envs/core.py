@@ -1,0 +1,1233 @@
+"""The batched driving core under every environment API (DESIGN §4).
+
+:class:`DrivingCore` runs ``B`` scenes of ``N`` agents in one process, ``k`` of them
+controlled (``k = 1``: the ego, for Gymnasium; ``k > 1``: PettingZoo). One call of
+:meth:`DrivingCore.step` is one *decision* of every controlled agent:
+
+* ``action_type="mode"``: every controlled agent picks a scene mode — one of its
+  ``lane_options`` most likely final lanes (ranked by the CTT's marginal) × its homotopy
+  ``S / CW / CCW`` with its most relevant agent (the nearest other car). Those factors are
+  clamped in the CTT ``condition``, the CTT fills in all other factors, and the decoder
+  gives everyone's trajectories jointly; the controlled agents follow theirs for one
+  decision period (``decision_sec``).
+* ``action_type="trajectory"``: ``[target speed, lateral target]`` in ``[-1, 1]²`` sets a
+  trajectory along the agent's lane (speed ``(a0 + 1) / 2 * 1.2 ref_speed``, lateral
+  offset ``a1`` lane widths, positive left) for the same period, executed by the same
+  tracking controller.
+* ``action_type="control"``: ``[accel, yaw rate]`` in ``[-1, 1]²`` scaled to the dynamics
+  bounds, one simulation step per decision; braking stops the car (no reversing).
+* ``action_type="meta"``: highway-env's ``LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER``
+  (target lane and a target speed in steps of 5 m/s), one decision period each.
+
+Traffic (the other agents): ``"ctt"`` re-plans every ``replan_sec`` from the current
+history (controlled agents included, so it reacts to them; in ``mode`` the re-plan is the
+conditioned joint prediction of the decision) and tracks the decoded trajectories;
+``"idm"`` is IDM + lane keeping; ``"replay"`` replays the log (non-reactive).
+
+Everything goes through :func:`ctt_rl.envs.sim.step`, one simulation step of ``dt``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from ctt_rl.envs.idm import IDMParams, IDMPolicy, idm_accel
+from ctt_rl.envs.scenarios import SCENARIO_SPECS, ScenarioSpec, Start, sample_start
+from ctt_rl.envs.sim import (
+    Scripted,
+    SimConfig,
+    SimState,
+    lane_projection,
+    point_along_polyline,
+    step,
+    track_trajectory,
+    ttc,
+)
+from ctt_rl.geometry import project_to_polyline, rotate, wrap_angle
+from ctt_rl.metrics import relabel
+from ctt_rl.model.dynamics import yaw_rate_limit
+from ctt_rl.modes import Homotopy
+from ctt_rl.scene import AgentType, LaneRelation, SceneBatch
+
+__all__ = [
+    "ACTION_TYPES",
+    "META_ACTIONS",
+    "REWARD_TERMS",
+    "TRAFFIC_POLICIES",
+    "DrivingCore",
+    "EnvConfig",
+    "InvalidActionError",
+    "RewardWeights",
+]
+
+ACTION_TYPES: tuple[str, ...] = ("mode", "trajectory", "control", "meta")
+TRAFFIC_POLICIES: tuple[str, ...] = ("ctt", "idm", "replay")
+META_ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+"""highway-env's ``DiscreteMetaAction`` order."""
+HOMOTOPY_OPTIONS: tuple[Homotopy, ...] = (Homotopy.S, Homotopy.CW, Homotopy.CCW)
+REWARD_TERMS: tuple[str, ...] = (
+    "progress",
+    "speed",
+    "collision",
+    "off_road",
+    "comfort",
+    "lane_change",
+    "success",
+)
+
+
+class InvalidActionError(ValueError):
+    """An action outside the action space, or a mode action masked as infeasible."""
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the named reward terms (reward = sum of weight × term).
+
+    Terms (per decision, summed over its simulation steps):
+        progress: route progress / (``ref_speed`` × ``decision_sec``), ≈ 1 per decision
+            at the reference speed.
+        speed: ``clip(v / ref_speed, 0, 1)`` averaged over the period.
+        collision: 1 at the step the agent collides.
+        off_road: 1 at the step the agent leaves the road.
+        comfort: mean ``|jerk|`` / 10 m/s³ over the period.
+        lane_change: 1 per change to a LEFT / RIGHT neighbour lane.
+        success: 1 when the scenario's goal is reached.
+    """
+
+    progress: float = 1.0
+    speed: float = 0.2
+    collision: float = -10.0
+    off_road: float = -10.0
+    comfort: float = -0.1
+    lane_change: float = -0.05
+    success: float = 5.0
+
+    def as_dict(self) -> dict[str, float]:
+        """``{term: weight}`` in :data:`REWARD_TERMS` order."""
+        return {k: float(getattr(self, k)) for k in REWARD_TERMS}
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Settings of a driving environment (the keyword arguments of ``gym.make``).
+
+    Attributes:
+        scenario: ``highway``, ``merge``, ``roundabout``, ``intersection`` or ``ngsim``.
+        action_type: one of :data:`ACTION_TYPES`.
+        traffic: one of :data:`TRAFFIC_POLICIES`.
+        num_agents: agents simulated per scene (ego included, padded).
+        num_controlled: agents chosen by the policy (1 for Gymnasium).
+        dt: simulation step [s] (the CTT's frame step).
+        decision_sec: decision period of ``mode`` / ``trajectory`` / ``meta`` [s].
+        replan_sec: CTT re-plan period for the non-``mode`` action types [s].
+        num_modes: scene modes the CTT proposes per prediction (``K``).
+        lane_options: final-lane choices per controlled agent in ``mode``.
+        relevant_radius: the most relevant agent is the nearest within this [m].
+        mode_temperature: traffic scene modes are drawn with probability
+            ``softmax(log p / T)``; ``0`` takes the most likely one.
+        max_lanes: lane segments given to the CTT per scene.
+        obs_agents: agents in the observation (nearest first).
+        obs_lanes: lanes in the observation (nearest first).
+        obs_lane_points: points per observed lane.
+        obs_range: position normaliser and agent cut-off of the observation [m].
+        consistency_tol: a mode decision counts as consistent when the decoded plan
+            has the chosen factors and the executed path stays within this of it [m].
+        mode_mask: which mode actions are feasible. ``"decoded"``: those whose
+            conditioned CTT decode carries the chosen factors (every action is decoded
+            at the decision, one batched prediction of ``B × k × A`` scenes; with
+            ``k = 1`` the chosen action's decode is then executed as is).
+            ``"prior"``: those whose final lane has marginal probability >= 1e-3 and,
+            for CW / CCW, that have a relevant agent (cheaper; the decoder may then
+            not realise the mode).
+        infeasible: a masked mode action ``"raise"`` s :class:`InvalidActionError`, or is
+            ``"replace"`` d by the feasible mode with the highest prior (counted in the
+            ``replaced_actions`` metric; for generic tools that sample unmasked actions).
+        episode_sec: time limit [s] (``None``: the scenario's).
+        checkpoint: CTT checkpoint (``None``: the shipped one).
+        idm_params: IDM parameters of ``traffic="idm"`` (desired speed per agent: its
+            start speed, at least 5 m/s).
+        reward: reward weights.
+        validate: validate the simulator state every step (debugging; slower).
+    """
+
+    scenario: str = "highway"
+    action_type: str = "mode"
+    traffic: str = "ctt"
+    num_agents: int = 12
+    num_controlled: int = 1
+    dt: float = 0.2
+    decision_sec: float = 1.0
+    replan_sec: float = 1.0
+    num_modes: int = 3
+    lane_options: int = 3
+    relevant_radius: float = 40.0
+    mode_temperature: float = 1.0
+    max_lanes: int = 32
+    obs_agents: int = 8
+    obs_lanes: int = 6
+    obs_lane_points: int = 8
+    obs_range: float = 50.0
+    consistency_tol: float = 1.5
+    mode_mask: str = "decoded"
+    infeasible: str = "raise"
+    episode_sec: float | None = None
+    checkpoint: str | None = None
+    idm_params: IDMParams = field(default_factory=IDMParams)
+    reward: RewardWeights = field(default_factory=RewardWeights)
+    validate: bool = False
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIO_SPECS:
+            raise ValueError(
+                f"unknown scenario {self.scenario!r}; valid: {', '.join(SCENARIO_SPECS)}"
+            )
+        if self.action_type not in ACTION_TYPES:
+            raise ValueError(
+                f"unknown action_type {self.action_type!r}; valid: {', '.join(ACTION_TYPES)}"
+            )
+        if self.traffic not in TRAFFIC_POLICIES:
+            raise ValueError(
+                f"unknown traffic {self.traffic!r}; valid: {', '.join(TRAFFIC_POLICIES)}"
+            )
+        if not 1 <= self.num_controlled <= self.num_agents:
+            raise ValueError("need 1 <= num_controlled <= num_agents")
+        for name in ("dt", "decision_sec", "replan_sec", "obs_range", "consistency_tol"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"EnvConfig.{name} must be positive")
+        for name in ("num_modes", "lane_options", "obs_agents", "obs_lanes", "max_lanes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"EnvConfig.{name} must be >= 1")
+        if self.infeasible not in ("raise", "replace"):
+            raise ValueError(f"infeasible {self.infeasible!r}: choose 'raise' or 'replace'")
+        if self.mode_mask not in ("decoded", "prior"):
+            raise ValueError(f"mode_mask {self.mode_mask!r}: choose 'decoded' or 'prior'")
+        if self.obs_lane_points < 2 or self.mode_temperature < 0:
+            raise ValueError("obs_lane_points >= 2 and mode_temperature >= 0")
+        if isinstance(self.reward, dict):
+            object.__setattr__(self, "reward", RewardWeights(**self.reward))
+
+    @property
+    def spec(self) -> ScenarioSpec:
+        """The scenario's :class:`~ctt_rl.envs.scenarios.ScenarioSpec`."""
+        return SCENARIO_SPECS[self.scenario]
+
+    @property
+    def decision_steps(self) -> int:
+        """Simulation steps per decision (1 for ``control``)."""
+        if self.action_type == "control":
+            return 1
+        return max(1, round(self.decision_sec / self.dt))
+
+    @property
+    def replan_steps(self) -> int:
+        """Simulation steps between CTT re-plans."""
+        return max(1, round(self.replan_sec / self.dt))
+
+    @property
+    def max_steps(self) -> int:
+        """Simulation steps of the time limit."""
+        sec = self.spec.episode_sec if self.episode_sec is None else self.episode_sec
+        return max(1, round(sec / self.dt))
+
+    @property
+    def num_mode_actions(self) -> int:
+        """Size of the ``mode`` action space."""
+        return self.lane_options * len(HOMOTOPY_OPTIONS)
+
+
+NUM_HIST = 6  # frames of history the CTT sees (1 s at 0.2 s), the current one included
+EGO_OBS = 8
+AGENT_OBS = 7
+LANE_OBS = 5
+META_SPEED_STEP = 5.0
+
+
+def _model_for(cfg: EnvConfig) -> Any:
+    from ctt_rl.pretrained import load_pretrained
+
+    model = load_pretrained(cfg.checkpoint)
+    model.eval()
+    return model
+
+
+class DrivingCore:
+    """``B`` driving scenes stepped together (module doc).
+
+    Args:
+        cfg: the settings.
+        num_envs: ``B``.
+        model: a CTT (default: ``cfg.checkpoint`` or the shipped one, loaded once); only
+            needed for ``traffic="ctt"`` or ``action_type="mode"``.
+    """
+
+    def __init__(self, cfg: EnvConfig, num_envs: int = 1, model: Any = None) -> None:
+        if num_envs < 1:
+            raise ValueError("num_envs must be >= 1")
+        self.cfg = cfg
+        self.spec = cfg.spec
+        self.num_envs = num_envs
+        self.needs_model = cfg.traffic == "ctt" or cfg.action_type == "mode"
+        self.model = (model if model is not None else _model_for(cfg)) if self.needs_model else None
+        if self.model is not None:
+            nf = self.model.num_fut
+            if abs(self.model.dt - cfg.dt) > 1e-6 or self.model.num_hist != NUM_HIST:
+                raise ValueError(
+                    f"the CTT was trained at dt={self.model.dt} with {self.model.num_hist} "
+                    f"history frames; the environment runs dt={cfg.dt} with {NUM_HIST}"
+                )
+            self.num_fut = nf
+        else:
+            self.num_fut = 20
+        self.sim_cfg = SimConfig()
+        self.idm = IDMPolicy(cfg.idm_params, dt=cfg.dt)
+        self.starts: list[Start | None] = [None] * num_envs
+        self.state: SimState | None = None
+        self._gen = torch.Generator().manual_seed(0)
+        self.decision: dict[str, Any] | None = None
+        self.render_info: dict[str, np.ndarray] | None = None
+        """The last mode decision (``target_lane`` simulator lane, ``relevant``,
+        ``homotopy`` slot, all ``(B, k)``) for rendering; ``None`` before one."""
+
+    # ------------------------------------------------------------------ spaces
+    @property
+    def k(self) -> int:
+        """Controlled agents per scene."""
+        return self.cfg.num_controlled
+
+    # ------------------------------------------------------------------ reset
+    def reset(
+        self,
+        rngs: list[np.random.Generator],
+        indices: list[int] | None = None,
+        starts: list[Start] | None = None,
+    ) -> dict[str, np.ndarray]:
+        """Start new episodes in ``indices`` (default all) and return all observations.
+
+        Args:
+            rngs: one generator per reset scene (draws its start and seeds the CTT
+                mode sampling).
+            indices: scenes to reset.
+            starts: given starts of those scenes (hand-built scenes, tests) instead of
+                drawing them.
+
+        Returns:
+            Observations of every scene (:meth:`observe`).
+        """
+        indices = list(range(self.num_envs)) if indices is None else list(indices)
+        if len(rngs) != len(indices):
+            raise ValueError("one generator per reset scene")
+        if starts is not None and len(starts) != len(indices):
+            raise ValueError("one start per reset scene")
+        cfg = self.cfg
+        for n, (i, rng) in enumerate(zip(indices, rngs, strict=True)):
+            if starts is not None:
+                if starts[n].num_agents > cfg.num_agents:
+                    raise ValueError(
+                        f"start {starts[n].name} has {starts[n].num_agents} agents, "
+                        f"more than num_agents={cfg.num_agents}"
+                    )
+                self.starts[i] = starts[n]
+                continue
+            self.starts[i] = sample_start(
+                cfg.scenario,
+                rng,
+                num_agents=cfg.num_agents,
+                num_hist=NUM_HIST,
+                dt=cfg.dt,
+                with_future=cfg.traffic == "replay" or cfg.scenario == "ngsim",
+            )
+        if indices:
+            self._gen.manual_seed(int(rngs[0].integers(2**62)))
+        fresh = self._initial_state()
+        mask = torch.zeros(self.num_envs, dtype=torch.bool)
+        mask[indices] = True
+        if self.state is None:
+            self._alloc(fresh)
+            self.state = fresh
+        else:
+            old = self.state
+            if old.num_lanes != fresh.num_lanes:  # a new map: every scene's lanes re-padded
+                old = old.replace(
+                    lane_xy=fresh.lane_xy,
+                    lane_width=fresh.lane_width,
+                    lane_valid=fresh.lane_valid,
+                    lane_relation=fresh.lane_relation,
+                )
+            self.state = old.where(mask, fresh)
+        self._reset_buffers(mask)
+        self.render_info = None
+        self._prepare_decision()
+        return self.observe()
+
+    def _initial_state(self) -> SimState:
+        """States of every scene's start (lanes padded to the largest map)."""
+        starts = [s for s in self.starts if s is not None]
+        if len(starts) != self.num_envs:
+            raise RuntimeError("every scene needs a start; reset all scenes first")
+        n = self.cfg.num_agents
+        m = max(s.lane_xysc.shape[0] for s in starts)
+        p = starts[0].lane_xysc.shape[1]
+        b = self.num_envs
+        xy = torch.zeros(b, n, 2)
+        heading, speed = torch.zeros(b, n), torch.zeros(b, n)
+        valid = torch.zeros(b, n, dtype=torch.bool)
+        length, width = torch.full((b, n), 4.5), torch.full((b, n), 1.8)
+        lane_xysc = torch.zeros(b, m, p, 4)
+        lane_width = torch.full((b, m), 3.5)
+        lane_valid = torch.zeros(b, m, dtype=torch.bool)
+        rel = torch.zeros(b, m, m, dtype=torch.int64)
+        for i, s in enumerate(starts):
+            na, ml = s.num_agents, s.lane_xysc.shape[0]
+            xy[i, :na] = torch.as_tensor(s.hist_xy[:, -1])
+            heading[i, :na] = torch.as_tensor(s.hist_heading[:, -1])
+            speed[i, :na] = torch.as_tensor(s.hist_speed[:, -1])
+            valid[i, :na] = torch.as_tensor(s.hist_valid[:, -1])
+            length[i, :na] = torch.as_tensor(s.length)
+            width[i, :na] = torch.as_tensor(s.width)
+            lane_xysc[i, :ml] = torch.as_tensor(s.lane_xysc)
+            lane_width[i, :ml] = torch.as_tensor(s.lane_width)
+            lane_valid[i, :ml] = True
+            rel[i, :ml, :ml] = torch.as_tensor(s.lane_relation)
+        self.lane_xysc = lane_xysc
+        state = SimState.create(
+            xy,
+            heading,
+            speed,
+            length=length,
+            width=width,
+            valid=valid,
+            lane_xy=lane_xysc[..., :2].contiguous(),
+            lane_width=lane_width,
+            lane_valid=lane_valid,
+            lane_relation=rel,
+            config=self.sim_cfg,
+        )
+        return state
+
+    def _alloc(self, fresh: SimState) -> None:
+        """Allocate the per-scene buffers (once, at the first reset)."""
+        b, n = fresh.valid.shape
+        k, z = self.k, torch.zeros
+        starts = [s for s in self.starts if s is not None]
+        f = starts[0].fut_valid.shape[1]  # the same for every start of a config
+        self.hist_xy = z(b, n, NUM_HIST, 2)
+        self.hist_heading = z(b, n, NUM_HIST)
+        self.hist_speed = z(b, n, NUM_HIST)
+        self.hist_valid = z(b, n, NUM_HIST, dtype=torch.bool)
+        self.plan_xy = z(b, n, self.num_fut, 2)
+        self.plan_speed = z(b, n, self.num_fut)
+        self.fut_xy = z(b, n, f, 2)
+        self.fut_heading = z(b, n, f)
+        self.fut_speed = z(b, n, f)
+        self.fut_valid = z(b, n, f, dtype=torch.bool)
+        self.ep_t = z(b, dtype=torch.int64)
+        self.done = z(b, k, dtype=torch.bool)
+        self.scene_done = z(b, dtype=torch.bool)
+        self.goal = z(b)
+        self.since_replan = z(b, dtype=torch.int64)
+        self.start_off_road = z(b, k, dtype=torch.bool)
+        self.success = z(b, k, dtype=torch.bool)
+        self.collided = z(b, k, dtype=torch.bool)
+        self.left_road = z(b, k, dtype=torch.bool)
+        self.jerk_sum = z(b, k)
+        self.min_ttc = torch.full((b, k), math.inf)
+        self.decisions = z(b, k)
+        self.consistent = z(b, k)
+        self.prev_accel = z(b, k)
+        self.cur_lane = z(b, k, dtype=torch.int64)
+        self.meta_lane = z(b, k, dtype=torch.int64)
+        self.meta_speed = z(b, k)
+        self.lane_changes = z(b, k)
+        self.replaced = z(b, k)
+        self.idm_speed = z(b, n)
+        self._done_before = z(b, k, dtype=torch.bool)
+        self._last_consistent: torch.Tensor | None = None
+        self._last_mode: np.ndarray | None = None
+
+    def _reset_buffers(self, mask: torch.Tensor) -> None:
+        """Per-scene episode buffers of the scenes in ``mask`` from their starts."""
+        st = self.state
+        assert st is not None
+        names = ("xy", "heading", "speed", "valid")
+        for i in torch.nonzero(mask).flatten().tolist():
+            s = self.starts[i]
+            assert s is not None
+            na = s.num_agents
+            for name in names:
+                for kind in ("hist", "fut"):
+                    buf = getattr(self, f"{kind}_{name}")
+                    buf[i].zero_()
+                    src = getattr(s, f"{kind}_{name}")
+                    buf[i, :na, : src.shape[1]] = torch.as_tensor(src)
+            self.goal[i] = s.goal_m
+        m = mask
+        self.ep_t[m] = 0
+        self.done[m] = False
+        self.scene_done[m] = False
+        self.since_replan[m] = self.cfg.replan_steps  # re-plan at the first step
+        self.success[m] = False
+        self.collided[m] = False
+        self.left_road[m] = False
+        self.jerk_sum[m] = 0
+        self.min_ttc[m] = math.inf
+        self.decisions[m] = 0
+        self.consistent[m] = 0
+        self.lane_changes[m] = 0
+        self.replaced[m] = 0
+        ctl = slice(0, self.k)
+        self.prev_accel[m] = st.accel[m, ctl]
+        self.start_off_road[m] = st.off_road[m, ctl]
+        lane, _ = self._aligned_lane(st)
+        self.cur_lane[m] = lane[m]
+        self.meta_lane[m] = lane[m]
+        self.meta_speed[m] = st.speed[m, ctl]
+        self.idm_speed[m] = st.speed[m].clamp_min(5.0)
+        self.plan_xy[m] = st.xy[m, :, None]
+        self.plan_speed[m] = st.speed[m, :, None]
+
+    # ------------------------------------------------------------------ lanes
+    def _aligned_lane(
+        self, st: SimState, agents: slice | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Nearest lane aligned (< 45°) with each controlled agent's heading.
+
+        Returns:
+            ``(lane (B, k) int64, has_lane (B, k) bool)``.
+        """
+        agents = slice(0, self.k) if agents is None else agents
+        if st.num_lanes == 0:
+            z = torch.zeros(st.batch_size, self.k, dtype=torch.int64)
+            return z, z.bool()
+        proj = lane_projection(st.xy[:, agents], st.lane_xy)
+        aligned = wrap_angle(proj.heading - st.heading[:, agents, None]).abs() < math.pi / 4
+        ok = aligned & st.lane_valid[:, None]
+        dist = torch.where(ok, proj.distance, math.inf)
+        return dist.argmin(-1), ok.any(-1)
+
+    def _lane_path(
+        self,
+        st: SimState,
+        lane: torch.Tensor,
+        lateral_target: torch.Tensor,
+        target_speed: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A trajectory of the controlled agents along ``lane`` and its ``NEXT`` chain.
+
+        ``num_fut`` points, one per ``dt``: the speed ramps from the current speed to
+        ``target_speed`` at 2 m/s², the lateral offset blends from the current one to
+        ``lateral_target`` over ``max(15 m, 2 s × v)``.
+
+        Args:
+            st: state.
+            lane: ``(B, k)`` lane index.
+            lateral_target: ``(B, k)`` [m], positive left.
+            target_speed: ``(B, k)`` [m/s].
+
+        Returns:
+            ``(xy (B, k, Tf, 2), speed (B, k, Tf))``.
+        """
+        k, tf, dt = self.k, self.num_fut, self.cfg.dt
+        b = st.batch_size
+        rows = torch.arange(b)[:, None]
+        xy0, v0 = st.xy[:, :k], st.speed[:, :k].clamp_min(0)
+        poly = st.lane_xy[rows, lane]  # (B, k, P, 2)
+        proj = project_to_polyline(xy0, poly)
+        steps = torch.arange(1, tf + 1, dtype=torch.float32)
+        dv = (target_speed - v0)[..., None]
+        ramp = torch.clamp(2.0 * dt * steps, max=dv.abs()) * dv.sign()
+        speed = (v0[..., None] + ramp).clamp_min(0)
+        dist = torch.cumsum(speed * dt, -1) + 1e-3 * steps  # (B, k, Tf), strictly growing
+        s = proj.s[..., None] + dist
+        # NEXT chain: walk to successor segments (lowest index at a fork)
+        nxt_mask = (st.lane_relation == LaneRelation.NEXT) & st.lane_valid[:, None]
+        has_next, nxt = nxt_mask.any(-1), nxt_mask.to(torch.float32).argmax(-1)
+        seg_len = (st.lane_xy[:, :, 1:] - st.lane_xy[:, :, :-1]).norm(dim=-1).sum(-1)
+        cur = lane[..., None].expand(-1, -1, tf).clone()
+        r3 = rows[..., None]
+        for _ in range(6):
+            length = seg_len[r3, cur]
+            move = (s > length) & has_next[r3, cur]
+            s = torch.where(move, s - length, s)
+            cur = torch.where(move, nxt[r3, cur], cur)
+        pts = point_along_polyline(st.lane_xy[r3, cur], s)  # (B, k, Tf, 2)
+        ahead = point_along_polyline(st.lane_xy[r3, cur], s + 0.5)
+        tang = ahead - pts
+        tang = tang / tang.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        normal = torch.stack([-tang[..., 1], tang[..., 0]], -1)
+        blend_len = torch.maximum(torch.full_like(v0, 15.0), 2.0 * v0)[..., None]
+        w = (dist / blend_len).clamp(0, 1)
+        w = w * w * (3 - 2 * w)  # smoothstep
+        lat = proj.lateral[..., None] * (1 - w) + lateral_target[..., None] * w
+        return pts + normal * lat[..., None], speed
+
+    # ------------------------------------------------------------------ CTT scenes
+    def scene_batch(self) -> SceneBatch:
+        """The CTT input of every scene: the history and the lanes near its agents."""
+        st = self.state
+        assert st is not None
+        b, n = st.valid.shape
+        tf, lm = self.num_fut, min(self.cfg.max_lanes, st.num_lanes)
+        valid_now = self.hist_valid[:, :, -1]
+        cur = self.hist_xy[:, :, -1]
+        vel = self.hist_speed[:, :, -1, None] * torch.stack(
+            [torch.cos(self.hist_heading[:, :, -1]), torch.sin(self.hist_heading[:, :, -1])], -1
+        )
+        horizon = tf * self.cfg.dt
+        anchors = torch.cat([cur, cur + vel * horizon / 2, cur + vel * horizon], 1)  # (B, 3N, 2)
+        a_ok = valid_now.repeat(1, 3)
+        d = project_to_polyline(anchors[:, None], st.lane_xy[:, :, None]).distance  # (B, M, 3N)
+        d = torch.where(a_ok[:, None], d, math.inf).amin(-1)
+        d = torch.where(st.lane_valid, d, math.inf)
+        idx = torch.argsort(d, dim=-1, stable=True)[:, :lm]  # (B, L)
+        rows = torch.arange(b)[:, None]
+        lane_valid = st.lane_valid[rows, idx] & torch.isfinite(d[rows, idx])
+        rel = st.lane_relation[rows[..., None], idx[:, :, None], idx[:, None, :]]
+        self.scene_lanes = idx
+        fut = torch.zeros(b, n, tf)
+        return SceneBatch(
+            agent_xy=torch.cat([self.hist_xy, fut[..., None].expand(-1, -1, -1, 2)], 2),
+            agent_heading=torch.cat([self.hist_heading, fut], 2),
+            agent_speed=torch.cat([self.hist_speed, fut], 2),
+            agent_valid=torch.cat([self.hist_valid, fut.bool()], 2),
+            agent_length=st.length,
+            agent_width=st.width,
+            agent_type=torch.full((b, n), int(AgentType.VEHICLE), dtype=torch.int64),
+            agent_id=torch.arange(n).expand(b, n).clone(),
+            lane_xysc=self.lane_xysc[rows, idx],
+            lane_width=st.lane_width[rows, idx],
+            lane_valid=lane_valid,
+            lane_id=idx.clone(),
+            lane_source_id=idx.clone(),
+            lane_relation=torch.where(lane_valid[:, :, None] & lane_valid[:, None], rel, 0),
+            t0=self.ep_t.to(torch.float32) * self.cfg.dt,
+            dt=self.cfg.dt,
+            num_hist=NUM_HIST,
+        )
+
+    # ------------------------------------------------------------------ decisions
+    def _relevant_agent(self, st: SimState) -> torch.Tensor:
+        """``(B, k)`` index of each controlled agent's nearest other valid agent, -1 none."""
+        k = self.k
+        d = (st.xy[:, :k, None] - st.xy[:, None]).norm(dim=-1)  # (B, k, N)
+        ok = st.valid[:, None] & st.valid[:, :k, None]
+        ok = ok & ~torch.eye(k, st.num_agents, dtype=torch.bool)[None]
+        d = torch.where(ok & (d <= self.cfg.relevant_radius), d, math.inf)
+        best, j = d.min(-1)
+        return torch.where(torch.isfinite(best), j, -1)
+
+    @torch.no_grad()
+    def _prepare_decision(self) -> None:
+        """Encode the scenes and build the mode options, prior and mask (``mode``)."""
+        if self.cfg.action_type != "mode":
+            self.decision = None
+            return
+        st = self.state
+        assert st is not None and self.model is not None
+        batch = self.scene_batch()
+        enc = self.model.encode(batch)
+        a2l = enc.a2l_logits.softmax(-1)  # (B, N, L + 1)
+        a2a = enc.a2a_logits.softmax(-1)  # (B, N, N, 3)
+        k, lo = self.k, self.cfg.lane_options
+        lanes = a2l[:, :k, :-1]  # (B, k, L)
+        top = min(lo, lanes.shape[-1])
+        p_lane, lane_idx = lanes.topk(top, -1) if top > 0 else (lanes[..., :0], lanes[..., :0])
+        lane_idx = lane_idx.long()
+        if top < lo:
+            pad = lo - top
+            p_lane = torch.cat([p_lane, torch.zeros(*p_lane.shape[:-1], pad)], -1)
+            lane_idx = torch.cat(
+                [lane_idx, torch.zeros(*lane_idx.shape[:-1], pad, dtype=torch.int64)], -1
+            )
+        lane_ok = (p_lane >= 1e-3) & batch.lane_valid.gather(1, lane_idx.flatten(1)).view_as(
+            lane_idx
+        )
+        lane_ok[..., 0] |= top > 0  # the most likely lane is always offered
+        rel = self._relevant_agent(st)
+        b = st.batch_size
+        rows = torch.arange(b)[:, None]
+        p_h = a2a[rows, torch.arange(k)[None], rel.clamp_min(0)]  # (B, k, 3)
+        has_rel = rel >= 0
+        h_ok = torch.ones(b, k, 3, dtype=torch.bool)
+        h_ok[..., 1:] = has_rel[..., None]
+        p_h = torch.where(has_rel[..., None], p_h, torch.tensor([1.0, 0.0, 0.0]))
+        prior = p_lane[..., :, None] * p_h[..., None, :]  # (B, k, lo, 3)
+        mask = lane_ok[..., :, None] & h_ok[..., None, :]
+        mask = mask.flatten(-2)
+        self.decision = {"batch": batch, "enc": enc, "lane_idx": lane_idx, "relevant": rel}
+        if self.cfg.mode_mask == "decoded":
+            realised = self._decode_every_action(batch, enc, mask)
+            keep = mask & realised
+            # never leave an agent without an action: fall back to the prior's feasible set
+            mask = torch.where(keep.any(-1, keepdim=True), keep, mask)
+        prior = torch.where(mask, prior.flatten(-2), 0.0)
+        prior = prior / prior.sum(-1, keepdim=True).clamp_min(1e-12)
+        self.decision.update(prior=prior, mask=mask)
+
+    def _conditions(
+        self, lane_slot: torch.Tensor, h_slot: torch.Tensor, clamp: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """CTT conditions of mode actions.
+
+        Args:
+            lane_slot: ``(R, k)`` lane option per controlled agent.
+            h_slot: ``(R, k)`` homotopy option.
+            clamp: ``(R, k)`` bool, clamp this agent's factors (others stay free).
+
+        Returns:
+            ``(final (R, N), a2a (R, N, N), homotopy (R, k))`` for scenes ``R`` that
+            repeat the decision's scenes (``R`` a multiple of ``B``, scene-major).
+        """
+        dec = self.decision
+        assert dec is not None
+        r, k = lane_slot.shape
+        rep = r // self.num_envs
+        lane_idx = dec["lane_idx"].repeat_interleave(rep, 0)
+        rel = dec["relevant"].repeat_interleave(rep, 0)
+        n = self.cfg.num_agents
+        final = torch.full((r, n), -1, dtype=torch.int64)
+        chosen = lane_idx.gather(-1, lane_slot[..., None])[..., 0]
+        final[:, :k] = torch.where(clamp, chosen, -1)
+        a2a = torch.full((r, n, n), -1, dtype=torch.int64)
+        hom = torch.tensor([int(h) for h in HOMOTOPY_OPTIONS])[h_slot]
+        for c in range(k - 1, -1, -1):  # lower index wins a shared pair
+            bi = torch.nonzero((rel[:, c] >= 0) & clamp[:, c]).flatten()
+            j = rel[bi, c]
+            a2a[bi, c, j] = hom[bi, c]
+            a2a[bi, j, c] = hom[bi, c]
+        return final, a2a, hom
+
+    def _decode_every_action(self, batch: SceneBatch, enc: Any, mask: torch.Tensor) -> torch.Tensor:
+        """Decode every (agent, action) alone; ``(B, k, A)`` bool, the decode realises it.
+
+        With ``k = 1`` the decodes are kept (``decision["plans"]``) and executed by
+        :meth:`step`.
+        """
+        assert self.model is not None
+        b, k, na = mask.shape
+        rep = k * na
+        a = torch.arange(na)
+        lane_slot = (a // len(HOMOTOPY_OPTIONS))[None, None, :, None].expand(b, k, na, k)
+        h_slot = (a % len(HOMOTOPY_OPTIONS))[None, None, :, None].expand(b, k, na, k)
+        clamp = torch.eye(k, dtype=torch.bool)[None, :, None, :].expand(b, k, na, k)
+        flat = (x.reshape(b * rep, k) for x in (lane_slot, h_slot, clamp))
+        final, a2a, hom = self._conditions(*flat)
+        rb = batch.map_tensors(lambda t: t.repeat_interleave(rep, 0))
+        renc = dataclasses.replace(
+            enc,
+            **{
+                f.name: getattr(enc, f.name).repeat_interleave(rep, 0)
+                for f in dataclasses.fields(enc)
+            },
+        )
+        pred = self.model.predict(
+            rb, num_modes=self.cfg.num_modes, condition=(final, a2a), encoded=renc
+        )
+        choice = self._sample_mode(pred.log_prob)
+        rows = torch.arange(b * rep)
+        xy, hd, sp = pred.xy[rows, choice], pred.heading[rows, choice], pred.speed[rows, choice]
+        modes = relabel(rb, xy, hd, sp, history=False)
+        who = torch.arange(k).repeat_interleave(na).repeat(b)  # agent clamped in each row
+        rel = self.decision["relevant"].repeat_interleave(rep, 0).gather(1, who[:, None])[:, 0]
+        lane_ok = (
+            modes.final_lane.gather(1, who[:, None])[:, 0] == final.gather(1, who[:, None])[:, 0]
+        )
+        got = modes.a2a[rows, who, rel.clamp_min(0)]
+        h_ok = (rel < 0) | (got == hom.gather(1, who[:, None])[:, 0])
+        if k == 1:
+            self.decision["plans"] = tuple(x.view(b, na, *x.shape[1:]) for x in (xy, hd, sp))
+        return (lane_ok & h_ok).view(b, k, na)
+
+    def action_masks(self) -> np.ndarray:
+        """``(B, k, A)`` bool, feasible mode actions (all true for other action types)."""
+        if self.decision is None:
+            n = self.cfg.num_mode_actions if self.cfg.action_type == "mode" else 5
+            return np.ones((self.num_envs, self.k, n), dtype=bool)
+        return self.decision["mask"].numpy().copy()
+
+    def _sample_mode(self, log_prob: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` mode index drawn from ``softmax(log_prob / T)`` (``T = 0``: argmax)."""
+        if self.cfg.mode_temperature == 0:
+            return log_prob.argmax(-1)
+        logits = (log_prob / self.cfg.mode_temperature).nan_to_num(-1e9, neginf=-1e9)
+        return torch.multinomial(logits.softmax(-1), 1, generator=self._gen)[:, 0]
+
+    def _set_plan(self, xy: torch.Tensor, speed: torch.Tensor, which: torch.Tensor) -> None:
+        """Everyone's plan in scenes ``which`` (``(B, N, Tf, 2)``, ``(B, N, Tf)``)."""
+        w = which[:, None, None]
+        self.plan_xy = torch.where(w[..., None], xy, self.plan_xy)
+        self.plan_speed = torch.where(w, speed, self.plan_speed)
+        self.since_replan = torch.where(which, 0, self.since_replan)
+
+    @torch.no_grad()
+    def _replan(
+        self, condition: tuple[torch.Tensor, torch.Tensor] | None, which: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, SceneBatch]:
+        """CTT prediction, one mode drawn per scene; sets the plans of scenes ``which``.
+
+        Returns:
+            ``(xy, heading, speed, batch)`` of the drawn modes and the CTT input.
+        """
+        assert self.model is not None
+        if self.decision is not None:
+            batch, enc = self.decision["batch"], self.decision["enc"]
+        else:
+            batch, enc = self.scene_batch(), None
+        pred = self.model.predict(
+            batch, num_modes=self.cfg.num_modes, condition=condition, encoded=enc
+        )
+        choice = self._sample_mode(pred.log_prob)
+        rows = torch.arange(batch.batch_size)
+        xy, hd, sp = pred.xy[rows, choice], pred.heading[rows, choice], pred.speed[rows, choice]
+        self._set_plan(xy, sp, which)
+        return xy, hd, sp, batch
+
+    def _mode_condition(self, actions: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        dec = self.decision
+        assert dec is not None
+        b, k = self.num_envs, self.k
+        a = torch.as_tensor(actions, dtype=torch.int64).reshape(b, k)
+        na = self.cfg.num_mode_actions
+        if ((a < 0) | (a >= na)).any():
+            raise InvalidActionError(f"mode actions must lie in [0, {na}); got {a.tolist()}")
+        ok = dec["mask"].gather(-1, a[..., None])[..., 0]
+        if not bool(ok.all()) and self.cfg.infeasible == "replace":
+            best = torch.where(dec["mask"], dec["prior"], -1.0).argmax(-1)
+            self.replaced += (~ok).float()
+            a = torch.where(ok, a, best)
+            ok = torch.ones_like(ok)
+        self._mode_actions = a
+        if not bool(ok.all()):
+            bad = torch.nonzero(~ok).tolist()
+            raise InvalidActionError(
+                f"masked (infeasible) mode action(s) at (scene, agent) {bad}: "
+                f"{[int(a[i, j]) for i, j in bad]}; use action_masks() to choose among "
+                "feasible modes"
+            )
+        lane_slot, h_slot = a // len(HOMOTOPY_OPTIONS), a % len(HOMOTOPY_OPTIONS)
+        final, a2a, hom = self._conditions(lane_slot, h_slot, torch.ones_like(lane_slot).bool())
+        self._chosen = {"lane_slot": lane_slot, "h_slot": h_slot, "hom": hom, "final": final}
+        return final, a2a
+
+    # ------------------------------------------------------------------ stepping
+    def _ego_plan(self, actions: np.ndarray | None) -> None:
+        """Set the controlled agents' plans (``trajectory`` / ``meta``) from actions."""
+        st = self.state
+        assert st is not None
+        cfg, k, b = self.cfg, self.k, self.num_envs
+        rows = torch.arange(b)[:, None]
+        lane, _ = self._aligned_lane(st)
+        width = st.lane_width[rows, lane]
+        if cfg.action_type == "trajectory":
+            a = torch.as_tensor(actions, dtype=torch.float32).reshape(b, k, 2)
+            if not bool(torch.isfinite(a).all()):
+                raise InvalidActionError("trajectory actions must be finite")
+            a = a.clamp(-1, 1)
+            v_target = (a[..., 0] + 1) / 2 * 1.2 * self.spec.ref_speed
+            xy, sp = self._lane_path(st, lane, a[..., 1] * width, v_target)
+        else:  # meta
+            a = torch.as_tensor(actions, dtype=torch.int64).reshape(b, k)
+            if ((a < 0) | (a >= len(META_ACTIONS))).any():
+                raise InvalidActionError(f"meta actions must lie in [0, 5); got {a.tolist()}")
+            self._advance_meta_lane(st)
+            ml = self.meta_lane
+            rel = st.lane_relation[rows, ml]  # (B, k, M)
+            for code, side in ((0, LaneRelation.LEFT), (2, LaneRelation.RIGHT)):
+                has = (rel == side) & st.lane_valid[:, None]
+                side_lane = has.to(torch.float32).argmax(-1)
+                go = (a == code) & has.any(-1)
+                ml = torch.where(go, side_lane, ml)
+            self.meta_lane = ml
+            top = 1.2 * self.spec.ref_speed
+            self.meta_speed = (
+                self.meta_speed + META_SPEED_STEP * ((a == 3).float() - (a == 4).float())
+            ).clamp(0, top)
+            xy, sp = self._lane_path(st, ml, torch.zeros(b, k), self.meta_speed)
+        self.plan_xy[:, :k] = xy
+        self.plan_speed[:, :k] = sp
+
+    def _advance_meta_lane(self, st: SimState) -> None:
+        """Move each meta target lane along ``NEXT`` as the agent passes its end."""
+        k, b = self.k, self.num_envs
+        rows = torch.arange(b)[:, None]
+        seg_len = (st.lane_xy[:, :, 1:] - st.lane_xy[:, :, :-1]).norm(dim=-1).sum(-1)
+        nxt_mask = (st.lane_relation == LaneRelation.NEXT) & st.lane_valid[:, None]
+        has_next, nxt = nxt_mask.any(-1), nxt_mask.to(torch.float32).argmax(-1)
+        for _ in range(4):
+            proj = project_to_polyline(st.xy[:, :k], st.lane_xy[rows, self.meta_lane])
+            move = (proj.s > seg_len[rows, self.meta_lane]) & has_next[rows, self.meta_lane]
+            self.meta_lane = torch.where(move, nxt[rows, self.meta_lane], self.meta_lane)
+        proj = project_to_polyline(st.xy[:, :k], st.lane_xy[rows, self.meta_lane])
+        near, _ = self._aligned_lane(st)
+        lost = proj.distance > 2.0 * st.lane_width[rows, self.meta_lane]
+        self.meta_lane = torch.where(lost, near, self.meta_lane)
+
+    def _traffic_controls(self, st: SimState) -> tuple[torch.Tensor, torch.Tensor, Any]:
+        """Controls of every agent from its plan or policy (controlled agents: plan)."""
+        cfg, k = self.cfg, self.k
+        target = torch.cat([self._plan_origin[:, :, None], self.plan_xy], 2)
+        tspeed = torch.cat([self._plan_origin_speed[..., None], self.plan_speed], 2)
+        accel, yaw = track_trajectory(st, target, tspeed, cfg.dt)
+        scripted = None
+        others = torch.ones_like(st.valid)
+        others[:, :k] = False
+        # finished controlled agents are driven like traffic
+        others[:, :k] = self.done
+        if cfg.traffic == "idm":
+            params = dataclasses.replace(self.cfg.idm_params, desired_speed=self.idm_speed)
+            ia = idm_accel(st, params, cfg.dt)
+            iy = self.idm.lane_keep_yaw_rate(st)
+            accel = torch.where(others, ia, accel)
+            yaw = torch.where(others, iy, yaw)
+        elif cfg.traffic == "replay":
+            t = self.ep_t.clamp_max(max(self.fut_valid.shape[2] - 1, 0))
+            rows = torch.arange(self.num_envs)
+            if self.fut_valid.shape[2] == 0:
+                raise RuntimeError("replay traffic needs a logged future")
+            in_log = (self.ep_t < self.fut_valid.shape[2])[:, None]
+            scripted = Scripted(
+                mask=others,
+                xy=self.fut_xy[rows, :, t],
+                heading=self.fut_heading[rows, :, t],
+                speed=self.fut_speed[rows, :, t],
+                valid=self.fut_valid[rows, :, t] & in_log,
+            )
+        return accel, yaw, scripted
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """One decision of every controlled agent in every scene.
+
+        Scenes that are already done are not stepped (reset them first).
+
+        Args:
+            actions: ``(B, k)`` ints (``mode``, ``meta``) or ``(B, k, 2)`` floats.
+
+        Returns:
+            ``(obs, reward (B, k), terminated (B, k), truncated (B,), info)``; ``info``
+            holds ``reward_terms`` ``{term: (B, k)}`` and ``metrics`` ``{name: (B, k)}``.
+
+        Raises:
+            InvalidActionError: on actions outside the space or masked mode actions.
+        """
+        st = self.state
+        assert st is not None, "reset() first"
+        cfg, k, b = self.cfg, self.k, self.num_envs
+        actions = np.asarray(actions)
+        live = ~self.scene_done
+        self._done_before = self.done.clone()
+        chosen_mode = None
+        plan_ok = torch.zeros(b, k, dtype=torch.bool)
+        if cfg.action_type == "mode":
+            cond = self._mode_condition(actions)
+            if "plans" in self.decision:  # k = 1: every action was decoded already
+                pxy, phd, psp = self.decision["plans"]
+                a = self._mode_actions.reshape(b)
+                rows = torch.arange(b)
+                xy, hd, sp = pxy[rows, a], phd[rows, a], psp[rows, a]
+                self._set_plan(xy, sp, live)
+                batch = self.decision["batch"]
+            else:
+                xy, hd, sp, batch = self._replan(cond, live)
+            rows = torch.arange(b)
+            modes = relabel(batch, xy, hd, sp, history=False)
+            final, _ = cond
+            lane_ok = modes.final_lane[:, :k] == final[:, :k]
+            rel = self.decision["relevant"]
+            got = modes.a2a[rows[:, None], torch.arange(k)[None], rel.clamp_min(0)]
+            h_ok = (rel < 0) | (got == self._chosen["hom"])
+            plan_ok = lane_ok & h_ok
+            chosen_mode = (self._chosen["lane_slot"] * 3 + self._chosen["h_slot"]).numpy()
+            local = final[:, :k]
+            self.render_info = {
+                "target_lane": self.scene_lanes.gather(1, local).numpy(),
+                "relevant": rel.numpy().copy(),
+                "homotopy": self._chosen["h_slot"].numpy().copy(),
+            }
+        elif cfg.action_type in ("trajectory", "meta"):
+            if cfg.traffic == "ctt" and bool((self.since_replan >= cfg.replan_steps).any()):
+                self._replan(None, self.since_replan >= cfg.replan_steps)
+            self._ego_plan(actions)
+        self._plan_origin = st.xy.clone()
+        self._plan_origin_speed = st.speed.clone()
+        plan_start_xy = self.plan_xy[:, :k].clone()
+        terms = {t: torch.zeros(b, k) for t in REWARD_TERMS}
+        track_err = torch.zeros(b, k)
+        frac = cfg.dt / cfg.decision_sec
+        for sub in range(cfg.decision_steps):
+            st = self.state
+            if cfg.action_type == "control":
+                if cfg.traffic == "ctt" and bool((self.since_replan >= cfg.replan_steps).any()):
+                    self._replan(None, self.since_replan >= cfg.replan_steps)
+                    self._plan_origin = st.xy.clone()
+                    self._plan_origin_speed = st.speed.clone()
+            accel, yaw, scripted = self._traffic_controls(st)
+            if cfg.action_type == "control":
+                a = torch.as_tensor(actions, dtype=torch.float32).reshape(b, k, 2)
+                if not bool(torch.isfinite(a).all()):
+                    raise InvalidActionError("control actions must be finite")
+                a = a.clamp(-1, 1)
+                bd = self.sim_cfg.bounds
+                lo, hi = bd.accel
+                ca = torch.where(a[..., 0] >= 0, a[..., 0] * hi, -a[..., 0] * lo)
+                # braking stops the car; the action space has no reverse gear
+                ca = torch.maximum(ca, -st.speed[:, :k].clamp_min(0) / cfg.dt)
+                cy = a[..., 1] * yaw_rate_limit(st.speed[:, :k], bd)
+                accel[:, :k] = torch.where(self.done, accel[:, :k], ca)
+                yaw[:, :k] = torch.where(self.done, yaw[:, :k], cy)
+            nxt = step(st, accel, yaw, cfg.dt, self.sim_cfg, scripted)
+            if cfg.validate:
+                SimState(**nxt.tensors())
+            # frozen scenes keep their state
+            nxt = st.where(live, nxt)
+            self.state = nxt
+            self._push_history(live)
+            self.ep_t = torch.where(live, self.ep_t + 1, self.ep_t)
+            self.since_replan = self.since_replan + live.long()
+            self._account(st, nxt, live, terms, frac)
+            if cfg.action_type in ("mode",):
+                tf = self.plan_xy.shape[2]
+                at = min(sub, tf - 1)
+                err = (nxt.xy[:, :k] - plan_start_xy[:, :, at]).norm(dim=-1)
+                track_err = torch.maximum(track_err, torch.where(self.done, 0.0, err))
+            live = live & ~self.scene_done
+        if cfg.action_type == "mode":
+            self.last_consistency = {
+                "lane": lane_ok,
+                "homotopy": h_ok,
+                "tracking": track_err <= cfg.consistency_tol,
+            }
+            ok = plan_ok & (track_err <= cfg.consistency_tol)
+            counted = ~self._done_before
+            self.decisions += counted.float()
+            self.consistent += (ok & counted).float()
+            self._last_consistent = ok
+        else:
+            self.decisions += (~self._done_before).float()
+            self._last_consistent = None
+        self._last_mode = chosen_mode
+        truncated = (self.ep_t >= cfg.max_steps) & ~self.done.all(-1)
+        self.scene_done |= truncated
+        reward = sum(cfg.reward.as_dict()[t] * v for t, v in terms.items())
+        info = {
+            "reward_terms": {t: v.numpy() for t, v in terms.items()},
+            "metrics": self.metrics(),
+        }
+        terminated = self.done.numpy().copy()
+        self._prepare_decision()
+        return self.observe(), reward.numpy(), terminated, truncated.numpy(), info
+
+    def _push_history(self, live: torch.Tensor) -> None:
+        st = self.state
+        assert st is not None
+        w = live[:, None, None]
+        for name, now in (
+            ("hist_xy", st.xy),
+            ("hist_heading", st.heading),
+            ("hist_speed", st.speed),
+            ("hist_valid", st.valid),
+        ):
+            h = getattr(self, name)
+            rolled = torch.cat([h[:, :, 1:], now[:, :, None]], 2)
+            ww = w[..., None] if h.dim() == 4 else w
+            setattr(self, name, torch.where(ww, rolled, h))
+
+    def _account(
+        self,
+        prev: SimState,
+        st: SimState,
+        live: torch.Tensor,
+        terms: dict[str, torch.Tensor],
+        frac: float,
+    ) -> None:
+        """Reward terms and episode metrics of one simulation step."""
+        cfg, k = self.cfg, self.k
+        active = live[:, None] & ~self.done
+        ctl = slice(0, k)
+        dprog = st.progress[:, ctl] - prev.progress[:, ctl]
+        ref = self.spec.ref_speed
+        terms["progress"] += torch.where(active, dprog / (ref * cfg.decision_sec), 0.0)
+        speed_term = (st.speed[:, ctl] / ref).clamp(0, 1) * frac
+        terms["speed"] += torch.where(active, speed_term, 0.0)
+        jerk = (st.accel[:, ctl] - self.prev_accel).abs() / cfg.dt
+        self.prev_accel = torch.where(active, st.accel[:, ctl], self.prev_accel)
+        terms["comfort"] += torch.where(active, jerk / 10.0 * frac, 0.0)
+        self.jerk_sum += torch.where(active, jerk, 0.0)
+        hit = active & st.crashed[:, ctl] & ~self.collided
+        away = active & st.off_road[:, ctl] & ~self.start_off_road & ~self.left_road
+        self.collided |= hit
+        self.left_road |= away
+        terms["collision"] += hit.float()
+        terms["off_road"] += away.float()
+        lane, has = self._aligned_lane(st)
+        rows = torch.arange(st.batch_size)[:, None]
+        r = st.lane_relation[rows, self.cur_lane, lane]
+        changed = active & has & ((r == LaneRelation.LEFT) | (r == LaneRelation.RIGHT))
+        terms["lane_change"] += changed.float()
+        self.lane_changes += changed.float()
+        self.cur_lane = torch.where(active & has, lane, self.cur_lane)
+        self.min_ttc = torch.where(
+            active, torch.minimum(self.min_ttc, ttc(st)[:, ctl]), self.min_ttc
+        )
+        prog = st.progress[:, ctl]
+        t_ok = (self.ep_t <= cfg.max_steps)[:, None]
+        if cfg.scenario == "ngsim":
+            log_len = self.fut_valid[:, :1].sum(-1).clamp_min(1)  # ego's logged steps
+            reached = self.ep_t[:, None] >= torch.minimum(log_len, torch.tensor(cfg.max_steps))
+            goal_ok = prog >= self.goal[:, None] * (
+                torch.minimum(log_len, torch.tensor(cfg.max_steps)) / log_len
+            )
+            win = active & reached & goal_ok & ~self.collided & ~self.left_road
+        else:
+            win = active & t_ok & (prog >= self.goal[:, None]) & ~self.collided & ~self.left_road
+        self.success |= win
+        terms["success"] += win.float()
+        self.done = self.done | (active & (self.collided | self.left_road | self.success))
+        if cfg.scenario == "ngsim":
+            self.done |= active & reached
+        self.scene_done |= self.done.all(-1)
+
+    # ------------------------------------------------------------------ outputs
+    def metrics(self) -> dict[str, np.ndarray]:
+        """Episode-so-far metrics of every controlled agent, ``{name: (B, k)}``.
+
+        ``collision``, ``off_road``, ``success`` (bool); ``progress_m`` [m]; ``jerk``
+        mean ``|jerk|`` [m/s³]; ``min_ttc`` [s] (``inf``: never closing in); ``decisions``;
+        ``lane_changes``; for ``mode`` also ``mode_consistency`` (fraction of consistent
+        mode decisions), ``mode_consistent`` (the last decision) and ``chosen_mode`` (its
+        action index, -1 before the first).
+        """
+        st = self.state
+        assert st is not None
+        k = self.k
+        steps = self.ep_t[:, None].clamp_min(1).float()
+        out = {
+            "collision": self.collided.numpy().copy(),
+            "off_road": self.left_road.numpy().copy(),
+            "success": self.success.numpy().copy(),
+            "progress_m": st.progress[:, :k].numpy().copy(),
+            "jerk": (self.jerk_sum / steps).numpy(),
+            "min_ttc": self.min_ttc.numpy().copy(),
+            "decisions": self.decisions.numpy().copy(),
+            "lane_changes": self.lane_changes.numpy().copy(),
+        }
+        if self.cfg.action_type == "mode":
+            last = self._last_consistent
+            chosen = self._last_mode
+            none = np.zeros((self.num_envs, k), bool)
+            out["mode_consistency"] = (self.consistent / self.decisions.clamp_min(1)).numpy()
+            out["replaced_actions"] = self.replaced.numpy().copy()
+            out["mode_consistent"] = last.numpy().copy() if last is not None else none
+            out["chosen_mode"] = (
+                np.asarray(chosen) if chosen is not None else np.full((self.num_envs, k), -1)
+            )
+        return out
+
+    def observe(self) -> dict[str, np.ndarray]:
+        """Observations of every controlled agent, ``{key: (B, k, ...)}`` float32.
+
+        Keys (every agent sees the scene in its own frame: x ahead, y left):
+
+        * ``ego`` ``(8,)``: speed / ref_speed, accel / 5 m/s², sin and cos of the heading
+          relative to its lane, lateral offset / lane width, lane width / 4 m, progress /
+          goal, elapsed time / time limit.
+        * ``agents`` ``(obs_agents, 7)``: the nearest other agents within ``obs_range``
+          (nearest first): present, x / range, y / range, relative velocity / ref_speed
+          (x, y), sin and cos of the relative heading; absent rows are zero.
+        * ``lanes`` ``(obs_lanes, obs_lane_points, 5)``: the nearest lane segments:
+          present, x / range, y / range, sin and cos of the relative lane heading.
+        * ``mode_prior`` ``(num_mode_actions,)`` (``mode`` only): the CTT's probability of
+          each mode action (product of the final-lane and homotopy marginals,
+          renormalised over the feasible ones).
+        """
+        st = self.state
+        assert st is not None
+        cfg, k, b = self.cfg, self.k, self.num_envs
+        rng_ = cfg.obs_range
+        ref = self.spec.ref_speed
+        rows = torch.arange(b)[:, None]
+        me_xy, me_h = st.xy[:, :k], st.heading[:, :k]
+        lane, has = self._aligned_lane(st)
+        proj = project_to_polyline(me_xy, st.lane_xy[rows, lane])
+        width = st.lane_width[rows, lane]
+        dpsi = wrap_angle(me_h - proj.heading)
+        ego = torch.stack(
+            [
+                st.speed[:, :k] / ref,
+                st.accel[:, :k] / 5.0,
+                torch.where(has, torch.sin(dpsi), 0.0),
+                torch.where(has, torch.cos(dpsi), 1.0),
+                torch.where(has, proj.lateral / width, 0.0),
+                width / 4.0,
+                st.progress[:, :k] / self.goal[:, None].clamp_min(1.0),
+                (self.ep_t.float() / cfg.max_steps)[:, None].expand(b, k),
+            ],
+            -1,
+        )
+        # agents
+        rel = rotate(st.xy[:, None] - me_xy[:, :, None], -me_h[..., None])  # (B, k, N, 2)
+        vel = st.velocity
+        rv = rotate(vel[:, None] - vel[:, :k, None], -me_h[..., None])
+        dh = wrap_angle(st.heading[:, None] - me_h[..., None])
+        dist = rel.norm(dim=-1)
+        ok = st.valid[:, None] & (dist <= rng_)
+        ok = ok & ~torch.eye(k, st.num_agents, dtype=torch.bool)[None]
+        d = torch.where(ok, dist, math.inf)
+        na = min(cfg.obs_agents, st.num_agents)
+        order = torch.argsort(d, dim=-1, stable=True)[..., :na]
+        feat = torch.cat(
+            [
+                ok[..., None].float(),
+                rel / rng_,
+                rv / ref,
+                torch.sin(dh)[..., None],
+                torch.cos(dh)[..., None],
+            ],
+            -1,
+        )
+        feat = feat * ok[..., None]
+        agents = torch.zeros(b, k, cfg.obs_agents, AGENT_OBS)
+        agents[:, :, :na] = torch.gather(feat, 2, order[..., None].expand(-1, -1, -1, AGENT_OBS))
+        # lanes
+        lanes = torch.zeros(b, k, cfg.obs_lanes, cfg.obs_lane_points, LANE_OBS)
+        if st.num_lanes:
+            lp = lane_projection(me_xy, st.lane_xy)  # (B, k, M)
+            ld = torch.where(st.lane_valid[:, None] & (lp.distance <= rng_), lp.distance, math.inf)
+            nl = min(cfg.obs_lanes, st.num_lanes)
+            lo = torch.argsort(ld, dim=-1, stable=True)[..., :nl]  # (B, k, nl)
+            lok = torch.isfinite(torch.gather(ld, 2, lo))
+            p = st.lane_xy.shape[2]
+            pick = torch.linspace(0, p - 1, cfg.obs_lane_points).round().long()
+            pts = st.lane_xy[:, :, pick]  # (B, M, Pp, 2)
+            sc = self.lane_xysc[:, :, pick, 2:]
+            lh = torch.atan2(sc[..., 0], sc[..., 1])
+            sel = pts[rows[..., None], lo]  # (B, k, nl, Pp, 2)
+            selh = lh[rows[..., None], lo]
+            loc = rotate(sel - me_xy[:, :, None, None], -me_h[:, :, None, None])
+            rh = wrap_angle(selh - me_h[:, :, None, None])
+            lf = torch.cat(
+                [
+                    torch.ones_like(rh)[..., None],
+                    loc / rng_,
+                    torch.sin(rh)[..., None],
+                    torch.cos(rh)[..., None],
+                ],
+                -1,
+            )
+            lanes[:, :, :nl] = lf * lok[..., None, None]
+        obs = {
+            "ego": ego.clamp(-10, 10),
+            "agents": agents.clamp(-10, 10),
+            "lanes": lanes.clamp(-10, 10),
+        }
+        if cfg.action_type == "mode":
+            assert self.decision is not None
+            obs["mode_prior"] = self.decision["prior"]
+        return {key: v.to(torch.float32).numpy() for key, v in obs.items()}

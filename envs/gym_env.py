@@ -1,0 +1,299 @@
+"""Gymnasium environments over :class:`~ctt_rl.envs.core.DrivingCore`.
+
+* :class:`DrivingEnv`: one scene, the ego controlled (``gym.make("ctt_rl/Highway-v0")``).
+* :class:`DrivingVectorEnv`: ``B`` scenes in one batched core
+  (``gym.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")``), Gymnasium's
+  next-step autoreset.
+
+Keyword arguments are the fields of :class:`~ctt_rl.envs.core.EnvConfig` (``scenario`` is
+fixed by the id); an unknown one is an error that lists the valid ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import weakref
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ctt_rl.envs.core import META_ACTIONS, DrivingCore, EnvConfig
+
+__all__ = [
+    "DrivingEnv",
+    "DrivingVectorEnv",
+    "ModeActionSpace",
+    "action_space",
+    "make_config",
+    "observation_space",
+    "shared_model",
+]
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
+
+
+def make_config(**kwargs: Any) -> EnvConfig:
+    """An :class:`EnvConfig` from keyword arguments.
+
+    Raises:
+        TypeError: naming unknown keywords and listing the valid ones.
+    """
+    unknown = sorted(set(kwargs) - set(_FIELDS))
+    if unknown:
+        raise TypeError(
+            f"unknown keyword argument(s) {', '.join(unknown)}; valid: {', '.join(_FIELDS)}"
+        )
+    return EnvConfig(**kwargs)
+
+
+@functools.lru_cache(maxsize=4)
+def shared_model(checkpoint: str | None) -> Any:
+    """The CTT of a checkpoint (``None``: shipped), loaded once per process."""
+    from ctt_rl.pretrained import load_pretrained
+
+    model = load_pretrained(checkpoint)
+    model.eval()
+    return model
+
+
+def _core(cfg: EnvConfig, num_envs: int) -> DrivingCore:
+    needs = cfg.traffic == "ctt" or cfg.action_type == "mode"
+    return DrivingCore(cfg, num_envs, model=shared_model(cfg.checkpoint) if needs else None)
+
+
+def observation_space(cfg: EnvConfig) -> spaces.Dict:
+    """The Dict observation of one controlled agent (:meth:`DrivingCore.observe`)."""
+    from ctt_rl.envs.core import AGENT_OBS, EGO_OBS, LANE_OBS
+
+    box = functools.partial(spaces.Box, low=-10.0, high=10.0, dtype=np.float32)
+    d = {
+        "ego": box(shape=(EGO_OBS,)),
+        "agents": box(shape=(cfg.obs_agents, AGENT_OBS)),
+        "lanes": box(shape=(cfg.obs_lanes, cfg.obs_lane_points, LANE_OBS)),
+    }
+    if cfg.action_type == "mode":
+        d["mode_prior"] = spaces.Box(0.0, 1.0, shape=(cfg.num_mode_actions,), dtype=np.float32)
+    return spaces.Dict(d)
+
+
+class ModeActionSpace(spaces.Discrete):
+    """The ``mode`` actions; :meth:`sample` without a mask draws a *feasible* one.
+
+    The space holds every mode index (``contains`` is the plain ``Discrete`` test); an
+    unmasked ``sample()`` asks the environment which modes are feasible now, so generic
+    tools (Gymnasium's ``check_env``, PettingZoo's tests, random rollouts) never pick a
+    mode the environment would reject.
+    """
+
+    def __init__(self, n: int, core: DrivingCore | None = None, agent: int = 0, seed=None):
+        super().__init__(n, seed=seed)
+        self._core = weakref.ref(core) if core is not None else None
+        self._agent = agent
+
+    def sample(self, mask: Any = None, probability: Any = None) -> np.int64:
+        """A uniform feasible action (scene 0 of the core), or as ``Discrete.sample``."""
+        core = self._core() if self._core is not None else None
+        if mask is None and probability is None and core is not None and core.state is not None:
+            mask = core.action_masks()[0, self._agent].astype(np.int8)
+        return super().sample(mask=mask, probability=probability)
+
+
+def action_space(cfg: EnvConfig, core: DrivingCore | None = None, agent: int = 0) -> spaces.Space:
+    """The action space of one controlled agent (``core``: the masks of ``mode``)."""
+    if cfg.action_type == "mode":
+        return ModeActionSpace(cfg.num_mode_actions, core, agent)
+    if cfg.action_type == "meta":
+        return spaces.Discrete(len(META_ACTIONS))
+    return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+
+def _info(info: dict[str, Any], b: int, c: int = 0) -> dict[str, Any]:
+    return {
+        "reward_terms": {k: float(v[b, c]) for k, v in info["reward_terms"].items()},
+        "metrics": {k: v[b, c].item() for k, v in info["metrics"].items()},
+    }
+
+
+class DrivingEnv(gym.Env):
+    """One driving scene with a controlled ego (module doc; settings: :class:`EnvConfig`).
+
+    ``info`` of :meth:`step` holds ``reward_terms`` (every named term, unweighted) and
+    ``metrics`` (:meth:`DrivingCore.metrics`); :meth:`action_masks` gives the feasible
+    mode actions (sb3-contrib's MaskablePPO calls it).
+    """
+
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 5}
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        self.cfg = make_config(**kwargs)
+        if self.cfg.num_controlled != 1:
+            raise ValueError("DrivingEnv controls one agent; use parallel_env for several")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r}: choose {self.metadata['render_modes']}")
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": round(1 / self.cfg.dt)}
+        self.core = _core(self.cfg, 1)
+        self.observation_space = observation_space(self.cfg)
+        self.action_space = action_space(self.cfg, self.core)
+        self._viewer: Any = None
+
+    def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {k: v[0, 0] for k, v in obs.items()}
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode; ``seed`` seeds the traffic start and the CTT's mode draws.
+
+        ``options={"start": Start}`` starts from a given
+        :class:`~ctt_rl.envs.scenarios.Start` (a hand-built scene) instead of a drawn one.
+        """
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = set(options) - {"start"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; valid: start")
+        start = options.get("start")
+        obs = self.core.reset([self.np_random], starts=[start] if start is not None else None)
+        info = {"metrics": {k: v[0, 0].item() for k, v in self.core.metrics().items()}}
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(obs), info
+
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
+        """One decision (:meth:`DrivingCore.step`); masked mode actions raise."""
+        if self.core.state is None:
+            raise RuntimeError("call reset() before step()")
+        if bool(self.core.scene_done[0]):
+            raise RuntimeError("the episode is over; call reset()")
+        a = np.asarray(action)
+        a = a.reshape(1, 1) if self.cfg.action_type in ("mode", "meta") else a.reshape(1, 1, 2)
+        obs, reward, term, trunc, info = self.core.step(a)
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(obs), float(reward[0, 0]), bool(term[0, 0]), bool(trunc[0]), _info(info, 0)
+
+    def action_masks(self) -> np.ndarray:
+        """``(A,)`` bool feasible actions (all true except for masked ``mode`` actions)."""
+        return self.core.action_masks()[0, 0]
+
+    def render(self) -> np.ndarray | None:
+        """``(H, W, 3)`` uint8 top-down frame (``rgb_array``) or a window (``human``)."""
+        from ctt_rl.envs.render import render_scene
+
+        if self.render_mode is None:
+            gym.logger.warn("render() without render_mode; pass render_mode='rgb_array'")
+            return None
+        frame = render_scene(self.core, 0)
+        if self.render_mode == "rgb_array":
+            return frame
+        from ctt_rl.envs.render import HumanViewer
+
+        if self._viewer is None:
+            self._viewer = HumanViewer()
+        self._viewer.show(frame)
+        return None
+
+    def close(self) -> None:
+        """Close the ``human`` window, if any."""
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
+
+
+class DrivingVectorEnv(gym.vector.VectorEnv):
+    """``B`` scenes in one batched :class:`DrivingCore` (next-step autoreset).
+
+    After an episode ends in a scene, the next :meth:`step` resets that scene (its
+    action is ignored) and returns the first observation of the new episode with reward
+    0, as Gymnasium's ``AutoresetMode.NEXT_STEP`` prescribes.
+    """
+
+    metadata = {
+        "render_modes": ["rgb_array"],
+        "render_fps": 5,
+        "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP,
+    }
+
+    def __init__(self, num_envs: int = 1, render_mode: str | None = None, **kwargs: Any):
+        self.cfg = make_config(**kwargs)
+        self.num_envs = num_envs
+        self.render_mode = render_mode
+        self.core = _core(self.cfg, num_envs)
+        self.single_observation_space = observation_space(self.cfg)
+        self.single_action_space = action_space(self.cfg)
+        self.observation_space = gym.vector.utils.batch_space(
+            self.single_observation_space, num_envs
+        )
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self._rngs: list[np.random.Generator] = []
+        self._needs_reset = np.zeros(num_envs, dtype=bool)
+
+    def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {k: v[:, 0].copy() for k, v in obs.items()}
+
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Reset every scene; an int seed is spread over the scenes (``SeedSequence``)."""
+        if seed is None or isinstance(seed, int):
+            root = np.random.SeedSequence(seed)
+            seqs = root.spawn(self.num_envs)
+        else:
+            if len(seed) != self.num_envs:
+                raise ValueError(f"{len(seed)} seeds for {self.num_envs} environments")
+            seqs = [np.random.SeedSequence(s) for s in seed]
+        self._rngs = [np.random.default_rng(s) for s in seqs]
+        obs = self.core.reset(list(self._rngs))
+        self._needs_reset[:] = False
+        return self._obs(obs), {}
+
+    def step(
+        self, actions: Any
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict]:
+        """One decision in every scene (scenes that ended last step are reset instead)."""
+        if not self._rngs:
+            raise RuntimeError("call reset() before step()")
+        b = self.num_envs
+        actions = np.asarray(actions)
+        todo = np.flatnonzero(self._needs_reset)
+        if todo.size:
+            self.core.reset([self._rngs[i] for i in todo], list(todo))
+        reward = np.zeros(b, dtype=np.float64)
+        term = np.zeros(b, dtype=bool)
+        trunc = np.zeros(b, dtype=bool)
+        live = ~self._needs_reset
+        if self.cfg.action_type in ("mode", "meta"):
+            a = actions.reshape(b, 1).astype(np.int64)
+            if todo.size and self.cfg.action_type == "mode":  # fresh scenes: any feasible
+                a[todo, 0] = self.core.action_masks()[todo, 0].argmax(-1)
+        else:
+            a = actions.reshape(b, 1, 2)
+        if live.any():
+            obs, r, te, tr, info = self.core.step(a)
+            reward[live] = r[live, 0]
+            term[live] = te[live, 0]
+            trunc[live] = tr[live]
+        else:
+            obs, info = self.core.observe(), {"reward_terms": {}, "metrics": self.core.metrics()}
+        self._needs_reset = term | trunc
+        out = {
+            "metrics": {k: v[:, 0].copy() for k, v in info["metrics"].items()},
+            "reward_terms": {k: v[:, 0].copy() for k, v in info.get("reward_terms", {}).items()},
+        }
+        return self._obs(obs), reward, term, trunc, out
+
+    def action_masks(self) -> np.ndarray:
+        """``(B, A)`` bool."""
+        return self.core.action_masks()[:, 0]
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """One frame per scene (``rgb_array``)."""
+        from ctt_rl.envs.render import render_scene
+
+        if self.render_mode != "rgb_array":
+            return None
+        return tuple(render_scene(self.core, i) for i in range(self.num_envs))

@@ -1,0 +1,338 @@
+"""Episode starts of the driving environments: where every episode begins (DESIGN §4).
+
+A :class:`Start` is one scene's initial traffic in the world frame: the ``H`` history
+frames every agent has at the start (the CTT needs them), the lane map, and the logged
+future of every agent (used by ``traffic="replay"`` and to judge NGSIM success).
+
+Starts come from the same sources as the training data, so the environment opens in
+traffic the CTT has learned:
+
+* ``highway``, ``merge``, ``roundabout``, ``intersection``: a short highway-env IDM/MOBIL
+  simulation (:func:`ctt_rl.data.highway.simulate_episode`) with randomised density and
+  driver parameters (:class:`~ctt_rl.data.highway.TrafficConfig`); the episode starts
+  ``warmup_sec`` into it, the log's ego becomes the environment's ego;
+* ``ngsim``: a real CommonRoad window of ``../shared/data/commonroad`` (or the directory
+  in ``$CTT_RL_COMMONROAD``): a random file, a random start frame, and the vehicle with
+  most neighbours there as the ego.
+
+Agents are those valid at the start frame within ``agent_radius`` of the ego, nearest
+first, at most ``num_agents`` (ego first); nobody enters later (documented limitation).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ctt_rl.data.highway import SCENARIOS, TrafficConfig, simulate_episode
+from ctt_rl.data.recording import Recording
+
+__all__ = [
+    "ENV_SCENARIOS",
+    "SCENARIO_SPECS",
+    "ScenarioSpec",
+    "Start",
+    "commonroad_dir",
+    "sample_start",
+    "start_from_recording",
+]
+
+ENV_SCENARIOS: tuple[str, ...] = (*SCENARIOS, "ngsim")
+"""Scenario names of the environments."""
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """Per-scenario episode settings.
+
+    Attributes:
+        name: scenario name.
+        episode_sec: time limit [s] (the episode is truncated there).
+        goal_m: route progress that counts as success [m] (NGSIM: the fraction
+            ``goal_fraction`` of the logged ego's progress over the episode instead).
+        ref_speed: speed scale [m/s]: the ``speed`` reward is ``v / ref_speed`` and the
+            trajectory action's target speed spans ``[0, 1.2 ref_speed]``.
+        warmup_sec: simulated seconds before the start (highway-env scenarios).
+        success: what success means, in words (the docs table is built from it).
+    """
+
+    name: str
+    episode_sec: float
+    goal_m: float
+    ref_speed: float
+    warmup_sec: float = 2.0
+    success: str = ""
+
+
+SCENARIO_SPECS: dict[str, ScenarioSpec] = {
+    "highway": ScenarioSpec(
+        "highway", 15.0, 300.0, 25.0, success="cover 300 m of road within 15 s, no crash"
+    ),
+    "merge": ScenarioSpec(
+        "merge",
+        15.0,
+        220.0,
+        22.0,
+        success="cover 220 m within 15 s, no crash (from the ramp this means merging)",
+    ),
+    "roundabout": ScenarioSpec(
+        "roundabout",
+        20.0,
+        120.0,
+        9.0,
+        success="cover 120 m within 20 s, no crash: enter, drive the ring, leave",
+    ),
+    "intersection": ScenarioSpec(
+        "intersection",
+        20.0,
+        110.0,
+        9.0,
+        success="cover 110 m within 20 s, no crash: cross the junction",
+    ),
+    "ngsim": ScenarioSpec(
+        "ngsim",
+        8.0,
+        0.0,
+        15.0,
+        success="reach the end of the real log (at most 8 s) with at least 80 % of the "
+        "logged driver's progress, no crash",
+    ),
+}
+GOAL_FRACTION_NGSIM = 0.8
+
+
+@dataclass(frozen=True)
+class Start:
+    """One scene's initial traffic (numpy, world frame; agent 0 is the ego).
+
+    Attributes:
+        name: where it came from (``"merge/seed"`` or the CommonRoad file and frame).
+        hist_xy: ``(N, H, 2)`` [m] history, the last frame is the start.
+        hist_heading: ``(N, H)`` [rad].
+        hist_speed: ``(N, H)`` [m/s].
+        hist_valid: ``(N, H)`` bool (every agent is valid at the start frame).
+        length: ``(N,)`` [m].
+        width: ``(N,)`` [m].
+        agent_id: ``(N,)`` int64 ids in the log.
+        fut_xy: ``(N, F, 2)`` [m] logged future at the simulation step (``F`` may be 0).
+        fut_heading: ``(N, F)`` [rad].
+        fut_speed: ``(N, F)`` [m/s].
+        fut_valid: ``(N, F)`` bool.
+        lane_xysc: ``(M, P, 4)`` lane points and heading sin / cos.
+        lane_width: ``(M,)`` [m].
+        lane_relation: ``(M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
+        lane_id: ``(M,)`` int64.
+        lane_source_id: ``(M,)`` int64.
+        goal_m: progress that counts as success [m].
+    """
+
+    name: str
+    hist_xy: np.ndarray
+    hist_heading: np.ndarray
+    hist_speed: np.ndarray
+    hist_valid: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    agent_id: np.ndarray
+    fut_xy: np.ndarray
+    fut_heading: np.ndarray
+    fut_speed: np.ndarray
+    fut_valid: np.ndarray
+    lane_xysc: np.ndarray
+    lane_width: np.ndarray
+    lane_relation: np.ndarray
+    lane_id: np.ndarray
+    lane_source_id: np.ndarray
+    goal_m: float
+
+    @property
+    def num_agents(self) -> int:
+        """``N``."""
+        return self.hist_valid.shape[0]
+
+
+def start_from_recording(
+    rec: Recording,
+    ego: int,
+    frame: int,
+    *,
+    num_agents: int,
+    num_hist: int,
+    num_fut: int,
+    step: int,
+    agent_radius: float = 60.0,
+    goal_m: float | None = None,
+) -> Start:
+    """Cut a :class:`Start` out of a log.
+
+    Args:
+        rec: the log.
+        ego: the ego's row in the log; valid at ``frame``.
+        frame: start frame (log steps).
+        num_agents: at most this many agents, ego included, nearest first.
+        num_hist: history frames including the start.
+        num_fut: logged future frames kept (padded invalid past the log's end).
+        step: log steps per simulation step.
+        agent_radius: agents farther than this from the ego are left out [m].
+        goal_m: success progress; ``None`` takes :data:`GOAL_FRACTION_NGSIM` times the
+            logged ego's path length over the future frames.
+
+    Returns:
+        The start.
+
+    Raises:
+        ValueError: if the ego is not valid at ``frame``.
+    """
+    if not rec.valid[ego, frame]:
+        raise ValueError(f"{rec.name}: ego {ego} is not valid at frame {frame}")
+    here = rec.valid[:, frame]
+    d = np.linalg.norm(rec.xy[:, frame] - rec.xy[ego, frame], axis=-1)
+    cand = np.flatnonzero(here & (d <= agent_radius))
+    cand = cand[np.argsort(d[cand], kind="stable")]
+    rows = np.concatenate([[ego], cand[cand != ego]])[:num_agents]
+    frames = frame + np.arange(-(num_hist - 1), num_fut + 1) * step
+    inside = (frames >= 0) & (frames < rec.num_steps)
+    fr = np.clip(frames, 0, rec.num_steps - 1)
+    valid = rec.valid[rows][:, fr] & inside[None]
+    xy = np.where(valid[..., None], rec.xy[rows][:, fr], 0.0)
+    heading = np.where(valid, rec.heading[rows][:, fr], 0.0)
+    speed = np.where(valid, rec.speed[rows][:, fr], 0.0)
+    h = num_hist
+    if goal_m is None:
+        path = xy[0, h - 1 :]
+        ok = valid[0, h - 1 :]
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=-1)
+        seg = np.where(ok[1:] & ok[:-1], seg, 0.0)
+        goal_m = GOAL_FRACTION_NGSIM * float(seg.sum())
+    lm = rec.lane_map
+    f32 = np.float32
+    return Start(
+        name=f"{rec.name}@{frame}",
+        hist_xy=xy[:, :h].astype(f32),
+        hist_heading=heading[:, :h].astype(f32),
+        hist_speed=speed[:, :h].astype(f32),
+        hist_valid=valid[:, :h],
+        length=rec.length[rows].astype(f32),
+        width=rec.width[rows].astype(f32),
+        agent_id=rec.agent_id[rows].astype(np.int64),
+        fut_xy=xy[:, h:].astype(f32),
+        fut_heading=heading[:, h:].astype(f32),
+        fut_speed=speed[:, h:].astype(f32),
+        fut_valid=valid[:, h:],
+        lane_xysc=lm.xysc().astype(f32),
+        lane_width=lm.width.astype(f32),
+        lane_relation=lm.relation.astype(np.int64),
+        lane_id=lm.lane_id.astype(np.int64),
+        lane_source_id=lm.source_id.astype(np.int64),
+        goal_m=float(goal_m),
+    )
+
+
+def commonroad_dir() -> Path:
+    """Directory of the NGSIM CommonRoad files (``$CTT_RL_COMMONROAD`` or the shared data).
+
+    Raises:
+        FileNotFoundError: naming the directories tried.
+    """
+    env = os.environ.get("CTT_RL_COMMONROAD")
+    here = Path(__file__).resolve()
+    tried = [Path(env)] if env else []
+    tried += [p / "shared" / "data" / "commonroad" for p in here.parents]
+    for p in tried:
+        if p.is_dir() and any(p.glob("*.xml")):
+            return p
+    raise FileNotFoundError(
+        "no CommonRoad files for the ngsim scenario; set CTT_RL_COMMONROAD to a directory of "
+        f"CommonRoad .xml files (looked in: {', '.join(str(p) for p in tried)})"
+    )
+
+
+@functools.lru_cache(maxsize=32)
+def _load_log(path: str) -> Recording:
+    from ctt_rl.data.commonroad import load_commonroad
+
+    return load_commonroad(path)
+
+
+def _ngsim_logs(min_steps: int) -> list[str]:
+    files = sorted(str(p) for p in commonroad_dir().glob("*.xml"))
+    return [f for f in files if _load_log(f).num_steps >= min_steps]
+
+
+def sample_start(
+    scenario: str,
+    rng: np.random.Generator,
+    *,
+    num_agents: int,
+    num_hist: int,
+    dt: float,
+    with_future: bool,
+    attempts: int = 8,
+) -> Start:
+    """Draw the initial traffic of one episode.
+
+    Args:
+        scenario: one of :data:`ENV_SCENARIOS`.
+        rng: the episode's generator (seeds the traffic simulation or picks the log).
+        num_agents: at most this many agents (ego included).
+        num_hist: history frames including the start.
+        dt: simulation step [s] (a multiple of the 0.1 s log step).
+        with_future: keep the logged future over the whole episode (for ``replay``;
+            highway-env scenarios then simulate the episode length too).
+        attempts: highway-env episodes tried before giving up when the ego leaves.
+
+    Returns:
+        The start.
+
+    Raises:
+        ValueError: on an unknown scenario.
+        RuntimeError: if no usable start was found.
+    """
+    if scenario not in SCENARIO_SPECS:
+        raise ValueError(f"unknown scenario {scenario!r}; valid: {', '.join(ENV_SCENARIOS)}")
+    spec = SCENARIO_SPECS[scenario]
+    log_dt = 0.1
+    step = round(dt / log_dt)
+    if step < 1 or abs(step * log_dt - dt) > 1e-9:
+        raise ValueError(f"dt={dt} must be a multiple of the logs' 0.1 s")
+    num_fut = math.ceil(spec.episode_sec / dt)
+    if scenario == "ngsim":
+        min_hist = (num_hist - 1) * step
+        min_steps = min_hist + 3 * round(1.0 / log_dt)  # at least 3 s of episode
+        logs = _ngsim_logs(min_steps)
+        if not logs:
+            raise RuntimeError(f"no CommonRoad log in {commonroad_dir()} has {min_steps} steps")
+        rec = _load_log(logs[int(rng.integers(len(logs)))])
+        last = rec.num_steps - 1 - 3 * round(1.0 / log_dt)
+        frame = int(rng.integers(min_hist, last + 1))
+        here = np.flatnonzero(rec.valid[:, frame] & rec.valid[:, frame - min_hist])
+        pos = rec.xy[here, frame]
+        near = (np.linalg.norm(pos[:, None] - pos[None], axis=-1) < 60.0).sum(1)
+        top = here[np.argsort(-near, kind="stable")[:3]]
+        ego = int(top[int(rng.integers(len(top)))])
+        return start_from_recording(
+            rec, ego, frame, num_agents=num_agents, num_hist=num_hist, num_fut=num_fut, step=step
+        )
+    for _ in range(attempts):
+        seed = int(rng.integers(2**62))
+        lead = spec.warmup_sec + (num_hist - 1) * dt
+        duration = lead + (spec.episode_sec + dt if with_future else dt)
+        rec, _ = simulate_episode(scenario, seed, TrafficConfig(duration=duration))
+        frame = round(lead / log_dt)
+        if rec.ego is not None and frame < rec.num_steps and rec.valid[rec.ego, frame]:
+            return start_from_recording(
+                rec,
+                rec.ego,
+                frame,
+                num_agents=num_agents,
+                num_hist=num_hist,
+                num_fut=num_fut if with_future else 0,
+                step=step,
+                goal_m=spec.goal_m,
+            )
+    raise RuntimeError(f"{scenario}: no episode kept its ego for {attempts} attempts")

@@ -1,0 +1,257 @@
+"""The Gymnasium, vector, SB3 and PettingZoo environments over the batched driving core,
+with the shipped CTT as traffic: API checks, seeded determinism, reactivity on a
+hand-built road, mode consistency and clear errors."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from helpers import straight_road_start
+
+import ctt_rl  # noqa: F401  (registers the ids)
+from ctt_rl.envs import ENV_IDS, parallel_env
+from ctt_rl.envs.core import ACTION_TYPES, REWARD_TERMS, DrivingCore, EnvConfig, InvalidActionError
+from ctt_rl.envs.gym_env import shared_model
+
+torch.set_num_threads(1)
+
+# small but real: the shipped checkpoint, fewer agents and modes than the defaults
+FAST = {"num_agents": 8, "num_modes": 2}
+# warnings check_env may raise that are about its own heuristics, not our env
+WHITELIST: tuple[str, ...] = ()
+
+
+def _random_action(env, obs, rng: np.random.Generator):
+    if env.unwrapped.cfg.action_type == "mode":
+        mask = env.unwrapped.action_masks()
+        return int(rng.choice(np.flatnonzero(mask)))
+    if env.unwrapped.cfg.action_type == "meta":
+        return int(rng.integers(5))
+    return rng.uniform(-1, 1, size=2).astype(np.float32)
+
+
+@pytest.mark.parametrize("action_type", ACTION_TYPES)
+@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
+def test_check_env_every_id_and_action_type(env_id: str, action_type: str) -> None:
+    # check_env samples its step action before a reset, so a mode that is feasible in the
+    # previous scene may be masked in the next: mode envs replace it (and count it)
+    kw = {"infeasible": "replace"} if action_type == "mode" else {}
+    env = gym.make(env_id, action_type=action_type, render_mode="rgb_array", **FAST, **kw)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, skip_render_check=False)
+    bad = [str(w.message) for w in caught if not any(s in str(w.message) for s in WHITELIST)]
+    assert not bad, bad
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[-1] == 3
+    env.close()
+
+
+def test_unknown_keyword_lists_the_valid_ones() -> None:
+    with pytest.raises(TypeError, match=r"unknown keyword argument\(s\) trafic.*valid:.*traffic"):
+        gym.make("ctt_rl/Highway-v0", trafic="idm")
+    with pytest.raises(ValueError, match="unknown traffic 'rule'"):
+        gym.make("ctt_rl/Highway-v0", traffic="rule")
+    with pytest.raises(ValueError, match="unknown action_type"):
+        gym.make("ctt_rl/Highway-v0", action_type="steer")
+
+
+def test_masked_mode_action_is_rejected_with_a_clear_error() -> None:
+    env = gym.make("ctt_rl/Merge-v0", traffic="idm", **FAST)
+    env.reset(seed=0)
+    mask = env.unwrapped.action_masks()
+    assert mask.any() and not mask.all()  # some modes are infeasible
+    with pytest.raises(InvalidActionError, match="masked"):
+        env.step(int(np.flatnonzero(~mask)[0]))
+    with pytest.raises(InvalidActionError, match=r"\[0, 9\)"):
+        env.step(9)
+
+
+def _rollout_single(env_id: str, seed: int, steps: int, **kw) -> list[np.ndarray]:
+    env = gym.make(env_id, **kw)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(steps):
+        obs, r, term, trunc, info = env.step(_random_action(env, obs, rng))
+        out.append(np.concatenate([obs["ego"], obs["agents"].ravel(), [r]]))
+        if term or trunc:
+            obs, _ = env.reset()
+    return out
+
+
+def test_single_rollouts_repeat_exactly_from_the_same_seed() -> None:
+    kw = {"action_type": "control", "traffic": "ctt", **FAST}
+    a = _rollout_single("ctt_rl/Highway-v0", 7, 200, **kw)
+    b = _rollout_single("ctt_rl/Highway-v0", 7, 200, **kw)
+    c = _rollout_single("ctt_rl/Highway-v0", 8, 20, **kw)
+    assert len(a) == 200
+    np.testing.assert_array_equal(np.stack(a), np.stack(b))
+    assert not np.array_equal(np.stack(a[:20]), np.stack(c))
+
+
+def _rollout_vec(seed: int, steps: int) -> np.ndarray:
+    env = gym.make_vec(
+        "ctt_rl/Merge-v0",
+        num_envs=2,
+        vectorization_mode="vector_entry_point",
+        action_type="control",
+        **FAST,
+    )
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(steps):
+        a = rng.uniform(-1, 1, size=(2, 2)).astype(np.float32)
+        obs, r, term, trunc, info = env.step(a)
+        out.append(np.concatenate([obs["ego"].ravel(), r]))
+    return np.stack(out)
+
+
+def test_batched_rollouts_repeat_exactly_from_the_same_seed() -> None:
+    a, b = _rollout_vec(3, 200), _rollout_vec(3, 200)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (200, 2 * 8 + 2)
+
+
+def test_vector_env_autoresets_on_the_next_step() -> None:
+    env = gym.make_vec(
+        "ctt_rl/Highway-v0",
+        num_envs=2,
+        vectorization_mode="vector_entry_point",
+        action_type="meta",
+        traffic="idm",
+        episode_sec=2.0,
+    )
+    env.reset(seed=0)
+    ends = []
+    rewards = []
+    for _ in range(5):
+        _, r, term, trunc, info = env.step(np.array([1, 1]))
+        ends.append(term | trunc)
+        rewards.append(r)
+    # 2 s episodes of 1 s decisions: end at step 2, reset at step 3 (reward 0), end at 5
+    assert ends[1].all() and not ends[2].any() and not ends[3].any() and ends[4].all()
+    assert (rewards[2] == 0).all() and (rewards[3] != 0).all()
+    assert set(info["reward_terms"]) == set(REWARD_TERMS)
+
+
+def test_info_holds_named_reward_terms_and_metrics() -> None:
+    env = gym.make("ctt_rl/Roundabout-v0", action_type="mode", **FAST)
+    obs, _ = env.reset(seed=1)
+    action = int(np.argmax(obs["mode_prior"]))
+    obs, r, term, trunc, info = env.step(action)
+    assert set(info["reward_terms"]) == set(REWARD_TERMS)
+    weights = env.unwrapped.cfg.reward.as_dict()
+    assert r == pytest.approx(sum(weights[k] * v for k, v in info["reward_terms"].items()), 1e-5)
+    m = info["metrics"]
+    for key in ("collision", "off_road", "success", "progress_m", "jerk", "min_ttc"):
+        assert key in m
+    assert m["progress_m"] > 0 and m["chosen_mode"] == action and m["decisions"] == 1
+    assert m["mode_consistent"] in (True, False)
+
+
+def test_ctt_traffic_reacts_to_a_braking_ego_and_replay_does_not() -> None:
+    """The ego brakes hard in front of a follower on a straight two-lane road.
+
+    Under ``replay`` the follower keeps its logged 15 m/s and runs into the ego; the
+    CTT-driven follower sees the ego decelerate (it re-plans from the history every
+    second) and avoids it (the shipped checkpoint swerves into the free lane).
+    """
+    start = straight_road_start([(45.0, 0.0, 15.0), (5.0, 0.0, 15.0)])
+    result = {}
+    for traffic in ("ctt", "replay"):
+        cfg = EnvConfig(action_type="control", traffic=traffic, num_agents=2, mode_temperature=0)
+        core = DrivingCore(cfg, 1, model=shared_model(None))
+        core.reset([np.random.default_rng(0)], starts=[start])
+        path = []
+        for _ in range(30):  # 6 s: the ego stops after 2.5 s, replay hits it at 4.6 s
+            core.step(np.array([[[-0.6, 0.0]]], dtype=np.float32))
+            path.append(core.state.xy[0, 1].numpy().copy())
+        result[traffic] = (bool(core.state.crashed[0, 0]), np.stack(path))
+    crashed_replay, path_replay = result["replay"]
+    crashed_ctt, path_ctt = result["ctt"]
+    assert crashed_replay
+    assert not crashed_ctt
+    # the CTT follower left its logged path (it reacted), by more than a metre
+    assert np.abs(path_ctt - path_replay).max() > 1.0
+
+
+def test_mode_actions_are_executed_consistently() -> None:
+    """A chosen (feasible) mode gives an ego trajectory with its factors in >= 95 % of
+    decisions, on a fixed seed set with the shipped checkpoint."""
+    rng = np.random.default_rng(0)
+    total = consistent = 0
+    for scenario in ("highway", "merge", "roundabout", "intersection"):
+        core = DrivingCore(
+            EnvConfig(scenario=scenario, action_type="mode", num_modes=2),
+            3,
+            model=shared_model(None),
+        )
+        core.reset([np.random.default_rng(s) for s in range(3)])
+        for _ in range(4):
+            masks = core.action_masks()[:, 0]
+            a = np.array([rng.choice(np.flatnonzero(m)) for m in masks])[:, None]
+            live = ~core.scene_done.numpy()
+            core.step(a)
+            ok = core.metrics()["mode_consistent"][:, 0]
+            total += int(live.sum())
+            consistent += int((ok & live).sum())
+    assert total >= 40
+    assert consistent / total >= 0.95, (consistent, total)
+
+
+@pytest.mark.parametrize("action_type", ["mode", "meta"])
+def test_pettingzoo_parallel_api(action_type: str) -> None:
+    from pettingzoo.test import parallel_api_test
+
+    env = parallel_env(scenario="merge", num_controlled=2, action_type=action_type, **FAST)
+    parallel_api_test(env, num_cycles=6)  # samples mode actions with info["action_mask"]
+
+
+@pytest.mark.parametrize("action_type", ["mode", "meta"])
+def test_pettingzoo_parallel_seed_test(action_type: str) -> None:
+    from pettingzoo.test import parallel_seed_test
+
+    parallel_seed_test(
+        lambda: parallel_env(scenario="merge", num_controlled=2, action_type=action_type, **FAST),
+        num_cycles=4,
+    )
+
+
+def test_pettingzoo_mode_rollouts_repeat() -> None:
+    runs = []
+    for _ in range(2):
+        env = parallel_env(scenario="merge", num_controlled=2, action_type="mode", **FAST)
+        obs, infos = env.reset(seed=5)
+        rng = np.random.default_rng(5)
+        trace = []
+        for _ in range(4):
+            if not env.agents:
+                break
+            acts = {a: int(rng.choice(np.flatnonzero(infos[a]["action_mask"]))) for a in env.agents}
+            obs, rew, term, trunc, infos = env.step(acts)
+            trace.append(np.concatenate([np.r_[rew[a]] for a in sorted(rew)]))
+            trace.append(np.concatenate([obs[a]["ego"] for a in sorted(obs)]))
+        runs.append(np.concatenate(trace))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_sb3_vec_env_runs_ppo() -> None:
+    from stable_baselines3 import PPO
+
+    from ctt_rl.envs.sb3 import CTTVecEnv
+
+    venv = CTTVecEnv(num_envs=2, seed=0, scenario="highway", action_type="meta", traffic="idm")
+    model = PPO("MultiInputPolicy", venv, n_steps=8, batch_size=8, n_epochs=1, seed=0)
+    model.learn(16)
+    obs = venv.reset()
+    assert obs["ego"].shape == (2, 8)
+    masks = venv.env_method("action_masks")
+    assert len(masks) == 2 and masks[0].shape == (5,)
