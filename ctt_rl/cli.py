@@ -180,6 +180,18 @@ def _cmd_eval_ctt(args: argparse.Namespace) -> int:
     return run_from_args(args)
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from ctt_rl.train.bench_env import run_from_args
+
+    return run_from_args(args)
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from ctt_rl.train.render_env import run_from_args
+
+    return run_from_args(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ctt-rl``."""
     from ctt_rl.data.highway import SCENARIOS
@@ -238,6 +250,17 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval-ctt", help="evaluate a CTT checkpoint against the baselines")
     add_eval_arguments(e)
     e.set_defaults(fn=_cmd_eval_ctt)
+
+    from ctt_rl.train.bench_env import add_arguments as add_bench_arguments
+    from ctt_rl.train.render_env import add_arguments as add_render_arguments
+
+    b = sub.add_parser("bench", help="environment throughput vs highway-env; --soak test")
+    add_bench_arguments(b)
+    b.set_defaults(fn=_cmd_bench)
+
+    r = sub.add_parser("render", help="play one episode with a policy and write a GIF")
+    add_render_arguments(r)
+    r.set_defaults(fn=_cmd_render)
     return p
 
 

@@ -133,6 +133,11 @@ class EnvConfig:
         mode_temperature: traffic scene modes are drawn with probability
             ``softmax(log p / T)``; ``0`` takes the most likely one.
         max_lanes: lane segments given to the CTT per scene.
+        sim_lanes: lane segments the simulator works with per scene: the ones nearest to
+            the agents now and where they will be in 1-2 s at their current velocity,
+            re-chosen every ``replan_sec`` (off-road, lane keeping and observations use
+            them; a 3 km highway has 240 segments, and projecting every car onto all of
+            them every step dominated the step time).
         obs_agents: agents in the observation (nearest first).
         obs_lanes: lanes in the observation (nearest first).
         obs_lane_points: points per observed lane.
@@ -170,6 +175,7 @@ class EnvConfig:
     relevant_radius: float = 40.0
     mode_temperature: float = 1.0
     max_lanes: int = 32
+    sim_lanes: int = 48
     obs_agents: int = 8
     obs_lanes: int = 6
     obs_lane_points: int = 8
@@ -201,7 +207,14 @@ class EnvConfig:
         for name in ("dt", "decision_sec", "replan_sec", "obs_range", "consistency_tol"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EnvConfig.{name} must be positive")
-        for name in ("num_modes", "lane_options", "obs_agents", "obs_lanes", "max_lanes"):
+        for name in (
+            "num_modes",
+            "lane_options",
+            "obs_agents",
+            "obs_lanes",
+            "max_lanes",
+            "sim_lanes",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"EnvConfig.{name} must be >= 1")
         if self.infeasible not in ("raise", "replace"):
@@ -345,22 +358,19 @@ class DrivingCore:
             )
         if indices:
             self._gen.manual_seed(int(rngs[0].integers(2**62)))
-        fresh = self._initial_state()
         mask = torch.zeros(self.num_envs, dtype=torch.bool)
         mask[indices] = True
+        old_window = getattr(self, "sim_lanes", None)
+        fresh = self._initial_state()
         if self.state is None:
             self._alloc(fresh)
             self.state = fresh
         else:
-            old = self.state
-            if old.num_lanes != fresh.num_lanes:  # a new map: every scene's lanes re-padded
-                old = old.replace(
-                    lane_xy=fresh.lane_xy,
-                    lane_width=fresh.lane_width,
-                    lane_valid=fresh.lane_valid,
-                    lane_relation=fresh.lane_relation,
-                )
-            self.state = old.where(mask, fresh)
+            assert old_window is not None
+            # other scenes keep their lane window (same global map indices, maps padded)
+            self.sim_lanes = torch.where(mask[:, None], self.sim_lanes, old_window)
+            ok = torch.where(mask[:, None], fresh.lane_valid, self.state.lane_valid)
+            self.state = self._apply_window(self.state.where(mask, fresh), self.sim_lanes, ok)
         self._reset_buffers(mask)
         self.render_info = None
         self._prepare_decision()
@@ -395,7 +405,16 @@ class DrivingCore:
             lane_width[i, :ml] = torch.as_tensor(s.lane_width)
             lane_valid[i, :ml] = True
             rel[i, :ml, :ml] = torch.as_tensor(s.lane_relation)
-        self.lane_xysc = lane_xysc
+        self.map_xysc, self.map_width, self.map_valid, self.map_relation = (
+            lane_xysc,
+            lane_width,
+            lane_valid,
+            rel,
+        )
+        idx, ok = self._window(xy, heading, speed, valid)
+        self.sim_lanes = idx
+        rows = torch.arange(b)[:, None]
+        self.lane_xysc = lane_xysc[rows, idx]
         state = SimState.create(
             xy,
             heading,
@@ -403,13 +422,70 @@ class DrivingCore:
             length=length,
             width=width,
             valid=valid,
-            lane_xy=lane_xysc[..., :2].contiguous(),
-            lane_width=lane_width,
-            lane_valid=lane_valid,
-            lane_relation=rel,
+            lane_xy=self.lane_xysc[..., :2].contiguous(),
+            lane_width=lane_width[rows, idx],
+            lane_valid=ok,
+            lane_relation=self._window_relation(idx, ok),
             config=self.sim_cfg,
         )
         return state
+
+    # ------------------------------------------------------------------ lane window
+    def _window(
+        self, xy: torch.Tensor, heading: torch.Tensor, speed: torch.Tensor, valid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ``sim_lanes`` map lanes nearest to the agents now, in 1 s and in 2 s.
+
+        Returns:
+            ``(index (B, L) int64 into the full map, valid (B, L) bool)``; maps with fewer
+            lanes are padded with invalid entries.
+        """
+        b, mf, p = self.map_xysc.shape[:3]
+        lw = self.cfg.sim_lanes
+        vel = speed.clamp_min(0)[..., None] * torch.stack([heading.cos(), heading.sin()], -1)
+        anchors = torch.cat([xy, xy + vel, xy + 2 * vel], 1)  # (B, 3N, 2)
+        ok = valid.repeat(1, 3)
+        if mf == 0:
+            return torch.zeros(b, lw, dtype=torch.int64), torch.zeros(b, lw, dtype=torch.bool)
+        d = torch.cdist(self.map_xysc[..., :2].reshape(b, mf * p, 2), anchors)
+        d = torch.where(ok[:, None], d, math.inf).amin(-1).view(b, mf, p).amin(-1)
+        d = torch.where(self.map_valid, d, math.inf)
+        if mf < lw:
+            d = torch.cat([d, torch.full((b, lw - mf), math.inf)], 1)
+        order = torch.argsort(d, dim=-1, stable=True)[:, :lw]
+        found = torch.isfinite(d.gather(1, order))
+        return torch.where(found, order, 0).clamp_max(mf - 1), found
+
+    def _window_relation(self, idx: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+        rows = torch.arange(idx.shape[0])[:, None, None]
+        rel = self.map_relation[rows, idx[:, :, None], idx[:, None, :]]
+        return torch.where(ok[:, :, None] & ok[:, None], rel, 0)
+
+    def _apply_window(self, st: SimState, idx: torch.Tensor, ok: torch.Tensor) -> SimState:
+        """``st`` with the lanes ``idx`` of the full map (and :attr:`lane_xysc` set)."""
+        rows = torch.arange(idx.shape[0])[:, None]
+        self.lane_xysc = self.map_xysc[rows, idx]
+        return st.replace(
+            lane_xy=self.lane_xysc[..., :2].contiguous(),
+            lane_width=self.map_width[rows, idx],
+            lane_valid=ok,
+            lane_relation=self._window_relation(idx, ok),
+        )
+
+    def _refresh_window(self) -> None:
+        """Re-choose every scene's lane window; carry lane indices over (module doc)."""
+        st = self.state
+        assert st is not None
+        old = self.sim_lanes
+        idx, ok = self._window(st.xy, st.heading, st.speed, st.valid)
+        self.sim_lanes = idx
+        self.state = self._apply_window(st, idx, ok)
+        self.window_age.zero_()
+        near, _ = self._aligned_lane(self.state)
+        for name in ("cur_lane", "meta_lane"):
+            g = old.gather(1, getattr(self, name))  # (B, k) global index
+            match = (idx[:, None, :] == g[..., None]) & ok[:, None]
+            setattr(self, name, torch.where(match.any(-1), match.float().argmax(-1), near))
 
     def _alloc(self, fresh: SimState) -> None:
         """Allocate the per-scene buffers (once, at the first reset)."""
@@ -448,6 +524,7 @@ class DrivingCore:
         self.replaced = z(b, k)
         self.idm_speed = z(b, n)
         self._done_before = z(b, k, dtype=torch.bool)
+        self.window_age = z(b, dtype=torch.int64)
         self._last_consistent: torch.Tensor | None = None
         self._last_mode: np.ndarray | None = None
 
@@ -469,6 +546,7 @@ class DrivingCore:
             self.goal[i] = s.goal_m
         m = mask
         self.ep_t[m] = 0
+        self.window_age[m] = 0
         self.done[m] = False
         self.scene_done[m] = False
         self.since_replan[m] = self.cfg.replan_steps  # re-plan at the first step
@@ -947,7 +1025,7 @@ class DrivingCore:
             chosen_mode = (self._chosen["lane_slot"] * 3 + self._chosen["h_slot"]).numpy()
             local = final[:, :k]
             self.render_info = {
-                "target_lane": self.scene_lanes.gather(1, local).numpy(),
+                "target_lane": self.sim_lanes.gather(1, self.scene_lanes.gather(1, local)).numpy(),
                 "relevant": rel.numpy().copy(),
                 "homotopy": self._chosen["h_slot"].numpy().copy(),
             }
@@ -1021,6 +1099,9 @@ class DrivingCore:
             "metrics": self.metrics(),
         }
         terminated = self.done.numpy().copy()
+        self.window_age += cfg.decision_steps
+        if bool((self.window_age >= cfg.replan_steps).any()):
+            self._refresh_window()
         self._prepare_decision()
         return self.observe(), reward.numpy(), terminated, truncated.numpy(), info
 

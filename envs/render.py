@@ -57,10 +57,10 @@ def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0)
     ax.set_facecolor("#f4f4f0")
     ax.set_xticks([])
     ax.set_yticks([])
-    lanes = st.lane_xy[i].numpy()
-    lane_ok = st.lane_valid[i].numpy()
+    lanes = core.map_xysc[i, ..., :2].numpy()  # the whole map, not the simulator's window
+    lane_ok = core.map_valid[i].numpy()
     pt_per_m = size / (2 * view) * 72 / 100  # line widths are in points
-    lane_w = st.lane_width[i].numpy()
+    lane_w = core.map_width[i].numpy()
     for m in np.flatnonzero(lane_ok):
         lw = float(lane_w[m]) * pt_per_m
         ax.plot(lanes[m, :, 0], lanes[m, :, 1], color="#b0b0b0", lw=lw, solid_capstyle="butt")

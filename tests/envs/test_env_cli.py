@@ -1,0 +1,49 @@
+"""``ctt-rl render`` and ``ctt-rl bench`` on tiny settings (the full runs are benchmarks)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from ctt_rl.cli import main
+from ctt_rl.train.bench_env import ctt_call_flops, our_rate, soak
+
+torch.set_num_threads(1)
+
+
+def test_render_writes_a_gif(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "merge.gif"
+    rc = main(
+        ["render", "--env", "ctt_rl/Merge-v0", "--policy", "greedy", "--out", str(out)]
+        + ["--max-decisions", "3"]
+    )
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["frames"] == 4 and res["decisions"] == 3
+    with Image.open(out) as im:
+        assert im.n_frames == 4 and im.size == (480, 480)
+
+
+def test_render_refuses_bad_policies(tmp_path: Path, capsys) -> None:
+    base = ["render", "--env", "ctt_rl/Highway-v0", "--out", str(tmp_path / "x.gif")]
+    assert main([*base, "--policy", "greedy", "--action-type", "meta"]) == 2
+    assert "needs action_type='mode'" in capsys.readouterr().err
+    assert main([*base, "--policy", "nope.zip"]) == 2
+    assert "no such policy checkpoint" in capsys.readouterr().err
+
+
+def test_bench_pieces_measure_something() -> None:
+    r = our_rate("merge", "idm", 2, seconds=0.5)
+    assert r["sim_s_per_s"] > 0 and r["decisions"] >= 2
+    f = ctt_call_flops(b=2, repeats=1)
+    assert f["gflop"] > 0 and f["achieved_gflops"] > 0 and f["matmul_gflops"] > 0
+
+
+def test_soak_counts_non_finite_values_and_memory() -> None:
+    res = soak(steps=64, b=4, scenario="merge", progress=False)
+    assert res["steps"] == 64 and res["non_finite"] == 0
+    assert np.isfinite(res["rss_growth"])

@@ -1,0 +1,273 @@
+"""Environment throughput benchmark and soak test (``ctt-rl bench``).
+
+Throughput: simulated seconds per wall-clock second of our batched environments
+(``B = 1`` and ``B = 64`` scenes of 16 agents, ``ctt`` and ``idm`` traffic, trajectory
+actions at one decision per simulated second, the CTT re-planning once per simulated
+second) and, in the same process, of highway-env's own environments with random
+actions, plus the ratios. The CTT call is also measured in FLOPs
+(``torch.utils.flop_counter``) and achieved GFLOP/s against a dense float32 matmul timed
+here, so the numbers say how close to the machine's limit the model runs.
+
+Soak (``--soak``): ``--soak-steps`` environment steps (scene-steps) with CTT traffic,
+counting non-finite observations / rewards and the resident-memory growth from the first
+to the last 10 % of the run.
+
+``python -m ctt_rl.train.bench_env --json`` is the same as ``ctt-rl bench --json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+__all__ = ["bench", "ctt_call_flops", "highway_env_rate", "main", "our_rate", "soak"]
+
+HIGHWAY_ENV_IDS = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
+
+
+def _core(scenario: str, traffic: str, b: int, action_type: str = "trajectory") -> Any:
+    from ctt_rl.envs.core import DrivingCore, EnvConfig
+    from ctt_rl.envs.gym_env import shared_model
+
+    cfg = EnvConfig(
+        scenario=scenario, action_type=action_type, traffic=traffic, num_agents=16, num_modes=3
+    )
+    model = shared_model(None) if traffic == "ctt" or action_type == "mode" else None
+    return DrivingCore(cfg, b, model=model)
+
+
+def _actions(core: Any, rng: np.random.Generator) -> np.ndarray:
+    b, k = core.num_envs, core.k
+    at = core.cfg.action_type
+    if at == "mode":
+        m = core.action_masks()
+        return np.array([[rng.choice(np.flatnonzero(m[i, j])) for j in range(k)] for i in range(b)])
+    if at == "meta":
+        return rng.integers(0, 5, size=(b, k))
+    return rng.uniform(-1, 1, size=(b, k, 2)).astype(np.float32)
+
+
+def our_rate(
+    scenario: str, traffic: str, b: int, seconds: float, action_type: str = "trajectory"
+) -> dict[str, float]:
+    """Simulated seconds per wall second of ``b`` scenes (resets excluded from timing).
+
+    Returns:
+        ``{"sim_s_per_s", "decisions", "wall_s"}``.
+    """
+    core = _core(scenario, traffic, b, action_type)
+    rng = np.random.default_rng(0)
+    core.reset([np.random.default_rng(i) for i in range(b)])
+    sim = wall = 0.0
+    decisions = 0
+    per = core.cfg.decision_steps * core.cfg.dt
+    while wall < seconds:
+        done = core.scene_done.numpy()
+        if done.any():
+            idx = list(np.flatnonzero(done))
+            core.reset([np.random.default_rng(1000 + decisions + i) for i in idx], idx)
+        a = _actions(core, rng)
+        t = time.perf_counter()
+        core.step(a)
+        wall += time.perf_counter() - t
+        sim += per * b
+        decisions += b
+    return {"sim_s_per_s": sim / wall, "decisions": decisions, "wall_s": wall}
+
+
+def highway_env_rate(env_id: str, seconds: float) -> float:
+    """Simulated seconds per wall second of a highway-env environment, random actions."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers its ids)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make(env_id)
+        env.reset(seed=0)
+        per = 1.0 / env.unwrapped.config["policy_frequency"]
+        sim = wall = 0.0
+        while wall < seconds:
+            t = time.perf_counter()
+            _, _, term, trunc, _ = env.step(env.action_space.sample())
+            wall += time.perf_counter() - t
+            sim += per
+            if term or trunc:
+                env.reset()
+        env.close()
+    return sim / wall
+
+
+def ctt_call_flops(b: int = 64, repeats: int = 3) -> dict[str, float]:
+    """FLOPs and GFLOP/s of one traffic CTT call (``B`` scenes of 16 agents, 32 lanes).
+
+    Returns:
+        ``{"gflop", "seconds", "achieved_gflops", "matmul_gflops"}``; the matmul is a
+        dense float32 ``2048 × 2048`` product timed in the same process.
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    core = _core("highway", "ctt", b)
+    core.reset([np.random.default_rng(i) for i in range(b)])
+    batch = core.scene_batch()
+    model = core.model
+    with torch.no_grad():
+        with FlopCounterMode(display=False) as counter:
+            model.predict(batch, num_modes=core.cfg.num_modes)
+        flops = counter.get_total_flops()
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            model.predict(batch, num_modes=core.cfg.num_modes)
+            times.append(time.perf_counter() - t)
+    sec = min(times)
+    n = 2048
+    x, y = torch.randn(n, n), torch.randn(n, n)
+    x @ y
+    mt = []
+    for _ in range(5):
+        t = time.perf_counter()
+        x @ y
+        mt.append(time.perf_counter() - t)
+    return {
+        "gflop": flops / 1e9,
+        "seconds": sec,
+        "achieved_gflops": flops / 1e9 / sec,
+        "matmul_gflops": 2 * n**3 / 1e9 / min(mt),
+    }
+
+
+def _profile(scenario: str, traffic: str, b: int, decisions: int = 3) -> list[dict[str, Any]]:
+    """Top operators of a few decisions (``torch.profiler``), by self CPU time."""
+    from torch.profiler import ProfilerActivity, profile
+
+    core = _core(scenario, traffic, b)
+    rng = np.random.default_rng(0)
+    core.reset([np.random.default_rng(i) for i in range(b)])
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(decisions):
+            core.step(_actions(core, rng))
+    rows = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in rows) or 1
+    return [
+        {"op": e.key, "self_cpu_share": round(e.self_cpu_time_total / total, 3)} for e in rows[:8]
+    ]
+
+
+def bench(seconds: float = 10.0, scenario: str = "highway", profile: bool = True) -> dict:
+    """The throughput report (module doc)."""
+    ours = {}
+    for traffic in ("ctt", "idm"):
+        for b in (1, 64):
+            ours[f"{traffic}_b{b}"] = our_rate(scenario, traffic, b, seconds)["sim_s_per_s"]
+    hwy = {eid: highway_env_rate(eid, seconds) for eid in HIGHWAY_ENV_IDS}
+    base = hwy["highway-fast-v0"]
+    out: dict[str, Any] = {
+        "scenario": scenario,
+        "ours": ours,
+        "highway_env": hwy,
+        "ratios_vs_highway_fast": {k: v / base for k, v in ours.items()},
+        "ctt_call": ctt_call_flops(),
+        "torch_threads": torch.get_num_threads(),
+    }
+    if profile:
+        out["profile"] = {
+            "ctt_b64": _profile(scenario, "ctt", 64),
+            "idm_b64": _profile(scenario, "idm", 64),
+        }
+    return out
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def soak(
+    steps: int = 100_000, b: int = 64, scenario: str = "highway", progress: bool = True
+) -> dict[str, Any]:
+    """``steps`` scene-steps (one simulation step each: ``control`` actions) with CTT traffic.
+
+    Returns:
+        ``{"steps", "non_finite", "rss_first_mb", "rss_last_mb", "rss_growth", "wall_s"}``;
+        the RSS figures are means over the first and the last 10 % of the run.
+    """
+    core = _core(scenario, "ctt", b, action_type="control")
+    rng = np.random.default_rng(0)
+    core.reset([np.random.default_rng(i) for i in range(b)])
+    iters = max(1, steps // b)
+    tenth = max(1, iters // 10)
+    rss: list[int] = []
+    bad = 0
+    episodes = 0
+    t0 = time.perf_counter()
+    for it in tqdm(range(iters), desc="soak", unit="step", disable=not progress):
+        done = core.scene_done.numpy()
+        if done.any():
+            idx = list(np.flatnonzero(done))
+            core.reset([np.random.default_rng(10_000 + episodes + i) for i in idx], idx)
+            episodes += len(idx)
+        obs, reward, _, _, _ = core.step(_actions(core, rng))
+        bad += int(sum((~np.isfinite(v)).sum() for v in obs.values()))
+        bad += int((~np.isfinite(reward)).sum())
+        if it < tenth or it >= iters - tenth:
+            rss.append(_rss_bytes())
+    first = float(np.mean(rss[:tenth]))
+    last = float(np.mean(rss[-tenth:]))
+    return {
+        "steps": iters * b,
+        "episodes": episodes,
+        "non_finite": bad,
+        "rss_first_mb": first / 2**20,
+        "rss_last_mb": last / 2**20,
+        "rss_growth": last / first - 1,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ctt-rl bench``."""
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--seconds", type=float, default=10.0, help="wall seconds per measurement")
+    p.add_argument("--scenario", default="highway")
+    p.add_argument("--no-profile", action="store_true")
+    p.add_argument("--soak", action="store_true", help="run the soak test instead")
+    p.add_argument("--soak-steps", type=int, default=100_000)
+    p.add_argument("--soak-envs", type=int, default=64)
+    p.add_argument("--threads", type=int, default=None, help="torch threads")
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run as parsed; print JSON (``--json``) or a short table."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.soak:
+        res = soak(args.soak_steps, args.soak_envs, args.scenario, progress=not args.json)
+    else:
+        res = bench(args.seconds, args.scenario, profile=not args.no_profile)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(json.dumps(res, indent=2))
+    if args.soak and (res["non_finite"] or res["rss_growth"] >= 0.05):
+        return 1
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m ctt_rl.train.bench_env``."""
+    p = argparse.ArgumentParser(description=__doc__)
+    add_arguments(p)
+    return run_from_args(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
