@@ -44,6 +44,7 @@ from ctt_rl.envs.sim import (
     SimConfig,
     SimState,
     lane_projection,
+    near_lane_projection,
     point_along_polyline,
     step,
     track_trajectory,
@@ -447,8 +448,10 @@ class DrivingCore:
         ok = valid.repeat(1, 3)
         if mf == 0:
             return torch.zeros(b, lw, dtype=torch.int64), torch.zeros(b, lw, dtype=torch.bool)
-        d = torch.cdist(self.map_xysc[..., :2].reshape(b, mf * p, 2), anchors)
-        d = torch.where(ok[:, None], d, math.inf).amin(-1).view(b, mf, p).amin(-1)
+        sub = self.map_xysc[:, :, :: max(1, p // 5), :2]  # every 4th point: ranking only
+        ps = sub.shape[2]
+        d = torch.cdist(sub.reshape(b, mf * ps, 2), anchors)
+        d = torch.where(ok[:, None], d, math.inf).amin(-1).view(b, mf, ps).amin(-1)
         d = torch.where(self.map_valid, d, math.inf)
         if mf < lw:
             d = torch.cat([d, torch.full((b, lw - mf), math.inf)], 1)
@@ -583,11 +586,11 @@ class DrivingCore:
         if st.num_lanes == 0:
             z = torch.zeros(st.batch_size, self.k, dtype=torch.int64)
             return z, z.bool()
-        proj = lane_projection(st.xy[:, agents], st.lane_xy)
+        proj, cand, valid = near_lane_projection(st.xy[:, agents], st.lane_xy, st.lane_valid)
         aligned = wrap_angle(proj.heading - st.heading[:, agents, None]).abs() < math.pi / 4
-        ok = aligned & st.lane_valid[:, None]
+        ok = aligned & valid
         dist = torch.where(ok, proj.distance, math.inf)
-        return dist.argmin(-1), ok.any(-1)
+        return torch.gather(cand, 2, dist.argmin(-1, keepdim=True))[..., 0], ok.any(-1)
 
     def _lane_path(
         self,

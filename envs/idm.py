@@ -21,7 +21,7 @@ import torch
 
 from ctt_rl.envs.sim import (
     SimState,
-    lane_projection,
+    near_lane_projection,
     pairwise_frame,
     point_along_polyline,
     pure_pursuit_yaw_rate,
@@ -175,7 +175,8 @@ def idm_equilibrium_gap(speed: float, params: IDMParams) -> float:
 class IDMPolicy:
     """IDM longitudinal control plus pure-pursuit lane keeping.
 
-    Lane keeping: every agent is projected onto every valid lane; among the lanes whose
+    Lane keeping: every agent is projected onto its nearest lanes
+    (:func:`~ctt_rl.envs.sim.near_lane_projection`); among the lanes whose
     heading at the projection is within ``max_lane_angle`` of the agent's heading the
     nearest is followed: the yaw rate is ``lane_keep_gain`` times the pure-pursuit yaw
     rate to the point ``lookahead`` metres further along that lane, continuing onto its
@@ -238,14 +239,15 @@ class IDMPolicy:
         if state.num_lanes == 0 or state.num_agents == 0:
             return torch.zeros_like(state.speed)
         b = state.batch_size
-        proj = lane_projection(state.xy, state.lane_xy)  # (B, N, M)
+        proj, cand, valid = near_lane_projection(state.xy, state.lane_xy, state.lane_valid)
         aligned = wrap_angle(proj.heading - state.heading[..., None]).abs() < self.max_lane_angle
-        ok = aligned & state.lane_valid[:, None]
+        ok = aligned & valid
         dist = torch.where(ok, proj.distance, math.inf)
-        lane = dist.argmin(-1)  # (B, N)
+        j = dist.argmin(-1, keepdim=True)  # (B, N, 1) among the candidates
+        lane = torch.gather(cand, 2, j)[..., 0]  # (B, N)
         has_lane = ok.any(-1)
         rows = torch.arange(b, device=lane.device)[:, None]
-        s = torch.gather(proj.s, 2, lane[..., None])[..., 0] + self.lookahead
+        s = torch.gather(proj.s, 2, j)[..., 0] + self.lookahead
         # successor of every lane (lowest index with a NEXT link to a valid lane)
         nxt_mask = (state.lane_relation == LaneRelation.NEXT) & state.lane_valid[:, None]
         has_next = nxt_mask.any(-1)  # (B, M)

@@ -48,6 +48,7 @@ __all__ = [
     "SimState",
     "SimStateValidationError",
     "lane_projection",
+    "near_lane_projection",
     "off_road",
     "pairwise_frame",
     "point_along_polyline",
@@ -415,6 +416,42 @@ def lane_projection(xy: torch.Tensor, lane_xy: torch.Tensor) -> PolylineProjecti
     return project_to_polyline(xy[:, :, None, :], lane_xy[:, None])
 
 
+NEAR_LANES = 6
+"""Lanes per agent that :func:`near_lane_projection` projects onto."""
+
+
+def near_lane_projection(
+    xy: torch.Tensor, lane_xy: torch.Tensor, lane_valid: torch.Tensor, count: int = NEAR_LANES
+) -> tuple[PolylineProjection, torch.Tensor, torch.Tensor]:
+    """Project every agent onto its ``count`` nearest valid lanes only.
+
+    The candidates are the lanes with the nearest *points* (one ``cdist``); the nearest
+    lane by segment distance is among them unless ``count`` lanes have points closer
+    than half a point spacing to it, so lane keeping and off-road tests need not project
+    onto every lane of the map (which dominated the step time).
+
+    Args:
+        xy: ``(B, N, 2)`` [m].
+        lane_xy: ``(B, M, P, 2)`` [m].
+        lane_valid: ``(B, M)`` bool.
+        count: candidates per agent (at most ``M``).
+
+    Returns:
+        ``(projection, lane, ok)``: the projection with fields ``(B, N, C)``, the lane
+        index of each candidate ``(B, N, C)`` int64 and ``ok`` ``(B, N, C)`` (a valid
+        lane; scenes with fewer valid lanes than ``C`` pad with invalid ones).
+    """
+    b, n = xy.shape[:2]
+    m, p = lane_xy.shape[1:3]
+    c = min(count, m)
+    d = torch.cdist(xy, lane_xy.reshape(b, m * p, 2)).view(b, n, m, p).amin(-1)
+    d = torch.where(lane_valid[:, None], d, math.inf)
+    near, lane = d.topk(c, dim=-1, largest=False, sorted=True)
+    rows = torch.arange(b, device=xy.device)[:, None, None]
+    proj = project_to_polyline(xy[:, :, None, :], lane_xy[rows, lane])
+    return proj, lane, torch.isfinite(near)
+
+
 def off_road(state: SimState, margin: float = DEFAULT_SIM_CONFIG.off_road_margin) -> torch.Tensor:
     """Which agents are off road at their current position.
 
@@ -445,8 +482,9 @@ def _off_road(
     """:func:`off_road` on raw tensors (``(B, N, 2)``, ``(B, N)``, map tensors)."""
     if lane_xy.shape[1] == 0:
         return torch.zeros_like(valid)
-    dist = lane_projection(xy, lane_xy).distance  # (B, N, M)
-    inside = (dist <= lane_width[:, None] / 2 + margin) & lane_valid[:, None]
+    proj, lane, ok = near_lane_projection(xy, lane_xy, lane_valid)  # (B, N, C)
+    width = torch.gather(lane_width[:, None].expand(-1, xy.shape[1], -1), 2, lane)
+    inside = (proj.distance <= width / 2 + margin) & ok
     has_map = lane_valid.any(-1, keepdim=True)
     return valid & has_map & ~inside.any(-1)
 
