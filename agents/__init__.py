@@ -1,1 +1,7 @@
-"""RL agents and rule baselines (``ctt_rl.agents``)."""
+"""RL agents and rule baselines for the driving environments.
+
+* :class:`~ctt_rl.agents.extractor.SceneEncoder`: permutation-invariant SB3 features
+  extractor for the Dict observation;
+* :mod:`ctt_rl.agents.factory`: PPO / MaskablePPO / SAC / DQN set up for an action type;
+* :mod:`ctt_rl.agents.baselines`: CTT-greedy, random mode, constant speed, IDM ego.
+"""

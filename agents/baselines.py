@@ -1,0 +1,95 @@
+"""Rule baselines of the planner benchmark, acting on a batched driving core.
+
+Every baseline is a callable ``policy(core, rng) -> actions`` for all scenes and
+controlled agents of a :class:`~ctt_rl.envs.core.DrivingCore` (``(B, k)`` ints or
+``(B, k, 2)`` floats), with the action type it needs in :data:`BASELINES`:
+
+* ``ctt_greedy`` (``mode``): the feasible mode with the highest CTT prior;
+* ``random_mode`` (``mode``): a uniformly drawn feasible mode;
+* ``constant_speed`` (``trajectory``): keep the lane at the speed the episode started
+  with;
+* ``idm`` (``control``): the ego drives by IDM (desired speed: the scenario's reference
+  speed) with pure-pursuit lane keeping, like ``traffic="idm"`` cars.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from ctt_rl.envs.core import DrivingCore
+from ctt_rl.envs.idm import idm_accel
+from ctt_rl.model.dynamics import yaw_rate_limit
+
+__all__ = ["BASELINES", "Baseline", "baseline"]
+
+Baseline = Callable[[DrivingCore, np.random.Generator], np.ndarray]
+
+
+def ctt_greedy(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
+    """The most likely feasible mode under the CTT prior."""
+    dec = core.decision
+    if dec is None:
+        raise ValueError("ctt_greedy needs action_type='mode'")
+    prior = torch.where(dec["mask"], dec["prior"], -1.0)
+    return prior.argmax(-1).numpy()
+
+
+def random_mode(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
+    """A uniform feasible mode per controlled agent."""
+    masks = core.action_masks()
+    b, k, _ = masks.shape
+    return np.array([[rng.choice(np.flatnonzero(masks[i, j])) for j in range(k)] for i in range(b)])
+
+
+def constant_speed(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
+    """Keep lane and the start speed (``trajectory`` action ``[v0, 0]``)."""
+    if core.cfg.action_type != "trajectory":
+        raise ValueError("constant_speed needs action_type='trajectory'")
+    st = core.state
+    assert st is not None
+    top = 1.2 * core.spec.ref_speed
+    # holding the current speed every decision keeps the speed the episode started with
+    a0 = (2 * st.speed[:, : core.k] / top - 1).clamp(-1, 1)
+    return torch.stack([a0, torch.zeros_like(a0)], -1).numpy().astype(np.float32)
+
+
+def idm(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
+    """IDM + lane keeping for the controlled agents, as normalised ``control`` actions."""
+    if core.cfg.action_type != "control":
+        raise ValueError("idm needs action_type='control'")
+    st = core.state
+    assert st is not None
+    k = core.k
+    v0 = torch.full_like(st.speed, core.spec.ref_speed)
+    params = dataclasses.replace(core.cfg.idm_params, desired_speed=v0)
+    accel = idm_accel(st, params, core.cfg.dt)[:, :k]
+    yaw = core.idm.lane_keep_yaw_rate(st)[:, :k]
+    lo, hi = core.sim_cfg.bounds.accel
+    a0 = torch.where(accel >= 0, accel / hi, -accel / lo).clamp(-1, 1)
+    lim = yaw_rate_limit(st.speed[:, :k], core.sim_cfg.bounds).clamp_min(1e-6)
+    a1 = (yaw / lim).clamp(-1, 1)
+    return torch.stack([a0, a1], -1).numpy().astype(np.float32)
+
+
+BASELINES: dict[str, tuple[Baseline, str]] = {
+    "ctt_greedy": (ctt_greedy, "mode"),
+    "random_mode": (random_mode, "mode"),
+    "constant_speed": (constant_speed, "trajectory"),
+    "idm": (idm, "control"),
+}
+"""name -> (policy, action type it needs)."""
+
+
+def baseline(name: str) -> tuple[Baseline, str]:
+    """A baseline and its action type.
+
+    Raises:
+        ValueError: naming the valid baselines.
+    """
+    if name not in BASELINES:
+        raise ValueError(f"unknown baseline {name!r}; valid: {', '.join(BASELINES)}")
+    return BASELINES[name]

@@ -1,0 +1,74 @@
+"""Features extractor, algorithm factory and rule baselines on the real environments."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ctt_rl.agents.baselines import BASELINES, baseline
+from ctt_rl.agents.extractor import SceneEncoder
+from ctt_rl.agents.factory import make_model
+from ctt_rl.envs.core import DrivingCore, EnvConfig
+from ctt_rl.envs.gym_env import observation_space, shared_model
+from ctt_rl.envs.sb3 import CTTVecEnv
+
+torch.set_num_threads(1)
+FAST = {"num_agents": 8, "num_modes": 2}
+
+
+def _obs(action_type: str, b: int = 3) -> tuple[dict, object]:
+    cfg = EnvConfig(scenario="merge", action_type=action_type, **FAST)
+    core = DrivingCore(cfg, b, model=shared_model(None))
+    obs = core.reset([np.random.default_rng(i) for i in range(b)])
+    return {k: torch.as_tensor(v[:, 0]) for k, v in obs.items()}, cfg
+
+
+def test_scene_encoder_is_permutation_invariant() -> None:
+    obs, cfg = _obs("mode")
+    enc = SceneEncoder(observation_space(cfg), d_model=16, heads=2).eval()
+    out = enc(obs)
+    assert out.shape == (3, 3 * 16 + 9) and torch.isfinite(out).all()
+    perm = dict(obs)
+    perm["agents"] = obs["agents"][:, torch.randperm(obs["agents"].shape[1])]
+    perm["lanes"] = obs["lanes"][:, torch.randperm(obs["lanes"].shape[1])]
+    torch.testing.assert_close(enc(perm), out, atol=1e-5, rtol=1e-5)
+    # a scene with no other agent and no lane gives finite features
+    empty = {
+        **obs,
+        "agents": torch.zeros_like(obs["agents"]),
+        "lanes": torch.zeros_like(obs["lanes"]),
+    }
+    assert torch.isfinite(enc(empty)).all()
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_baselines_act_within_their_action_space(name: str) -> None:
+    policy, action_type = baseline(name)
+    cfg = EnvConfig(scenario="highway", action_type=action_type, **FAST)
+    core = DrivingCore(cfg, 2, model=shared_model(None))
+    core.reset([np.random.default_rng(i) for i in range(2)])
+    rng = np.random.default_rng(0)
+    for _ in range(3 * (5 if action_type == "control" else 1)):  # 3 s
+        a = policy(core, rng)
+        if action_type == "mode":
+            assert core.action_masks()[np.arange(2), 0, a[:, 0]].all()
+        else:
+            assert a.shape == (2, 1, 2) and np.all(np.abs(a) <= 1)
+        core.step(a)
+    assert core.metrics()["progress_m"].min() > 15.0  # everyone drove on
+
+
+def test_unknown_baseline_and_wrong_action_type_are_errors() -> None:
+    with pytest.raises(ValueError, match="valid: ctt_greedy"):
+        baseline("greedy")
+    venv = CTTVecEnv(num_envs=1, seed=0, scenario="merge", action_type="meta", traffic="idm")
+    with pytest.raises(ValueError, match="SAC cannot act in action_type='meta'"):
+        make_model("SAC", venv, "meta")
+
+
+def test_maskable_ppo_learns_on_masked_modes() -> None:
+    venv = CTTVecEnv(num_envs=2, seed=0, scenario="merge", action_type="mode", **FAST)
+    model = make_model("MaskablePPO", venv, "mode", n_steps=8, batch_size=8, n_epochs=1)
+    model.learn(16)
+    assert model.num_timesteps == 16
