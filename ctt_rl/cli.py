@@ -186,6 +186,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return run_from_args(args)
 
 
+def _cmd_train_rl(args: argparse.Namespace) -> int:
+    from ctt_rl.train.train_rl import run_from_args
+
+    return run_from_args(args)
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     from ctt_rl.train.render_env import run_from_args
 
@@ -257,6 +263,12 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="environment throughput vs highway-env; --soak test")
     add_bench_arguments(b)
     b.set_defaults(fn=_cmd_bench)
+
+    from ctt_rl.train.train_rl import add_arguments as add_train_rl_arguments
+
+    rl = sub.add_parser("train-rl", help="train an RL ego policy (SB3; resumable)")
+    add_train_rl_arguments(rl)
+    rl.set_defaults(fn=_cmd_train_rl)
 
     r = sub.add_parser("render", help="play one episode with a policy and write a GIF")
     add_render_arguments(r)

@@ -1,0 +1,112 @@
+"""Evaluate a policy on held-out episodes of a driving scenario (batched).
+
+``evaluate(policy, cfg, episodes=100, seed=10_000)`` runs ``episodes`` episodes in
+``num_envs`` scenes at once; episode ``i`` starts from ``SeedSequence([seed, i])``, so
+the same seed gives the same held-out starts for every planner. ``policy`` is a rule
+baseline (``policy(core, rng) -> actions``) or an SB3 model (:func:`sb3_policy`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ctt_rl.envs.core import DrivingCore, EnvConfig
+
+__all__ = ["EVAL_KEYS", "evaluate", "sb3_policy"]
+
+EVAL_KEYS = (
+    "success_rate",
+    "collision_rate",
+    "offroad_rate",
+    "progress_m",
+    "mean_speed",
+    "jerk",
+    "mode_consistency",
+)
+
+
+def sb3_policy(model: Any, deterministic: bool = True) -> Callable:
+    """A ``policy(core, rng)`` from an SB3 model (MaskablePPO gets the action masks)."""
+    maskable = type(model).__name__ == "MaskablePPO"
+
+    def act(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
+        obs = {k: v[:, 0] for k, v in core.observe().items()}
+        kw = {"action_masks": core.action_masks()[:, 0]} if maskable else {}
+        a, _ = model.predict(obs, deterministic=deterministic, **kw)
+        a = np.asarray(a)
+        return a.reshape(core.num_envs, 1, *a.shape[1:])
+
+    return act
+
+
+def evaluate(
+    policy: Callable[[DrivingCore, np.random.Generator], np.ndarray],
+    cfg: EnvConfig,
+    *,
+    episodes: int = 100,
+    seed: int = 10_000,
+    num_envs: int = 8,
+    model: Any = None,
+) -> dict[str, float]:
+    """Mean metrics over ``episodes`` held-out episodes (module doc).
+
+    Returns:
+        :data:`EVAL_KEYS` plus ``episodes`` and ``eval_decisions``: rates in ``[0, 1]``,
+        ``progress_m`` [m], ``mean_speed`` progress / episode time [m/s], ``jerk`` mean
+        ``|jerk|`` [m/s³], ``mode_consistency`` (NaN for other action types).
+    """
+    if cfg.num_controlled != 1:
+        raise ValueError("evaluate() scores single-ego environments")
+    from ctt_rl.envs.gym_env import shared_model
+
+    b = min(num_envs, episodes)
+    needs = cfg.traffic == "ctt" or cfg.action_type == "mode"
+    core = DrivingCore(cfg, b, model=model or (shared_model(cfg.checkpoint) if needs else None))
+    rng = np.random.default_rng(seed)
+
+    def start(i: int) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence([seed, i]))
+
+    next_ep = b
+    core.reset([start(i) for i in range(b)])
+    rows: list[dict[str, float]] = []
+    active = np.ones(b, dtype=bool)
+    decisions = 0
+    while active.any():
+        obs, _, term, trunc, info = core.step(policy(core, rng))
+        decisions += int(active.sum())
+        done = (term[:, 0] | trunc) & active
+        for i in np.flatnonzero(done):
+            m = {k: float(v[i, 0]) for k, v in info["metrics"].items()}
+            t = max(float(core.ep_t[i]) * cfg.dt, cfg.dt)
+            rows.append({**m, "mean_speed": m["progress_m"] / t})
+        reset = [i for i in np.flatnonzero(done) if next_ep < episodes]
+        for i in np.flatnonzero(done):
+            if i not in reset:
+                active[i] = False
+        if reset:
+            core.reset([start(next_ep + j) for j in range(len(reset))], reset)
+            next_ep += len(reset)
+        if not active.any():
+            break
+        # frozen scenes (done, not reset) keep stepping harmlessly; they are not counted
+    rows = rows[:episodes]
+
+    def mean(key: str) -> float:
+        vals = [r[key] for r in rows if key in r]
+        return float(np.mean(vals)) if vals else float("nan")
+
+    return {
+        "success_rate": mean("success"),
+        "collision_rate": mean("collision"),
+        "offroad_rate": mean("off_road"),
+        "progress_m": mean("progress_m"),
+        "mean_speed": mean("mean_speed"),
+        "jerk": mean("jerk"),
+        "mode_consistency": mean("mode_consistency"),
+        "episodes": float(len(rows)),
+        "eval_decisions": float(decisions),
+    }

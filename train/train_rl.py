@@ -1,0 +1,239 @@
+"""Train an RL ego policy on a driving environment (``ctt-rl train-rl``).
+
+``ctt-rl train-rl --env ctt_rl/Merge-v0 --action-type mode --algo MaskablePPO --steps
+20000 --out runs/rl/merge_mode`` trains on ``--num-envs`` scenes batched in one process
+(:class:`~ctt_rl.envs.sb3.CTTVecEnv`), logs to TensorBoard (``OUT/tb``), evaluates every
+``--eval-every`` decisions on held-out seeds (``OUT/eval.jsonl``: success, collision,
+progress ... against decisions), checkpoints to ``OUT/model.zip`` (plus the replay
+buffer of SAC / DQN) every ``--ckpt-every`` decisions and at the end, and ``--resume``
+continues from the checkpoint. One environment step is one decision of the ego.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+from tqdm.auto import tqdm
+
+from ctt_rl.agents.evaluate import evaluate, sb3_policy
+from ctt_rl.agents.factory import algo_class, make_model
+from ctt_rl.envs.core import EnvConfig
+from ctt_rl.envs.registration import ENV_IDS
+from ctt_rl.envs.sb3 import CTTVecEnv
+
+__all__ = ["main", "train_rl"]
+
+MODEL = "model.zip"
+BUFFER = "replay_buffer.pkl"
+EVAL_SEED = 10_000  # held-out episode starts; training uses seeds from --seed
+
+
+class _Loop(BaseCallback):
+    """Progress bar, periodic held-out evaluation and checkpoints."""
+
+    def __init__(self, out: Path, cfg: EnvConfig, total: int, args: dict[str, Any]):
+        super().__init__()
+        self.out, self.cfg, self.total, self.a = out, cfg, total, args
+        self.bar: Any = None
+        self.next_eval = self.next_ckpt = 0
+        self.t0 = time.perf_counter()
+
+    def _on_training_start(self) -> None:
+        n = self.model.num_timesteps
+        self.bar = tqdm(
+            total=self.total, initial=n, unit="dec", desc="train-rl", disable=self.a["quiet"]
+        )
+        every_e, every_c = self.a["eval_every"], self.a["ckpt_every"]
+        self.next_eval = (n // every_e + 1) * every_e
+        self.next_ckpt = (n // every_c + 1) * every_c
+
+    def _on_step(self) -> bool:
+        n = self.model.num_timesteps
+        if self.bar is not None:
+            self.bar.update(n - self.bar.n)
+        if n >= self.next_eval:
+            self.evaluate()
+            self.next_eval += self.a["eval_every"]
+        if n >= self.next_ckpt:
+            save(self.model, self.out)
+            self.next_ckpt += self.a["ckpt_every"]
+        return True
+
+    def evaluate(self) -> dict[str, float]:
+        res = evaluate(
+            sb3_policy(self.model),
+            self.cfg,
+            episodes=self.a["eval_episodes"],
+            seed=EVAL_SEED,
+            num_envs=min(8, self.a["eval_episodes"]),
+        )
+        row = {"decisions": self.model.num_timesteps, **res}
+        row["wall_s"] = self.a["wall_before"] + time.perf_counter() - self.t0
+        with open(self.out / "eval.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        for k, v in res.items():
+            self.logger.record(f"eval/{k}", v)
+        return row
+
+    def _on_training_end(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def save(model: Any, out: Path) -> None:
+    """Write the model (and an off-policy replay buffer) atomically."""
+    tmp = out / "model.tmp.zip"
+    model.save(str(tmp))
+    os.replace(tmp, out / MODEL)
+    if hasattr(model, "replay_buffer") and model.replay_buffer is not None:
+        model.save_replay_buffer(str(out / BUFFER))
+
+
+def train_rl(
+    env_id: str,
+    action_type: str,
+    algo: str,
+    steps: int,
+    out: str | os.PathLike,
+    *,
+    traffic: str = "ctt",
+    num_envs: int = 4,
+    seed: int = 0,
+    eval_every: int = 2000,
+    eval_episodes: int = 20,
+    ckpt_every: int = 2000,
+    resume: bool = False,
+    quiet: bool = False,
+    env_kwargs: dict[str, Any] | None = None,
+    algo_kwargs: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train (or resume) one run; returns its last evaluation and timings.
+
+    Raises:
+        ValueError: unknown env id, or ``OUT`` holding a run without ``resume``.
+        FileNotFoundError: ``resume`` without a checkpoint.
+    """
+    if env_id not in ENV_IDS:
+        raise ValueError(f"unknown env {env_id!r}; valid: {', '.join(ENV_IDS)}")
+    out = Path(out)
+    ckpt = out / MODEL
+    if ckpt.exists() and not resume:
+        raise ValueError(f"{out} holds a run ({MODEL}); pass --resume or choose another --out")
+    if resume and not ckpt.exists():
+        raise FileNotFoundError(f"{ckpt}: nothing to resume")
+    out.mkdir(parents=True, exist_ok=True)
+    kw = {"action_type": action_type, "traffic": traffic, **(env_kwargs or {})}
+    cfg = EnvConfig(scenario=ENV_IDS[env_id], **kw)
+    venv = CTTVecEnv(num_envs=num_envs, seed=seed, scenario=cfg.scenario, **kw)
+    meta_path = out / "run.json"
+    wall_before = 0.0
+    if resume:
+        model = algo_class(algo).load(str(ckpt), env=venv, device="cpu")
+        if (out / BUFFER).exists() and hasattr(model, "load_replay_buffer"):
+            model.load_replay_buffer(str(out / BUFFER))
+        if meta_path.exists():
+            wall_before = float(json.loads(meta_path.read_text()).get("train_wall_s", 0.0))
+    else:
+        model = make_model(
+            algo,
+            venv,
+            action_type,
+            seed=seed,
+            tensorboard_log=str(out / "tb"),
+            **(algo_kwargs or {}),
+        )
+    args = {
+        "eval_every": eval_every,
+        "eval_episodes": eval_episodes,
+        "ckpt_every": ckpt_every,
+        "quiet": quiet,
+        "wall_before": wall_before,
+    }
+    loop = _Loop(out, cfg, steps, args)
+    t0 = time.perf_counter()
+    remaining = max(0, steps - model.num_timesteps)
+    if remaining:
+        model.learn(remaining, callback=loop, reset_num_timesteps=not resume, tb_log_name="run")
+    wall = wall_before + time.perf_counter() - t0
+    save(model, out)
+    last = loop.evaluate()
+    meta = {
+        "env": env_id,
+        "action_type": action_type,
+        "algo": algo,
+        "traffic": traffic,
+        "steps": steps,
+        "num_envs": num_envs,
+        "seed": seed,
+        "decisions": model.num_timesteps,
+        "train_wall_s": wall,
+        "torch_threads": torch.get_num_threads(),
+    }
+    meta_path.write_text(json.dumps(meta, indent=2))
+    return {**meta, "eval": last}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ctt-rl train-rl``."""
+    p.add_argument("--env", required=True, choices=sorted(ENV_IDS))
+    p.add_argument("--action-type", required=True)
+    p.add_argument("--algo", required=True)
+    p.add_argument("--steps", type=int, required=True, help="decisions in total")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--traffic", default="ctt")
+    p.add_argument("--num-envs", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-every", type=int, default=2000)
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--ckpt-every", type=int, default=2000)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--n-steps", type=int, default=None, help="PPO rollout length per env")
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Train as parsed and print one JSON summary."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    algo_kwargs = {}
+    if args.n_steps:
+        algo_kwargs["n_steps"] = args.n_steps
+        algo_kwargs["batch_size"] = min(64, args.n_steps * args.num_envs)
+    res = train_rl(
+        args.env,
+        args.action_type,
+        args.algo,
+        args.steps,
+        args.out,
+        traffic=args.traffic,
+        num_envs=args.num_envs,
+        seed=args.seed,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        ckpt_every=args.ckpt_every,
+        resume=args.resume,
+        quiet=args.quiet,
+        algo_kwargs=algo_kwargs,
+    )
+    print(json.dumps(res, default=float))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m ctt_rl.train.train_rl``."""
+    p = argparse.ArgumentParser(description=__doc__)
+    add_arguments(p)
+    return run_from_args(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
