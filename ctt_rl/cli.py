@@ -192,6 +192,12 @@ def _cmd_train_rl(args: argparse.Namespace) -> int:
     return run_from_args(args)
 
 
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    from ctt_rl.train.benchmark import run_from_args
+
+    return run_from_args(args)
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     from ctt_rl.train.render_env import run_from_args
 
@@ -269,6 +275,12 @@ def build_parser() -> argparse.ArgumentParser:
     rl = sub.add_parser("train-rl", help="train an RL ego policy (SB3; resumable)")
     add_train_rl_arguments(rl)
     rl.set_defaults(fn=_cmd_train_rl)
+
+    from ctt_rl.train.benchmark import add_arguments as add_benchmark_arguments
+
+    bm = sub.add_parser("benchmark", help="mode- vs trajectory-level planners (cached runs)")
+    add_benchmark_arguments(bm)
+    bm.set_defaults(fn=_cmd_benchmark)
 
     r = sub.add_parser("render", help="play one episode with a policy and write a GIF")
     add_render_arguments(r)

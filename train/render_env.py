@@ -6,8 +6,9 @@ and writes its top-down frames (lanes, cars, decoded plans, the chosen mode).
 Policies: ``random`` (a uniform feasible action), ``greedy`` (``mode`` only: the most
 likely feasible mode under the CTT prior — the CTT-greedy baseline), ``idle`` (keep lane
 and speed: ``meta`` IDLE, ``trajectory`` ``[current speed, 0]``, ``control`` zero; for
-``mode`` the most likely lane with free homotopy), or the path of a stable-baselines3
-``.zip`` (``--algo`` names its class).
+``mode`` the most likely lane with free homotopy), a rule baseline of
+:mod:`ctt_rl.agents.baselines` (``ctt_greedy``, ``random_mode``, ``constant_speed``,
+``idm``), or the path of a stable-baselines3 ``.zip`` (``--algo`` names its class).
 """
 
 from __future__ import annotations
@@ -65,9 +66,21 @@ def make_policy(env: Any, policy: str, algo: str = "PPO", seed: int = 0) -> Call
             return np.zeros(2, dtype=np.float32)
 
         return act
+    from ctt_rl.agents.baselines import BASELINES
+
+    if policy in BASELINES:
+        fn, needs = BASELINES[policy]
+        if at != needs:
+            raise ValueError(f"baseline {policy!r} needs action_type={needs!r}")
+
+        def act(obs: dict) -> Any:
+            return fn(core, rng)[0, 0]
+
+        return act
     path = Path(policy)
     if path.suffix != ".zip":
-        raise ValueError(f"unknown policy {policy!r}; choose {', '.join(POLICIES)} or a .zip")
+        names = ", ".join((*POLICIES, *BASELINES))
+        raise ValueError(f"unknown policy {policy!r}; choose {names} or an SB3 .zip")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such policy checkpoint")
     import stable_baselines3 as sb3

@@ -1,0 +1,49 @@
+"""``ctt-rl benchmark`` on a tiny configuration: rows, files, caching."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from ctt_rl.train.benchmark import BenchmarkConfig, run_benchmark
+
+torch.set_num_threads(1)
+
+
+def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None:
+    cfg = BenchmarkConfig(
+        out=str(tmp_path / "bm"),
+        scenarios=("highway",),
+        planners=("meta_dqn", "constant_speed", "highway_env_dqn"),
+        seeds=1,
+        budget=32,
+        episodes=2,
+        eval_every=16,
+        eval_episodes=2,
+        num_envs=2,
+        traffic="idm",
+        anchor_steps=40,
+        env_kwargs=(("num_agents", 6), ("episode_sec", 3.0)),
+    )
+    res = run_benchmark(cfg, progress=False)
+    rows = {r["planner"]: r for r in res["rows"]}
+    assert set(rows) == {"meta_dqn", "constant_speed", "highway_env_dqn"}
+    for r in rows.values():
+        assert 0 <= r["success_rate"] <= 1 and 0 <= r["collision_rate"] <= 1
+        assert r["episodes"] == 2
+    assert rows["meta_dqn"]["train_wall_s"] > 0 and rows["constant_speed"]["train_wall_s"] == 0
+    out = Path(cfg.out)
+    assert (out / "benchmark.csv").read_text().startswith("scenario,planner,success_rate")
+    assert "| highway | meta_dqn |" in (out / "benchmark.md").read_text()
+    assert (out / "curves_highway.png").is_file()
+    assert {Path(p).name for p in res["files"]["gifs"]} == {
+        "highway_meta_dqn.gif",
+        "highway_constant_speed.gif",
+    }
+    # a second invocation reuses every cached run and evaluation
+    stamp = (out / "runs/highway/meta_dqn/seed0/model.zip").stat().st_mtime
+    again = run_benchmark(cfg, progress=False)
+    assert (out / "runs/highway/meta_dqn/seed0/model.zip").stat().st_mtime == stamp
+    assert json.dumps(again["rows"]) == json.dumps(res["rows"])

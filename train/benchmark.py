@@ -1,0 +1,484 @@
+"""The planner benchmark (``ctt-rl benchmark``): mode-level vs trajectory-level planning.
+
+For every scenario × planner × training seed: train the planner (RL planners, via
+:func:`ctt_rl.train.train_rl.train_rl`, at one decision budget), evaluate it on the same
+held-out episodes (:func:`ctt_rl.agents.evaluate.evaluate`), and report, averaged over
+seeds: success, collision, off-road, progress, mean speed, jerk, mode consistency,
+training wall time and sample efficiency (decisions until the held-out success rate
+first reaches 80 % / 90 %, from the periodic evaluations; ``null`` if never).
+
+Every finished training run (``OUT/runs/SCENARIO/PLANNER/seedS/``) and every evaluation
+(``.../eval_E.json``) is cached, so the table can be built over several invocations;
+rerunning with the same settings only fills in what is missing.
+
+Outputs in ``OUT``: ``benchmark.csv``, ``benchmark.md``, ``curves_SCENARIO.png`` (held-out
+success against decisions) and ``gifs/SCENARIO_PLANNER.gif`` (one episode per planner);
+``--json`` prints ``{"rows": [...]}``.
+
+Planners: ``mode_ppo`` (MaskablePPO on ``mode``), ``trajectory_ppo``, ``trajectory_sac``,
+``control_ppo``, ``meta_dqn``, the rule baselines ``ctt_greedy``, ``idm``,
+``random_mode``, ``constant_speed``, and ``highway_env_dqn``: highway-env's documented
+recipe (SB3 DQN with an MLP, 20k steps on ``highway-fast-v0``), trained and evaluated on
+highway-env's own environment, in the ``highway`` rows only, so readers can place our
+numbers.
+
+``--quick`` is a reduced run (one seed, a small budget, few episodes, two scenarios)
+that finishes in minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ctt_rl.agents.baselines import BASELINES
+from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
+from ctt_rl.envs.core import EnvConfig
+
+__all__ = ["PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
+
+SCENARIO_IDS = {
+    "highway": "ctt_rl/Highway-v0",
+    "merge": "ctt_rl/Merge-v0",
+    "roundabout": "ctt_rl/Roundabout-v0",
+    "intersection": "ctt_rl/Intersection-v0",
+}
+PLANNERS: dict[str, tuple[str, str, str]] = {
+    "mode_ppo": ("rl", "mode", "MaskablePPO"),
+    "trajectory_ppo": ("rl", "trajectory", "PPO"),
+    "trajectory_sac": ("rl", "trajectory", "SAC"),
+    "control_ppo": ("rl", "control", "PPO"),
+    "meta_dqn": ("rl", "meta", "DQN"),
+    "ctt_greedy": ("rule", "mode", ""),
+    "idm": ("rule", "control", ""),
+    "random_mode": ("rule", "mode", ""),
+    "constant_speed": ("rule", "trajectory", ""),
+    "highway_env_dqn": ("anchor", "meta", "DQN"),
+}
+"""planner -> (kind, action type, algorithm)."""
+ROW_KEYS = (
+    "scenario",
+    "planner",
+    *EVAL_KEYS,
+    "decisions_to_80",
+    "decisions_to_90",
+    "train_wall_s",
+    "seeds",
+    "episodes",
+)
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    """One benchmark.
+
+    Attributes:
+        out: output and cache directory.
+        scenarios: scenario names.
+        planners: planner names (:data:`PLANNERS`).
+        seeds: training seeds per RL planner.
+        budget: training decisions per RL run (the fixed decision budget).
+        episodes: held-out evaluation episodes per planner and seed.
+        eval_every: decisions between periodic evaluations (sample efficiency).
+        eval_episodes: episodes per periodic evaluation.
+        num_envs: scenes per training batch.
+        traffic: traffic policy of our environments.
+        anchor_steps: training steps of the highway-env DQN recipe.
+        gifs: write a GIF per scenario and planner.
+        env_kwargs: extra :class:`EnvConfig` fields (tests use small scenes).
+    """
+
+    out: str
+    scenarios: tuple[str, ...] = tuple(SCENARIO_IDS)
+    planners: tuple[str, ...] = tuple(PLANNERS)
+    seeds: int = 3
+    budget: int = 100_000
+    episodes: int = 100
+    eval_every: int = 5_000
+    eval_episodes: int = 20
+    num_envs: int = 8
+    traffic: str = "ctt"
+    anchor_steps: int = 20_000
+    gifs: bool = True
+    env_kwargs: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        bad = [p for p in self.planners if p not in PLANNERS]
+        if bad:
+            raise ValueError(f"unknown planner(s) {bad}; valid: {', '.join(PLANNERS)}")
+        bad = [s for s in self.scenarios if s not in SCENARIO_IDS]
+        if bad:
+            raise ValueError(f"unknown scenario(s) {bad}; valid: {', '.join(SCENARIO_IDS)}")
+        if min(self.seeds, self.budget, self.episodes, self.eval_every) < 1:
+            raise ValueError("seeds, budget, episodes and eval_every must be >= 1")
+
+
+def _cached(path: Path, make: Any) -> dict:
+    if path.is_file():
+        return json.loads(path.read_text())
+    res = make()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(res, default=float))
+    tmp.replace(path)
+    return res
+
+
+def _reach(curve: list[dict], level: float) -> float | None:
+    for row in curve:
+        if row["success_rate"] >= level:
+            return float(row["decisions"])
+    return None
+
+
+def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dict[str, Any]:
+    from ctt_rl.train.train_rl import MODEL, train_rl
+
+    _, action_type, algo = PLANNERS[planner]
+    run = Path(cfg.out) / "runs" / scenario / planner / f"seed{seed}"
+    meta = run / "run.json"
+    done = meta.is_file() and json.loads(meta.read_text()).get("decisions", 0) >= cfg.budget
+    if not done:
+        train_rl(
+            SCENARIO_IDS[scenario],
+            action_type,
+            algo,
+            cfg.budget,
+            run,
+            traffic=cfg.traffic,
+            num_envs=cfg.num_envs,
+            seed=seed,
+            eval_every=cfg.eval_every,
+            eval_episodes=cfg.eval_episodes,
+            ckpt_every=cfg.eval_every,
+            resume=(run / MODEL).is_file(),
+            quiet=True,
+            env_kwargs=dict(cfg.env_kwargs),
+        )
+    info = json.loads(meta.read_text())
+    curve = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines() if x]
+
+    def final_eval() -> dict:
+        from ctt_rl.agents.factory import algo_class
+
+        model = algo_class(algo).load(str(run / MODEL), device="cpu")
+        env_cfg = EnvConfig(
+            scenario=scenario, action_type=action_type, traffic=cfg.traffic, **dict(cfg.env_kwargs)
+        )
+        return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
+
+    res = _cached(run / f"eval_{cfg.episodes}.json", final_eval)
+    return {
+        **res,
+        "train_wall_s": info["train_wall_s"],
+        "decisions_to_80": _reach(curve, 0.8),
+        "decisions_to_90": _reach(curve, 0.9),
+        "model": str(run / MODEL),
+    }
+
+
+def _rule_run(cfg: BenchmarkConfig, scenario: str, planner: str) -> dict[str, Any]:
+    policy, action_type = BASELINES[planner]
+    path = Path(cfg.out) / "runs" / scenario / planner / f"eval_{cfg.episodes}.json"
+    env_cfg = EnvConfig(
+        scenario=scenario, action_type=action_type, traffic=cfg.traffic, **dict(cfg.env_kwargs)
+    )
+    res = _cached(
+        path,
+        lambda: evaluate(policy, env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs),
+    )
+    return {**res, "train_wall_s": 0.0, "decisions_to_80": None, "decisions_to_90": None}
+
+
+def _anchor_run(cfg: BenchmarkConfig, seed: int) -> dict[str, Any]:
+    """highway-env's recipe: DQN (MLP [256, 256]) on highway-fast-v0, evaluated there."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401
+    from stable_baselines3 import DQN
+
+    run = Path(cfg.out) / "runs" / "highway" / "highway_env_dqn" / f"seed{seed}"
+    model_path = run / "model.zip"
+
+    def train() -> dict:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env = gym.make("highway-fast-v0")
+            model = DQN(
+                "MlpPolicy",
+                env,
+                policy_kwargs={"net_arch": [256, 256]},
+                learning_rate=5e-4,
+                buffer_size=15000,
+                learning_starts=200,
+                batch_size=32,
+                gamma=0.8,
+                train_freq=1,
+                gradient_steps=1,
+                target_update_interval=50,
+                seed=seed,
+                verbose=0,
+                device="cpu",
+            )
+            t = time.perf_counter()
+            model.learn(cfg.anchor_steps)
+            wall = time.perf_counter() - t
+            run.mkdir(parents=True, exist_ok=True)
+            model.save(str(model_path))
+        return {"train_wall_s": wall, "decisions": cfg.anchor_steps}
+
+    info = _cached(run / "run.json", train)
+
+    def final_eval() -> dict:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env = gym.make("highway-fast-v0")
+            model = DQN.load(str(model_path), device="cpu")
+            crashed, prog, speed = [], [], []
+            for ep in range(cfg.episodes):
+                obs, _ = env.reset(seed=10_000 + ep)
+                done = False
+                x0 = env.unwrapped.vehicle.position[0]
+                t = 0
+                while not done:
+                    a, _ = model.predict(obs, deterministic=True)
+                    obs, _, term, trunc, info = env.step(int(a))
+                    done = term or trunc
+                    t += 1
+                crashed.append(bool(info.get("crashed", False)))
+                prog.append(float(env.unwrapped.vehicle.position[0] - x0))
+                speed.append(prog[-1] / max(t / env.unwrapped.config["policy_frequency"], 1e-6))
+        return {
+            # highway-env's task: survive the episode; success = no crash by its time limit
+            "success_rate": 1 - float(np.mean(crashed)),
+            "collision_rate": float(np.mean(crashed)),
+            "offroad_rate": 0.0,
+            "progress_m": float(np.mean(prog)),
+            "mean_speed": float(np.mean(speed)),
+            "jerk": float("nan"),
+            "mode_consistency": float("nan"),
+            "episodes": float(cfg.episodes),
+        }
+
+    res = _cached(run / f"eval_{cfg.episodes}.json", final_eval)
+    return {
+        **res,
+        "train_wall_s": info["train_wall_s"],
+        "decisions_to_80": None,
+        "decisions_to_90": None,
+    }
+
+
+def _mean_rows(scenario: str, planner: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    row: dict[str, Any] = {"scenario": scenario, "planner": planner, "seeds": len(runs)}
+    for key in (*EVAL_KEYS, "train_wall_s", "episodes"):
+        vals = [r[key] for r in runs if r.get(key) is not None and np.isfinite(r[key])]
+        row[key] = float(np.mean(vals)) if vals else None
+    for key in ("decisions_to_80", "decisions_to_90"):
+        vals = [r[key] for r in runs]
+        # a seed that never reaches the level makes the planner's value unknown (None)
+        row[key] = float(np.mean(vals)) if vals and all(v is not None for v in vals) else None
+    return row
+
+
+def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]:
+    """Build (or complete) the benchmark table; returns ``{"rows": [...], "files": {...}}``."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    models: dict[tuple[str, str], str] = {}
+    for scenario in cfg.scenarios:
+        for planner in cfg.planners:
+            kind = PLANNERS[planner][0]
+            if kind == "anchor" and scenario != "highway":
+                continue
+            if progress:
+                print(f"[benchmark] {scenario} / {planner}", flush=True)
+            if kind == "rl":
+                runs = [_rl_run(cfg, scenario, planner, s) for s in range(cfg.seeds)]
+                models[(scenario, planner)] = runs[0]["model"]
+            elif kind == "rule":
+                runs = [_rule_run(cfg, scenario, planner)]
+            else:
+                runs = [_anchor_run(cfg, s) for s in range(cfg.seeds)]
+            rows.append(_mean_rows(scenario, planner, runs))
+    files = _write_outputs(cfg, rows, models)
+    return {"rows": rows, "files": files}
+
+
+def _write_outputs(
+    cfg: BenchmarkConfig, rows: list[dict[str, Any]], models: dict[tuple[str, str], str]
+) -> dict[str, Any]:
+    out = Path(cfg.out)
+    with open(out / "benchmark.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(ROW_KEYS))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in ROW_KEYS})
+
+    def fmt(v: Any) -> str:
+        if v is None:
+            return "–"
+        if isinstance(v, float):
+            return f"{v:.3g}"
+        return str(v)
+
+    md = ["| " + " | ".join(ROW_KEYS) + " |", "|" + "---|" * len(ROW_KEYS)]
+    md += ["| " + " | ".join(fmt(r.get(k)) for k in ROW_KEYS) + " |" for r in rows]
+    (out / "benchmark.md").write_text("\n".join(md) + "\n")
+    files: dict[str, Any] = {"csv": str(out / "benchmark.csv"), "md": str(out / "benchmark.md")}
+    files["curves"] = _curves(cfg)
+    if cfg.gifs:
+        files["gifs"] = _gifs(cfg, models)
+    return files
+
+
+def _curves(cfg: BenchmarkConfig) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for scenario in cfg.scenarios:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        drawn = False
+        for planner in cfg.planners:
+            if PLANNERS[planner][0] != "rl":
+                continue
+            curves = []
+            for s in range(cfg.seeds):
+                f = Path(cfg.out) / "runs" / scenario / planner / f"seed{s}" / "eval.jsonl"
+                if f.is_file():
+                    curves.append([json.loads(x) for x in f.read_text().splitlines() if x])
+            if not curves:
+                continue
+            n = min(len(c) for c in curves)
+            x = [curves[0][i]["decisions"] for i in range(n)]
+            y = [np.mean([c[i]["success_rate"] for c in curves]) for i in range(n)]
+            ax.plot(x, y, marker="o", label=planner)
+            drawn = True
+        ax.set_xlabel("training decisions")
+        ax.set_ylabel("held-out success rate")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(scenario)
+        if drawn:
+            ax.legend()
+        path = Path(cfg.out) / f"curves_{scenario}.png"
+        fig.tight_layout()
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(str(path))
+    return paths
+
+
+def _gifs(cfg: BenchmarkConfig, models: dict[tuple[str, str], str]) -> list[str]:
+    from ctt_rl.train.render_env import render_episode
+
+    paths = []
+    gif_dir = Path(cfg.out) / "gifs"
+    for scenario in cfg.scenarios:
+        for planner in cfg.planners:
+            kind, action_type, algo = PLANNERS[planner]
+            if kind == "anchor":
+                continue
+            path = gif_dir / f"{scenario}_{planner}.gif"
+            if path.is_file():
+                paths.append(str(path))
+                continue
+            policy = models[(scenario, planner)] if kind == "rl" else planner
+            render_episode(
+                SCENARIO_IDS[scenario],
+                policy,
+                path,
+                seed=10_000,
+                algo=algo or "PPO",
+                action_type=action_type,
+                traffic=cfg.traffic,
+                **dict(cfg.env_kwargs),
+            )
+            paths.append(str(path))
+    return paths
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ctt-rl benchmark``."""
+    d = BenchmarkConfig
+    p.add_argument("--out", type=Path, default=Path("out/benchmark"))
+    p.add_argument("--scenarios", nargs="+", default=list(d.scenarios))
+    p.add_argument("--planners", nargs="+", default=list(d.planners))
+    p.add_argument("--seeds", type=int, default=d.seeds)
+    p.add_argument("--budget", type=int, default=d.budget, help="training decisions per run")
+    p.add_argument("--episodes", type=int, default=d.episodes)
+    p.add_argument("--eval-every", type=int, default=d.eval_every)
+    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
+    p.add_argument("--num-envs", type=int, default=d.num_envs)
+    p.add_argument("--traffic", default=d.traffic)
+    p.add_argument("--anchor-steps", type=int, default=d.anchor_steps)
+    p.add_argument("--no-gifs", action="store_true")
+    p.add_argument("--quick", action="store_true", help="a reduced run of a few minutes")
+    p.add_argument("--json", action="store_true")
+
+
+QUICK = {
+    "scenarios": ("highway", "merge"),
+    "seeds": 1,
+    "budget": 256,
+    "episodes": 8,
+    "eval_every": 128,
+    "eval_episodes": 4,
+    "num_envs": 4,
+    "anchor_steps": 500,
+}
+
+
+def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
+    """The :class:`BenchmarkConfig` of parsed options (``--quick`` overrides sizes)."""
+    kw: dict[str, Any] = {
+        "out": str(args.out),
+        "scenarios": tuple(args.scenarios),
+        "planners": tuple(args.planners),
+        "seeds": args.seeds,
+        "budget": args.budget,
+        "episodes": args.episodes,
+        "eval_every": args.eval_every,
+        "eval_episodes": args.eval_episodes,
+        "num_envs": args.num_envs,
+        "traffic": args.traffic,
+        "anchor_steps": args.anchor_steps,
+        "gifs": not args.no_gifs,
+    }
+    if args.quick:
+        kw.update(QUICK)
+    return BenchmarkConfig(**kw)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run as parsed; print the rows (``--json``) or the markdown table."""
+    cfg = config_from_args(args)
+    res = run_benchmark(cfg, progress=not args.json)
+    if args.json:
+        print(json.dumps({"rows": res["rows"]}, default=float))
+    else:
+        print((Path(cfg.out) / "benchmark.md").read_text())
+        print(f"files: {json.dumps(res['files'])}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m ctt_rl.train.benchmark``."""
+    p = argparse.ArgumentParser(description=__doc__)
+    add_arguments(p)
+    return run_from_args(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
