@@ -120,52 +120,9 @@ def _cmd_modes(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    import torch
+    from ctt_rl.train.demo import run_from_args
 
-    from ctt_rl.data.dataset import SceneDataset
-    from ctt_rl.data.stats import close_pairs, dataset_stats
-    from ctt_rl.language import describe_scene_mode, parse_scene_mode
-    from ctt_rl.modes import label_scene_modes
-    from ctt_rl.train.generate import GenerateConfig, generate_dataset
-
-    out = Path(args.out)
-    cfg = GenerateConfig(scenario="merge", episodes=args.episodes, seed=0, episodes_per_shard=2)
-    print(f"[demo] simulating {cfg.episodes} merge episodes (highway-env IDM/MOBIL) -> {out}")
-    generate_dataset(cfg, out, workers=args.workers)
-    ds = SceneDataset(out)
-    stats = dataset_stats(ds.iter_shards())
-    print("[demo] dataset statistics:")
-    print(json.dumps(stats, indent=1))
-    batch = ds.shard(0)
-    modes = label_scene_modes(batch)
-    pairs = close_pairs(batch, modes)
-    k = int(pairs.flatten(1).sum(-1).argmax())  # the most interactive window
-    scene, n = batch[k], int(batch.agent_valid[k, :, batch.current].sum())
-    print(f"[demo] ground-truth scene mode of window {k} ({n} agents, pairs within 20 m):")
-    text = describe_scene_mode(
-        modes.final_lane[k, :n],
-        modes.a2a[k, :n, :n],
-        scene.lane_id,
-        start_lane=modes.current_lane[k, :n],
-        lane_relation=scene.lane_relation,
-        pairs=[tuple(p) for p in torch.nonzero(pairs[k, :n, :n]).tolist()],
-        sep="\n",
-    )
-    print(text)
-    back = parse_scene_mode(
-        text,
-        scene.lane_id,
-        num_agents=n,
-        start_lane=modes.current_lane[k, :n],
-        lane_relation=scene.lane_relation,
-    )
-    lanes, a2a = back.to_factors(n, scene.num_lanes)
-    same = torch.equal(lanes, modes.final_lane[k, :n]) and bool(
-        (a2a[pairs[k, :n, :n]] == modes.a2a[k, :n, :n][pairs[k, :n, :n]]).all()
-    )
-    print(f"[demo] parsed back into the same factors: {same}")
-    print(f"[demo] done; dataset in {out}")
-    return 0
+    return run_from_args(args)
 
 
 def _cmd_train_ctt(args: argparse.Namespace) -> int:
@@ -246,10 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--stride", type=float, default=1.0, help="seconds between windows")
     m.set_defaults(fn=_cmd_modes)
 
-    d = sub.add_parser("demo", help="the main job (for now: generate, label, summarise)")
-    d.add_argument("--out", type=Path, default=Path("out/demo"))
-    d.add_argument("--episodes", type=int, default=4)
-    d.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    from ctt_rl.train.demo import add_arguments as add_demo_arguments
+
+    d = sub.add_parser("demo", help="the main job: planners on merge with CTT traffic, a report")
+    add_demo_arguments(d)
     d.set_defaults(fn=_cmd_demo)
 
     from ctt_rl.train.eval_ctt import add_eval_arguments

@@ -191,14 +191,15 @@ def test_console_script_help() -> None:
         assert cmd in res.stdout
 
 
-def test_demo_runs_and_explains_a_scene_mode(tmp_path: Path, capsys) -> None:
+def test_demo_writes_a_report_plot_and_gif(tmp_path: Path, capsys) -> None:
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--episodes", "1", "--workers", "1"]) == 0
+    assert main(["demo", "--out", str(out), "--episodes", "1", "--gif-decisions", "2"]) == 0
     text = capsys.readouterr().out
-    assert "dataset statistics" in text and '"a2a_hist"' in text
-    assert "Ego ends on" in text or "Ego ends on no lane" in text
-    assert "parsed back into the same factors: True" in text
-    assert (out / "manifest.json").is_file()
+    assert "| ctt_greedy |" in text and "| idm |" in text
+    assert "Ego ends on lane" in text
+    for name in ("report.md", "planners.png", "merge_ctt_greedy.gif"):
+        assert (out / name).is_file(), name
+    assert "files:" in text
 
 
 def test_import_commonroad_with_more_egos_and_a_shorter_stride(tmp_path: Path, capsys) -> None:

@@ -1,0 +1,144 @@
+"""The main job (``ctt-rl demo`` / ``make demo``): planners on the merge scenario.
+
+Evaluates the rule planners (CTT-greedy and random scene modes, constant speed, an IDM
+ego) and any shipped RL policies on the same held-out merge episodes with CTT traffic,
+then writes to ``--out``:
+
+* ``report.md``: the table (success, collision, off-road, progress, speed, jerk, mode
+  consistency) and the ego's first scene mode of the GIF episode in plain English;
+* ``planners.png``: success and collision rate per planner;
+* ``merge_ctt_greedy.gif``: one CTT-greedy episode (target lane in green, the relevant
+  car ringed with the chosen homotopy, everyone's decoded plan).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["add_arguments", "run_demo", "run_from_args"]
+
+PLANNERS = ("ctt_greedy", "random_mode", "constant_speed", "idm")
+KEYS = ("success_rate", "collision_rate", "offroad_rate", "progress_m", "mean_speed", "jerk")
+
+
+def _describe_first_mode(seed: int) -> str:
+    """The ego's CTT-greedy scene mode at the first decision of an episode, as text."""
+    import torch
+
+    from ctt_rl.agents.baselines import ctt_greedy
+    from ctt_rl.envs.core import DrivingCore, EnvConfig
+    from ctt_rl.envs.gym_env import shared_model
+    from ctt_rl.language import describe_scene_mode
+
+    core = DrivingCore(EnvConfig(scenario="merge", action_type="mode"), 1, model=shared_model(None))
+    core.reset([np.random.default_rng(seed)])
+    a = ctt_greedy(core, np.random.default_rng(0))
+    dec = core.decision
+    assert dec is not None
+    lane = int(dec["lane_idx"][0, 0, int(a[0, 0]) // 3])
+    rel = int(dec["relevant"][0, 0])
+    n = core.cfg.num_agents
+    final = torch.full((n,), -1, dtype=torch.int64)
+    final[0] = lane
+    a2a = torch.zeros(n, n, dtype=torch.int64)
+    pairs = []
+    if rel >= 0:
+        a2a[0, rel] = a2a[rel, 0] = int(a[0, 0]) % 3
+        pairs = [(0, rel)]
+    return describe_scene_mode(
+        final, a2a, dec["batch"].lane_id[0], agents=[0], pairs=pairs, sep=" "
+    )
+
+
+def run_demo(
+    out: str | Path, episodes: int = 6, seed: int = 10_000, gif_decisions: int | None = None
+) -> dict[str, Any]:
+    """Run the demo (module doc); returns the rows and the written files."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ctt_rl.agents.baselines import BASELINES
+    from ctt_rl.agents.evaluate import evaluate
+    from ctt_rl.envs.core import EnvConfig
+    from ctt_rl.train.render_env import render_episode
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name in PLANNERS:
+        policy, action_type = BASELINES[name]
+        print(f"[demo] evaluating {name} on {episodes} held-out merge episodes (CTT traffic)")
+        cfg = EnvConfig(scenario="merge", action_type=action_type, traffic="ctt")
+        res = evaluate(policy, cfg, episodes=episodes, seed=seed, num_envs=episodes)
+        rows.append({"planner": name, **res})
+    shipped = sorted((Path(__file__).resolve().parents[1] / "ctt_rl" / "policies").glob("*.zip"))
+    note = (
+        f"{len(shipped)} shipped RL policies"
+        if shipped
+        else "no shipped RL policies yet (the benchmark trains them: ctt-rl benchmark)"
+    )
+    text = _describe_first_mode(seed)
+    lines = [
+        "# ctt-rl demo: planners on the merge scenario with CTT traffic",
+        "",
+        f"{episodes} held-out episodes (seed {seed}); {note}.",
+        "",
+        "| planner | " + " | ".join(KEYS) + " | mode_consistency |",
+        "|---|" + "---|" * (len(KEYS) + 1),
+    ]
+    for r in rows:
+        mc = r["mode_consistency"]
+        vals = [f"{r[k]:.3g}" for k in KEYS] + ["–" if not np.isfinite(mc) else f"{mc:.3g}"]
+        lines.append(f"| {r['planner']} | " + " | ".join(vals) + " |")
+    lines += ["", f"The CTT-greedy ego's first scene mode in episode 0: *{text}*", ""]
+    report = out / "report.md"
+    report.write_text("\n".join(lines))
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    x = np.arange(len(rows))
+    ax.bar(x - 0.2, [r["success_rate"] for r in rows], 0.4, label="success")
+    ax.bar(x + 0.2, [r["collision_rate"] for r in rows], 0.4, label="collision")
+    ax.set_xticks(x, [r["planner"] for r in rows])
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("rate")
+    ax.set_title(f"merge, CTT traffic, {episodes} episodes")
+    ax.legend()
+    fig.tight_layout()
+    plot = out / "planners.png"
+    fig.savefig(plot, dpi=100)
+    plt.close(fig)
+    print("[demo] rendering one CTT-greedy episode")
+    gif = render_episode(
+        "ctt_rl/Merge-v0",
+        "greedy",
+        out / "merge_ctt_greedy.gif",
+        seed=seed,
+        action_type="mode",
+        max_decisions=gif_decisions,
+    )["gif"]
+    print("\n".join(lines))
+    files = {"report": str(report), "plot": str(plot), "gif": gif}
+    print(f"[demo] files: {json.dumps(files)}")
+    return {"rows": rows, "files": files}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ctt-rl demo``."""
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument("--episodes", type=int, default=6, help="held-out episodes per planner")
+    p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--gif-decisions", type=int, default=None, help="cut the GIF episode")
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run the demo as parsed."""
+    if args.episodes < 1:
+        raise ValueError("--episodes must be >= 1")
+    run_demo(args.out, args.episodes, args.seed, args.gif_decisions)
+    return 0
