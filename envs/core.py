@@ -526,7 +526,6 @@ class DrivingCore:
         self.lane_changes = z(b, k)
         self.replaced = z(b, k)
         self.idm_speed = z(b, n)
-        self._done_before = z(b, k, dtype=torch.bool)
         self.window_age = z(b, dtype=torch.int64)
         self._last_consistent: torch.Tensor | None = None
         self._last_mode: np.ndarray | None = None
@@ -1003,7 +1002,8 @@ class DrivingCore:
         cfg, k, b = self.cfg, self.k, self.num_envs
         actions = np.asarray(actions)
         live = ~self.scene_done
-        self._done_before = self.done.clone()
+        stepped = live[:, None] & ~self.done  # agents whose decision this is
+
         chosen_mode = None
         plan_ok = torch.zeros(b, k, dtype=torch.bool)
         if cfg.action_type == "mode":
@@ -1086,12 +1086,11 @@ class DrivingCore:
                 "tracking": track_err <= cfg.consistency_tol,
             }
             ok = plan_ok & (track_err <= cfg.consistency_tol)
-            counted = ~self._done_before
-            self.decisions += counted.float()
-            self.consistent += (ok & counted).float()
+            self.decisions += stepped.float()
+            self.consistent += (ok & stepped).float()
             self._last_consistent = ok
         else:
-            self.decisions += (~self._done_before).float()
+            self.decisions += stepped.float()
             self._last_consistent = None
         self._last_mode = chosen_mode
         truncated = (self.ep_t >= cfg.max_steps) & ~self.done.all(-1)

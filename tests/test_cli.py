@@ -196,7 +196,7 @@ def test_demo_writes_a_report_plot_and_gif(tmp_path: Path, capsys) -> None:
     assert main(["demo", "--out", str(out), "--episodes", "1", "--gif-decisions", "2"]) == 0
     text = capsys.readouterr().out
     assert "| ctt_greedy |" in text and "| idm |" in text
-    assert "Ego ends on lane" in text
+    assert "Ego ends on lane" in text and 'Instruction "Ego does not pass agent 1"' in text
     for name in ("report.md", "planners.png", "merge_ctt_greedy.gif"):
         assert (out / name).is_file(), name
     assert "files:" in text

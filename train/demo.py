@@ -7,6 +7,8 @@ then writes to ``--out``:
 * ``report.md``: the table (success, collision, off-road, progress, speed, jerk, mode
   consistency) and the ego's first scene mode of the GIF episode in plain English;
 * ``planners.png``: success and collision rate per planner;
+* the mode chosen for the instruction "Ego does not pass agent 1" by the
+  :class:`~ctt_rl.agents.language_planner.LanguagePlanner`;
 * ``merge_ctt_greedy.gif``: one CTT-greedy episode (target lane in green, the relevant
   car ringed with the chosen homotopy, everyone's decoded plan).
 """
@@ -26,18 +28,17 @@ PLANNERS = ("ctt_greedy", "random_mode", "constant_speed", "idm")
 KEYS = ("success_rate", "collision_rate", "offroad_rate", "progress_m", "mean_speed", "jerk")
 
 
-def _describe_first_mode(seed: int) -> str:
-    """The ego's CTT-greedy scene mode at the first decision of an episode, as text."""
+def _first_decision(seed: int, planner: Any) -> str:
+    """The ego's scene mode chosen by ``planner`` at an episode's first decision, as text."""
     import torch
 
-    from ctt_rl.agents.baselines import ctt_greedy
     from ctt_rl.envs.core import DrivingCore, EnvConfig
     from ctt_rl.envs.gym_env import shared_model
     from ctt_rl.language import describe_scene_mode
 
     core = DrivingCore(EnvConfig(scenario="merge", action_type="mode"), 1, model=shared_model(None))
     core.reset([np.random.default_rng(seed)])
-    a = ctt_greedy(core, np.random.default_rng(0))
+    a = planner(core, np.random.default_rng(0))
     dec = core.decision
     assert dec is not None
     lane = int(dec["lane_idx"][0, 0, int(a[0, 0]) // 3])
@@ -53,6 +54,21 @@ def _describe_first_mode(seed: int) -> str:
     return describe_scene_mode(
         final, a2a, dec["batch"].lane_id[0], agents=[0], pairs=pairs, sep=" "
     )
+
+
+def _describe_first_mode(seed: int) -> str:
+    from ctt_rl.agents.baselines import ctt_greedy
+
+    return _first_decision(seed, ctt_greedy)
+
+
+INSTRUCTION = "Ego does not pass agent 1"
+
+
+def _follow_instruction(seed: int) -> tuple[str, str]:
+    from ctt_rl.agents.language_planner import LanguagePlanner
+
+    return INSTRUCTION, _first_decision(seed, LanguagePlanner(INSTRUCTION))
 
 
 def run_demo(
@@ -85,6 +101,7 @@ def run_demo(
         else "no shipped RL policies yet (the benchmark trains them: ctt-rl benchmark)"
     )
     text = _describe_first_mode(seed)
+    instruction, followed = _follow_instruction(seed)
     lines = [
         "# ctt-rl demo: planners on the merge scenario with CTT traffic",
         "",
@@ -97,7 +114,14 @@ def run_demo(
         mc = r["mode_consistency"]
         vals = [f"{r[k]:.3g}" for k in KEYS] + ["–" if not np.isfinite(mc) else f"{mc:.3g}"]
         lines.append(f"| {r['planner']} | " + " | ".join(vals) + " |")
-    lines += ["", f"The CTT-greedy ego's first scene mode in episode 0: *{text}*", ""]
+    lines += [
+        "",
+        f"The CTT-greedy ego's first scene mode in episode 0: *{text}*",
+        "",
+        f'Instruction "{instruction}" (parsed by ctt_rl.language, CTT ranks the rest): '
+        f"*{followed}*",
+        "",
+    ]
     report = out / "report.md"
     report.write_text("\n".join(lines))
     fig, ax = plt.subplots(figsize=(6, 3.5))

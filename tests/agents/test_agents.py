@@ -72,3 +72,20 @@ def test_maskable_ppo_learns_on_masked_modes() -> None:
     model = make_model("MaskablePPO", venv, "mode", n_steps=8, batch_size=8, n_epochs=1)
     model.learn(16)
     assert model.num_timesteps == 16
+
+
+def test_language_planner_follows_an_instruction() -> None:
+    from ctt_rl.agents.language_planner import LanguagePlanner
+    from ctt_rl.language import LanguageError
+
+    cfg = EnvConfig(scenario="merge", action_type="mode", **FAST)
+    core = DrivingCore(cfg, 2, model=shared_model(None))
+    core.reset([np.random.default_rng(i) for i in range(2)])
+    planner = LanguagePlanner("Ego does not pass agent 1")
+    a = planner(core, np.random.default_rng(0))
+    assert core.action_masks()[np.arange(2), 0, a[:, 0]].all()
+    assert (planner.last["a2a"][:, 0, 1] == 0).all()  # S clamped in the CTT condition
+    # the CTT's most likely mode under the condition honours it
+    core.step(a)
+    with pytest.raises(LanguageError, match="flies"):
+        LanguagePlanner("Ego flies to the moon")(core, np.random.default_rng(0))
