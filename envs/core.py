@@ -145,10 +145,11 @@ class EnvConfig:
         obs_range: position normaliser and agent cut-off of the observation [m].
         consistency_tol: a mode decision counts as consistent when the decoded plan
             has the chosen factors and the executed path stays within this of it [m].
-        mode_mask: which mode actions are feasible. ``"decoded"``: those whose
-            conditioned CTT decode carries the chosen factors (every action is decoded
-            at the decision, one batched prediction of ``B × k × A`` scenes; with
-            ``k = 1`` the chosen action's decode is then executed as is).
+        mode_mask: which mode actions are feasible. ``"decoded"``: those with at least
+            one of their ``num_modes`` conditioned CTT decodes carrying the chosen
+            factors (every action is decoded at the decision, one batched prediction of
+            ``B × k × A`` scenes; the executed decode is drawn among those; with
+            ``k = 1`` it is then executed as is).
             ``"prior"``: those whose final lane has marginal probability >= 1e-3 and,
             for CW / CCW, that have a relevant agent (cheaper; the decoder may then
             not realise the mode).
@@ -809,20 +810,27 @@ class DrivingCore:
         pred = self.model.predict(
             rb, num_modes=self.cfg.num_modes, condition=(final, a2a), encoded=renc
         )
-        choice = self._sample_mode(pred.log_prob)
+        # label all K decodes of every action; draw among those that carry its factors
+        modes = relabel(rb, pred.xy, pred.heading, pred.speed, history=False)  # (R, K, ...)
         rows = torch.arange(b * rep)
-        xy, hd, sp = pred.xy[rows, choice], pred.heading[rows, choice], pred.speed[rows, choice]
-        modes = relabel(rb, xy, hd, sp, history=False)
         who = torch.arange(k).repeat_interleave(na).repeat(b)  # agent clamped in each row
         rel = self.decision["relevant"].repeat_interleave(rep, 0).gather(1, who[:, None])[:, 0]
-        lane_ok = (
-            modes.final_lane.gather(1, who[:, None])[:, 0] == final.gather(1, who[:, None])[:, 0]
+        kk = pred.log_prob.shape[1]
+        lane_ok = modes.final_lane[rows, :, who] == final[rows, who][:, None]  # (R, K)
+        got = modes.a2a[
+            rows[:, None], torch.arange(kk)[None], who[:, None], rel.clamp_min(0)[:, None]
+        ]
+        h_ok = (rel[:, None] < 0) | (got == hom[rows, who][:, None])
+        ok = lane_ok & h_ok & pred.mode_valid
+        realised = ok.any(-1)
+        logp = torch.where(
+            realised[:, None], pred.log_prob.masked_fill(~ok, -math.inf), pred.log_prob
         )
-        got = modes.a2a[rows, who, rel.clamp_min(0)]
-        h_ok = (rel < 0) | (got == hom.gather(1, who[:, None])[:, 0])
+        choice = self._sample_mode(logp)
+        xy, hd, sp = pred.xy[rows, choice], pred.heading[rows, choice], pred.speed[rows, choice]
         if k == 1:
             self.decision["plans"] = tuple(x.view(b, na, *x.shape[1:]) for x in (xy, hd, sp))
-        return (lane_ok & h_ok).view(b, k, na)
+        return realised.view(b, k, na)
 
     def action_masks(self) -> np.ndarray:
         """``(B, k, A)`` bool, feasible mode actions (all true for other action types)."""

@@ -158,29 +158,36 @@ def test_info_holds_named_reward_terms_and_metrics() -> None:
 
 
 def test_ctt_traffic_reacts_to_a_braking_ego_and_replay_does_not() -> None:
-    """The ego brakes hard in front of a follower on a straight two-lane road.
+    """The ego brakes hard in front of a follower on a straight one-lane road.
 
-    Under ``replay`` the follower keeps its logged 15 m/s and runs into the ego; the
-    CTT-driven follower sees the ego decelerate (it re-plans from the history every
-    second) and avoids it (the shipped checkpoint swerves into the free lane).
+    Under ``replay`` the follower keeps its logged 15 m/s and runs into the ego. The
+    CTT-driven follower re-plans from the history (ego included), sees the ego
+    decelerate, slows down and stops behind it. With the shipped checkpoint this needs
+    a re-plan every step (``replan_sec=0.2``): at the default 1 s the decoded braking
+    comes too late in each plan to be tracked (measured; noted on the issue).
     """
-    start = straight_road_start([(45.0, 0.0, 15.0), (5.0, 0.0, 15.0)])
+    start = straight_road_start([(45.0, 0.0, 15.0), (5.0, 0.0, 15.0)], lanes_y=(0.0,))
     result = {}
     for traffic in ("ctt", "replay"):
-        cfg = EnvConfig(action_type="control", traffic=traffic, num_agents=2, mode_temperature=0)
+        cfg = EnvConfig(
+            action_type="control",
+            traffic=traffic,
+            num_agents=2,
+            mode_temperature=0,
+            replan_sec=0.2,
+        )
         core = DrivingCore(cfg, 1, model=shared_model(None))
         core.reset([np.random.default_rng(0)], starts=[start])
-        path = []
+        speed = []
         for _ in range(30):  # 6 s: the ego stops after 2.5 s, replay hits it at 4.6 s
             core.step(np.array([[[-0.6, 0.0]]], dtype=np.float32))
-            path.append(core.state.xy[0, 1].numpy().copy())
-        result[traffic] = (bool(core.state.crashed[0, 0]), np.stack(path))
-    crashed_replay, path_replay = result["replay"]
-    crashed_ctt, path_ctt = result["ctt"]
-    assert crashed_replay
+            speed.append(float(core.state.speed[0, 1]))
+        result[traffic] = (bool(core.state.crashed[0, 0]), np.array(speed))
+    crashed_replay, v_replay = result["replay"]
+    crashed_ctt, v_ctt = result["ctt"]
+    assert crashed_replay and np.allclose(v_replay[:20], 15.0)
     assert not crashed_ctt
-    # the CTT follower left its logged path (it reacted), by more than a metre
-    assert np.abs(path_ctt - path_replay).max() > 1.0
+    assert v_ctt[19] < 5.0  # 4 s in, the CTT follower has slowed from 15 m/s to a crawl
 
 
 def test_mode_actions_are_executed_consistently() -> None:
