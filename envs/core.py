@@ -684,8 +684,8 @@ class DrivingCore:
             lane_xysc=self.lane_xysc[rows, idx],
             lane_width=st.lane_width[rows, idx],
             lane_valid=lane_valid,
-            lane_id=idx.clone(),
-            lane_source_id=idx.clone(),
+            lane_id=self.sim_lanes.gather(1, idx),  # the full map's index: stable over time
+            lane_source_id=self.sim_lanes.gather(1, idx),
             lane_relation=torch.where(lane_valid[:, :, None] & lane_valid[:, None], rel, 0),
             t0=self.ep_t.to(torch.float32) * self.cfg.dt,
             dt=self.cfg.dt,
