@@ -14,11 +14,12 @@ Subcommands::
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 __all__ = ["main", "build_parser"]
@@ -119,46 +120,13 @@ def _cmd_modes(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
-    from ctt_rl.train.demo import run_from_args
+def _delegate(module: str) -> Callable[[argparse.Namespace], int]:
+    """A command that runs ``ctt_rl.train.<module>.run_from_args`` (imported lazily)."""
 
-    return run_from_args(args)
+    def run(args: argparse.Namespace) -> int:
+        return importlib.import_module(f"ctt_rl.train.{module}").run_from_args(args)
 
-
-def _cmd_train_ctt(args: argparse.Namespace) -> int:
-    from ctt_rl.train.train_ctt import run_from_args
-
-    return run_from_args(args)
-
-
-def _cmd_eval_ctt(args: argparse.Namespace) -> int:
-    from ctt_rl.train.eval_ctt import run_from_args
-
-    return run_from_args(args)
-
-
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from ctt_rl.train.bench_env import run_from_args
-
-    return run_from_args(args)
-
-
-def _cmd_train_rl(args: argparse.Namespace) -> int:
-    from ctt_rl.train.train_rl import run_from_args
-
-    return run_from_args(args)
-
-
-def _cmd_benchmark(args: argparse.Namespace) -> int:
-    from ctt_rl.train.benchmark import run_from_args
-
-    return run_from_args(args)
-
-
-def _cmd_render(args: argparse.Namespace) -> int:
-    from ctt_rl.train.render_env import run_from_args
-
-    return run_from_args(args)
+    return run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -207,41 +175,41 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="the main job: planners on merge with CTT traffic, a report")
     add_demo_arguments(d)
-    d.set_defaults(fn=_cmd_demo)
+    d.set_defaults(fn=_delegate("demo"))
 
     from ctt_rl.train.eval_ctt import add_eval_arguments
     from ctt_rl.train.train_ctt import add_train_arguments
 
     t = sub.add_parser("train-ctt", help="train the CTT (resumable; torchrun for processes)")
     add_train_arguments(t)
-    t.set_defaults(fn=_cmd_train_ctt)
+    t.set_defaults(fn=_delegate("train_ctt"))
 
     e = sub.add_parser("eval-ctt", help="evaluate a CTT checkpoint against the baselines")
     add_eval_arguments(e)
-    e.set_defaults(fn=_cmd_eval_ctt)
+    e.set_defaults(fn=_delegate("eval_ctt"))
 
     from ctt_rl.train.bench_env import add_arguments as add_bench_arguments
     from ctt_rl.train.render_env import add_arguments as add_render_arguments
 
     b = sub.add_parser("bench", help="environment throughput vs highway-env; --soak test")
     add_bench_arguments(b)
-    b.set_defaults(fn=_cmd_bench)
+    b.set_defaults(fn=_delegate("bench_env"))
 
     from ctt_rl.train.train_rl import add_arguments as add_train_rl_arguments
 
     rl = sub.add_parser("train-rl", help="train an RL ego policy (SB3; resumable)")
     add_train_rl_arguments(rl)
-    rl.set_defaults(fn=_cmd_train_rl)
+    rl.set_defaults(fn=_delegate("train_rl"))
 
     from ctt_rl.train.benchmark import add_arguments as add_benchmark_arguments
 
     bm = sub.add_parser("benchmark", help="mode- vs trajectory-level planners (cached runs)")
     add_benchmark_arguments(bm)
-    bm.set_defaults(fn=_cmd_benchmark)
+    bm.set_defaults(fn=_delegate("benchmark"))
 
     r = sub.add_parser("render", help="play one episode with a policy and write a GIF")
     add_render_arguments(r)
-    r.set_defaults(fn=_cmd_render)
+    r.set_defaults(fn=_delegate("render_env"))
     return p
 
 
