@@ -2,9 +2,22 @@
 
 ``import ctt_rl`` registers the Gymnasium environment ids (``ctt_rl/Highway-v0`` ...);
 the heavy modules (torch, highway-env) load when an environment is made.
+``ctt_rl.load_pretrained()`` loads the shipped CTT, ``ctt_rl.load_policy(scenario,
+planner)`` a shipped RL policy (both lazily, from :mod:`ctt_rl.pretrained`).
 """
 
+from typing import Any
+
 __version__ = "0.1.0"
+__all__ = ["load_policy", "load_pretrained", "shipped_policies"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in __all__:
+        from ctt_rl import pretrained
+
+        return getattr(pretrained, name)
+    raise AttributeError(f"module 'ctt_rl' has no attribute {name!r}")
 
 
 def _register() -> None:

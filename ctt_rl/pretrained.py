@@ -1,4 +1,11 @@
-"""The shipped CTT checkpoint (none is shipped yet)."""
+"""What the package ships: the CTT checkpoint and the trained RL ego policies.
+
+* :func:`load_pretrained` loads the default CTT (``checkpoints/ctt_default.pt``, see its
+  ``MODEL_CARD.md``).
+* :func:`shipped_policies` lists the RL policies in ``policies/`` (one SB3 zip per
+  scenario and planner, described in ``policies/policies.json`` with the command and
+  budget that trained them); :func:`load_policy` loads one.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +13,19 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PRETRAINED_PATH", "load_pretrained"]
+__all__ = [
+    "POLICIES_DIR",
+    "PRETRAINED_PATH",
+    "load_policy",
+    "load_pretrained",
+    "shipped_policies",
+]
 
 PRETRAINED_PATH = Path(__file__).parent / "checkpoints" / "ctt_default.pt"
 """Where the package's default checkpoint lives."""
+
+POLICIES_DIR = Path(__file__).parent / "policies"
+"""Where the shipped RL policies live (``policies.json`` indexes them)."""
 
 
 def load_pretrained(path: str | os.PathLike | None = None, map_location: Any = "cpu"):
@@ -36,3 +52,52 @@ def load_pretrained(path: str | os.PathLike | None = None, map_location: Any = "
             f"--ckpt OUT/ckpt_last.pt (or copy it to {target})"
         )
     return load_model(target, map_location=map_location)
+
+
+def shipped_policies(root: str | os.PathLike | None = None) -> dict[str, dict[str, Any]]:
+    """The shipped RL policies, ``"SCENARIO/PLANNER" -> metadata``.
+
+    Each entry holds ``file`` (absolute path of the SB3 zip), ``scenario``, ``planner``,
+    ``algo``, ``action_type``, ``traffic``, ``decisions`` (training budget),
+    ``train_wall_s``, ``decisions_to_80`` / ``decisions_to_90`` and ``command``.
+    Empty when nothing is shipped.
+
+    Args:
+        root: a policies directory; default :data:`POLICIES_DIR`.
+
+    Raises:
+        FileNotFoundError: an index entry whose zip is missing (a broken install).
+    """
+    import json
+
+    base = Path(root) if root is not None else POLICIES_DIR
+    index = base / "policies.json"
+    if not index.is_file():
+        return {}
+    entries = json.loads(index.read_text())
+    for key, meta in entries.items():
+        path = base / meta["file"]
+        if not path.is_file():
+            raise FileNotFoundError(f"{index} lists {key} but {path} is missing")
+        meta["file"] = str(path)
+    return entries
+
+
+def load_policy(scenario: str, planner: str, root: str | os.PathLike | None = None) -> Any:
+    """Load the shipped ``planner`` policy (e.g. ``"mode_ppo"``) of ``scenario`` on CPU.
+
+    Returns:
+        The SB3 / sb3-contrib model (``predict`` works without an environment).
+
+    Raises:
+        KeyError: no such shipped policy, listing the shipped ones.
+    """
+    from ctt_rl.agents.factory import algo_class
+
+    policies = shipped_policies(root)
+    key = f"{scenario}/{planner}"
+    if key not in policies:
+        have = ", ".join(sorted(policies)) or "none"
+        raise KeyError(f"no shipped policy {key!r}; shipped: {have}")
+    meta = policies[key]
+    return algo_class(meta["algo"]).load(meta["file"], device="cpu")

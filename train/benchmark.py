@@ -23,7 +23,10 @@ highway-env's own environment, in the ``highway`` rows only, so readers can plac
 numbers.
 
 ``--quick`` is a reduced run (one seed, a small budget, few episodes, two scenarios)
-that finishes in minutes on 2 cores.
+that finishes in minutes on 2 cores; it evaluates the package's shipped policies
+(:func:`ctt_rl.pretrained.shipped_policies`) where they exist and trains tiny runs for
+the other RL planners. ``--ship`` copies the finished ``mode_ppo`` / ``trajectory_ppo``
+runs into the package with their budget, wall time and held-out result.
 """
 
 from __future__ import annotations
@@ -93,7 +96,12 @@ class BenchmarkConfig:
         num_envs: scenes per training batch.
         traffic: traffic policy of our environments.
         anchor_steps: training steps of the highway-env DQN recipe.
+        n_steps: PPO rollout length per scene (``None``: the factory's 128); small
+            budgets need short rollouts to get more than a handful of updates.
         gifs: write a GIF per scenario and planner.
+        use_shipped: evaluate the package's shipped policy (:mod:`ctt_rl.pretrained`)
+            of an RL planner instead of training one, where it ships one (``--quick``).
+        policies_dir: where the shipped policies are (``None``: the package's).
         env_kwargs: extra :class:`EnvConfig` fields (tests use small scenes).
     """
 
@@ -108,7 +116,10 @@ class BenchmarkConfig:
     num_envs: int = 8
     traffic: str = "ctt"
     anchor_steps: int = 20_000
+    n_steps: int | None = None
     gifs: bool = True
+    use_shipped: bool = False
+    policies_dir: str | None = None
     env_kwargs: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
@@ -140,6 +151,15 @@ def _reach(curve: list[dict], level: float) -> float | None:
     return None
 
 
+def ppo_kwargs(algo: str, n_steps: int | None, num_envs: int) -> dict[str, Any]:
+    """Rollout settings for a PPO-family ``algo`` (empty for the others or ``None``)."""
+    if n_steps is None or "PPO" not in algo:
+        return {}
+    if n_steps < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    return {"n_steps": n_steps, "batch_size": min(64, n_steps * num_envs)}
+
+
 def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dict[str, Any]:
     from ctt_rl.train.train_rl import MODEL, train_rl
 
@@ -163,6 +183,7 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
             resume=(run / MODEL).is_file(),
             quiet=True,
             env_kwargs=dict(cfg.env_kwargs),
+            algo_kwargs=ppo_kwargs(algo, cfg.n_steps, cfg.num_envs),
         )
     info = json.loads(meta.read_text())
     curve = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines() if x]
@@ -184,6 +205,32 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
         "decisions_to_90": _reach(curve, 0.9),
         "model": str(run / MODEL),
     }
+
+
+def _shipped_run(
+    cfg: BenchmarkConfig, scenario: str, planner: str, meta: dict[str, Any]
+) -> dict[str, Any]:
+    """Evaluate a shipped policy (cached under the hash of its file)."""
+    import hashlib
+
+    from ctt_rl.pretrained import load_policy
+
+    digest = hashlib.sha256(Path(meta["file"]).read_bytes()).hexdigest()[:12]
+    path = Path(cfg.out) / "runs" / scenario / planner / f"shipped_{digest}"
+    env_cfg = EnvConfig(
+        scenario=scenario,
+        action_type=meta["action_type"],
+        traffic=cfg.traffic,
+        **dict(cfg.env_kwargs),
+    )
+
+    def final_eval() -> dict:
+        model = load_policy(scenario, planner, cfg.policies_dir)
+        return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
+
+    res = _cached(path / f"eval_{cfg.episodes}.json", final_eval)
+    keys = ("train_wall_s", "decisions_to_80", "decisions_to_90")
+    return {**res, **{k: meta.get(k) for k in keys}, "model": meta["file"]}
 
 
 def _rule_run(cfg: BenchmarkConfig, scenario: str, planner: str) -> dict[str, Any]:
@@ -295,6 +342,11 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
     models: dict[tuple[str, str], str] = {}
+    shipped: dict[str, dict[str, Any]] = {}
+    if cfg.use_shipped:
+        from ctt_rl.pretrained import shipped_policies
+
+        shipped = shipped_policies(cfg.policies_dir)
     for scenario in cfg.scenarios:
         for planner in cfg.planners:
             kind = PLANNERS[planner][0]
@@ -302,7 +354,10 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
                 continue
             if progress:
                 print(f"[benchmark] {scenario} / {planner}", flush=True)
-            if kind == "rl":
+            if kind == "rl" and f"{scenario}/{planner}" in shipped:
+                runs = [_shipped_run(cfg, scenario, planner, shipped[f"{scenario}/{planner}"])]
+                models[(scenario, planner)] = runs[0]["model"]
+            elif kind == "rl":
                 runs = [_rl_run(cfg, scenario, planner, s) for s in range(cfg.seeds)]
                 models[(scenario, planner)] = runs[0]["model"]
             elif kind == "rule":
@@ -409,6 +464,63 @@ def _gifs(cfg: BenchmarkConfig, models: dict[tuple[str, str], str]) -> list[str]
     return paths
 
 
+SHIP = ("mode_ppo", "trajectory_ppo")
+"""The planners whose trained policies the package ships."""
+
+
+def ship_policies(
+    cfg: BenchmarkConfig, command: str, dest: str | Path | None = None
+) -> dict[str, dict[str, Any]]:
+    """Copy the seed-0 models of :data:`SHIP` planners of a finished benchmark into ``dest``.
+
+    Writes ``dest/SCENARIO_PLANNER.zip`` and merges their entries (algorithm, budget,
+    wall time, decisions to 80 / 90 %, the held-out result, ``command``) into
+    ``dest/policies.json``, the index :func:`ctt_rl.pretrained.shipped_policies` reads.
+
+    Args:
+        cfg: the benchmark whose runs to ship.
+        command: the command that trained them (recorded in the index).
+        dest: the policies directory; default :data:`ctt_rl.pretrained.POLICIES_DIR`.
+
+    Raises:
+        FileNotFoundError: a run that has not finished its budget and final evaluation.
+    """
+    import shutil
+
+    from ctt_rl.pretrained import POLICIES_DIR
+
+    dest = Path(dest) if dest is not None else POLICIES_DIR
+    dest.mkdir(parents=True, exist_ok=True)
+    index_path = dest / "policies.json"
+    index = json.loads(index_path.read_text()) if index_path.is_file() else {}
+    for scenario in cfg.scenarios:
+        for planner in (p for p in cfg.planners if p in SHIP):
+            run = Path(cfg.out) / "runs" / scenario / planner / "seed0"
+            ev = run / f"eval_{cfg.episodes}.json"
+            if not ev.is_file():
+                raise FileNotFoundError(f"{ev}: run the benchmark to the end before --ship")
+            meta = json.loads((run / "run.json").read_text())
+            curve = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines() if x]
+            name = f"{scenario}_{planner}.zip"
+            shutil.copyfile(run / "model.zip", dest / name)
+            index[f"{scenario}/{planner}"] = {
+                "file": name,
+                "scenario": scenario,
+                "planner": planner,
+                "algo": PLANNERS[planner][2],
+                "action_type": PLANNERS[planner][1],
+                "traffic": meta["traffic"],
+                "decisions": meta["decisions"],
+                "train_wall_s": meta["train_wall_s"],
+                "decisions_to_80": _reach(curve, 0.8),
+                "decisions_to_90": _reach(curve, 0.9),
+                "held_out": json.loads(ev.read_text()),
+                "command": command,
+            }
+    index_path.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n")
+    return index
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl benchmark``."""
     d = BenchmarkConfig
@@ -423,8 +535,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-envs", type=int, default=d.num_envs)
     p.add_argument("--traffic", default=d.traffic)
     p.add_argument("--anchor-steps", type=int, default=d.anchor_steps)
+    p.add_argument("--n-steps", type=int, default=None, help="PPO rollout length per scene")
     p.add_argument("--no-gifs", action="store_true")
     p.add_argument("--quick", action="store_true", help="a reduced run of a few minutes")
+    p.add_argument(
+        "--ship",
+        action="store_true",
+        help=f"copy the finished {' / '.join(SHIP)} policies into the package (ctt_rl/policies)",
+    )
     p.add_argument("--json", action="store_true")
 
 
@@ -437,6 +555,7 @@ QUICK = {
     "eval_episodes": 4,
     "num_envs": 4,
     "anchor_steps": 500,
+    "use_shipped": True,
 }
 
 
@@ -454,6 +573,7 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         "num_envs": args.num_envs,
         "traffic": args.traffic,
         "anchor_steps": args.anchor_steps,
+        "n_steps": args.n_steps,
         "gifs": not args.no_gifs,
     }
     if args.quick:
@@ -465,6 +585,10 @@ def run_from_args(args: argparse.Namespace) -> int:
     """Run as parsed; print the rows (``--json``) or the markdown table."""
     cfg = config_from_args(args)
     res = run_benchmark(cfg, progress=not args.json)
+    if args.ship:
+        import sys
+
+        ship_policies(cfg, "ctt-rl " + " ".join(sys.argv[1:]))
     if args.json:
         print(json.dumps({"rows": res["rows"]}, default=float))
     else:

@@ -1,7 +1,8 @@
 """The main job (``ctt-rl demo`` / ``make demo``): planners on the merge scenario.
 
 Evaluates the rule planners (CTT-greedy and random scene modes, constant speed, an IDM
-ego) and any shipped RL policies on the same held-out merge episodes with CTT traffic,
+ego) and the shipped RL policies of merge (mode- and trajectory-level PPO,
+:func:`ctt_rl.pretrained.shipped_policies`) on the same held-out merge episodes with CTT traffic,
 then writes to ``--out``:
 
 * ``report.md``: the table (success, collision, off-road, progress, speed, jerk, mode
@@ -81,8 +82,9 @@ def run_demo(
     import matplotlib.pyplot as plt
 
     from ctt_rl.agents.baselines import BASELINES
-    from ctt_rl.agents.evaluate import evaluate
+    from ctt_rl.agents.evaluate import evaluate, sb3_policy
     from ctt_rl.envs.core import EnvConfig
+    from ctt_rl.pretrained import load_policy, shipped_policies
     from ctt_rl.train.render_env import render_episode
 
     out = Path(out)
@@ -94,11 +96,18 @@ def run_demo(
         cfg = EnvConfig(scenario="merge", action_type=action_type, traffic="ctt")
         res = evaluate(policy, cfg, episodes=episodes, seed=seed, num_envs=episodes)
         rows.append({"planner": name, **res})
-    shipped = sorted((Path(__file__).resolve().parents[1] / "ctt_rl" / "policies").glob("*.zip"))
+    shipped = {k: m for k, m in shipped_policies().items() if m["scenario"] == "merge"}
+    for _, meta in sorted(shipped.items()):
+        name = meta["planner"]
+        print(f"[demo] evaluating the shipped {name} policy ({meta['decisions']} decisions)")
+        cfg = EnvConfig(scenario="merge", action_type=meta["action_type"], traffic="ctt")
+        policy = sb3_policy(load_policy("merge", name))
+        res = evaluate(policy, cfg, episodes=episodes, seed=seed, num_envs=episodes)
+        rows.append({"planner": name, **res})
     note = (
-        f"{len(shipped)} shipped RL policies"
+        f"shipped RL policies: {', '.join(m['planner'] for m in shipped.values())}"
         if shipped
-        else "no shipped RL policies yet (the benchmark trains them: ctt-rl benchmark)"
+        else "no shipped RL policies for merge (the benchmark trains them: ctt-rl benchmark)"
     )
     text = _describe_first_mode(seed)
     instruction, followed = _follow_instruction(seed)

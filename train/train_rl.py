@@ -204,10 +204,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     """Train as parsed and print one JSON summary."""
     if args.threads:
         torch.set_num_threads(args.threads)
-    algo_kwargs = {}
-    if args.n_steps:
-        algo_kwargs["n_steps"] = args.n_steps
-        algo_kwargs["batch_size"] = min(64, args.n_steps * args.num_envs)
+    from ctt_rl.train.benchmark import ppo_kwargs
+
+    algo_kwargs = ppo_kwargs(args.algo, args.n_steps, args.num_envs)
     res = train_rl(
         args.env,
         args.action_type,

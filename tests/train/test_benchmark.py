@@ -47,3 +47,63 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
     again = run_benchmark(cfg, progress=False)
     assert (out / "runs/highway/meta_dqn/seed0/model.zip").stat().st_mtime == stamp
     assert json.dumps(again["rows"]) == json.dumps(res["rows"])
+
+
+def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Path) -> None:
+    import pytest
+
+    from ctt_rl.pretrained import load_policy, shipped_policies
+    from ctt_rl.train.benchmark import ship_policies
+
+    small = (("num_agents", 6), ("episode_sec", 3.0))
+    cfg = BenchmarkConfig(
+        out=str(tmp_path / "bm"),
+        scenarios=("merge",),
+        planners=("trajectory_ppo",),
+        seeds=1,
+        budget=32,
+        episodes=2,
+        eval_every=16,
+        eval_episodes=2,
+        num_envs=2,
+        traffic="idm",
+        n_steps=8,
+        gifs=False,
+        env_kwargs=small,
+    )
+    trained = run_benchmark(cfg, progress=False)["rows"][0]
+    dest = tmp_path / "policies"
+    ship_policies(cfg, "ctt-rl benchmark (test)", dest)
+    index = shipped_policies(dest)
+    assert list(index) == ["merge/trajectory_ppo"]
+    meta = index["merge/trajectory_ppo"]
+    assert meta["algo"] == "PPO" and meta["decisions"] >= 32 and meta["command"]
+    assert meta["held_out"]["success_rate"] == trained["success_rate"]
+    model = load_policy("merge", "trajectory_ppo", dest)
+    assert model.n_steps == 8  # the benchmark's rollout length reached the algorithm
+    with pytest.raises(KeyError, match="shipped: merge/trajectory_ppo"):
+        load_policy("highway", "mode_ppo", dest)
+
+    # --quick's path: the shipped policy is evaluated, nothing is trained
+    quick = BenchmarkConfig(
+        out=str(tmp_path / "quick"),
+        scenarios=("merge",),
+        planners=("trajectory_ppo",),
+        seeds=1,
+        episodes=2,
+        num_envs=2,
+        traffic="idm",
+        gifs=False,
+        use_shipped=True,
+        policies_dir=str(dest),
+        env_kwargs=small,
+    )
+    row = run_benchmark(quick, progress=False)["rows"][0]
+    assert row["success_rate"] == trained["success_rate"]  # same held-out episodes
+    assert row["train_wall_s"] == meta["train_wall_s"]
+    assert not (Path(quick.out) / "runs/merge/trajectory_ppo/seed0").exists()
+
+    # a broken install (index without its zip) is an error, not an empty listing
+    (dest / meta["file"]).unlink()
+    with pytest.raises(FileNotFoundError, match="is missing"):
+        shipped_policies(dest)
