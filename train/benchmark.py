@@ -166,7 +166,15 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
     _, action_type, algo = PLANNERS[planner]
     run = Path(cfg.out) / "runs" / scenario / planner / f"seed{seed}"
     meta = run / "run.json"
-    done = meta.is_file() and json.loads(meta.read_text()).get("decisions", 0) >= cfg.budget
+    done = False
+    if meta.is_file():
+        steps = json.loads(meta.read_text())["steps"]
+        if steps != cfg.budget:
+            raise ValueError(
+                f"{run} was trained for {steps} decisions but this benchmark's budget is "
+                f"{cfg.budget}; choose another --out (a table mixes no budgets)"
+            )
+        done = True
     if not done:
         train_rl(
             SCENARIO_IDS[scenario],
@@ -468,12 +476,39 @@ SHIP = ("mode_ppo", "trajectory_ppo")
 """The planners whose trained policies the package ships."""
 
 
+def _slim_copy(src: Path, dst: Path) -> None:
+    """Copy an SB3 zip without the optimizer's moment estimates, compressed.
+
+    The Adam state (two tensors per parameter) is two thirds of a PPO zip and plays no
+    part in acting; an empty optimizer state still loads (and resumes: Adam restarts its
+    moments), so SB3's ``load`` reads the slim file unchanged.
+    """
+    import io
+    import zipfile
+
+    import torch
+
+    tmp = dst.with_suffix(".tmp")
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename == "policy.optimizer.pth":
+                state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+                state["state"] = {}
+                buf = io.BytesIO()
+                torch.save(state, buf)
+                data = buf.getvalue()
+            zout.writestr(item.filename, data)
+    tmp.replace(dst)
+
+
 def ship_policies(
     cfg: BenchmarkConfig, command: str, dest: str | Path | None = None
 ) -> dict[str, dict[str, Any]]:
     """Copy the seed-0 models of :data:`SHIP` planners of a finished benchmark into ``dest``.
 
-    Writes ``dest/SCENARIO_PLANNER.zip`` and merges their entries (algorithm, budget,
+    Writes ``dest/SCENARIO_PLANNER.zip`` (without the optimizer moments,
+    :func:`_slim_copy`) and merges their entries (algorithm, budget,
     wall time, decisions to 80 / 90 %, the held-out result, ``command``) into
     ``dest/policies.json``, the index :func:`ctt_rl.pretrained.shipped_policies` reads.
 
@@ -485,8 +520,6 @@ def ship_policies(
     Raises:
         FileNotFoundError: a run that has not finished its budget and final evaluation.
     """
-    import shutil
-
     from ctt_rl.pretrained import POLICIES_DIR
 
     dest = Path(dest) if dest is not None else POLICIES_DIR
@@ -502,7 +535,7 @@ def ship_policies(
             meta = json.loads((run / "run.json").read_text())
             curve = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines() if x]
             name = f"{scenario}_{planner}.zip"
-            shutil.copyfile(run / "model.zip", dest / name)
+            _slim_copy(run / "model.zip", dest / name)
             index[f"{scenario}/{planner}"] = {
                 "file": name,
                 "scenario": scenario,
@@ -518,7 +551,35 @@ def ship_policies(
                 "command": command,
             }
     index_path.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n")
+    _write_card(dest / "POLICY_CARD.md", index)
     return index
+
+
+def _write_card(path: Path, index: dict[str, dict[str, Any]]) -> None:
+    """The shipped policies as a markdown table, written from ``policies.json``."""
+
+    def f(v: Any) -> str:
+        return "–" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v)
+
+    keys = ("success_rate", "collision_rate", "offroad_rate", "progress_m", "jerk")
+    lines = [
+        "# Shipped RL ego policies",
+        "",
+        "Written by `ctt-rl benchmark --ship` from `policies.json`; load one with",
+        '`ctt_rl.load_policy("merge", "mode_ppo")`. Held-out: the benchmark\'s final',
+        "evaluation (episodes from seed 10 000 on, CTT traffic, deterministic actions).",
+        "",
+        "| policy | algo | decisions | train wall [s] | episodes | " + " | ".join(keys) + " |",
+        "|" + "---|" * (5 + len(keys)),
+    ]
+    for key, m in sorted(index.items()):
+        h = m["held_out"]
+        cells = [key, m["algo"], m["decisions"], m["train_wall_s"], h.get("episodes")]
+        cells += [h.get(k) for k in keys]
+        lines.append("| " + " | ".join(f(c) for c in cells) + " |")
+    lines += ["", "Commands:", ""]
+    lines += sorted({f"- `{m['command']}`" for m in index.values()})
+    path.write_text("\n".join(lines) + "\n")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

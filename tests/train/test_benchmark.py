@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
+import pytest
 import torch
 
 from ctt_rl.train.benchmark import BenchmarkConfig, run_benchmark
@@ -47,11 +49,12 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
     again = run_benchmark(cfg, progress=False)
     assert (out / "runs/highway/meta_dqn/seed0/model.zip").stat().st_mtime == stamp
     assert json.dumps(again["rows"]) == json.dumps(res["rows"])
+    # a cached run of another budget is an error, never a row labelled with the wrong one
+    with pytest.raises(ValueError, match="trained for 32 decisions"):
+        run_benchmark(dataclasses.replace(cfg, budget=64), progress=False)
 
 
 def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Path) -> None:
-    import pytest
-
     from ctt_rl.pretrained import load_policy, shipped_policies
     from ctt_rl.train.benchmark import ship_policies
 
@@ -78,6 +81,7 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     assert list(index) == ["merge/trajectory_ppo"]
     meta = index["merge/trajectory_ppo"]
     assert meta["algo"] == "PPO" and meta["decisions"] >= 32 and meta["command"]
+    assert "| merge/trajectory_ppo | PPO |" in (dest / "POLICY_CARD.md").read_text()
     assert meta["held_out"]["success_rate"] == trained["success_rate"]
     model = load_policy("merge", "trajectory_ppo", dest)
     assert model.n_steps == 8  # the benchmark's rollout length reached the algorithm
@@ -107,3 +111,17 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     (dest / meta["file"]).unlink()
     with pytest.raises(FileNotFoundError, match="is missing"):
         shipped_policies(dest)
+
+
+def test_quick_flag_evaluates_shipped_policies_at_reduced_sizes() -> None:
+    import argparse
+
+    from ctt_rl.train.benchmark import QUICK, add_arguments, config_from_args
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    cfg = config_from_args(p.parse_args(["--quick", "--out", "x"]))
+    assert cfg.use_shipped and cfg.policies_dir is None  # the package's policies
+    assert cfg.budget == QUICK["budget"] and cfg.episodes == QUICK["episodes"]
+    full = config_from_args(p.parse_args(["--out", "x", "--n-steps", "16"]))
+    assert not full.use_shipped and full.n_steps == 16 and full.budget == 100_000
