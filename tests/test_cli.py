@@ -196,6 +196,11 @@ def test_demo_writes_a_report_plot_and_gif(tmp_path: Path, capsys) -> None:
     assert main(["demo", "--out", str(out), "--episodes", "1", "--gif-decisions", "2"]) == 0
     text = capsys.readouterr().out
     assert "| ctt_greedy |" in text and "| idm |" in text
+    from ctt_rl.pretrained import shipped_policies
+
+    for meta in shipped_policies().values():  # the shipped merge policies join the table
+        if meta["scenario"] == "merge":
+            assert f"| {meta['planner']} |" in text
     assert "Ego ends on lane" in text and 'Instruction "Ego does not pass agent 1"' in text
     for name in ("report.md", "planners.png", "merge_ctt_greedy.gif"):
         assert (out / name).is_file(), name

@@ -9,8 +9,11 @@ actions, plus the ratios. The CTT call is also measured in FLOPs
 here, so the numbers say how close to the machine's limit the model runs.
 
 Soak (``--soak``): ``--soak-steps`` environment steps (scene-steps) with CTT traffic,
-counting non-finite observations / rewards and the resident-memory growth from the first
-to the last 10 % of the run.
+counting non-finite observations / rewards and the resident-memory growth over the
+second half of the run (mean RSS of the last 10 % against the 40-50 % decile). The
+growth from the first 10 % is reported too (``rss_warmup_growth``): the allocator and
+the CTT's activation sizes settle over the first few hundred steps, which is a plateau,
+not a leak; a leak keeps growing through the second half, which is what fails the run.
 
 ``python -m ctt_rl.train.bench_env --json`` is the same as ``ctt-rl bench --json``.
 """
@@ -197,8 +200,10 @@ def soak(
     """``steps`` scene-steps (one simulation step each: ``control`` actions) with CTT traffic.
 
     Returns:
-        ``{"steps", "non_finite", "rss_first_mb", "rss_last_mb", "rss_growth", "wall_s"}``;
-        the RSS figures are means over the first and the last 10 % of the run.
+        ``{"steps", "episodes", "non_finite", "rss_first_mb", "rss_mid_mb", "rss_last_mb",
+        "rss_growth", "rss_warmup_growth", "wall_s"}``: RSS means over the first 10 %, the
+        40-50 % decile and the last 10 % of the run; ``rss_growth`` is last / mid - 1
+        (the leak check), ``rss_warmup_growth`` last / first - 1.
     """
     core = _core(scenario, "ctt", b, action_type="control")
     rng = np.random.default_rng(0)
@@ -209,7 +214,7 @@ def soak(
     bad = 0
     episodes = 0
     t0 = time.perf_counter()
-    for it in tqdm(range(iters), desc="soak", unit="step", disable=not progress):
+    for _ in tqdm(range(iters), desc="soak", unit="step", disable=not progress):
         done = core.scene_done.numpy()
         if done.any():
             idx = list(np.flatnonzero(done))
@@ -218,17 +223,19 @@ def soak(
         obs, reward, _, _, _ = core.step(_actions(core, rng))
         bad += int(sum((~np.isfinite(v)).sum() for v in obs.values()))
         bad += int((~np.isfinite(reward)).sum())
-        if it < tenth or it >= iters - tenth:
-            rss.append(_rss_bytes())
+        rss.append(_rss_bytes())
     first = float(np.mean(rss[:tenth]))
+    mid = float(np.mean(rss[iters * 4 // 10 : max(iters * 4 // 10 + 1, iters // 2)]))
     last = float(np.mean(rss[-tenth:]))
     return {
         "steps": iters * b,
         "episodes": episodes,
         "non_finite": bad,
         "rss_first_mb": first / 2**20,
+        "rss_mid_mb": mid / 2**20,
         "rss_last_mb": last / 2**20,
-        "rss_growth": last / first - 1,
+        "rss_growth": last / mid - 1,
+        "rss_warmup_growth": last / first - 1,
         "wall_s": time.perf_counter() - t0,
     }
 

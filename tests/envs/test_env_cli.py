@@ -46,4 +46,5 @@ def test_bench_pieces_measure_something() -> None:
 def test_soak_counts_non_finite_values_and_memory() -> None:
     res = soak(steps=64, b=4, scenario="merge", progress=False)
     assert res["steps"] == 64 and res["non_finite"] == 0
-    assert np.isfinite(res["rss_growth"])
+    assert np.isfinite(res["rss_growth"]) and np.isfinite(res["rss_warmup_growth"])
+    assert 0 < res["rss_first_mb"] and 0 < res["rss_mid_mb"] and 0 < res["rss_last_mb"]
