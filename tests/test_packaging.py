@@ -38,6 +38,8 @@ def test_wheel_has_only_the_ctt_rl_namespace(tmp_path):
     assert "ctt_rl/train/generate.py" in names
     assert "ctt_rl/checkpoints/ctt_default.pt" in names
     assert "ctt_rl/checkpoints/MODEL_CARD.md" in names
+    for name in ("policies.json", "POLICY_CARD.md", "merge_mode_ppo.zip", "highway_mode_ppo.zip"):
+        assert f"ctt_rl/policies/{name}" in names
 
 
 def test_shipped_checkpoint_loads_and_is_in_the_wheel(tmp_path):
@@ -47,3 +49,27 @@ def test_shipped_checkpoint_loads_and_is_in_the_wheel(tmp_path):
     model = load_pretrained()
     assert not model.training and model.cfg.mode_supervision
     assert (PRETRAINED_PATH.parent / "MODEL_CARD.md").is_file()
+
+
+def test_every_shipped_policy_loads_and_acts_in_its_environment():
+    """The shipped policies exist for every scenario and fit today's observation space."""
+    import gymnasium as gym
+    import numpy as np
+
+    import ctt_rl
+    from ctt_rl.train.benchmark import SCENARIO_IDS, SHIP
+
+    shipped = ctt_rl.shipped_policies()
+    assert set(shipped) == {f"{s}/{p}" for s in SCENARIO_IDS for p in SHIP}
+    for key, meta in sorted(shipped.items()):
+        assert Path(meta["file"]).stat().st_size < 1_000_000, key
+        assert meta["held_out"]["episodes"] >= 100 and meta["command"].startswith("ctt-rl ")
+        model = ctt_rl.load_policy(meta["scenario"], meta["planner"])
+        env = gym.make(SCENARIO_IDS[meta["scenario"]], action_type=meta["action_type"])
+        obs, _ = env.reset(seed=0)
+        kw = {"action_masks": env.unwrapped.action_masks()} if meta["algo"] == "MaskablePPO" else {}
+        action, _ = model.predict(obs, deterministic=True, **kw)
+        assert env.action_space.contains(np.asarray(action).astype(env.action_space.dtype)), key
+        if kw:
+            assert kw["action_masks"][int(action)], key  # a feasible mode
+        env.close()
