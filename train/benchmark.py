@@ -498,7 +498,8 @@ def _slim_copy(src: Path, dst: Path) -> None:
                 buf = io.BytesIO()
                 torch.save(state, buf)
                 data = buf.getvalue()
-            zout.writestr(item.filename, data)
+            item.compress_type = zipfile.ZIP_DEFLATED  # keeps the name and time stamp
+            zout.writestr(item, data)
     tmp.replace(dst)
 
 
