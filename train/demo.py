@@ -73,7 +73,7 @@ def _follow_instruction(seed: int) -> tuple[str, str]:
 
 
 def run_demo(
-    out: str | Path, episodes: int = 6, seed: int = 10_000, gif_decisions: int | None = None
+    out: str | Path, episodes: int = 16, seed: int = 10_000, gif_decisions: int | None = None
 ) -> dict[str, Any]:
     """Run the demo (module doc); returns the rows and the written files."""
     import matplotlib
@@ -164,7 +164,7 @@ def run_demo(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl demo``."""
     p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--episodes", type=int, default=6, help="held-out episodes per planner")
+    p.add_argument("--episodes", type=int, default=16, help="held-out episodes per planner")
     p.add_argument("--seed", type=int, default=10_000)
     p.add_argument("--gif-decisions", type=int, default=None, help="cut the GIF episode")
 
