@@ -58,8 +58,9 @@ def shipped_policies(root: str | os.PathLike | None = None) -> dict[str, dict[st
     """The shipped RL policies, ``"SCENARIO/PLANNER" -> metadata``.
 
     Each entry holds ``file`` (absolute path of the SB3 zip), ``scenario``, ``planner``,
-    ``algo``, ``action_type``, ``traffic``, ``decisions`` (training budget),
-    ``train_wall_s``, ``decisions_to_80`` / ``decisions_to_90`` and ``command``.
+    ``algo``, ``action_type``, ``traffic``, ``decisions`` (decisions trained),
+    ``train_wall_s``, ``decisions_to_80`` / ``decisions_to_90``, ``held_out`` (the
+    benchmark's final evaluation) and ``command``.
     Empty when nothing is shipped.
 
     Args:
