@@ -13,12 +13,13 @@ from ctt_rl.train.benchmark import BenchmarkConfig, run_benchmark
 
 torch.set_num_threads(1)
 
+SMALL = (("num_agents", 6), ("episode_sec", 3.0))
 
-def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None:
-    cfg = BenchmarkConfig(
-        out=str(tmp_path / "bm"),
-        scenarios=("highway",),
-        planners=("meta_dqn", "constant_speed", "highway_env_dqn"),
+
+def tiny(out: Path, **kw) -> BenchmarkConfig:
+    """A benchmark of seconds: IDM traffic, small scenes, one seed, 32 decisions."""
+    base = dict(
+        out=str(out),
         seeds=1,
         budget=32,
         episodes=2,
@@ -26,8 +27,17 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
         eval_episodes=2,
         num_envs=2,
         traffic="idm",
+        env_kwargs=SMALL,
+    )
+    return BenchmarkConfig(**{**base, **kw})
+
+
+def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None:
+    cfg = tiny(
+        tmp_path / "bm",
+        scenarios=("highway",),
+        planners=("meta_dqn", "constant_speed", "highway_env_dqn"),
         anchor_steps=40,
-        env_kwargs=(("num_agents", 6), ("episode_sec", 3.0)),
     )
     res = run_benchmark(cfg, progress=False)
     rows = {r["planner"]: r for r in res["rows"]}
@@ -58,21 +68,8 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     from ctt_rl.pretrained import load_policy, shipped_policies
     from ctt_rl.train.benchmark import ship_policies
 
-    small = (("num_agents", 6), ("episode_sec", 3.0))
-    cfg = BenchmarkConfig(
-        out=str(tmp_path / "bm"),
-        scenarios=("merge",),
-        planners=("trajectory_ppo",),
-        seeds=1,
-        budget=32,
-        episodes=2,
-        eval_every=16,
-        eval_episodes=2,
-        num_envs=2,
-        traffic="idm",
-        n_steps=8,
-        gifs=False,
-        env_kwargs=small,
+    cfg = tiny(
+        tmp_path / "bm", scenarios=("merge",), planners=("trajectory_ppo",), n_steps=8, gifs=False
     )
     trained = run_benchmark(cfg, progress=False)["rows"][0]
     dest = tmp_path / "policies"
@@ -100,7 +97,7 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
         gifs=False,
         use_shipped=True,
         policies_dir=str(dest),
-        env_kwargs=small,
+        env_kwargs=SMALL,
     )
     row = run_benchmark(quick, progress=False)["rows"][0]
     assert row["success_rate"] == trained["success_rate"]  # same held-out episodes
