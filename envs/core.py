@@ -45,6 +45,7 @@ from ctt_rl.envs.sim import (
     SimState,
     lane_projection,
     near_lane_projection,
+    onto_road,
     point_along_polyline,
     step,
     track_trajectory,
@@ -58,6 +59,7 @@ from ctt_rl.scene import AgentType, LaneRelation, SceneBatch
 
 __all__ = [
     "ACTION_TYPES",
+    "ENV_REVISION",
     "META_ACTIONS",
     "REWARD_TERMS",
     "TRAFFIC_POLICIES",
@@ -66,6 +68,11 @@ __all__ = [
     "InvalidActionError",
     "RewardWeights",
 ]
+
+ENV_REVISION = 2
+"""Revision of the transition, rewards and metrics. Bump it with every change that can
+alter an episode; cached benchmark evaluations are keyed by it (revision 2: decoded
+ego plans are pulled back onto the road, :attr:`EnvConfig.plan_on_road`)."""
 
 ACTION_TYPES: tuple[str, ...] = ("mode", "trajectory", "control", "meta")
 TRAFFIC_POLICIES: tuple[str, ...] = ("ctt", "idm", "replay")
@@ -153,6 +160,12 @@ class EnvConfig:
             ``"prior"``: those whose final lane has marginal probability >= 1e-3 and,
             for CW / CCW, that have a relevant agent (cheaper; the decoder may then
             not realise the mode).
+        plan_on_road: in ``mode``, pull the controlled agents' decoded waypoints that
+            cut a curve or junction off the road back inside their nearest lane
+            (:func:`~ctt_rl.envs.sim.onto_road`, to 0.5 m inside its edge) before they
+            are executed; the CTT decoder cuts the roundabout's entries by up to ~3.5 m,
+            and without this 62 % of CTT-greedy roundabout episodes ended off road.
+            Traffic plans are left as decoded.
         infeasible: a masked mode action ``"raise"`` s :class:`InvalidActionError`, or is
             ``"replace"`` d by the feasible mode with the highest prior (counted in the
             ``replaced_actions`` metric; for generic tools that sample unmasked actions).
@@ -184,6 +197,7 @@ class EnvConfig:
     obs_range: float = 50.0
     consistency_tol: float = 1.5
     mode_mask: str = "decoded"
+    plan_on_road: bool = True
     infeasible: str = "raise"
     episode_sec: float | None = None
     checkpoint: str | None = None
@@ -1025,6 +1039,12 @@ class DrivingCore:
                 batch = self.decision["batch"]
             else:
                 xy, hd, sp, batch = self._replan(cond, live)
+            if cfg.plan_on_road:
+                xy = xy.clone()
+                xy[:, :k] = onto_road(
+                    xy[:, :k].flatten(1, 2), st.lane_xy, st.lane_width, st.lane_valid
+                ).view_as(xy[:, :k])
+                self._set_plan(xy, sp, live)
             rows = torch.arange(b)
             modes = relabel(batch, xy, hd, sp, history=False)
             final, _ = cond

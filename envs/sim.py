@@ -50,6 +50,7 @@ __all__ = [
     "lane_projection",
     "near_lane_projection",
     "off_road",
+    "onto_road",
     "pairwise_frame",
     "point_along_polyline",
     "pure_pursuit_yaw_rate",
@@ -487,6 +488,52 @@ def _off_road(
     inside = (proj.distance <= width / 2 + margin) & ok
     has_map = lane_valid.any(-1, keepdim=True)
     return valid & has_map & ~inside.any(-1)
+
+
+def onto_road(
+    xy: torch.Tensor,
+    lane_xy: torch.Tensor,
+    lane_width: torch.Tensor,
+    lane_valid: torch.Tensor,
+    inset: float = 0.5,
+) -> torch.Tensor:
+    """Pull points that lie beside the road back onto it.
+
+    A point off every lane (farther than ``lane_width / 2`` from each centreline)
+    moves straight towards the centreline of its nearest lane among those it projects
+    *inside* (``0 <= s <= length``) until it is ``lane_width / 2 - inset`` from it.
+    Points on some lane (between two adjacent lanes included), points beyond every
+    lane's end (where the lane map, or its window, stops) and scenes without lanes are
+    returned unchanged, so a path is only ever bent inwards at a curve or junction it
+    cuts, never shortened.
+
+    Args:
+        xy: ``(B, S, 2)`` points [m].
+        lane_xy: ``(B, M, P, 2)`` [m].
+        lane_width: ``(B, M)`` [m].
+        lane_valid: ``(B, M)`` bool.
+        inset: how far inside the lane edge a moved point ends up [m].
+
+    Returns:
+        ``(B, S, 2)`` [m].
+    """
+    if lane_xy.shape[1] == 0:
+        return xy
+    proj, lane, ok = near_lane_projection(xy, lane_xy, lane_valid)  # (B, S, C)
+    width = torch.gather(lane_width[:, None].expand(-1, xy.shape[1], -1), 2, lane)
+    on_road = ((proj.distance <= width / 2) & ok).any(-1)
+    beside = ok & (proj.s >= 0) & (proj.s <= proj.length)
+    dist = torch.where(beside, proj.distance, math.inf)
+    best = dist.argmin(-1, keepdim=True)  # (B, S, 1)
+    d = torch.gather(dist, 2, best)[..., 0]
+    ln = torch.gather(lane, 2, best)[..., 0]  # (B, S)
+    rows = torch.arange(xy.shape[0], device=xy.device)[:, None]
+    half = lane_width[rows, ln] / 2 - inset
+    s = torch.gather(proj.s, 2, best)[..., 0]
+    foot = point_along_polyline(lane_xy[rows, ln], s)  # nearest centreline point
+    move = ~on_road & torch.isfinite(d)
+    scale = torch.where(move, half.clamp_min(0) / d.clamp_min(1e-6), 1.0)
+    return torch.where(move[..., None], foot + (xy - foot) * scale[..., None], xy)
 
 
 class PairFrame(NamedTuple):

@@ -45,7 +45,7 @@ import numpy as np
 
 from ctt_rl.agents.baselines import BASELINES
 from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
-from ctt_rl.envs.core import EnvConfig
+from ctt_rl.envs.core import ENV_REVISION, EnvConfig
 
 __all__ = ["PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
 
@@ -133,6 +133,11 @@ class BenchmarkConfig:
             raise ValueError("seeds, budget, episodes and eval_every must be >= 1")
 
 
+def _eval_file(cfg: BenchmarkConfig) -> str:
+    """File name of a cached held-out evaluation: its size and the env revision."""
+    return f"eval_{cfg.episodes}_env{ENV_REVISION}.json"
+
+
 def _cached(path: Path, make: Any) -> dict:
     if path.is_file():
         return json.loads(path.read_text())
@@ -205,7 +210,7 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
         )
         return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
 
-    res = _cached(run / f"eval_{cfg.episodes}.json", final_eval)
+    res = _cached(run / _eval_file(cfg), final_eval)
     return {
         **res,
         "train_wall_s": info["train_wall_s"],
@@ -236,14 +241,14 @@ def _shipped_run(
         model = load_policy(scenario, planner, cfg.policies_dir)
         return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
 
-    res = _cached(path / f"eval_{cfg.episodes}.json", final_eval)
+    res = _cached(path / _eval_file(cfg), final_eval)
     keys = ("train_wall_s", "decisions_to_80", "decisions_to_90")
     return {**res, **{k: meta.get(k) for k in keys}, "model": meta["file"]}
 
 
 def _rule_run(cfg: BenchmarkConfig, scenario: str, planner: str) -> dict[str, Any]:
     policy, action_type = BASELINES[planner]
-    path = Path(cfg.out) / "runs" / scenario / planner / f"eval_{cfg.episodes}.json"
+    path = Path(cfg.out) / "runs" / scenario / planner / _eval_file(cfg)
     env_cfg = EnvConfig(
         scenario=scenario, action_type=action_type, traffic=cfg.traffic, **dict(cfg.env_kwargs)
     )
@@ -530,7 +535,7 @@ def ship_policies(
     for scenario in cfg.scenarios:
         for planner in (p for p in cfg.planners if p in SHIP):
             run = Path(cfg.out) / "runs" / scenario / planner / "seed0"
-            ev = run / f"eval_{cfg.episodes}.json"
+            ev = run / _eval_file(cfg)
             if not ev.is_file():
                 raise FileNotFoundError(f"{ev}: run the benchmark to the end before --ship")
             meta = json.loads((run / "run.json").read_text())

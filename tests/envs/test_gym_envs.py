@@ -214,6 +214,31 @@ def test_mode_actions_are_executed_consistently() -> None:
     assert consistent / total >= 0.95, (consistent, total)
 
 
+def test_executed_mode_plans_stay_on_the_road() -> None:
+    """With ``plan_on_road`` (the default) the ego's executed plan is a fixed point of
+    ``onto_road``: no waypoint off the road beside a lane (the roundabout's entries are
+    where the decoder cuts corners)."""
+    from ctt_rl.envs.sim import onto_road
+
+    worst = {}
+    for on_road in (True, False):
+        core = DrivingCore(
+            EnvConfig(scenario="roundabout", action_type="mode", num_modes=2, plan_on_road=on_road),
+            4,
+            model=shared_model(None),
+        )
+        core.reset([np.random.default_rng(s) for s in range(4)])
+        worst[on_road] = 0.0
+        for _ in range(3):
+            prior = torch.where(core.decision["mask"], core.decision["prior"], -1.0)
+            core.step(prior.argmax(-1).numpy())
+            st, plan = core.state, core.plan_xy[:, 0]
+            again = onto_road(plan, st.lane_xy, st.lane_width, st.lane_valid)
+            worst[on_road] = max(worst[on_road], float((again - plan).norm(dim=-1).max()))
+    assert worst[True] < 1e-4
+    assert worst[False] > 0.5  # the raw decodes do leave the road on these seeds
+
+
 @pytest.mark.parametrize("action_type", ["mode", "meta"])
 def test_pettingzoo_parallel_api(action_type: str) -> None:
     from pettingzoo.test import parallel_api_test
