@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from ctt_rl.envs.idm import IDMParams, IDMPolicy, idm_accel
+from ctt_rl.envs.memory import pin_mmap_threshold
 from ctt_rl.envs.scenarios import SCENARIO_SPECS, ScenarioSpec, Start, sample_start
 from ctt_rl.envs.sim import (
     Scripted,
@@ -303,6 +304,8 @@ class DrivingCore:
         self.spec = cfg.spec
         self.num_envs = num_envs
         self.needs_model = cfg.traffic == "ctt" or cfg.action_type == "mode"
+        if self.needs_model:
+            pin_mmap_threshold()  # CTT activations fragment the heap otherwise
         self.model = (model if model is not None else _model_for(cfg)) if self.needs_model else None
         if self.model is not None:
             nf = self.model.num_fut

@@ -9,11 +9,12 @@ actions, plus the ratios. The CTT call is also measured in FLOPs
 here, so the numbers say how close to the machine's limit the model runs.
 
 Soak (``--soak``): ``--soak-steps`` environment steps (scene-steps) with CTT traffic,
-counting non-finite observations / rewards and the resident-memory growth over the
-second half of the run (mean RSS of the last 10 % against the 40-50 % decile). The
-growth from the first 10 % is reported too (``rss_warmup_growth``): the allocator and
-the CTT's activation sizes settle over the first few hundred steps, which is a plateau,
-not a leak; a leak keeps growing through the second half, which is what fails the run.
+counting non-finite observations / rewards and the resident-memory growth from the
+first to the last 10 % of the run (mean RSS; ``rss_growth``, must stay under 5 %). The
+40-50 % decile is reported too (``rss_mid_growth``: last against mid), which tells a
+plateau reached early from growth that goes on. The environment pins glibc's mmap
+threshold (:mod:`ctt_rl.envs.memory`); ``CTT_RL_MALLOC=default`` runs the soak on the
+allocator's defaults, for comparison.
 
 ``python -m ctt_rl.train.bench_env --json`` is the same as ``ctt-rl bench --json``.
 """
@@ -31,6 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 from tqdm.auto import tqdm
+
+from ctt_rl.envs.memory import pin_mmap_threshold
 
 __all__ = ["bench", "ctt_call_flops", "highway_env_rate", "main", "our_rate", "soak"]
 
@@ -201,9 +204,9 @@ def soak(
 
     Returns:
         ``{"steps", "episodes", "non_finite", "rss_first_mb", "rss_mid_mb", "rss_last_mb",
-        "rss_growth", "rss_warmup_growth", "wall_s"}``: RSS means over the first 10 %, the
-        40-50 % decile and the last 10 % of the run; ``rss_growth`` is last / mid - 1
-        (the leak check), ``rss_warmup_growth`` last / first - 1.
+        "rss_growth", "rss_mid_growth", "mmap_threshold_pinned", "wall_s"}``: RSS means
+        over the first 10 %, the 40-50 % decile and the last 10 % of the run;
+        ``rss_growth`` is last / first - 1 (the check), ``rss_mid_growth`` last / mid - 1.
     """
     core = _core(scenario, "ctt", b, action_type="control")
     rng = np.random.default_rng(0)
@@ -234,8 +237,9 @@ def soak(
         "rss_first_mb": first / 2**20,
         "rss_mid_mb": mid / 2**20,
         "rss_last_mb": last / 2**20,
-        "rss_growth": last / mid - 1,
-        "rss_warmup_growth": last / first - 1,
+        "rss_growth": last / first - 1,
+        "rss_mid_growth": last / mid - 1,
+        "mmap_threshold_pinned": pin_mmap_threshold(),
         "wall_s": time.perf_counter() - t0,
     }
 

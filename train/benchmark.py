@@ -173,11 +173,17 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
     meta = run / "run.json"
     done = False
     if meta.is_file():
-        steps = json.loads(meta.read_text())["steps"]
-        if steps != cfg.budget:
+        info = json.loads(meta.read_text())
+        if info["steps"] != cfg.budget:
             raise ValueError(
-                f"{run} was trained for {steps} decisions but this benchmark's budget is "
-                f"{cfg.budget}; choose another --out (a table mixes no budgets)"
+                f"{run} was trained for {info['steps']} decisions but this benchmark's "
+                f"budget is {cfg.budget}; choose another --out (a table mixes no budgets)"
+            )
+        revision = info.get("env_revision", 1)  # runs before revisions were recorded
+        if revision != ENV_REVISION:
+            raise ValueError(
+                f"{run} was trained on environment revision {revision}, this is revision "
+                f"{ENV_REVISION}; choose another --out (its learning curve is stale)"
             )
         done = True
     if not done:

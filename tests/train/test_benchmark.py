@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from ctt_rl.envs.core import ENV_REVISION
 from ctt_rl.train.benchmark import BenchmarkConfig, run_benchmark
 
 torch.set_num_threads(1)
@@ -62,6 +63,13 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
     # a cached run of another budget is an error, never a row labelled with the wrong one
     with pytest.raises(ValueError, match="trained for 32 decisions"):
         run_benchmark(dataclasses.replace(cfg, budget=64), progress=False)
+    # ... and so is one trained on another revision of the environment
+    meta = out / "runs/highway/meta_dqn/seed0/run.json"
+    info = json.loads(meta.read_text())
+    assert info["env_revision"] == ENV_REVISION
+    meta.write_text(json.dumps({**info, "env_revision": ENV_REVISION - 1}))
+    with pytest.raises(ValueError, match="environment revision"):
+        run_benchmark(cfg, progress=False)
 
 
 def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Path) -> None:
