@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ctt_rl.geometry import project_to_polyline, wrap_angle
+from ctt_rl.geometry import PolylineProjection, project_to_polyline, wrap_angle
 from ctt_rl.scene import Scene
 
 __all__ = [
@@ -104,6 +104,7 @@ def a2l_margins(
     lane_xy: torch.Tensor,
     lane_valid: torch.Tensor,
     th: ModeThresholds = DEFAULT_THRESHOLDS,
+    proj: PolylineProjection | None = None,
 ) -> torch.Tensor:
     """Margins of every pairwise a2l label.
 
@@ -118,14 +119,17 @@ def a2l_margins(
         lane_xy: ``(..., M, P, 2)`` lane points [m].
         lane_valid: ``(..., M)`` bool.
         th: thresholds.
+        proj: the projection of ``xy`` onto ``lane_xy`` (fields ``(..., N, T, M)``) if
+            the caller has it already; computed here otherwise.
 
     Returns:
         ``(..., N, T, M, 7)`` margins in :class:`A2L` order; padded lanes get a large
         negative margin for every label except ``NOTON``.
     """
-    pts = xy[..., :, :, None, :]  # (..., N, T, 1, 2)
-    poly = lane_xy[..., None, None, :, :, :]  # (..., 1, 1, M, P, 2)
-    proj = project_to_polyline(pts, poly)  # (..., N, T, M)
+    if proj is None:
+        pts = xy[..., :, :, None, :]  # (..., N, T, 1, 2)
+        poly = lane_xy[..., None, None, :, :, :]  # (..., 1, 1, M, P, 2)
+        proj = project_to_polyline(pts, poly)  # (..., N, T, M)
     psi = wrap_angle(heading[..., None] - proj.heading)
     y = proj.lateral
     xa = (th.x_tolerance + proj.s) / th.x_scale

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from ctt_rl.geometry import project_to_polyline, rotate, wrap_angle
+from ctt_rl.geometry import PolylineProjection, project_to_polyline, rotate, wrap_angle
 from ctt_rl.modes import A2L, a2l_margins
 from ctt_rl.scene import LaneRelation, SceneBatch
 
@@ -164,11 +164,12 @@ def a2l_edges(
     first = rotate(poly[..., 0, :] - xy[..., None, :], -h) / LONG_SCALE
     last = rotate(poly[..., -1, :] - xy[..., None, :], -h) / LONG_SCALE
     if per_agent:  # each agent is its own one-agent scene with its own lanes
-        margins = a2l_margins(xy[..., None, :, :], heading[..., None, :], lane_xy, lane_valid)[
-            ..., 0, :, :, :
-        ]
-    else:
-        margins = a2l_margins(xy, heading, lane_xy, lane_valid)  # (..., N, T, M, 7)
+        one = PolylineProjection(*(f.unsqueeze(-3) for f in proj))  # (..., N, 1, T, M)
+        margins = a2l_margins(
+            xy[..., None, :, :], heading[..., None, :], lane_xy, lane_valid, proj=one
+        )[..., 0, :, :, :]
+    else:  # (..., N, T, M, 7), from the same projection
+        margins = a2l_margins(xy, heading, lane_xy, lane_valid, proj=proj)
     labels = F.one_hot(margins.argmax(-1), len(A2L)).float()
     edges = torch.cat(
         [
