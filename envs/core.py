@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from ctt_rl.envs.idm import IDMParams, IDMPolicy, idm_accel
-from ctt_rl.envs.memory import pin_mmap_threshold
+from ctt_rl.envs.memory import trim_heap
 from ctt_rl.envs.scenarios import SCENARIO_SPECS, ScenarioSpec, Start, sample_start
 from ctt_rl.envs.sim import (
     Scripted,
@@ -60,7 +60,7 @@ from ctt_rl.scene import AgentType, LaneRelation, SceneBatch
 
 __all__ = [
     "ACTION_TYPES",
-    "ENV_REVISION",
+    "ENV_REVISIONS",
     "META_ACTIONS",
     "REWARD_TERMS",
     "TRAFFIC_POLICIES",
@@ -70,10 +70,11 @@ __all__ = [
     "RewardWeights",
 ]
 
-ENV_REVISION = 2
-"""Revision of the transition, rewards and metrics. Bump it with every change that can
-alter an episode; cached benchmark evaluations are keyed by it (revision 2: decoded
-ego plans are pulled back onto the road, :attr:`EnvConfig.plan_on_road`)."""
+ENV_REVISIONS: dict[str, int] = {"mode": 2, "trajectory": 1, "control": 1, "meta": 1}
+"""Revision of the transition, rewards and metrics per action type. Bump an action
+type's revision with every change that can alter its episodes; training runs record it
+and cached benchmark runs and evaluations are keyed by it. Revision 2 of ``mode``:
+decoded ego plans are pulled back onto the road (:attr:`EnvConfig.plan_on_road`)."""
 
 ACTION_TYPES: tuple[str, ...] = ("mode", "trajectory", "control", "meta")
 TRAFFIC_POLICIES: tuple[str, ...] = ("ctt", "idm", "replay")
@@ -304,8 +305,6 @@ class DrivingCore:
         self.spec = cfg.spec
         self.num_envs = num_envs
         self.needs_model = cfg.traffic == "ctt" or cfg.action_type == "mode"
-        if self.needs_model:
-            pin_mmap_threshold()  # CTT activations fragment the heap otherwise
         self.model = (model if model is not None else _model_for(cfg)) if self.needs_model else None
         if self.model is not None:
             nf = self.model.num_fut
@@ -1136,6 +1135,8 @@ class DrivingCore:
         if bool((self.window_age >= cfg.replan_steps).any()):
             self._refresh_window()
         self._prepare_decision()
+        if self.needs_model:
+            trim_heap()  # CTT activations fragment the heap otherwise (ctt_rl.envs.memory)
         return self.observe(), reward.numpy(), terminated, truncated.numpy(), info
 
     def _push_history(self, live: torch.Tensor) -> None:

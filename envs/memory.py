@@ -5,15 +5,21 @@ returns it to the system on ``free``; smaller blocks come from the heap. The thr
 starts at 128 KiB and grows *dynamically* to the size of the largest mmapped block ever
 freed (up to 32 MiB). The CTT's activations are large tensors whose sizes change with
 the scenes' agents and lanes, so after the first few re-plans they all land on the heap,
-which they fragment: ``ctt-rl bench --soak --soak-steps 12800`` (B = 64, CTT traffic)
-grew from 710 MB (first 10 %) to 1 054 MB (last 10 %), +48 %, without any Python object
-leaking. With the threshold pinned at 64 KiB the same soak stayed at 439 → 444 MB
-(+1.3 %).
+which they fragment: freed blocks stay resident. ``ctt-rl bench --soak --soak-steps
+12800`` (B = 64, CTT traffic) grew from 710 MB (first 10 %) to 1 054 MB (last 10 %),
++48 %, without any Python object leaking.
 
-:func:`pin_mmap_threshold` pins it (``mallopt(M_MMAP_THRESHOLD, ...)``, which also stops
-the dynamic adjustment). :class:`~ctt_rl.envs.core.DrivingCore` calls it once per
-process when it runs a CTT. It does nothing where the C library is not glibc, when the
-user set ``MALLOC_MMAP_THRESHOLD_`` (glibc's own knob, which then wins) or when
+Two remedies, both measured on 1 920-step B = 64 soaks on shared cores:
+
+* pinning the threshold at 64 KiB (``MALLOC_MMAP_THRESHOLD_=65536``) kept RSS at
+  439 → 441 MB but every large tensor then costs an ``mmap`` / ``munmap`` and fresh
+  zeroed pages (331 s against 220-331 s on the defaults);
+* ``malloc_trim(0)`` after every environment step hands the free pages inside the heap
+  back to the system: RSS 422 → 424 MB in 320 s, against 683 → 778 MB in 331 s on the
+  defaults, measured back to back.
+
+So :class:`~ctt_rl.envs.core.DrivingCore` calls :func:`trim_heap` after every step that
+ran a CTT. It does nothing where the C library is not glibc, or when
 ``CTT_RL_MALLOC=default`` asks to leave the allocator alone.
 """
 
@@ -23,42 +29,36 @@ import ctypes
 import ctypes.util
 import os
 import sys
+from typing import Any
 
-__all__ = ["MMAP_THRESHOLD", "pin_mmap_threshold"]
+__all__ = ["heap_trimming", "trim_heap"]
 
-MMAP_THRESHOLD = 64 * 1024
-"""Bytes from which an allocation gets its own ``mmap`` once pinned."""
-
-_M_MMAP_THRESHOLD = -3  # <malloc.h>
-_pinned: bool | None = None
+_trim: Any = None  # the C function once looked up; False where there is none
 
 
-def pin_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
-    """Pin glibc's mmap threshold at ``threshold`` bytes, once per process (module doc).
-
-    Args:
-        threshold: bytes; glibc accepts up to 32 MiB on 64-bit systems.
-
-    Returns:
-        Whether the threshold is pinned by this call or an earlier one.
-    """
-    global _pinned
-    if _pinned is not None:
-        return _pinned
-    _pinned = False
-    if (
-        not sys.platform.startswith("linux")
-        or "MALLOC_MMAP_THRESHOLD_" in os.environ
-        or os.environ.get("CTT_RL_MALLOC", "") == "default"
-    ):
+def _lookup() -> Any:
+    if not sys.platform.startswith("linux") or os.environ.get("CTT_RL_MALLOC", "") == "default":
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-        libc.gnu_get_libc_version  # noqa: B018  (glibc only; musl has a no-op mallopt)
+        libc.gnu_get_libc_version  # noqa: B018  (glibc only)
+        fn = libc.malloc_trim
     except (OSError, AttributeError):
         return False
-    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-    mallopt.restype = ctypes.c_int
-    _pinned = mallopt(_M_MMAP_THRESHOLD, int(threshold)) == 1
-    return _pinned
+    fn.argtypes = [ctypes.c_size_t]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+def heap_trimming() -> bool:
+    """Whether :func:`trim_heap` trims in this process (glibc, not switched off)."""
+    global _trim
+    if _trim is None:
+        _trim = _lookup()
+    return _trim is not False
+
+
+def trim_heap() -> None:
+    """Return the heap's free pages to the system (``malloc_trim(0)``; module doc)."""
+    if heap_trimming():
+        _trim(0)

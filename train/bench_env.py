@@ -12,9 +12,9 @@ Soak (``--soak``): ``--soak-steps`` environment steps (scene-steps) with CTT tra
 counting non-finite observations / rewards and the resident-memory growth from the
 first to the last 10 % of the run (mean RSS; ``rss_growth``, must stay under 5 %). The
 40-50 % decile is reported too (``rss_mid_growth``: last against mid), which tells a
-plateau reached early from growth that goes on. The environment pins glibc's mmap
-threshold (:mod:`ctt_rl.envs.memory`); ``CTT_RL_MALLOC=default`` runs the soak on the
-allocator's defaults, for comparison.
+plateau reached early from growth that goes on. The environment trims glibc's heap
+after every step (:mod:`ctt_rl.envs.memory`); ``CTT_RL_MALLOC=default`` runs the soak
+on the allocator's defaults, for comparison.
 
 ``python -m ctt_rl.train.bench_env --json`` is the same as ``ctt-rl bench --json``.
 """
@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ctt_rl.envs.memory import pin_mmap_threshold
+from ctt_rl.envs.memory import heap_trimming
 
 __all__ = ["bench", "ctt_call_flops", "highway_env_rate", "main", "our_rate", "soak"]
 
@@ -204,7 +204,7 @@ def soak(
 
     Returns:
         ``{"steps", "episodes", "non_finite", "rss_first_mb", "rss_mid_mb", "rss_last_mb",
-        "rss_growth", "rss_mid_growth", "mmap_threshold_pinned", "wall_s"}``: RSS means
+        "rss_growth", "rss_mid_growth", "heap_trimming", "wall_s"}``: RSS means
         over the first 10 %, the 40-50 % decile and the last 10 % of the run;
         ``rss_growth`` is last / first - 1 (the check), ``rss_mid_growth`` last / mid - 1.
     """
@@ -239,7 +239,7 @@ def soak(
         "rss_last_mb": last / 2**20,
         "rss_growth": last / first - 1,
         "rss_mid_growth": last / mid - 1,
-        "mmap_threshold_pinned": pin_mmap_threshold(),
+        "heap_trimming": heap_trimming(),
         "wall_s": time.perf_counter() - t0,
     }
 

@@ -45,7 +45,7 @@ import numpy as np
 
 from ctt_rl.agents.baselines import BASELINES
 from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
-from ctt_rl.envs.core import ENV_REVISION, EnvConfig
+from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig
 
 __all__ = ["PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
 
@@ -133,9 +133,9 @@ class BenchmarkConfig:
             raise ValueError("seeds, budget, episodes and eval_every must be >= 1")
 
 
-def _eval_file(cfg: BenchmarkConfig) -> str:
+def _eval_file(cfg: BenchmarkConfig, action_type: str) -> str:
     """File name of a cached held-out evaluation: its size and the env revision."""
-    return f"eval_{cfg.episodes}_env{ENV_REVISION}.json"
+    return f"eval_{cfg.episodes}_r{ENV_REVISIONS[action_type]}.json"
 
 
 def _cached(path: Path, make: Any) -> dict:
@@ -180,10 +180,11 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
                 f"budget is {cfg.budget}; choose another --out (a table mixes no budgets)"
             )
         revision = info.get("env_revision", 1)  # runs before revisions were recorded
-        if revision != ENV_REVISION:
+        if revision != ENV_REVISIONS[action_type]:
             raise ValueError(
-                f"{run} was trained on environment revision {revision}, this is revision "
-                f"{ENV_REVISION}; choose another --out (its learning curve is stale)"
+                f"{run} was trained on revision {revision} of the {action_type!r} "
+                f"environment, this is revision {ENV_REVISIONS[action_type]}; choose "
+                "another --out (its learning curve is stale)"
             )
         done = True
     if not done:
@@ -216,7 +217,7 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
         )
         return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
 
-    res = _cached(run / _eval_file(cfg), final_eval)
+    res = _cached(run / _eval_file(cfg, action_type), final_eval)
     return {
         **res,
         "train_wall_s": info["train_wall_s"],
@@ -247,14 +248,14 @@ def _shipped_run(
         model = load_policy(scenario, planner, cfg.policies_dir)
         return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
 
-    res = _cached(path / _eval_file(cfg), final_eval)
+    res = _cached(path / _eval_file(cfg, meta["action_type"]), final_eval)
     keys = ("train_wall_s", "decisions_to_80", "decisions_to_90")
     return {**res, **{k: meta.get(k) for k in keys}, "model": meta["file"]}
 
 
 def _rule_run(cfg: BenchmarkConfig, scenario: str, planner: str) -> dict[str, Any]:
     policy, action_type = BASELINES[planner]
-    path = Path(cfg.out) / "runs" / scenario / planner / _eval_file(cfg)
+    path = Path(cfg.out) / "runs" / scenario / planner / _eval_file(cfg, action_type)
     env_cfg = EnvConfig(
         scenario=scenario, action_type=action_type, traffic=cfg.traffic, **dict(cfg.env_kwargs)
     )
@@ -541,7 +542,7 @@ def ship_policies(
     for scenario in cfg.scenarios:
         for planner in (p for p in cfg.planners if p in SHIP):
             run = Path(cfg.out) / "runs" / scenario / planner / "seed0"
-            ev = run / _eval_file(cfg)
+            ev = run / _eval_file(cfg, PLANNERS[planner][1])
             if not ev.is_file():
                 raise FileNotFoundError(f"{ev}: run the benchmark to the end before --ship")
             meta = json.loads((run / "run.json").read_text())

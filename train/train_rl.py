@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from ctt_rl.agents.evaluate import evaluate, sb3_policy
 from ctt_rl.agents.factory import algo_class, make_model
-from ctt_rl.envs.core import ENV_REVISION, EnvConfig
+from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
 
@@ -176,7 +176,7 @@ def train_rl(
         "decisions": model.num_timesteps,
         "train_wall_s": wall,
         "torch_threads": torch.get_num_threads(),
-        "env_revision": ENV_REVISION,
+        "env_revision": ENV_REVISIONS[action_type],
     }
     meta_path.write_text(json.dumps(meta, indent=2))
     return {**meta, "eval": last}

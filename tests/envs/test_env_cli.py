@@ -10,7 +10,7 @@ import torch
 from PIL import Image
 
 from ctt_rl.cli import main
-from ctt_rl.envs.memory import pin_mmap_threshold
+from ctt_rl.envs.memory import heap_trimming
 from ctt_rl.train.bench_env import ctt_call_flops, our_rate, soak
 
 torch.set_num_threads(1)
@@ -48,5 +48,5 @@ def test_soak_counts_non_finite_values_and_memory() -> None:
     res = soak(steps=64, b=4, scenario="merge", progress=False)
     assert res["steps"] == 64 and res["non_finite"] == 0
     assert np.isfinite(res["rss_growth"]) and np.isfinite(res["rss_mid_growth"])
-    assert res["mmap_threshold_pinned"] == pin_mmap_threshold()  # the env pinned it
+    assert res["heap_trimming"] == heap_trimming()
     assert 0 < res["rss_first_mb"] and 0 < res["rss_mid_mb"] and 0 < res["rss_last_mb"]

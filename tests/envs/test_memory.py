@@ -1,4 +1,4 @@
-"""Pinning glibc's mmap threshold (``ctt_rl.envs.memory``), each case in a fresh process."""
+"""Heap trimming after CTT steps (``ctt_rl.envs.memory``), each case in a fresh process."""
 
 from __future__ import annotations
 
@@ -7,19 +7,12 @@ import platform
 import subprocess
 import sys
 
-import pytest
-
-PROBE = (
-    "from ctt_rl.envs.memory import pin_mmap_threshold as p; "
-    "a = p(); b = p(); assert a == b; print(a)"
-)
+GLIBC = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
 
 
-def _probe(code: str = PROBE, **env: str) -> str:
+def _probe(code: str, **env: str) -> str:
     """Run ``code`` in a fresh interpreter whose allocator settings are only ``env``."""
-    clean = {
-        k: v for k, v in os.environ.items() if k not in ("MALLOC_MMAP_THRESHOLD_", "CTT_RL_MALLOC")
-    }
+    clean = {k: v for k, v in os.environ.items() if k != "CTT_RL_MALLOC"}
     out = subprocess.run(
         [sys.executable, "-c", code], env={**clean, **env}, capture_output=True, text=True
     )
@@ -27,25 +20,31 @@ def _probe(code: str = PROBE, **env: str) -> str:
     return out.stdout.strip()
 
 
-@pytest.mark.skipif(
-    not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
-    reason="glibc only",
-)
-def test_pinned_on_glibc_unless_the_user_chose() -> None:
-    assert _probe() == "True"
-    assert _probe(CTT_RL_MALLOC="default") == "False"
-    assert _probe(MALLOC_MMAP_THRESHOLD_="131072") == "False"  # glibc's own knob wins
-
-
-def test_driving_core_with_a_ctt_pins_it() -> None:
+def test_trims_on_glibc_unless_switched_off() -> None:
     code = (
-        "from ctt_rl.envs import memory; from ctt_rl.envs.core import DrivingCore, EnvConfig; "
-        "DrivingCore(EnvConfig(scenario='merge', traffic='idm', action_type='trajectory')); "
-        "print(memory._pinned); "
-        "DrivingCore(EnvConfig(scenario='merge', traffic='ctt', action_type='trajectory')); "
-        "print(memory._pinned)"
+        "from ctt_rl.envs.memory import heap_trimming, trim_heap; "
+        "trim_heap(); print(heap_trimming())"
     )
-    idm, ctt = _probe(code).split()
-    assert idm == "None"  # no CTT: the allocator is left alone
-    glibc = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
-    assert ctt == str(glibc)
+    assert _probe(code) == str(GLIBC)
+    assert _probe(code, CTT_RL_MALLOC="default") == "False"
+
+
+CTT_STEP = """
+import numpy as np
+from ctt_rl.envs import core
+
+calls = []
+core.trim_heap = lambda: calls.append(1)
+for traffic in ("idm", "ctt"):
+    cfg = core.EnvConfig(
+        scenario="merge", traffic=traffic, action_type="trajectory", num_agents=6
+    )
+    c = core.DrivingCore(cfg)
+    c.reset([np.random.default_rng(0)])
+    c.step(np.zeros((1, 1, 2), np.float32))
+    print(len(calls))
+"""
+
+
+def test_a_ctt_step_trims_and_an_idm_step_does_not() -> None:
+    assert _probe(CTT_STEP).split() == ["0", "1"]

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from ctt_rl.envs.core import ENV_REVISION
+from ctt_rl.envs.core import ENV_REVISIONS
 from ctt_rl.train.benchmark import BenchmarkConfig, run_benchmark
 
 torch.set_num_threads(1)
@@ -66,9 +66,9 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
     # ... and so is one trained on another revision of the environment
     meta = out / "runs/highway/meta_dqn/seed0/run.json"
     info = json.loads(meta.read_text())
-    assert info["env_revision"] == ENV_REVISION
-    meta.write_text(json.dumps({**info, "env_revision": ENV_REVISION - 1}))
-    with pytest.raises(ValueError, match="environment revision"):
+    assert info["env_revision"] == ENV_REVISIONS["meta"]
+    meta.write_text(json.dumps({**info, "env_revision": ENV_REVISIONS["meta"] + 1}))
+    with pytest.raises(ValueError, match=r"trained on revision \d+ of the 'meta' environment"):
         run_benchmark(cfg, progress=False)
 
 
