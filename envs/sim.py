@@ -20,7 +20,8 @@ Event semantics of :func:`step`:
   scene without any valid lane has no map, so nobody is off road there.
 
 Controllers: :func:`track_trajectory` (pure pursuit + P speed control) turns a target
-polyline into controls; :func:`ttc` is the time to collision with the agent ahead.
+polyline into controls; :func:`ttc` is the time to collision with the agent ahead;
+:func:`onto_road` pulls target points that cut a curve off the road back onto it.
 Coordinates: right-handed world frame, headings counterclockwise from ``+x`` [rad].
 No Python loop runs over ``B`` or ``N``.
 """
