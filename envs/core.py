@@ -1037,7 +1037,6 @@ class DrivingCore:
                 a = self._mode_actions.reshape(b)
                 rows = torch.arange(b)
                 xy, hd, sp = pxy[rows, a], phd[rows, a], psp[rows, a]
-                self._set_plan(xy, sp, live)
                 batch = self.decision["batch"]
             else:
                 xy, hd, sp, batch = self._replan(cond, live)
@@ -1046,7 +1045,7 @@ class DrivingCore:
                 xy[:, :k] = onto_road(
                     xy[:, :k].flatten(1, 2), st.lane_xy, st.lane_width, st.lane_valid
                 ).view_as(xy[:, :k])
-                self._set_plan(xy, sp, live)
+            self._set_plan(xy, sp, live)  # the executed plans (_replan set the raw ones)
             rows = torch.arange(b)
             modes = relabel(batch, xy, hd, sp, history=False)
             final, _ = cond
