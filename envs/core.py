@@ -801,10 +801,14 @@ class DrivingCore:
         return final, a2a, hom
 
     def _decode_every_action(self, batch: SceneBatch, enc: Any, mask: torch.Tensor) -> torch.Tensor:
-        """Decode every (agent, action) alone; ``(B, k, A)`` bool, the decode realises it.
+        """Decode every feasible (agent, action) alone; ``(B, k, A)`` bool, it is realised.
 
-        With ``k = 1`` the decodes are kept (``decision["plans"]``) and executed by
-        :meth:`step`.
+        Only the actions the prior ``mask`` allows are decoded (a scene with none decodes
+        all of its actions); masked ones come back unrealised. The executed decode of
+        each action is drawn among its ``K`` decodes that carry its factors, with one
+        draw per (agent, action) whether decoded or not, so the generator advances the
+        same way whatever the mask. With ``k = 1`` the decodes are kept
+        (``decision["plans"]``, NaN for actions not decoded) and executed by :meth:`step`.
         """
         assert self.model is not None
         b, k, na = mask.shape
@@ -815,37 +819,43 @@ class DrivingCore:
         clamp = torch.eye(k, dtype=torch.bool)[None, :, None, :].expand(b, k, na, k)
         flat = (x.reshape(b * rep, k) for x in (lane_slot, h_slot, clamp))
         final, a2a, hom = self._conditions(*flat)
-        rb = batch.map_tensors(lambda t: t.repeat_interleave(rep, 0))
+        todo = (mask | ~mask.flatten(1).any(-1)[:, None, None]).flatten()  # (B * rep,)
+        sel = torch.nonzero(todo).flatten()  # rows decoded, scene-major
+        scene = sel // rep
+        rb = batch.map_tensors(lambda t: t[scene])
         renc = dataclasses.replace(
-            enc,
-            **{
-                f.name: getattr(enc, f.name).repeat_interleave(rep, 0)
-                for f in dataclasses.fields(enc)
-            },
+            enc, **{f.name: getattr(enc, f.name)[scene] for f in dataclasses.fields(enc)}
         )
+        final, a2a, hom = final[sel], a2a[sel], hom[sel]
         pred = self.model.predict(
             rb, num_modes=self.cfg.num_modes, condition=(final, a2a), encoded=renc
         )
         # label all K decodes of every action; draw among those that carry its factors
-        modes = relabel(rb, pred.xy, pred.heading, pred.speed, history=False)  # (R, K, ...)
-        rows = torch.arange(b * rep)
-        who = torch.arange(k).repeat_interleave(na).repeat(b)  # agent clamped in each row
-        rel = self.decision["relevant"].repeat_interleave(rep, 0).gather(1, who[:, None])[:, 0]
+        modes = relabel(rb, pred.xy, pred.heading, pred.speed, history=False)  # (S, K, ...)
+        rows = torch.arange(sel.numel())
+        who = torch.arange(k).repeat_interleave(na).repeat(b)[sel]  # agent clamped per row
+        rel = self.decision["relevant"][scene].gather(1, who[:, None])[:, 0]
         kk = pred.log_prob.shape[1]
-        lane_ok = modes.final_lane[rows, :, who] == final[rows, who][:, None]  # (R, K)
+        lane_ok = modes.final_lane[rows, :, who] == final[rows, who][:, None]  # (S, K)
         got = modes.a2a[
             rows[:, None], torch.arange(kk)[None], who[:, None], rel.clamp_min(0)[:, None]
         ]
         h_ok = (rel[:, None] < 0) | (got == hom[rows, who][:, None])
         ok = lane_ok & h_ok & pred.mode_valid
-        realised = ok.any(-1)
-        logp = torch.where(
-            realised[:, None], pred.log_prob.masked_fill(~ok, -math.inf), pred.log_prob
+        realised = torch.zeros(b * rep, dtype=torch.bool)
+        realised[sel] = ok.any(-1)
+        logp = torch.zeros(b * rep, kk)  # rows not decoded draw from a uniform (unused)
+        logp[sel] = torch.where(
+            realised[sel, None], pred.log_prob.masked_fill(~ok, -math.inf), pred.log_prob
         )
-        choice = self._sample_mode(logp)
-        xy, hd, sp = pred.xy[rows, choice], pred.heading[rows, choice], pred.speed[rows, choice]
+        choice = self._sample_mode(logp)[sel]
         if k == 1:
-            self.decision["plans"] = tuple(x.view(b, na, *x.shape[1:]) for x in (xy, hd, sp))
+            plans = []
+            for x in (pred.xy, pred.heading, pred.speed):
+                full = x.new_full((b * rep, *x.shape[2:]), math.nan)
+                full[sel] = x[rows, choice]
+                plans.append(full.view(b, na, *x.shape[2:]))
+            self.decision["plans"] = tuple(plans)
         return realised.view(b, k, na)
 
     def action_masks(self) -> np.ndarray:

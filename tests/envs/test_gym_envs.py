@@ -214,6 +214,39 @@ def test_mode_actions_are_executed_consistently() -> None:
     assert consistent / total >= 0.95, (consistent, total)
 
 
+def test_decoding_only_feasible_actions_changes_nothing_for_them() -> None:
+    """The decision decodes only the actions its prior mask allows. Against decoding
+    every action (an all-true mask) from the same generator state, the feasible ones
+    get the same realised flags and bit-equal plans, and the skipped ones none."""
+    core = DrivingCore(
+        EnvConfig(scenario="intersection", action_type="mode", num_modes=2),
+        3,
+        model=shared_model(None),
+    )
+    core.reset([np.random.default_rng(s) for s in range(3)])
+    prior = torch.where(core.decision["mask"], core.decision["prior"], -1.0)
+    core.step(prior.argmax(-1).numpy())  # a decision further in: relevant agents nearby
+    dec = core.decision
+    k, na = core.k, core.cfg.num_mode_actions
+    some = torch.zeros(3, k, na, dtype=torch.bool)
+    some[:, :, ::2] = True  # the skipped actions include realisable ones
+    some[2] = False  # a scene with no allowed action decodes all of its actions
+    out = {}
+    for name, mask in (("all", torch.ones_like(some)), ("some", some)):
+        core._gen.manual_seed(7)
+        realised = core._decode_every_action(dec["batch"], dec["enc"], mask)
+        out[name] = (realised, dec["plans"][0].clone())
+    (r_all, p_all), (r_some, p_some) = out["all"], out["some"]
+    todo = some.clone()
+    todo[2] = True
+    assert r_all[~todo].any()  # skipping them was not trivial
+    assert torch.equal(r_some[todo], r_all[todo])
+    assert not r_some[~todo].any()
+    decoded = todo[:, 0]  # (B, A) with k = 1
+    assert torch.equal(p_some[decoded], p_all[decoded])
+    assert p_some[~decoded].isnan().all()
+
+
 def test_executed_mode_plans_stay_on_the_road() -> None:
     """With ``plan_on_road`` (the default) the ego's executed plan is a fixed point of
     ``onto_road``: no waypoint off the road beside a lane (the roundabout's entries are
