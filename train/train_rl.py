@@ -33,6 +33,7 @@ __all__ = ["main", "train_rl"]
 
 MODEL = "model.zip"
 BUFFER = "replay_buffer.pkl"
+PROGRESS = "progress.json"  # decisions and wall time at the last checkpoint
 EVAL_SEED = 10_000  # held-out episode starts; training uses seeds from --seed
 
 
@@ -64,28 +65,62 @@ class _Loop(BaseCallback):
             self.next_eval += self.a["eval_every"]
         if n >= self.next_ckpt:
             save(self.model, self.out)
+            wall = self.a["wall_before"] + time.perf_counter() - self.t0
+            _write_json(self.out / PROGRESS, {"decisions": n, "train_wall_s": wall})
             self.next_ckpt += self.a["ckpt_every"]
         return True
 
-    def evaluate(self) -> dict[str, float]:
+    def evaluate(self, model: Any = None) -> dict[str, float]:
+        """Evaluate on the held-out seeds and append a row to ``eval.jsonl``.
+
+        Args:
+            model: the model when this callback was never attached by ``learn`` (a
+                resumed run that had already reached its budget); its row is then not
+                logged to TensorBoard (SB3 sets the logger up in ``learn``).
+        """
+        attached = model is None
+        model = self.model if attached else model
         res = evaluate(
-            sb3_policy(self.model),
+            sb3_policy(model),
             self.cfg,
             episodes=self.a["eval_episodes"],
             seed=EVAL_SEED,
             num_envs=min(8, self.a["eval_episodes"]),
         )
-        row = {"decisions": self.model.num_timesteps, **res}
+        row = {"decisions": model.num_timesteps, **res}
         row["wall_s"] = self.a["wall_before"] + time.perf_counter() - self.t0
         with open(self.out / "eval.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
-        for k, v in res.items():
-            self.logger.record(f"eval/{k}", v)
+        if attached:
+            for k, v in res.items():
+                self.logger.record(f"eval/{k}", v)
         return row
 
     def _on_training_end(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+def _write_json(path: Path, obj: dict[str, Any]) -> None:
+    """Write ``obj`` as JSON atomically (a reader sees the old file or the new one)."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def _wall_so_far(out: Path) -> float:
+    """Training wall time [s] of the run in ``out`` up to its checkpoint.
+
+    From ``run.json`` (a finished run), else ``progress.json`` (written with every
+    checkpoint), else the last ``eval.jsonl`` row (runs from before ``progress.json``:
+    its time is that of the last evaluation, a little before the checkpoint).
+    """
+    for name in ("run.json", PROGRESS):
+        if (out / name).is_file():
+            return float(json.loads((out / name).read_text()).get("train_wall_s", 0.0))
+    rows = (out / "eval.jsonl").read_text().splitlines() if (out / "eval.jsonl").is_file() else []
+    rows = [r for r in rows if r.strip()]
+    return float(json.loads(rows[-1]).get("wall_s", 0.0)) if rows else 0.0
 
 
 def save(model: Any, out: Path) -> None:
@@ -139,8 +174,7 @@ def train_rl(
         model = algo_class(algo).load(str(ckpt), env=venv, device="cpu")
         if (out / BUFFER).exists() and hasattr(model, "load_replay_buffer"):
             model.load_replay_buffer(str(out / BUFFER))
-        if meta_path.exists():
-            wall_before = float(json.loads(meta_path.read_text()).get("train_wall_s", 0.0))
+        wall_before = _wall_so_far(out)
     else:
         model = make_model(
             algo,
@@ -164,7 +198,7 @@ def train_rl(
         model.learn(remaining, callback=loop, reset_num_timesteps=not resume, tb_log_name="run")
     wall = wall_before + time.perf_counter() - t0
     save(model, out)
-    last = loop.evaluate()
+    last = loop.evaluate() if remaining else loop.evaluate(model)
     meta = {
         "env": env_id,
         "action_type": action_type,
@@ -178,7 +212,7 @@ def train_rl(
         "torch_threads": torch.get_num_threads(),
         "env_revision": ENV_REVISIONS[action_type],
     }
-    meta_path.write_text(json.dumps(meta, indent=2))
+    _write_json(meta_path, meta)
     return {**meta, "eval": last}
 
 

@@ -38,6 +38,16 @@ def test_train_rl_evaluates_checkpoints_and_resumes(tmp_path: Path) -> None:
     more = train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, resume=True, **kw)
     assert more["decisions"] == 96
     assert more["train_wall_s"] > res["train_wall_s"]
+    # a run stopped after its last checkpoint but before run.json: resuming at the full
+    # budget trains nothing, evaluates, writes run.json and keeps the checkpoint's wall
+    (out / "run.json").unlink()
+    progress = json.loads((out / "progress.json").read_text())
+    assert progress["decisions"] == 96 and 0 < progress["train_wall_s"] <= more["train_wall_s"]
+    again = train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, resume=True, **kw)
+    assert again["decisions"] == 96 and (out / "run.json").is_file()
+    assert again["train_wall_s"] >= progress["train_wall_s"]
+    rows = [json.loads(line) for line in (out / "eval.jsonl").read_text().splitlines()]
+    assert [r["decisions"] for r in rows][-2:] == [96, 96]
 
 
 def test_train_rl_cli_masked_modes(tmp_path: Path, capsys) -> None:
