@@ -44,8 +44,8 @@ from ctt_rl.envs.sim import (
     Scripted,
     SimConfig,
     SimState,
+    lane_candidates,
     lane_projection,
-    near_lane_projection,
     onto_road,
     point_along_polyline,
     step,
@@ -602,7 +602,9 @@ class DrivingCore:
         if st.num_lanes == 0:
             z = torch.zeros(st.batch_size, self.k, dtype=torch.int64)
             return z, z.bool()
-        proj, cand, valid = near_lane_projection(st.xy[:, agents], st.lane_xy, st.lane_valid)
+        proj, cand, valid = lane_candidates(st)  # every agent's, kept on the state
+        proj = type(proj)(*(f[:, agents] for f in proj))
+        cand, valid = cand[:, agents], valid[:, agents]
         aligned = wrap_angle(proj.heading - st.heading[:, agents, None]).abs() < math.pi / 4
         ok = aligned & valid
         dist = torch.where(ok, proj.distance, math.inf)

@@ -21,7 +21,7 @@ import torch
 
 from ctt_rl.envs.sim import (
     SimState,
-    near_lane_projection,
+    lane_candidates,
     pairwise_frame,
     point_along_polyline,
     pure_pursuit_yaw_rate,
@@ -239,7 +239,7 @@ class IDMPolicy:
         if state.num_lanes == 0 or state.num_agents == 0:
             return torch.zeros_like(state.speed)
         b = state.batch_size
-        proj, cand, valid = near_lane_projection(state.xy, state.lane_xy, state.lane_valid)
+        proj, cand, valid = lane_candidates(state)
         aligned = wrap_angle(proj.heading - state.heading[..., None]).abs() < self.max_lane_angle
         ok = aligned & valid
         dist = torch.where(ok, proj.distance, math.inf)

@@ -49,6 +49,7 @@ __all__ = [
     "SimState",
     "SimStateValidationError",
     "lane_projection",
+    "lane_candidates",
     "near_lane_projection",
     "off_road",
     "onto_road",
@@ -377,8 +378,14 @@ class SimState:
             other: a state of the same shapes.
 
         Returns:
-            The mixed state.
+            The mixed state: ``other`` itself where ``mask`` is all true, ``self`` where
+            it is all false (the same values, and whatever was computed on them once,
+            such as :func:`lane_candidates`, is kept).
         """
+        if bool(mask.all()):
+            return other
+        if not bool(mask.any()):
+            return self
 
         def pick(name: str, mine: torch.Tensor) -> torch.Tensor:
             theirs = getattr(other, name)
@@ -454,6 +461,40 @@ def near_lane_projection(
     return proj, lane, torch.isfinite(near)
 
 
+def _lane_key(state: SimState) -> tuple[int, ...]:
+    """Identity and in-place version of the tensors the lane candidates depend on."""
+    ts = (state.xy, state.lane_xy, state.lane_valid)
+    return tuple(v for t in ts for v in (id(t), t._version))
+
+
+def lane_candidates(state: SimState) -> tuple[PolylineProjection, torch.Tensor, torch.Tensor]:
+    """:func:`near_lane_projection` of every agent of ``state``, computed once per state.
+
+    Off-road tests, IDM lane keeping and the env's lane choices all ask for the nearest
+    lanes of the same poses (the off-road test of a step's new poses is the next step's
+    lane keeping); the result is kept on the state and computed again only when its
+    positions or map are other tensors or were modified in place. Callers must not
+    modify the returned tensors.
+
+    Returns:
+        ``(projection, lane, ok)`` with fields ``(B, N, C)`` (:func:`near_lane_projection`).
+    """
+    key = _lane_key(state)
+    memo = state.__dict__.get("_lane_candidates")
+    if memo is not None and memo[0] == key:
+        return memo[1]
+    res = near_lane_projection(state.xy, state.lane_xy, state.lane_valid)
+    _remember_lanes(state, res)
+    return res
+
+
+def _remember_lanes(
+    state: SimState, res: tuple[PolylineProjection, torch.Tensor, torch.Tensor]
+) -> None:
+    # the key holds ids: keep the keyed tensors alive with it (they are fields anyway)
+    object.__setattr__(state, "_lane_candidates", (_lane_key(state), res))
+
+
 def off_road(state: SimState, margin: float = DEFAULT_SIM_CONFIG.off_road_margin) -> torch.Tensor:
     """Which agents are off road at their current position.
 
@@ -468,8 +509,16 @@ def off_road(state: SimState, margin: float = DEFAULT_SIM_CONFIG.off_road_margin
     Returns:
         ``(B, N)`` bool.
     """
+    if state.num_lanes == 0:
+        return torch.zeros_like(state.valid)
     return _off_road(
-        state.xy, state.valid, state.lane_xy, state.lane_width, state.lane_valid, margin
+        state.xy,
+        state.valid,
+        state.lane_xy,
+        state.lane_width,
+        state.lane_valid,
+        margin,
+        lane_candidates(state),
     )
 
 
@@ -480,11 +529,15 @@ def _off_road(
     lane_width: torch.Tensor,
     lane_valid: torch.Tensor,
     margin: float,
+    near: tuple[PolylineProjection, torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
-    """:func:`off_road` on raw tensors (``(B, N, 2)``, ``(B, N)``, map tensors)."""
+    """:func:`off_road` on raw tensors (``(B, N, 2)``, ``(B, N)``, map tensors).
+
+    ``near``: :func:`near_lane_projection` of ``xy`` when the caller has it.
+    """
     if lane_xy.shape[1] == 0:
         return torch.zeros_like(valid)
-    proj, lane, ok = near_lane_projection(xy, lane_xy, lane_valid)  # (B, N, C)
+    proj, lane, ok = near_lane_projection(xy, lane_xy, lane_valid) if near is None else near
     width = torch.gather(lane_width[:, None].expand(-1, xy.shape[1], -1), 2, lane)
     inside = (proj.distance <= width / 2 + margin) & ok
     has_map = lane_valid.any(-1, keepdim=True)
@@ -781,10 +834,13 @@ def step(
         heading, speed = torch.where(valid, heading, zero), torch.where(valid, speed, zero)
         applied = torch.where(valid, applied, zero)
     hit = collisions(xy[:, :, None], heading[:, :, None], state.length, state.width, valid)
+    near = None
+    if state.num_lanes > 0:
+        near = near_lane_projection(xy, state.lane_xy, state.lane_valid)
     away = _off_road(
-        xy, valid, state.lane_xy, state.lane_width, state.lane_valid, config.off_road_margin
+        xy, valid, state.lane_xy, state.lane_width, state.lane_valid, config.off_road_margin, near
     )
-    return state.replace(
+    new = state.replace(
         valid=valid,
         xy=xy,
         heading=heading,
@@ -795,6 +851,9 @@ def step(
         crashed=(state.crashed | hit) & valid,
         off_road=away,
     )
+    if near is not None:
+        _remember_lanes(new, near)  # the next step's lane keeping asks for the same
+    return new
 
 
 # ---------------------------------------------------------------------------- control

@@ -164,6 +164,23 @@ def test_collision_masks_and_batching():
     assert out.tolist() == [[True, True], [False, False]]
 
 
+def test_collision_broad_phase_changes_no_answer():
+    """Testing only pairs whose circumscribed circles meet gives the all-pairs answer, on
+    dense random boxes (many touching, most apart) with leading dims and invalid frames."""
+    g = torch.Generator().manual_seed(0)
+    b, k, n, tf = 3, 2, 12, 4
+    xy = torch.rand(b, k, n, tf, 2, generator=g) * torch.tensor([40.0, 8.0])
+    h = (torch.rand(b, k, n, tf, generator=g) - 0.5) * 2 * math.pi
+    length = 3 + 3 * torch.rand(b, k, n, generator=g)
+    width = 1.5 + torch.rand(b, k, n, generator=g)
+    valid = torch.rand(b, k, n, tf, generator=g) > 0.1
+    fast = collisions(xy, h, length, width, valid)
+    ref = collisions(xy, h, length, width, valid, broad_phase=False)
+    assert fast.shape == (b, k, n)
+    assert torch.equal(fast, ref)
+    assert 0 < int(ref.sum()) < ref.numel()  # some hit, some do not
+
+
 # ---------------------------------------------------------------------------- relabel / CV
 def test_relabel_of_gt_future_is_gt():
     b = collate([free_scene(), lane_change_scene()])

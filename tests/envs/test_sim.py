@@ -13,6 +13,8 @@ from ctt_rl.envs.sim import (  # noqa: E402
     SimConfig,
     SimState,
     SimStateValidationError,
+    lane_candidates,
+    near_lane_projection,
     onto_road,
     point_along_polyline,
     step,
@@ -99,6 +101,25 @@ def test_generic_ops():
     assert torch.equal(mixed.xy[1:], s.xy[1:]) and torch.equal(mixed.xy[0], moved.xy[0])
     with pytest.raises(IndexError):
         s.index(3)
+
+
+def test_lane_candidates_are_computed_once_per_state_and_stay_right():
+    s = state_of([[0.0, 0.2], [30.0, 6.0]], 0.0, 5.0)
+    first = lane_candidates(s)
+    assert lane_candidates(s) is first  # kept on the state
+    nxt = step(s, zeros(s), zeros(s), DT)
+    kept = lane_candidates(nxt)  # the step's off-road test computed it already
+    fresh = near_lane_projection(nxt.xy, nxt.lane_xy, nxt.lane_valid)
+    for got, want in zip((*kept[0], *kept[1:]), (*fresh[0], *fresh[1:]), strict=True):
+        assert torch.equal(got, want)
+    assert torch.equal(kept[1][0, :, 0], torch.tensor([0, 2]))  # nearest: y = 0 and y = 7
+    # an in-place move is seen: the candidates are computed again
+    nxt.xy[0, 0, 1] = 7.0
+    moved = lane_candidates(nxt)
+    assert moved is not kept and int(moved[1][0, 0, 0]) == 2
+    # where() with an all-true or all-false mask returns a state that keeps its candidates
+    assert s.where(torch.tensor([False]), nxt) is s
+    assert s.where(torch.tensor([True]), nxt) is nxt
 
 
 # ---------------------------------------------------------------------------- physics
