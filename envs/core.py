@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ctt_rl.envs.idm import IDMParams, IDMPolicy, idm_accel
+from ctt_rl.envs.idm import GUARD_PARAMS, IDMParams, IDMPolicy, guard_accel, idm_accel
 from ctt_rl.envs.memory import trim_heap
 from ctt_rl.envs.scenarios import SCENARIO_SPECS, ScenarioSpec, Start, sample_start
 from ctt_rl.envs.sim import (
@@ -168,6 +168,15 @@ class EnvConfig:
             are executed; the CTT decoder cuts the roundabout's entries by up to ~3.5 m,
             and without this 62 % of CTT-greedy roundabout episodes ended off road.
             Traffic plans are left as decoded.
+        follow_guard: cap the acceleration of every agent that tracks a plan (CTT
+            traffic and the controlled agents under ``mode`` / ``trajectory`` / ``meta``;
+            not IDM or replay traffic, not ``control`` actions) by IDM's interaction term
+            behind its leader (:func:`~ctt_rl.envs.idm.guard_accel`, ``guard_params``), so
+            a plan that drives into the car ahead brakes instead. The CTT re-plans once a
+            second and its plans do not slow in time behind a car that brakes hard, and
+            the decoder's plans sometimes run into a stopped car; off by default for now
+            (the benchmark's tables were measured without it).
+        guard_params: IDM parameters of the follow guard.
         infeasible: a masked mode action ``"raise"`` s :class:`InvalidActionError`, or is
             ``"replace"`` d by the feasible mode with the highest prior (counted in the
             ``replaced_actions`` metric; for generic tools that sample unmasked actions).
@@ -200,6 +209,8 @@ class EnvConfig:
     consistency_tol: float = 1.5
     mode_mask: str = "decoded"
     plan_on_road: bool = True
+    follow_guard: bool = False
+    guard_params: IDMParams = GUARD_PARAMS
     infeasible: str = "raise"
     episode_sec: float | None = None
     checkpoint: str | None = None
@@ -243,6 +254,8 @@ class EnvConfig:
             raise ValueError("obs_lane_points >= 2 and mode_temperature >= 0")
         if isinstance(self.reward, dict):
             object.__setattr__(self, "reward", RewardWeights(**self.reward))
+        if isinstance(self.guard_params, dict):
+            object.__setattr__(self, "guard_params", IDMParams(**self.guard_params))
 
     @property
     def spec(self) -> ScenarioSpec:
@@ -1014,6 +1027,10 @@ class DrivingCore:
                 speed=self.fut_speed[rows, :, t],
                 valid=self.fut_valid[rows, :, t] & in_log,
             )
+        if cfg.follow_guard:  # plan trackers only (IDM has its own; replay is a script)
+            tracks = torch.ones_like(others) if cfg.traffic == "ctt" else ~others
+            cap = guard_accel(st, cfg.guard_params, cfg.dt)
+            accel = torch.where(tracks, torch.minimum(accel, cap), accel)
         return accel, yaw, scripted
 
     def step(

@@ -29,7 +29,16 @@ from ctt_rl.envs.sim import (
 from ctt_rl.geometry import wrap_angle
 from ctt_rl.scene import LaneRelation
 
-__all__ = ["IDMParams", "IDMPolicy", "Leader", "find_leader", "idm_accel", "idm_equilibrium_gap"]
+__all__ = [
+    "GUARD_PARAMS",
+    "IDMParams",
+    "IDMPolicy",
+    "Leader",
+    "find_leader",
+    "guard_accel",
+    "idm_accel",
+    "idm_equilibrium_gap",
+]
 
 
 @dataclass(frozen=True)
@@ -148,6 +157,42 @@ def idm_accel(state: SimState, params: IDMParams, dt: float | None = None) -> to
     if dt is not None:
         accel = torch.maximum(accel, -vp / dt)
     return torch.where(state.valid, accel, 0.0)
+
+
+def guard_accel(state: SimState, params: IDMParams, dt: float | None = None) -> torch.Tensor:
+    """The most acceleration IDM's interaction term allows behind each agent's leader.
+
+    ``a_max [1 - (s* / s)^2]`` (IDM with no desired speed: only the leader counts),
+    ``+inf`` without a leader; floored at ``-max(v, 0) / dt`` like :func:`idm_accel`. Taken
+    as a cap on a tracking controller's acceleration it keeps a plan follower from
+    driving into the car ahead while leaving free driving to the plan.
+
+    Args:
+        state: the state.
+        params: IDM parameters (``desired_speed`` is not used).
+        dt: step [s] for the standstill floor, or ``None``.
+
+    Returns:
+        ``(B, N)`` [m/s²], ``inf`` for agents without a leader and invalid agents.
+    """
+    v = state.speed
+    vp = v.clamp_min(0)
+    lead = find_leader(state, params.lateral_margin)
+    dv = v - lead.speed
+    sqrt_ab = math.sqrt(params.a_max * params.b_comf)
+    s_star = params.min_gap + (v * params.time_headway + v * dv / (2 * sqrt_ab)).clamp_min(0)
+    gap = torch.where(lead.exists, lead.gap, 1.0).clamp_min(1e-2)
+    accel = params.a_max * (1 - (s_star / gap) ** 2)
+    if dt is not None:
+        accel = torch.maximum(accel, -vp / dt)
+    return torch.where(state.valid & lead.exists, accel, math.inf)
+
+
+GUARD_PARAMS = IDMParams(time_headway=0.6, min_gap=1.0, a_max=1.5, b_comf=3.0)
+"""Parameters of the follow guard (:attr:`ctt_rl.envs.core.EnvConfig.follow_guard`):
+a short headway, so the guard brakes only when a plan closes in on the car ahead (at
+20 m/s and no closing speed it lets the plan follow at 13 m and more), and IDM's closing
+term makes it brake early for a car that brakes hard."""
 
 
 def idm_equilibrium_gap(speed: float, params: IDMParams) -> float:

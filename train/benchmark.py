@@ -138,6 +138,57 @@ def _eval_file(cfg: BenchmarkConfig, action_type: str) -> str:
     return f"eval_{cfg.episodes}_r{ENV_REVISIONS[action_type]}.json"
 
 
+SETTINGS = "settings.json"
+
+
+def _check_settings(cfg: BenchmarkConfig) -> None:
+    """One ``--out`` holds runs of one environment setting (traffic and extra fields).
+
+    The first invocation writes ``settings.json``; a later one with another traffic or
+    other ``--env`` fields is an error (its cached runs and evaluations would otherwise
+    be reused under the new setting).
+
+    Raises:
+        ValueError: on a mismatch.
+    """
+    want = json.loads(json.dumps({"traffic": cfg.traffic, "env_kwargs": dict(cfg.env_kwargs)}))
+    path = Path(cfg.out) / SETTINGS
+    if path.is_file():
+        have = json.loads(path.read_text())
+        if have != want:
+            raise ValueError(
+                f"{cfg.out} holds runs with {have}, this invocation asks for {want}; "
+                "choose another --out"
+            )
+        return
+    path.write_text(json.dumps(want, indent=2))
+
+
+def parse_env_fields(items: Sequence[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings as :class:`EnvConfig` fields (values parsed as JSON, else text).
+
+    Raises:
+        ValueError: a malformed item or a key that is not an ``EnvConfig`` field.
+    """
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(EnvConfig)}
+    fixed = {"scenario", "action_type", "traffic"}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--env {item!r}: expected KEY=VALUE")
+        if key not in names or key in fixed:
+            valid = ", ".join(sorted(names - fixed))
+            raise ValueError(f"--env {key!r} is not an environment field; valid: {valid}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
 def _cached(path: Path, make: Any) -> dict:
     if path.is_file():
         return json.loads(path.read_text())
@@ -360,6 +411,7 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
     """Build (or complete) the benchmark table; returns ``{"rows": [...], "files": {...}}``."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    _check_settings(cfg)
     rows: list[dict[str, Any]] = []
     models: dict[tuple[str, str], str] = {}
     shipped: dict[str, dict[str, Any]] = {}
@@ -610,6 +662,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--traffic", default=d.traffic)
     p.add_argument("--anchor-steps", type=int, default=d.anchor_steps)
     p.add_argument("--n-steps", type=int, default=None, help="PPO rollout length per scene")
+    p.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an EnvConfig field for every environment, e.g. follow_guard=true (repeatable; "
+        "an --out directory keeps the setting it was built with)",
+    )
     p.add_argument("--no-gifs", action="store_true")
     p.add_argument("--quick", action="store_true", help="a reduced run of a few minutes")
     p.add_argument(
@@ -649,6 +709,7 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         "anchor_steps": args.anchor_steps,
         "n_steps": args.n_steps,
         "gifs": not args.no_gifs,
+        "env_kwargs": tuple(sorted(parse_env_fields(args.env).items())),
     }
     if args.quick:
         kw.update(QUICK)

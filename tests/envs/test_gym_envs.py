@@ -190,6 +190,37 @@ def test_ctt_traffic_reacts_to_a_braking_ego_and_replay_does_not() -> None:
     assert v_ctt[19] < 5.0  # 4 s in, the CTT follower has slowed from 15 m/s to a crawl
 
 
+def test_follow_guard_makes_ctt_traffic_stop_behind_a_braking_ego() -> None:
+    """At the default re-plan period (1 s) the CTT follower's plans do not slow in time
+    behind an ego that brakes hard, and it runs into the ego; with ``follow_guard`` its
+    tracking controller brakes behind the ego instead."""
+    start = straight_road_start([(45.0, 0.0, 15.0), (5.0, 0.0, 15.0)], lanes_y=(0.0,))
+    result = {}
+    for guard in (False, True):
+        cfg = EnvConfig(
+            action_type="control",
+            traffic="ctt",
+            num_agents=2,
+            mode_temperature=0,
+            follow_guard=guard,
+        )
+        assert cfg.replan_sec == 1.0
+        core = DrivingCore(cfg, 1, model=shared_model(None))
+        core.reset([np.random.default_rng(0)], starts=[start])
+        speed, gap = [], []
+        for _ in range(30):  # 6 s: the ego stops after 2.5 s
+            core.step(np.array([[[-0.6, 0.0]]], dtype=np.float32))
+            st = core.state
+            speed.append(float(st.speed[0, 1]))
+            gap.append(float(st.xy[0, 0, 0] - st.xy[0, 1, 0]) - 4.5)  # bumper to bumper
+        result[guard] = (bool(core.state.crashed[0, 0]), np.array(speed), np.array(gap))
+    crashed, v_free, _ = result[False]
+    assert crashed and v_free[20] > 14.0  # still at speed 4 s in
+    crashed, v_guard, gap = result[True]
+    assert not crashed and gap.min() > 1.0
+    assert v_guard[-1] < 0.3 * v_guard[0]
+
+
 def test_mode_actions_are_executed_consistently() -> None:
     """A chosen (feasible) mode gives an ego trajectory with its factors in >= 95 % of
     decisions, on a fixed seed set with the shipped checkpoint."""

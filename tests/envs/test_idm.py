@@ -6,9 +6,11 @@ import torch
 torch.set_num_threads(1)
 
 from ctt_rl.envs.idm import (  # noqa: E402
+    GUARD_PARAMS,
     IDMParams,
     IDMPolicy,
     find_leader,
+    guard_accel,
     idm_accel,
     idm_equilibrium_gap,
 )
@@ -64,6 +66,21 @@ def test_idm_formula_known_values():
     assert lead.index.tolist() == [[1, -1]] and lead.exists.tolist() == [[True, False]]
     assert float(lead.gap[0, 0]) == pytest.approx(25.5) and math.isinf(float(lead.gap[0, 1]))
     assert float(lead.speed[0, 0]) == pytest.approx(8.0)
+
+
+def test_guard_accel_known_values():
+    p = GUARD_PARAMS  # T = 0.6 s, s0 = 1 m, a_max = 1.5, b = 3
+    # follower 20 m/s behind a car at 20 m/s, 20 m bumper to bumper: no need to brake
+    s = make([[0.0, 0.0], [24.5, 0.0]], torch.tensor([[20.0, 20.0]]))
+    cap = guard_accel(s, p, DT)
+    assert float(cap[0, 0]) == pytest.approx(1.5 * (1 - (13.0 / 20.0) ** 2), rel=1e-5)
+    assert math.isinf(float(cap[0, 1]))  # the leader has nobody ahead
+    # the same car ahead standing still: IDM's closing term brakes hard
+    s = make([[0.0, 0.0], [24.5, 0.0]], torch.tensor([[20.0, 0.0]]))
+    s_star = 1.0 + 20 * 0.6 + 20 * 20 / (2 * math.sqrt(1.5 * 3.0))
+    want = max(1.5 * (1 - (s_star / 20.0) ** 2), -20 / DT)
+    assert float(guard_accel(s, p, DT)[0, 0]) == pytest.approx(want, rel=1e-5)
+    assert float(guard_accel(s, p)[0, 0]) < -10
 
 
 def test_leader_corridor_and_direction():

@@ -130,3 +130,39 @@ def test_quick_flag_evaluates_shipped_policies_at_reduced_sizes() -> None:
     assert cfg.budget == QUICK["budget"] and cfg.episodes == QUICK["episodes"]
     full = config_from_args(p.parse_args(["--out", "x", "--n-steps", "16"]))
     assert not full.use_shipped and full.n_steps == 16 and full.budget == 100_000
+
+
+def test_env_fields_from_the_command_line_and_one_setting_per_out_dir(tmp_path: Path) -> None:
+    import argparse
+
+    from ctt_rl.train.benchmark import add_arguments, config_from_args, parse_env_fields
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = ["--out", "x", "--env", "follow_guard=true", "--env", "mode_mask=prior"]
+    cfg = config_from_args(p.parse_args(args))
+    assert dict(cfg.env_kwargs) == {"follow_guard": True, "mode_mask": "prior"}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_env_fields(["follow_guard"])
+    with pytest.raises(ValueError, match="not an environment field; valid: .*follow_guard"):
+        parse_env_fields(["no_such_field=1"])
+    with pytest.raises(ValueError, match="not an environment field"):
+        parse_env_fields(["traffic=idm"])  # has its own option
+    # an out directory keeps the setting it was built with
+    out = tmp_path / "bm"
+    run_benchmark(tiny(out, scenarios=("highway",), planners=("constant_speed",)), False)
+    assert json.loads((out / "settings.json").read_text()) == {
+        "traffic": "idm",
+        "env_kwargs": {"num_agents": 6, "episode_sec": 3.0},
+    }
+    other = tiny(out, scenarios=("highway",), planners=("constant_speed",), traffic="replay")
+    with pytest.raises(ValueError, match="choose another --out"):
+        run_benchmark(other, False)
+    guarded = tiny(
+        out,
+        scenarios=("highway",),
+        planners=("constant_speed",),
+        env_kwargs=(*SMALL, ("follow_guard", True)),
+    )
+    with pytest.raises(ValueError, match="choose another --out"):
+        run_benchmark(guarded, False)
