@@ -77,6 +77,7 @@ and cached benchmark runs and evaluations are keyed by it. Revision 2 of ``mode`
 decoded ego plans are pulled back onto the road (:attr:`EnvConfig.plan_on_road`)."""
 
 ACTION_TYPES: tuple[str, ...] = ("mode", "trajectory", "control", "meta")
+FOLLOW_GUARDS: tuple[str, ...] = ("off", "traffic", "all")
 TRAFFIC_POLICIES: tuple[str, ...] = ("ctt", "idm", "replay")
 META_ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
 """highway-env's ``DiscreteMetaAction`` order."""
@@ -168,14 +169,16 @@ class EnvConfig:
             are executed; the CTT decoder cuts the roundabout's entries by up to ~3.5 m,
             and without this 62 % of CTT-greedy roundabout episodes ended off road.
             Traffic plans are left as decoded.
-        follow_guard: cap the acceleration of every agent that tracks a plan (CTT
-            traffic and the controlled agents under ``mode`` / ``trajectory`` / ``meta``;
-            not IDM or replay traffic, not ``control`` actions) by IDM's interaction term
-            behind its leader (:func:`~ctt_rl.envs.idm.guard_accel`, ``guard_params``), so
-            a plan that drives into the car ahead brakes instead. The CTT re-plans once a
-            second and its plans do not slow in time behind a car that brakes hard, and
-            the decoder's plans sometimes run into a stopped car; off by default for now
-            (the benchmark's tables were measured without it).
+        follow_guard: cap the acceleration of agents that track a plan by IDM's
+            interaction term behind their leader (:func:`~ctt_rl.envs.idm.guard_accel`,
+            ``guard_params``), so a plan that drives into the car ahead brakes instead.
+            ``"off"``; ``"traffic"``: CTT-driven traffic (the CTT re-plans once a second
+            and its plans do not slow in time behind a car that brakes hard); ``"all"``:
+            the controlled agents under ``mode`` / ``trajectory`` / ``meta`` actions too
+            (an automatic brake under the planner: collisions then measure the planner
+            and the guard together). IDM and replay traffic and ``control`` actions are
+            never guarded. Off by default for now: the benchmark's tables were measured
+            without it.
         guard_params: IDM parameters of the follow guard.
         infeasible: a masked mode action ``"raise"`` s :class:`InvalidActionError`, or is
             ``"replace"`` d by the feasible mode with the highest prior (counted in the
@@ -209,7 +212,7 @@ class EnvConfig:
     consistency_tol: float = 1.5
     mode_mask: str = "decoded"
     plan_on_road: bool = True
-    follow_guard: bool = False
+    follow_guard: str = "off"
     guard_params: IDMParams = GUARD_PARAMS
     infeasible: str = "raise"
     episode_sec: float | None = None
@@ -248,6 +251,10 @@ class EnvConfig:
                 raise ValueError(f"EnvConfig.{name} must be >= 1")
         if self.infeasible not in ("raise", "replace"):
             raise ValueError(f"infeasible {self.infeasible!r}: choose 'raise' or 'replace'")
+        if self.follow_guard not in FOLLOW_GUARDS:
+            raise ValueError(
+                f"follow_guard {self.follow_guard!r}: choose one of {', '.join(FOLLOW_GUARDS)}"
+            )
         if self.mode_mask not in ("decoded", "prior"):
             raise ValueError(f"mode_mask {self.mode_mask!r}: choose 'decoded' or 'prior'")
         if self.obs_lane_points < 2 or self.mode_temperature < 0:
@@ -1027,10 +1034,12 @@ class DrivingCore:
                 speed=self.fut_speed[rows, :, t],
                 valid=self.fut_valid[rows, :, t] & in_log,
             )
-        if cfg.follow_guard:  # plan trackers only (IDM has its own; replay is a script)
-            tracks = torch.ones_like(others) if cfg.traffic == "ctt" else ~others
+        if cfg.follow_guard != "off":  # plan trackers only (IDM has its own, replay a script)
+            guarded = others if cfg.traffic == "ctt" else torch.zeros_like(others)
+            if cfg.follow_guard == "all":
+                guarded = guarded | ~others
             cap = guard_accel(st, cfg.guard_params, cfg.dt)
-            accel = torch.where(tracks, torch.minimum(accel, cap), accel)
+            accel = torch.where(guarded, torch.minimum(accel, cap), accel)
         return accel, yaw, scripted
 
     def step(

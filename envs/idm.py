@@ -189,7 +189,7 @@ def guard_accel(state: SimState, params: IDMParams, dt: float | None = None) -> 
 
 
 GUARD_PARAMS = IDMParams(time_headway=0.6, min_gap=1.0, a_max=1.5, b_comf=3.0)
-"""Parameters of the follow guard (:attr:`ctt_rl.envs.core.EnvConfig.follow_guard`):
+"""Parameters of the follow guard (``follow_guard`` of :class:`ctt_rl.envs.core.EnvConfig`):
 a short headway, so the guard brakes only when a plan closes in on the car ahead (at
 20 m/s and no closing speed it lets the plan follow at 13 m and more), and IDM's closing
 term makes it brake early for a car that brakes hard."""

@@ -667,7 +667,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="an EnvConfig field for every environment, e.g. follow_guard=true (repeatable; "
+        help="an EnvConfig field for every environment, e.g. follow_guard=traffic (repeatable; "
         "an --out directory keeps the setting it was built with)",
     )
     p.add_argument("--no-gifs", action="store_true")

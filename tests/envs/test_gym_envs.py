@@ -4,6 +4,7 @@ hand-built road, mode consistency and clear errors."""
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import gymnasium as gym
@@ -193,10 +194,11 @@ def test_ctt_traffic_reacts_to_a_braking_ego_and_replay_does_not() -> None:
 def test_follow_guard_makes_ctt_traffic_stop_behind_a_braking_ego() -> None:
     """At the default re-plan period (1 s) the CTT follower's plans do not slow in time
     behind an ego that brakes hard, and it runs into the ego; with ``follow_guard`` its
-    tracking controller brakes behind the ego instead."""
+    tracking controller brakes behind the ego instead (``"traffic"``; ``"all"`` would not
+    touch the ego's ``control`` actions either)."""
     start = straight_road_start([(45.0, 0.0, 15.0), (5.0, 0.0, 15.0)], lanes_y=(0.0,))
     result = {}
-    for guard in (False, True):
+    for guard in ("off", "traffic"):
         cfg = EnvConfig(
             action_type="control",
             traffic="ctt",
@@ -214,11 +216,30 @@ def test_follow_guard_makes_ctt_traffic_stop_behind_a_braking_ego() -> None:
             speed.append(float(st.speed[0, 1]))
             gap.append(float(st.xy[0, 0, 0] - st.xy[0, 1, 0]) - 4.5)  # bumper to bumper
         result[guard] = (bool(core.state.crashed[0, 0]), np.array(speed), np.array(gap))
-    crashed, v_free, _ = result[False]
+    crashed, v_free, _ = result["off"]
     assert crashed and v_free[20] > 14.0  # still at speed 4 s in
-    crashed, v_guard, gap = result[True]
+    crashed, v_guard, gap = result["traffic"]
     assert not crashed and gap.min() > 1.0
     assert v_guard[-1] < 0.3 * v_guard[0]
+
+
+def test_follow_guard_all_brakes_the_ego_before_a_stopped_car() -> None:
+    """``"all"`` guards the controlled agent's plan too: asked to keep 15 m/s towards a
+    car standing in its lane, the ego crashes unguarded (and with ``"traffic"``, which
+    leaves it alone) and stops behind the car with ``"all"``."""
+    start = straight_road_start([(0.0, 0.0, 15.0), (60.0, 0.0, 0.0)], lanes_y=(0.0,))
+    crashed = {}
+    for guard in ("off", "traffic", "all"):
+        cfg = EnvConfig(action_type="trajectory", traffic="replay", num_agents=2)
+        cfg = dataclasses.replace(cfg, follow_guard=guard)
+        core = DrivingCore(cfg, 1)
+        core.reset([np.random.default_rng(0)], starts=[start])
+        for _ in range(8):
+            if core.scene_done.all():
+                break
+            core.step(np.array([[[0.0, 0.0]]], dtype=np.float32))  # mid speed range, keep lane
+        crashed[guard] = bool(core.metrics()["collision"][0, 0])
+    assert crashed == {"off": True, "traffic": True, "all": False}
 
 
 def test_mode_actions_are_executed_consistently() -> None:

@@ -139,9 +139,9 @@ def test_env_fields_from_the_command_line_and_one_setting_per_out_dir(tmp_path: 
 
     p = argparse.ArgumentParser()
     add_arguments(p)
-    args = ["--out", "x", "--env", "follow_guard=true", "--env", "mode_mask=prior"]
+    args = ["--out", "x", "--env", "follow_guard=traffic", "--env", "num_modes=2"]
     cfg = config_from_args(p.parse_args(args))
-    assert dict(cfg.env_kwargs) == {"follow_guard": True, "mode_mask": "prior"}
+    assert dict(cfg.env_kwargs) == {"follow_guard": "traffic", "num_modes": 2}
     with pytest.raises(ValueError, match="KEY=VALUE"):
         parse_env_fields(["follow_guard"])
     with pytest.raises(ValueError, match="not an environment field; valid: .*follow_guard"):
@@ -162,7 +162,7 @@ def test_env_fields_from_the_command_line_and_one_setting_per_out_dir(tmp_path: 
         out,
         scenarios=("highway",),
         planners=("constant_speed",),
-        env_kwargs=(*SMALL, ("follow_guard", True)),
+        env_kwargs=(*SMALL, ("follow_guard", "traffic")),
     )
     with pytest.raises(ValueError, match="choose another --out"):
         run_benchmark(guarded, False)
