@@ -608,6 +608,7 @@ def ship_policies(
                 "algo": PLANNERS[planner][2],
                 "action_type": PLANNERS[planner][1],
                 "traffic": meta["traffic"],
+                "env_revision": meta.get("env_revision", 1),
                 "decisions": meta["decisions"],
                 "train_wall_s": meta["train_wall_s"],
                 "decisions_to_80": _reach(curve, 0.8),
@@ -634,12 +635,18 @@ def _write_card(path: Path, index: dict[str, dict[str, Any]]) -> None:
         '`ctt_rl.load_policy("merge", "mode_ppo")`. Held-out: the benchmark\'s final',
         "evaluation (episodes from seed 10 000 on, CTT traffic, deterministic actions).",
         "",
-        "| policy | algo | decisions | train wall [s] | episodes | " + " | ".join(keys) + " |",
-        "|" + "---|" * (5 + len(keys)),
+        "`env rev.` is the revision of the environment's action type the policy was trained",
+        "and evaluated on (`ctt_rl.envs.core.ENV_REVISIONS`).",
+        "",
+        "| policy | algo | env rev. | decisions | train wall [s] | episodes | "
+        + " | ".join(keys)
+        + " |",
+        "|" + "---|" * (6 + len(keys)),
     ]
     for key, m in sorted(index.items()):
         h = m["held_out"]
-        cells = [key, m["algo"], m["decisions"], m["train_wall_s"], h.get("episodes")]
+        rev = m.get("env_revision", 1)
+        cells = [key, m["algo"], rev, m["decisions"], m["train_wall_s"], h.get("episodes")]
         cells += [h.get(k) for k in keys]
         lines.append("| " + " | ".join(f(c) for c in cells) + " |")
     lines += ["", "Commands:", ""]
