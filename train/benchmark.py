@@ -12,7 +12,8 @@ Every finished training run (``OUT/runs/SCENARIO/PLANNER/seedS/``) and every eva
 rerunning with the same settings only fills in what is missing.
 
 Outputs in ``OUT``: ``benchmark.csv``, ``benchmark.md``, ``curves_SCENARIO.png`` (held-out
-success against decisions) and ``gifs/SCENARIO_PLANNER.gif`` (one episode per planner);
+success against decisions) and ``gifs/SCENARIO_PLANNER_rREV.gif`` (one episode per
+planner, ``REV`` its action type's env revision);
 ``--json`` prints ``{"rows": [...]}``.
 
 Planners: ``mode_ppo`` (MaskablePPO on ``mode``), ``trajectory_ppo``, ``trajectory_sac``,
@@ -517,7 +518,8 @@ def _gifs(cfg: BenchmarkConfig, models: dict[tuple[str, str], str]) -> list[str]
             kind, action_type, algo = PLANNERS[planner]
             if kind == "anchor":
                 continue
-            path = gif_dir / f"{scenario}_{planner}.gif"
+            # the env revision in the name: a cached GIF of an older transition is stale
+            path = gif_dir / f"{scenario}_{planner}_r{ENV_REVISIONS[action_type]}.gif"
             if path.is_file():
                 paths.append(str(path))
                 continue

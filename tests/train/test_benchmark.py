@@ -52,8 +52,8 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
     assert "| highway | meta_dqn |" in (out / "benchmark.md").read_text()
     assert (out / "curves_highway.png").is_file()
     assert {Path(p).name for p in res["files"]["gifs"]} == {
-        "highway_meta_dqn.gif",
-        "highway_constant_speed.gif",
+        f"highway_meta_dqn_r{ENV_REVISIONS['meta']}.gif",
+        f"highway_constant_speed_r{ENV_REVISIONS['trajectory']}.gif",
     }
     # a second invocation reuses every cached run and evaluation
     stamp = (out / "runs/highway/meta_dqn/seed0/model.zip").stat().st_mtime
