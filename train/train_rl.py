@@ -111,13 +111,18 @@ def _write_json(path: Path, obj: dict[str, Any]) -> None:
 def _wall_so_far(out: Path) -> float:
     """Training wall time [s] of the run in ``out`` up to its checkpoint.
 
-    From ``run.json`` (a finished run), else ``progress.json`` (written with every
-    checkpoint), else the last ``eval.jsonl`` row (runs from before ``progress.json``:
-    its time is that of the last evaluation, a little before the checkpoint).
+    From whichever of ``run.json`` (written when a run finishes) and ``progress.json``
+    (written with every checkpoint) is furthest along; without either, from the last
+    ``eval.jsonl`` row (runs from before ``progress.json``: its time is that of the last
+    evaluation, a little before the checkpoint).
     """
+    seen = []
     for name in ("run.json", PROGRESS):
         if (out / name).is_file():
-            return float(json.loads((out / name).read_text()).get("train_wall_s", 0.0))
+            d = json.loads((out / name).read_text())
+            seen.append((int(d.get("decisions", 0)), float(d.get("train_wall_s", 0.0))))
+    if seen:
+        return max(seen)[1]
     rows = (out / "eval.jsonl").read_text().splitlines() if (out / "eval.jsonl").is_file() else []
     rows = [r for r in rows if r.strip()]
     return float(json.loads(rows[-1]).get("wall_s", 0.0)) if rows else 0.0
