@@ -7,7 +7,9 @@
 
 with ``s`` the bumper-to-bumper gap to the leader and ``dv = v - v_leader``; without a
 leader the interaction term is dropped. :class:`IDMPolicy` adds lateral control: pure
-pursuit to a point ahead along the nearest lane aligned with the heading. Everything is
+pursuit to a point ahead along the nearest lane aligned with the heading.
+:func:`guard_accel` is IDM's interaction term alone, the follow guard that caps plan
+trackers' acceleration (``EnvConfig.follow_guard``). Everything is
 batched over ``(B, N)`` (pairs ``(B, N, N)``), no Python loop over agents or scenes.
 """
 
