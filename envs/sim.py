@@ -22,6 +22,8 @@ Event semantics of :func:`step`:
 Controllers: :func:`track_trajectory` (pure pursuit + P speed control) turns a target
 polyline into controls; :func:`ttc` is the time to collision with the agent ahead;
 :func:`onto_road` pulls target points that cut a curve off the road back onto it.
+Lanes: :func:`lane_candidates` is each agent's nearest-lane projection, computed once
+per state and shared by the off-road test, lane keeping and the env's lane choices.
 Coordinates: right-handed world frame, headings counterclockwise from ``+x`` [rad].
 No Python loop runs over ``B`` or ``N``.
 """
