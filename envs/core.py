@@ -37,7 +37,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from ctt_rl.envs.idm import GUARD_PARAMS, IDMParams, IDMPolicy, guard_accel, idm_accel
+from ctt_rl.envs.idm import (
+    GUARD_PARAMS,
+    IDMParams,
+    IDMPolicy,
+    find_leader,
+    guard_accel,
+    idm_accel,
+)
 from ctt_rl.envs.memory import trim_heap
 from ctt_rl.envs.scenarios import SCENARIO_SPECS, ScenarioSpec, Start, sample_start
 from ctt_rl.envs.sim import (
@@ -1015,9 +1022,11 @@ class DrivingCore:
         others[:, :k] = False
         # finished controlled agents are driven like traffic
         others[:, :k] = self.done
+        lead = None  # IDM's leaders, shared with the follow guard when they agree
         if cfg.traffic == "idm":
             params = dataclasses.replace(self.cfg.idm_params, desired_speed=self.idm_speed)
-            ia = idm_accel(st, params, cfg.dt)
+            lead = find_leader(st, params.lateral_margin)
+            ia = idm_accel(st, params, cfg.dt, lead)
             iy = self.idm.lane_keep_yaw_rate(st)
             accel = torch.where(others, ia, accel)
             yaw = torch.where(others, iy, yaw)
@@ -1038,7 +1047,8 @@ class DrivingCore:
             guarded = others if cfg.traffic == "ctt" else torch.zeros_like(others)
             if cfg.follow_guard == "all":
                 guarded = guarded | ~others
-            cap = guard_accel(st, cfg.guard_params, cfg.dt)
+            same = cfg.guard_params.lateral_margin == cfg.idm_params.lateral_margin
+            cap = guard_accel(st, cfg.guard_params, cfg.dt, lead if same else None)
             accel = torch.where(guarded, torch.minimum(accel, cap), accel)
         return accel, yaw, scripted
 

@@ -129,7 +129,23 @@ def _per_agent(value: float | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(value, dtype=like.dtype, device=like.device)
 
 
-def idm_accel(state: SimState, params: IDMParams, dt: float | None = None) -> torch.Tensor:
+def _interaction(state: SimState, params: IDMParams, lead: Leader) -> torch.Tensor:
+    """IDM's interaction term ``(s* / s)^2`` behind each agent's leader, 0 without one.
+
+    The gap is floored at ``0.01`` m (overlapping boxes brake as hard as the bounds
+    allow).
+    """
+    v = state.speed
+    dv = v - lead.speed
+    sqrt_ab = math.sqrt(params.a_max * params.b_comf)
+    s_star = params.min_gap + (v * params.time_headway + v * dv / (2 * sqrt_ab)).clamp_min(0)
+    gap = torch.where(lead.exists, lead.gap, 1.0).clamp_min(1e-2)
+    return torch.where(lead.exists, (s_star / gap) ** 2, 0.0)
+
+
+def idm_accel(
+    state: SimState, params: IDMParams, dt: float | None = None, lead: Leader | None = None
+) -> torch.Tensor:
     """IDM acceleration of every agent (module doc).
 
     The gap is floored at ``0.01`` m (overlapping boxes brake as hard as the bounds
@@ -140,6 +156,8 @@ def idm_accel(state: SimState, params: IDMParams, dt: float | None = None) -> to
         params: IDM parameters.
         dt: if given, the acceleration is floored at ``-max(v, 0) / dt`` so that one step
             of ``dt`` brakes at most to a standstill (IDM never reverses).
+        lead: :func:`find_leader` of ``state`` with ``params.lateral_margin`` when the
+            caller has it.
 
     Returns:
         ``(B, N)`` [m/s²], zero for invalid agents.
@@ -149,19 +167,16 @@ def idm_accel(state: SimState, params: IDMParams, dt: float | None = None) -> to
     v0 = _per_agent(params.desired_speed, v).expand_as(v)
     ratio = (vp / v0.clamp_min(1e-6)) ** params.delta
     free = torch.where(v0 > 1e-6, 1 - ratio, torch.where(vp > 0, -1.0, 0.0))
-    lead = find_leader(state, params.lateral_margin)
-    dv = v - lead.speed
-    sqrt_ab = math.sqrt(params.a_max * params.b_comf)
-    s_star = params.min_gap + (v * params.time_headway + v * dv / (2 * sqrt_ab)).clamp_min(0)
-    gap = torch.where(lead.exists, lead.gap, 1.0).clamp_min(1e-2)
-    interaction = torch.where(lead.exists, (s_star / gap) ** 2, 0.0)
-    accel = params.a_max * (free - interaction)
+    lead = find_leader(state, params.lateral_margin) if lead is None else lead
+    accel = params.a_max * (free - _interaction(state, params, lead))
     if dt is not None:
         accel = torch.maximum(accel, -vp / dt)
     return torch.where(state.valid, accel, 0.0)
 
 
-def guard_accel(state: SimState, params: IDMParams, dt: float | None = None) -> torch.Tensor:
+def guard_accel(
+    state: SimState, params: IDMParams, dt: float | None = None, lead: Leader | None = None
+) -> torch.Tensor:
     """The most acceleration IDM's interaction term allows behind each agent's leader.
 
     ``a_max [1 - (s* / s)^2]`` (IDM with no desired speed: only the leader counts),
@@ -173,20 +188,16 @@ def guard_accel(state: SimState, params: IDMParams, dt: float | None = None) -> 
         state: the state.
         params: IDM parameters (``desired_speed`` is not used).
         dt: step [s] for the standstill floor, or ``None``.
+        lead: :func:`find_leader` of ``state`` with ``params.lateral_margin`` when the
+            caller has it.
 
     Returns:
         ``(B, N)`` [m/s²], ``inf`` for agents without a leader and invalid agents.
     """
-    v = state.speed
-    vp = v.clamp_min(0)
-    lead = find_leader(state, params.lateral_margin)
-    dv = v - lead.speed
-    sqrt_ab = math.sqrt(params.a_max * params.b_comf)
-    s_star = params.min_gap + (v * params.time_headway + v * dv / (2 * sqrt_ab)).clamp_min(0)
-    gap = torch.where(lead.exists, lead.gap, 1.0).clamp_min(1e-2)
-    accel = params.a_max * (1 - (s_star / gap) ** 2)
+    lead = find_leader(state, params.lateral_margin) if lead is None else lead
+    accel = params.a_max * (1 - _interaction(state, params, lead))
     if dt is not None:
-        accel = torch.maximum(accel, -vp / dt)
+        accel = torch.maximum(accel, -state.speed.clamp_min(0) / dt)
     return torch.where(state.valid & lead.exists, accel, math.inf)
 
 

@@ -46,6 +46,7 @@ import numpy as np
 
 from ctt_rl.agents.baselines import BASELINES
 from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
+from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig
 
 __all__ = ["PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
@@ -162,7 +163,7 @@ def _check_settings(cfg: BenchmarkConfig) -> None:
                 "choose another --out"
             )
         return
-    path.write_text(json.dumps(want, indent=2))
+    atomic_write_bytes(path, json.dumps(want, indent=2).encode())
 
 
 def parse_env_fields(items: Sequence[str]) -> dict[str, Any]:
@@ -194,10 +195,7 @@ def _cached(path: Path, make: Any) -> dict:
     if path.is_file():
         return json.loads(path.read_text())
     res = make()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(res, default=float))
-    tmp.replace(path)
+    atomic_write_bytes(path, json.dumps(res, default=float).encode())
     return res
 
 

@@ -25,6 +25,7 @@ from tqdm.auto import tqdm
 
 from ctt_rl.agents.evaluate import evaluate, sb3_policy
 from ctt_rl.agents.factory import algo_class, make_model
+from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
@@ -103,9 +104,7 @@ class _Loop(BaseCallback):
 
 def _write_json(path: Path, obj: dict[str, Any]) -> None:
     """Write ``obj`` as JSON atomically (a reader sees the old file or the new one)."""
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    atomic_write_bytes(path, json.dumps(obj, indent=2).encode())
 
 
 def _wall_so_far(out: Path) -> float:
