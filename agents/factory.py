@@ -2,7 +2,8 @@
 
 ``make_model(algo, env)`` builds ``PPO`` / ``MaskablePPO`` (``mode``), ``PPO`` / ``SAC``
 (``trajectory``, ``control``) or ``DQN`` (``meta``) with the
-:class:`~ctt_rl.agents.extractor.SceneEncoder` features extractor.
+:class:`~ctt_rl.agents.extractor.SceneEncoder` features extractor; ``prior_logits=True``
+anchors a ``mode`` policy's logits on the CTT's prior (:mod:`ctt_rl.agents.prior`).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ def make_model(
     seed: int = 0,
     d_model: int = 64,
     tensorboard_log: str | None = None,
+    prior_logits: bool = False,
     **kwargs: Any,
 ) -> Any:
     """A fresh model for ``env`` (a Gymnasium env or SB3 VecEnv of our driving envs).
@@ -56,10 +58,13 @@ def make_model(
         seed: model seed.
         d_model: width of the features extractor.
         tensorboard_log: TensorBoard directory.
+        prior_logits: start from the CTT's prior: logits ``log prior + f(s)``
+            (:mod:`ctt_rl.agents.prior`; ``mode`` actions, PPO / MaskablePPO).
         **kwargs: passed to the algorithm (override the defaults below).
 
     Raises:
-        ValueError: for an algorithm that cannot act in ``action_type``.
+        ValueError: for an algorithm that cannot act in ``action_type``, or
+            ``prior_logits`` outside PPO / MaskablePPO on ``mode``.
     """
     from ctt_rl.agents.extractor import SceneEncoder
 
@@ -68,6 +73,16 @@ def make_model(
             f"{algo} cannot act in action_type={action_type!r}; it supports "
             f"{', '.join(ALGOS.get(algo, ())) or 'nothing here'}"
         )
+    policy: Any = "MultiInputPolicy"
+    if prior_logits:
+        if action_type != "mode" or algo not in ("PPO", "MaskablePPO"):
+            raise ValueError(
+                "prior_logits needs mode actions and PPO or MaskablePPO, got "
+                f"{algo} on action_type={action_type!r}"
+            )
+        from ctt_rl.agents.prior import MaskablePriorPolicy, PriorPolicy
+
+        policy = MaskablePriorPolicy if algo == "MaskablePPO" else PriorPolicy
     policy_kwargs = {
         "features_extractor_class": SceneEncoder,
         "features_extractor_kwargs": {"d_model": d_model},
@@ -88,7 +103,7 @@ def make_model(
         }
     cls = algo_class(algo)
     return cls(
-        "MultiInputPolicy",
+        policy,
         env,
         seed=seed,
         policy_kwargs=policy_kwargs,

@@ -16,8 +16,9 @@ success against decisions) and ``gifs/SCENARIO_PLANNER_rREV.gif`` (one episode p
 planner, ``REV`` its action type's env revision);
 ``--json`` prints ``{"rows": [...]}``.
 
-Planners: ``mode_ppo`` (MaskablePPO on ``mode``), ``trajectory_ppo``, ``trajectory_sac``,
-``control_ppo``, ``meta_dqn``, the rule baselines ``ctt_greedy``, ``idm``,
+Planners: ``mode_ppo`` (MaskablePPO on ``mode``), ``mode_ppo_prior`` (the same with its
+logits anchored on the CTT's prior, so it starts as CTT-greedy), ``trajectory_ppo``,
+``trajectory_sac``, ``control_ppo``, ``meta_dqn``, the rule baselines ``ctt_greedy``, ``idm``,
 ``random_mode``, ``constant_speed``, and ``highway_env_dqn``: highway-env's documented
 recipe (SB3 DQN with an MLP, 20k steps on ``highway-fast-v0``), trained and evaluated on
 highway-env's own environment, in the ``highway`` rows only, so readers can place our
@@ -49,7 +50,7 @@ from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig
 
-__all__ = ["PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
+__all__ = ["PLANNERS", "PRIOR_PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
 
 SCENARIO_IDS = {
     "highway": "ctt_rl/Highway-v0",
@@ -59,6 +60,7 @@ SCENARIO_IDS = {
 }
 PLANNERS: dict[str, tuple[str, str, str]] = {
     "mode_ppo": ("rl", "mode", "MaskablePPO"),
+    "mode_ppo_prior": ("rl", "mode", "MaskablePPO"),
     "trajectory_ppo": ("rl", "trajectory", "PPO"),
     "trajectory_sac": ("rl", "trajectory", "SAC"),
     "control_ppo": ("rl", "control", "PPO"),
@@ -70,6 +72,8 @@ PLANNERS: dict[str, tuple[str, str, str]] = {
     "highway_env_dqn": ("anchor", "meta", "DQN"),
 }
 """planner -> (kind, action type, algorithm)."""
+PRIOR_PLANNERS = frozenset({"mode_ppo_prior"})
+"""RL planners whose policy starts from the CTT's prior (:mod:`ctt_rl.agents.prior`)."""
 ROW_KEYS = (
     "scenario",
     "planner",
@@ -236,6 +240,11 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
                 f"environment, this is revision {ENV_REVISIONS[action_type]}; choose "
                 "another --out (its learning curve is stale)"
             )
+        if info.get("prior_logits", False) != (planner in PRIOR_PLANNERS):
+            raise ValueError(
+                f"{run} was trained with prior_logits={info.get('prior_logits', False)}, "
+                f"which is not {planner}'s policy; choose another --out"
+            )
         done = True
     if not done:
         train_rl(
@@ -254,6 +263,7 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
             quiet=True,
             env_kwargs=dict(cfg.env_kwargs),
             algo_kwargs=ppo_kwargs(algo, cfg.n_steps, cfg.num_envs),
+            prior_logits=planner in PRIOR_PLANNERS,
         )
     info = json.loads(meta.read_text())
     curve = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines() if x]

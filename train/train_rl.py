@@ -153,8 +153,12 @@ def train_rl(
     quiet: bool = False,
     env_kwargs: dict[str, Any] | None = None,
     algo_kwargs: dict[str, Any] | None = None,
+    prior_logits: bool = False,
 ) -> dict[str, Any]:
     """Train (or resume) one run; returns its last evaluation and timings.
+
+    ``prior_logits`` builds a ``mode`` policy anchored on the CTT's prior
+    (:mod:`ctt_rl.agents.prior`); ``run.json`` records it as ``"prior_logits"``.
 
     Raises:
         ValueError: unknown env id, or ``OUT`` holding a run without ``resume``.
@@ -179,6 +183,13 @@ def train_rl(
         if (out / BUFFER).exists() and hasattr(model, "load_replay_buffer"):
             model.load_replay_buffer(str(out / BUFFER))
         wall_before = _wall_so_far(out)
+        from ctt_rl.agents.prior import is_prior_policy
+
+        if is_prior_policy(model.policy) != prior_logits:
+            raise ValueError(
+                f"{ckpt} was trained with prior_logits={not prior_logits}; resume it the "
+                "same way (--prior-logits) or choose another --out"
+            )
     else:
         model = make_model(
             algo,
@@ -186,6 +197,7 @@ def train_rl(
             action_type,
             seed=seed,
             tensorboard_log=str(out / "tb"),
+            prior_logits=prior_logits,
             **(algo_kwargs or {}),
         )
     args = {
@@ -207,6 +219,7 @@ def train_rl(
         "env": env_id,
         "action_type": action_type,
         "algo": algo,
+        "prior_logits": prior_logits,
         "traffic": traffic,
         "steps": steps,
         "num_envs": num_envs,
@@ -237,6 +250,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--n-steps", type=int, default=None, help="PPO rollout length per env")
+    p.add_argument(
+        "--prior-logits",
+        action="store_true",
+        help="mode actions: start from the CTT's prior (logits = log prior + learned)",
+    )
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -261,6 +279,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         resume=args.resume,
         quiet=args.quiet,
         algo_kwargs=algo_kwargs,
+        prior_logits=args.prior_logits,
     )
     print(json.dumps(res, default=float))
     return 0

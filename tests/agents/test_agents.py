@@ -89,3 +89,78 @@ def test_language_planner_follows_an_instruction() -> None:
     core.step(a)
     with pytest.raises(LanguageError, match="flies"):
         LanguagePlanner("Ego flies to the moon")(core, np.random.default_rng(0))
+
+
+def _prior_model(algo: str = "MaskablePPO") -> tuple[object, CTTVecEnv]:
+    venv = CTTVecEnv(num_envs=2, seed=0, scenario="merge", action_type="mode", **FAST)
+    model = make_model(
+        algo, venv, "mode", prior_logits=True, n_steps=8, batch_size=8, n_epochs=1, seed=3
+    )
+    return model, venv
+
+
+@pytest.mark.parametrize("algo", ["MaskablePPO", "PPO"])
+def test_prior_policy_starts_from_the_ctt_prior(algo: str) -> None:
+    model, venv = _prior_model(algo)
+    space = venv.observation_space
+    space.seed(0)
+    obs = {k: np.stack([space.sample()[k] for _ in range(6)]) for k in space.spaces}
+    rng = np.random.default_rng(0)
+    # distinct priors (each one a clear most likely mode), zero on infeasible modes
+    prior = rng.dirichlet(np.full(9, 0.3), size=6).astype(np.float32)
+    masks = rng.random((6, 9)) < 0.7
+    masks[np.arange(6), prior.argmax(1)] = True
+    prior = np.where(masks, prior, 0.0)
+    prior /= prior.sum(1, keepdims=True)
+    obs["mode_prior"] = prior
+    ot, _ = model.policy.obs_to_tensor(obs)
+    with torch.no_grad():
+        if algo == "MaskablePPO":
+            probs = model.policy.get_distribution(ot, masks).distribution.probs.numpy()
+        else:
+            probs = model.policy.get_distribution(ot).distribution.probs.numpy()
+    # an untrained correction is small: the policy samples (close to) the prior, floored
+    target = np.maximum(prior, 1e-3) * (masks if algo == "MaskablePPO" else 1)
+    target /= target.sum(1, keepdims=True)
+    np.testing.assert_allclose(probs, target, atol=0.03)
+    kw = {"action_masks": masks} if algo == "MaskablePPO" else {}
+    act, _ = model.predict(obs, deterministic=True, **kw)
+    np.testing.assert_array_equal(act, prior.argmax(1))  # = CTT-greedy
+
+
+def test_prior_policy_trains_saves_and_loads(tmp_path) -> None:
+    from sb3_contrib import MaskablePPO
+
+    from ctt_rl.agents.prior import MaskablePriorPolicy
+
+    model, venv = _prior_model()
+    model.learn(16)
+    assert model.num_timesteps == 16
+    obs = venv.reset()
+    masks = venv.action_masks()
+    ot, _ = model.policy.obs_to_tensor(obs)
+    with torch.no_grad():
+        probs = model.policy.get_distribution(ot, masks).distribution.probs
+    model.save(tmp_path / "m.zip")
+    loaded = MaskablePPO.load(tmp_path / "m.zip", device="cpu")
+    assert isinstance(loaded.policy, MaskablePriorPolicy)
+    with torch.no_grad():
+        again = loaded.policy.get_distribution(ot, masks).distribution.probs
+    torch.testing.assert_close(again, probs)
+
+
+def test_prior_logits_need_mode_actions_and_ppo() -> None:
+    venv = CTTVecEnv(num_envs=1, seed=0, scenario="merge", action_type="meta", traffic="idm")
+    with pytest.raises(ValueError, match="prior_logits needs mode actions"):
+        make_model("DQN", venv, "meta", prior_logits=True)
+
+
+def test_untrained_prior_policy_drives_like_ctt_greedy() -> None:
+    from ctt_rl.agents.evaluate import evaluate, sb3_policy
+
+    model, _ = _prior_model()
+    cfg = EnvConfig(scenario="merge", action_type="mode", episode_sec=4.0, **FAST)
+    kw = {"episodes": 2, "num_envs": 2, "model": shared_model(None)}
+    greedy = evaluate(baseline("ctt_greedy")[0], cfg, **kw)
+    prior = evaluate(sb3_policy(model), cfg, **kw)
+    assert prior == greedy

@@ -166,3 +166,29 @@ def test_env_fields_from_the_command_line_and_one_setting_per_out_dir(tmp_path: 
     )
     with pytest.raises(ValueError, match="choose another --out"):
         run_benchmark(guarded, False)
+
+
+def test_prior_mode_planner_trains_a_prior_policy_and_checks_its_cache(tmp_path: Path) -> None:
+    from sb3_contrib import MaskablePPO
+
+    from ctt_rl.agents.prior import MaskablePriorPolicy
+
+    cfg = tiny(
+        tmp_path / "bm",
+        scenarios=("merge",),
+        planners=("mode_ppo_prior",),
+        budget=16,
+        eval_every=16,
+        n_steps=8,
+        gifs=False,
+    )
+    row = run_benchmark(cfg, progress=False)["rows"][0]
+    assert row["planner"] == "mode_ppo_prior" and 0 <= row["success_rate"] <= 1
+    run = Path(cfg.out) / "runs/merge/mode_ppo_prior/seed0"
+    assert isinstance(MaskablePPO.load(run / "model.zip").policy, MaskablePriorPolicy)
+    meta = run / "run.json"
+    info = json.loads(meta.read_text())
+    assert info["prior_logits"] is True
+    meta.write_text(json.dumps({**info, "prior_logits": False}))
+    with pytest.raises(ValueError, match="not mode_ppo_prior's policy"):
+        run_benchmark(cfg, progress=False)

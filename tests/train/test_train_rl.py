@@ -37,6 +37,9 @@ def test_train_rl_evaluates_checkpoints_and_resumes(tmp_path: Path) -> None:
         train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, **kw)
     more = train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, resume=True, **kw)
     assert more["decisions"] == 96
+    # resuming under another policy form is an error, not a silently relabelled run
+    with pytest.raises(ValueError, match="trained with prior_logits=False"):
+        train_rl("ctt_rl/Merge-v0", "meta", "PPO", 128, out, resume=True, prior_logits=True, **kw)
     assert more["train_wall_s"] > res["train_wall_s"]
     # a run stopped after its last checkpoint but before run.json: resuming at the full
     # budget trains nothing, evaluates, writes run.json and keeps the checkpoint's wall
