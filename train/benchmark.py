@@ -546,7 +546,7 @@ def _gifs(cfg: BenchmarkConfig, models: dict[tuple[str, str], str]) -> list[str]
     return paths
 
 
-SHIP = ("mode_ppo", "trajectory_ppo")
+SHIP = ("mode_ppo", "mode_ppo_prior", "trajectory_ppo")
 """The planners whose trained policies the package ships."""
 
 
