@@ -6,6 +6,9 @@ controlled agents of a :class:`~ctt_rl.envs.core.DrivingCore` (``(B, k)`` ints o
 
 * ``ctt_greedy`` (``mode``): the feasible mode with the highest CTT prior;
 * ``random_mode`` (``mode``): a uniformly drawn feasible mode;
+* ``ctt_plan`` (``trajectory`` with ``plan_prior=True``): the CTT's own plan for the ego
+  in its most likely scene mode, as a trajectory action (``obs["plan_prior"]``), the
+  trajectory-level counterpart of ``ctt_greedy``;
 * ``constant_speed`` (``trajectory``): keep the lane at the speed the episode started
   with;
 * ``idm`` (``control``): the ego drives by IDM (desired speed: the scenario's reference
@@ -24,7 +27,7 @@ from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.idm import idm_accel
 from ctt_rl.model.dynamics import yaw_rate_limit
 
-__all__ = ["BASELINES", "Baseline", "baseline"]
+__all__ = ["BASELINES", "BASELINE_ENV", "Baseline", "baseline"]
 
 Baseline = Callable[[DrivingCore, np.random.Generator], np.ndarray]
 
@@ -43,6 +46,13 @@ def random_mode(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
     masks = core.action_masks()
     b, k, _ = masks.shape
     return np.array([[rng.choice(np.flatnonzero(masks[i, j])) for j in range(k)] for i in range(b)])
+
+
+def ctt_plan(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
+    """The CTT's most likely plan for the controlled agents, as trajectory actions."""
+    if not core.cfg.plan_prior:
+        raise ValueError("ctt_plan needs action_type='trajectory' with plan_prior=True")
+    return core.plan_prior.numpy().astype(np.float32)
 
 
 def constant_speed(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
@@ -78,10 +88,15 @@ def idm(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
 BASELINES: dict[str, tuple[Baseline, str]] = {
     "ctt_greedy": (ctt_greedy, "mode"),
     "random_mode": (random_mode, "mode"),
+    "ctt_plan": (ctt_plan, "trajectory"),
     "constant_speed": (constant_speed, "trajectory"),
     "idm": (idm, "control"),
 }
 """name -> (policy, action type it needs)."""
+
+BASELINE_ENV: dict[str, dict[str, object]] = {"ctt_plan": {"plan_prior": True}}
+"""name -> :class:`~ctt_rl.envs.core.EnvConfig` fields a baseline needs besides its action
+type."""
 
 
 def baseline(name: str) -> tuple[Baseline, str]:

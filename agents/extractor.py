@@ -6,8 +6,10 @@ The ego features are embedded by an MLP; every observed agent (``agents``, ``(A,
 and every observed lane (``lanes``, ``(L, P, 5)`` flattened per lane) is embedded by a
 shared MLP, and the ego embedding queries each set with multi-head attention (absent
 rows, whose ``present`` channel is 0, are masked out). The output concatenates the ego
-embedding, the two pooled set embeddings and, for ``mode`` actions, the CTT prior of
-each mode. Reordering agents or lanes does not change the features.
+embedding, the two pooled set embeddings and the CTT prior the observation carries:
+``mode_prior`` (``mode`` actions: the probability of each mode) or ``plan_prior``
+(``trajectory`` with ``plan_prior=True``: the CTT's plan as an action), in the last
+columns. Reordering agents or lanes does not change the features.
 """
 
 from __future__ import annotations
@@ -17,7 +19,10 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-__all__ = ["SceneEncoder"]
+__all__ = ["PRIOR_KEYS", "SceneEncoder"]
+
+PRIOR_KEYS = ("mode_prior", "plan_prior")
+"""Observation keys of the CTT's prior, appended to the features as they are."""
 
 
 def _mlp(d_in: int, d: int) -> nn.Sequential:
@@ -44,7 +49,7 @@ class SceneEncoder(BaseFeaturesExtractor):
 
     Args:
         observation_space: the env's Dict space (keys ``ego``, ``agents``, ``lanes``
-            and optionally ``mode_prior``).
+            and optionally one of :data:`PRIOR_KEYS`).
         d_model: embedding width.
         heads: attention heads.
     """
@@ -54,8 +59,13 @@ class SceneEncoder(BaseFeaturesExtractor):
         for key in ("ego", "agents", "lanes"):
             if key not in spaces:
                 raise ValueError(f"SceneEncoder needs the {key!r} observation (got {list(spaces)})")
-        n_prior = spaces["mode_prior"].shape[0] if "mode_prior" in spaces else 0
+        priors = [k for k in PRIOR_KEYS if k in spaces]
+        if len(priors) > 1:
+            raise ValueError(f"SceneEncoder takes one prior observation, got {priors}")
+        prior_key = priors[0] if priors else None
+        n_prior = spaces[prior_key].shape[0] if prior_key else 0
         super().__init__(observation_space, features_dim=3 * d_model + n_prior)
+        self.prior_key = prior_key
         self.ego = _mlp(spaces["ego"].shape[0], d_model)
         self.agent = _mlp(spaces["agents"].shape[-1], d_model)
         lp, lf = spaces["lanes"].shape[-2:]
@@ -73,6 +83,6 @@ class SceneEncoder(BaseFeaturesExtractor):
         lane_tok = self.lane(lanes.flatten(-2))
         l_ = self.lane_pool(e, lane_tok, lanes[..., 0].amax(-1) > 0.5)
         parts = [e, a, l_]
-        if self.n_prior:
-            parts.append(obs["mode_prior"])
+        if self.prior_key:
+            parts.append(obs[self.prior_key])
         return torch.cat(parts, -1)

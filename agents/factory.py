@@ -3,7 +3,8 @@
 ``make_model(algo, env)`` builds ``PPO`` / ``MaskablePPO`` (``mode``), ``PPO`` / ``SAC``
 (``trajectory``, ``control``) or ``DQN`` (``meta``) with the
 :class:`~ctt_rl.agents.extractor.SceneEncoder` features extractor; ``prior_logits=True``
-anchors a ``mode`` policy's logits on the CTT's prior (:mod:`ctt_rl.agents.prior`).
+anchors a ``mode`` policy's logits on the CTT's prior, or a ``trajectory`` PPO policy's
+mean on the CTT's plan (:mod:`ctt_rl.agents.prior`).
 """
 
 from __future__ import annotations
@@ -58,13 +59,16 @@ def make_model(
         seed: model seed.
         d_model: width of the features extractor.
         tensorboard_log: TensorBoard directory.
-        prior_logits: start from the CTT's prior: logits ``log prior + f(s)``
-            (:mod:`ctt_rl.agents.prior`; ``mode`` actions, PPO / MaskablePPO).
+        prior_logits: start from the CTT's prior (:mod:`ctt_rl.agents.prior`): logits
+            ``log prior + f(s)`` (``mode`` actions, PPO / MaskablePPO) or the Gaussian's
+            mean ``plan_prior + g(s)`` (``trajectory`` actions, PPO; the env must be
+            made with ``plan_prior=True``).
         **kwargs: passed to the algorithm (override the defaults below).
 
     Raises:
         ValueError: for an algorithm that cannot act in ``action_type``, or
-            ``prior_logits`` outside PPO / MaskablePPO on ``mode``.
+            ``prior_logits`` outside PPO / MaskablePPO on ``mode`` and PPO on
+            ``trajectory``.
     """
     from ctt_rl.agents.extractor import SceneEncoder
 
@@ -75,14 +79,20 @@ def make_model(
         )
     policy: Any = "MultiInputPolicy"
     if prior_logits:
-        if action_type != "mode" or algo not in ("PPO", "MaskablePPO"):
+        ok = (action_type == "mode" and algo in ("PPO", "MaskablePPO")) or (
+            action_type == "trajectory" and algo == "PPO"
+        )
+        if not ok:
             raise ValueError(
-                "prior_logits needs mode actions and PPO or MaskablePPO, got "
-                f"{algo} on action_type={action_type!r}"
+                "prior_logits needs mode actions with PPO or MaskablePPO, or trajectory "
+                f"actions with PPO; got {algo} on action_type={action_type!r}"
             )
-        from ctt_rl.agents.prior import MaskablePriorPolicy, PriorPolicy
+        from ctt_rl.agents.prior import MaskablePriorPolicy, PlanPriorPolicy, PriorPolicy
 
-        policy = MaskablePriorPolicy if algo == "MaskablePPO" else PriorPolicy
+        if action_type == "trajectory":
+            policy = PlanPriorPolicy
+        else:
+            policy = MaskablePriorPolicy if algo == "MaskablePPO" else PriorPolicy
     policy_kwargs = {
         "features_extractor_class": SceneEncoder,
         "features_extractor_kwargs": {"d_model": d_model},

@@ -13,7 +13,8 @@ controlled (``k = 1``: the ego, for Gymnasium; ``k > 1``: PettingZoo). One call 
 * ``action_type="trajectory"``: ``[target speed, lateral target]`` in ``[-1, 1]²`` sets a
   trajectory along the agent's lane (speed ``(a0 + 1) / 2 * 1.2 ref_speed``, lateral
   offset ``a1`` lane widths, positive left) for the same period, executed by the same
-  tracking controller.
+  tracking controller. With ``plan_prior=True`` the observation also carries the CTT's
+  own plan for the agent in these coordinates (``plan_prior``).
 * ``action_type="control"``: ``[accel, yaw rate]`` in ``[-1, 1]²`` scaled to the dynamics
   bounds, one simulation step per decision; braking stops the car (no reversing).
 * ``action_type="meta"``: highway-env's ``LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER``
@@ -187,6 +188,14 @@ class EnvConfig:
             never guarded. Off by default for now: the benchmark's tables were measured
             without it.
         guard_params: IDM parameters of the follow guard.
+        plan_prior: ``trajectory`` actions with ``ctt`` traffic only: the CTT re-plans at
+            the observation (the same state as at the start of the next decision) and
+            the observation gains ``plan_prior`` ``(2,)``, the agent's trajectory in the
+            CTT's most likely scene mode expressed as a ``trajectory`` action (what
+            ``ctt_plan`` plays and a policy can learn on top of, the trajectory-level
+            counterpart of ``mode_prior``). Needs ``replan_sec == decision_sec``. Off
+            by default: it moves the traffic's re-plan draw, so episodes differ from
+            ``plan_prior=False`` ones (in distribution they are the same).
         infeasible: a masked mode action ``"raise"`` s :class:`InvalidActionError`, or is
             ``"replace"`` d by the feasible mode with the highest prior (counted in the
             ``replaced_actions`` metric; for generic tools that sample unmasked actions).
@@ -220,6 +229,7 @@ class EnvConfig:
     mode_mask: str = "decoded"
     plan_on_road: bool = True
     follow_guard: str = "off"
+    plan_prior: bool = False
     guard_params: IDMParams = GUARD_PARAMS
     infeasible: str = "raise"
     episode_sec: float | None = None
@@ -262,6 +272,17 @@ class EnvConfig:
             raise ValueError(
                 f"follow_guard {self.follow_guard!r}: choose one of {', '.join(FOLLOW_GUARDS)}"
             )
+        if self.plan_prior:
+            if self.action_type != "trajectory" or self.traffic != "ctt":
+                raise ValueError(
+                    "plan_prior needs action_type='trajectory' and traffic='ctt', got "
+                    f"{self.action_type!r} and {self.traffic!r}"
+                )
+            if round(self.replan_sec / self.dt) != max(1, round(self.decision_sec / self.dt)):
+                raise ValueError(
+                    "plan_prior re-plans once per decision: it needs replan_sec == "
+                    f"decision_sec, got {self.replan_sec} and {self.decision_sec}"
+                )
         if self.mode_mask not in ("decoded", "prior"):
             raise ValueError(f"mode_mask {self.mode_mask!r}: choose 'decoded' or 'prior'")
         if self.obs_lane_points < 2 or self.mode_temperature < 0:
@@ -546,6 +567,9 @@ class DrivingCore:
         self.hist_valid = z(b, n, NUM_HIST, dtype=torch.bool)
         self.plan_xy = z(b, n, self.num_fut, 2)
         self.plan_speed = z(b, n, self.num_fut)
+        self.ml_plan_xy = z(b, k, self.num_fut, 2)
+        self.ml_plan_speed = z(b, k, self.num_fut)
+        self.plan_prior = z(b, k, 2)
         self.fut_xy = z(b, n, f, 2)
         self.fut_heading = z(b, n, f)
         self.fut_speed = z(b, n, f)
@@ -753,6 +777,8 @@ class DrivingCore:
         """Encode the scenes and build the mode options, prior and mask (``mode``)."""
         if self.cfg.action_type != "mode":
             self.decision = None
+            if self.cfg.plan_prior:
+                self._prepare_plan_prior()
             return
         st = self.state
         assert st is not None and self.model is not None
@@ -929,7 +955,62 @@ class DrivingCore:
         rows = torch.arange(batch.batch_size)
         xy, hd, sp = pred.xy[rows, choice], pred.heading[rows, choice], pred.speed[rows, choice]
         self._set_plan(xy, sp, which)
+        if self.cfg.plan_prior:  # the controlled agents' plans in the most likely mode
+            ml = pred.log_prob.argmax(-1)
+            k, w = self.k, which[:, None, None]
+            self.ml_plan_xy = torch.where(w[..., None], pred.xy[rows, ml, :k], self.ml_plan_xy)
+            self.ml_plan_speed = torch.where(w, pred.speed[rows, ml, :k], self.ml_plan_speed)
         return xy, hd, sp, batch
+
+    @torch.no_grad()
+    def _prepare_plan_prior(self) -> None:
+        """Re-plan the scenes that are due now and set ``plan_prior`` (``plan_prior``)."""
+        due = (self.since_replan >= self.cfg.replan_steps) & ~self.scene_done
+        if bool(due.any()):
+            self._replan(None, due)
+            act = self.plan_action(self.ml_plan_xy, self.ml_plan_speed)
+            self.plan_prior = torch.where(due[:, None, None], act, self.plan_prior)
+
+    PLAN_LATERAL_GRID = 21
+    """Lateral targets tried by :meth:`plan_action` (a step of 0.1 lane widths)."""
+
+    def plan_action(self, xy: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+        """The ``trajectory`` action that comes closest to given plans of the controlled agents.
+
+        The target speed is the plan's speed at the end of the decision period; the
+        lateral target is the one of :data:`PLAN_LATERAL_GRID` values in ``[-1, 1]`` lane
+        widths whose lane path (:meth:`_lane_path`, the path the action executes) has the
+        smallest mean distance to the plan over the horizon. A path the action space
+        can express exactly (target speed within the 2 m/s² ramp of one period, lateral
+        target on the grid) comes back as its own action.
+
+        Args:
+            xy: ``(B, k, Tf, 2)`` planned positions, one per ``dt`` [m].
+            speed: ``(B, k, Tf)`` planned speeds [m/s].
+
+        Returns:
+            ``(B, k, 2)`` actions in ``[-1, 1]²``.
+        """
+        st = self.state
+        assert st is not None
+        rows = torch.arange(self.num_envs)[:, None]
+        lane, _ = self._aligned_lane(st)
+        width = st.lane_width[rows, lane]
+        top = 1.2 * self.spec.ref_speed
+        at = min(self.cfg.decision_steps, speed.shape[-1]) - 1
+        a0 = (2 * speed[..., at] / top - 1).clamp(-1, 1)
+        v_target = (a0 + 1) / 2 * top
+        best_err = torch.full_like(a0, math.inf)
+        a1 = torch.zeros_like(a0)
+        tf = min(self.num_fut, xy.shape[2])
+        n = self.PLAN_LATERAL_GRID
+        for lat in (2 * i / (n - 1) - 1 for i in range(n)):
+            path, _ = self._lane_path(st, lane, lat * width, v_target)
+            err = (path[:, :, :tf] - xy[:, :, :tf]).norm(dim=-1).mean(-1)
+            better = err < best_err - 1e-6
+            a1 = torch.where(better, lat, a1)
+            best_err = torch.where(better, err, best_err)
+        return torch.stack([a0, a1], -1)
 
     def _mode_condition(self, actions: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         dec = self.decision
@@ -1308,6 +1389,8 @@ class DrivingCore:
         * ``mode_prior`` ``(num_mode_actions,)`` (``mode`` only): the CTT's probability of
           each mode action (product of the final-lane and homotopy marginals,
           renormalised over the feasible ones).
+        * ``plan_prior`` ``(2,)`` (``plan_prior=True`` only): the agent's trajectory in the
+          CTT's most likely scene mode as a ``trajectory`` action (:meth:`plan_action`).
         """
         st = self.state
         assert st is not None
@@ -1392,4 +1475,6 @@ class DrivingCore:
         if cfg.action_type == "mode":
             assert self.decision is not None
             obs["mode_prior"] = self.decision["prior"]
+        if cfg.plan_prior:
+            obs["plan_prior"] = self.plan_prior
         return {key: v.to(torch.float32).numpy() for key, v in obs.items()}

@@ -76,6 +76,8 @@ def observation_space(cfg: EnvConfig) -> spaces.Dict:
     }
     if cfg.action_type == "mode":
         d["mode_prior"] = spaces.Box(0.0, 1.0, shape=(cfg.num_mode_actions,), dtype=np.float32)
+    if cfg.plan_prior:
+        d["plan_prior"] = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
     return spaces.Dict(d)
 
 

@@ -18,11 +18,13 @@ planner, ``REV`` its action type's env revision);
 
 Planners: ``mode_ppo`` (MaskablePPO on ``mode``), ``mode_ppo_prior`` (the same with its
 logits anchored on the CTT's prior, so it starts as CTT-greedy), ``trajectory_ppo``,
-``trajectory_sac``, ``control_ppo``, ``meta_dqn``, the rule baselines ``ctt_greedy``, ``idm``,
-``random_mode``, ``constant_speed``, and ``highway_env_dqn``: highway-env's documented
-recipe (SB3 DQN with an MLP, 20k steps on ``highway-fast-v0``), trained and evaluated on
-highway-env's own environment, in the ``highway`` rows only, so readers can place our
-numbers.
+``trajectory_ppo_prior`` (PPO on ``trajectory`` with its mean anchored on the CTT's plan
+for the ego, so it starts as ``ctt_plan``: the fair counterpart of ``mode_ppo_prior``),
+``trajectory_sac``, ``control_ppo``, ``meta_dqn``, the rule baselines ``ctt_greedy``,
+``ctt_plan``, ``idm``, ``random_mode``, ``constant_speed``, and ``highway_env_dqn``:
+highway-env's documented recipe (SB3 DQN with an MLP, 20k steps on ``highway-fast-v0``),
+trained and evaluated on highway-env's own environment, in the ``highway`` rows only, so
+readers can place our numbers.
 
 ``--quick`` is a reduced run (one seed, a small budget, few episodes, two scenarios)
 that finishes in minutes on 2 cores; it evaluates the package's shipped policies
@@ -45,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from ctt_rl.agents.baselines import BASELINES
+from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES
 from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig
@@ -62,18 +64,32 @@ PLANNERS: dict[str, tuple[str, str, str]] = {
     "mode_ppo": ("rl", "mode", "MaskablePPO"),
     "mode_ppo_prior": ("rl", "mode", "MaskablePPO"),
     "trajectory_ppo": ("rl", "trajectory", "PPO"),
+    "trajectory_ppo_prior": ("rl", "trajectory", "PPO"),
     "trajectory_sac": ("rl", "trajectory", "SAC"),
     "control_ppo": ("rl", "control", "PPO"),
     "meta_dqn": ("rl", "meta", "DQN"),
     "ctt_greedy": ("rule", "mode", ""),
     "idm": ("rule", "control", ""),
     "random_mode": ("rule", "mode", ""),
+    "ctt_plan": ("rule", "trajectory", ""),
     "constant_speed": ("rule", "trajectory", ""),
     "highway_env_dqn": ("anchor", "meta", "DQN"),
 }
 """planner -> (kind, action type, algorithm)."""
-PRIOR_PLANNERS = frozenset({"mode_ppo_prior"})
+PRIOR_PLANNERS = frozenset({"mode_ppo_prior", "trajectory_ppo_prior"})
 """RL planners whose policy starts from the CTT's prior (:mod:`ctt_rl.agents.prior`)."""
+PLANNER_ENV: dict[str, dict[str, Any]] = {
+    "trajectory_ppo_prior": {"plan_prior": True},
+    **BASELINE_ENV,
+}
+"""planner -> :class:`EnvConfig` fields it needs (trained and evaluated with them)."""
+
+
+def _env_kwargs(cfg: BenchmarkConfig, planner: str) -> dict[str, Any]:
+    """The benchmark's extra env fields plus the ones ``planner`` needs."""
+    return {**dict(cfg.env_kwargs), **PLANNER_ENV.get(planner, {})}
+
+
 ROW_KEYS = (
     "scenario",
     "planner",
@@ -261,7 +277,7 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
             ckpt_every=cfg.eval_every,
             resume=(run / MODEL).is_file(),
             quiet=True,
-            env_kwargs=dict(cfg.env_kwargs),
+            env_kwargs=_env_kwargs(cfg, planner),
             algo_kwargs=ppo_kwargs(algo, cfg.n_steps, cfg.num_envs),
             prior_logits=planner in PRIOR_PLANNERS,
         )
@@ -273,7 +289,10 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
 
         model = algo_class(algo).load(str(run / MODEL), device="cpu")
         env_cfg = EnvConfig(
-            scenario=scenario, action_type=action_type, traffic=cfg.traffic, **dict(cfg.env_kwargs)
+            scenario=scenario,
+            action_type=action_type,
+            traffic=cfg.traffic,
+            **_env_kwargs(cfg, planner),
         )
         return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
 
@@ -301,7 +320,7 @@ def _shipped_run(
         scenario=scenario,
         action_type=meta["action_type"],
         traffic=cfg.traffic,
-        **dict(cfg.env_kwargs),
+        **_env_kwargs(cfg, planner),
     )
 
     def final_eval() -> dict:
@@ -317,7 +336,7 @@ def _rule_run(cfg: BenchmarkConfig, scenario: str, planner: str) -> dict[str, An
     policy, action_type = BASELINES[planner]
     path = Path(cfg.out) / "runs" / scenario / planner / _eval_file(cfg, action_type)
     env_cfg = EnvConfig(
-        scenario=scenario, action_type=action_type, traffic=cfg.traffic, **dict(cfg.env_kwargs)
+        scenario=scenario, action_type=action_type, traffic=cfg.traffic, **_env_kwargs(cfg, planner)
     )
     res = _cached(
         path,
@@ -540,7 +559,7 @@ def _gifs(cfg: BenchmarkConfig, models: dict[tuple[str, str], str]) -> list[str]
                 algo=algo or "PPO",
                 action_type=action_type,
                 traffic=cfg.traffic,
-                **dict(cfg.env_kwargs),
+                **_env_kwargs(cfg, planner),
             )
             paths.append(str(path))
     return paths

@@ -157,8 +157,9 @@ def train_rl(
 ) -> dict[str, Any]:
     """Train (or resume) one run; returns its last evaluation and timings.
 
-    ``prior_logits`` builds a ``mode`` policy anchored on the CTT's prior
-    (:mod:`ctt_rl.agents.prior`); ``run.json`` records it as ``"prior_logits"``.
+    ``prior_logits`` builds a policy anchored on the CTT's prior
+    (:mod:`ctt_rl.agents.prior`; on ``trajectory`` actions the env gets
+    ``plan_prior=True``); ``run.json`` records it as ``"prior_logits"``.
 
     Raises:
         ValueError: unknown env id, or ``OUT`` holding a run without ``resume``.
@@ -174,6 +175,9 @@ def train_rl(
         raise FileNotFoundError(f"{ckpt}: nothing to resume")
     out.mkdir(parents=True, exist_ok=True)
     kw = {"action_type": action_type, "traffic": traffic, **(env_kwargs or {})}
+    if prior_logits and action_type == "trajectory":
+        if not kw.setdefault("plan_prior", True):
+            raise ValueError("prior_logits on trajectory actions needs plan_prior=True")
     cfg = EnvConfig(scenario=ENV_IDS[env_id], **kw)
     venv = CTTVecEnv(num_envs=num_envs, seed=seed, scenario=cfg.scenario, **kw)
     meta_path = out / "run.json"
@@ -220,6 +224,7 @@ def train_rl(
         "action_type": action_type,
         "algo": algo,
         "prior_logits": prior_logits,
+        "plan_prior": cfg.plan_prior,
         "traffic": traffic,
         "steps": steps,
         "num_envs": num_envs,
@@ -253,7 +258,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--prior-logits",
         action="store_true",
-        help="mode actions: start from the CTT's prior (logits = log prior + learned)",
+        help="start from the CTT's prior: mode logits = log prior + learned; trajectory "
+        "(PPO) mean = the CTT's plan + learned",
     )
 
 

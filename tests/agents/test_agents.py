@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ctt_rl.agents.baselines import BASELINES, baseline
+from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES, baseline
 from ctt_rl.agents.extractor import SceneEncoder
 from ctt_rl.agents.factory import make_model
 from ctt_rl.envs.core import DrivingCore, EnvConfig
@@ -45,7 +45,9 @@ def test_scene_encoder_is_permutation_invariant() -> None:
 @pytest.mark.parametrize("name", sorted(BASELINES))
 def test_baselines_act_within_their_action_space(name: str) -> None:
     policy, action_type = baseline(name)
-    cfg = EnvConfig(scenario="highway", action_type=action_type, **FAST)
+    cfg = EnvConfig(
+        scenario="highway", action_type=action_type, **FAST, **BASELINE_ENV.get(name, {})
+    )
     core = DrivingCore(cfg, 2, model=shared_model(None))
     core.reset([np.random.default_rng(i) for i in range(2)])
     rng = np.random.default_rng(0)
@@ -65,6 +67,11 @@ def test_unknown_baseline_and_wrong_action_type_are_errors() -> None:
     venv = CTTVecEnv(num_envs=1, seed=0, scenario="merge", action_type="meta", traffic="idm")
     with pytest.raises(ValueError, match="SAC cannot act in action_type='meta'"):
         make_model("SAC", venv, "meta")
+    cfg = EnvConfig(scenario="merge", action_type="trajectory", **FAST)
+    core = DrivingCore(cfg, 1, model=shared_model(None))
+    core.reset([np.random.default_rng(0)])
+    with pytest.raises(ValueError, match="ctt_plan needs .*plan_prior=True"):
+        baseline("ctt_plan")[0](core, np.random.default_rng(0))
 
 
 def test_maskable_ppo_learns_on_masked_modes() -> None:
@@ -164,3 +171,75 @@ def test_untrained_prior_policy_drives_like_ctt_greedy() -> None:
     greedy = evaluate(baseline("ctt_greedy")[0], cfg, **kw)
     prior = evaluate(sb3_policy(model), cfg, **kw)
     assert prior == greedy
+
+
+def _plan_prior_model(**env) -> tuple[object, CTTVecEnv]:
+    venv = CTTVecEnv(num_envs=2, seed=0, scenario="merge", action_type="trajectory", **FAST, **env)
+    model = make_model(
+        "PPO", venv, "trajectory", prior_logits=True, n_steps=8, batch_size=8, n_epochs=1, seed=3
+    )
+    return model, venv
+
+
+def test_plan_prior_policy_starts_from_the_ctt_plan() -> None:
+    from ctt_rl.agents.prior import PLAN_PRIOR_STD
+
+    model, venv = _plan_prior_model(plan_prior=True)
+    space = venv.observation_space
+    space.seed(0)
+    obs = {k: np.stack([space.sample()[k] for _ in range(6)]) for k in space.spaces}
+    obs["plan_prior"] = np.random.default_rng(0).uniform(-0.9, 0.9, (6, 2)).astype(np.float32)
+    ot, _ = model.policy.obs_to_tensor(obs)
+    with torch.no_grad():
+        dist = model.policy.get_distribution(ot).distribution
+    # an untrained correction is small: the mean is the CTT's plan, the noise PLAN_PRIOR_STD
+    np.testing.assert_allclose(dist.mean.numpy(), obs["plan_prior"], atol=0.05)
+    np.testing.assert_allclose(dist.stddev.numpy(), PLAN_PRIOR_STD, rtol=1e-5)
+    act, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_allclose(act, obs["plan_prior"], atol=0.05)
+
+
+def test_plan_prior_policy_trains_saves_and_loads(tmp_path) -> None:
+    from stable_baselines3 import PPO
+
+    from ctt_rl.agents.prior import PlanPriorPolicy, is_prior_policy
+
+    model, venv = _plan_prior_model(plan_prior=True)
+    model.learn(16)
+    assert model.num_timesteps == 16 and is_prior_policy(model.policy)
+    ot, _ = model.policy.obs_to_tensor(venv.reset())
+    with torch.no_grad():
+        mean = model.policy.get_distribution(ot).distribution.mean
+    model.save(tmp_path / "m.zip")
+    loaded = PPO.load(tmp_path / "m.zip", device="cpu")
+    assert isinstance(loaded.policy, PlanPriorPolicy)
+    with torch.no_grad():
+        again = loaded.policy.get_distribution(ot).distribution.mean
+    torch.testing.assert_close(again, mean)
+
+
+def test_plan_prior_policy_needs_the_plan_prior_and_ppo() -> None:
+    with pytest.raises(ValueError, match="plan_prior=True"):
+        _plan_prior_model()
+    venv = CTTVecEnv(
+        num_envs=1, seed=0, scenario="merge", action_type="trajectory", plan_prior=True, **FAST
+    )
+    with pytest.raises(ValueError, match="trajectory actions with PPO; got SAC"):
+        make_model("SAC", venv, "trajectory", prior_logits=True)
+
+
+def test_plan_prior_policy_without_its_correction_drives_like_ctt_plan() -> None:
+    from ctt_rl.agents.evaluate import evaluate, sb3_policy
+
+    model, _ = _plan_prior_model(plan_prior=True)
+    with torch.no_grad():  # g_theta = 0: the mean is exactly the CTT's plan
+        model.policy.action_net.weight.zero_()
+        model.policy.action_net.bias.zero_()
+    cfg = EnvConfig(
+        scenario="merge", action_type="trajectory", plan_prior=True, episode_sec=4.0, **FAST
+    )
+    kw = {"episodes": 2, "num_envs": 2, "model": shared_model(None)}
+    plan = evaluate(baseline("ctt_plan")[0], cfg, **kw)
+    prior = evaluate(sb3_policy(model), cfg, **kw)
+    assert plan["progress_m"] > 10.0
+    np.testing.assert_equal(prior, plan)  # every metric (mode consistency: NaN in both)

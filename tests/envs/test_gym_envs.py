@@ -372,3 +372,66 @@ def test_sb3_vec_env_runs_ppo() -> None:
     assert obs["ego"].shape == (2, 8)
     masks = venv.env_method("action_masks")
     assert len(masks) == 2 and masks[0].shape == (5,)
+
+
+def _plan_prior_core(b: int = 2) -> DrivingCore:
+    cfg = EnvConfig(scenario="merge", action_type="trajectory", plan_prior=True, **FAST)
+    core = DrivingCore(cfg, b, model=shared_model(None))
+    core.reset([np.random.default_rng(i) for i in range(b)])
+    return core
+
+
+def test_plan_action_recovers_the_action_of_an_expressible_path() -> None:
+    core = _plan_prior_core()
+    st = core.state
+    rows = torch.arange(2)[:, None]
+    lane, _ = core._aligned_lane(st)
+    width = st.lane_width[rows, lane]
+    top = 1.2 * core.spec.ref_speed
+    # a target speed the 2 m/s² ramp reaches within the decision period, lateral on the grid
+    v_target = st.speed[:, :1] + torch.tensor([[1.5], [-1.0]])
+    lateral = torch.tensor([[0.3], [-0.6]])
+    xy, sp = core._lane_path(st, lane, lateral * width, v_target)
+    act = core.plan_action(xy, sp)
+    torch.testing.assert_close(act[..., 0], 2 * v_target / top - 1, atol=1e-5, rtol=0)
+    torch.testing.assert_close(act[..., 1], lateral, atol=1e-6, rtol=0)
+
+
+def test_plan_prior_observation_is_the_ctt_plan_and_driving_it_repeats() -> None:
+    core = _plan_prior_core()
+    obs = core.reset([np.random.default_rng(i) for i in range(2)])
+    prior = obs["plan_prior"]
+    assert prior.shape == (2, 1, 2) and np.all(np.abs(prior) <= 1)
+    # the prior is the action of the ego's plan in the CTT's most likely scene mode
+    ml = core.plan_action(core.ml_plan_xy, core.ml_plan_speed).numpy()
+    np.testing.assert_array_equal(prior, ml)
+    runs = []
+    for _ in range(2):
+        obs = core.reset([np.random.default_rng(i) for i in range(2)])
+        seen = []
+        for _ in range(4):
+            obs, *_ = core.step(obs["plan_prior"])
+            seen.append(obs["plan_prior"].copy())
+        runs.append(np.stack(seen))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert core.metrics()["progress_m"].min() > 20.0  # the CTT's plans drive on
+
+
+def test_plan_prior_needs_ctt_traffic_trajectory_actions_and_one_replan_per_decision() -> None:
+    with pytest.raises(ValueError, match="plan_prior needs action_type='trajectory'"):
+        EnvConfig(action_type="mode", plan_prior=True)
+    with pytest.raises(ValueError, match="and traffic='ctt'"):
+        EnvConfig(action_type="trajectory", traffic="idm", plan_prior=True)
+    with pytest.raises(ValueError, match="replan_sec == decision_sec"):
+        EnvConfig(action_type="trajectory", plan_prior=True, replan_sec=0.4)
+
+
+def test_check_env_with_the_plan_prior() -> None:
+    env = gym.make("ctt_rl/Roundabout-v0", action_type="trajectory", plan_prior=True, **FAST)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    bad = [str(w.message) for w in caught if not any(s in str(w.message) for s in WHITELIST)]
+    assert not bad, bad
+    obs, _ = env.reset(seed=0)
+    assert "plan_prior" in obs and env.observation_space.contains(obs)

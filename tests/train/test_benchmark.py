@@ -192,3 +192,27 @@ def test_prior_mode_planner_trains_a_prior_policy_and_checks_its_cache(tmp_path:
     meta.write_text(json.dumps({**info, "prior_logits": False}))
     with pytest.raises(ValueError, match="not mode_ppo_prior's policy"):
         run_benchmark(cfg, progress=False)
+
+
+def test_trajectory_prior_planner_and_ctt_plan_run_on_the_plan_prior_env(tmp_path: Path) -> None:
+    from stable_baselines3 import PPO
+
+    from ctt_rl.agents.prior import PlanPriorPolicy
+
+    cfg = tiny(
+        tmp_path / "bm",
+        scenarios=("merge",),
+        planners=("trajectory_ppo_prior", "ctt_plan"),
+        traffic="ctt",
+        budget=16,
+        eval_every=16,
+        n_steps=8,
+        gifs=False,
+    )
+    rows = run_benchmark(cfg, progress=False)["rows"]
+    assert [r["planner"] for r in rows] == ["trajectory_ppo_prior", "ctt_plan"]
+    assert all(0 <= r["success_rate"] <= 1 and r["progress_m"] > 0 for r in rows)
+    run = Path(cfg.out) / "runs/merge/trajectory_ppo_prior/seed0"
+    assert isinstance(PPO.load(run / "model.zip").policy, PlanPriorPolicy)
+    info = json.loads((run / "run.json").read_text())
+    assert info["prior_logits"] is True and info["plan_prior"] is True
