@@ -171,10 +171,10 @@ class EnvConfig:
             ``"prior"``: those whose final lane has marginal probability >= 1e-3 and,
             for CW / CCW, that have a relevant agent (cheaper; the decoder may then
             not realise the mode).
-        plan_on_road: in ``mode``, pull the controlled agents' decoded waypoints that
-            cut a curve or junction off the road back inside their nearest lane
-            (:func:`~ctt_rl.envs.sim.onto_road`, to 0.5 m inside its edge) before they
-            are executed; the CTT decoder cuts the roundabout's entries by up to ~3.5 m,
+        plan_on_road: in ``mode`` (and for ``plan_prior``), pull the controlled agents'
+            decoded waypoints that cut a curve or junction off the road back inside their
+            nearest lane (:func:`~ctt_rl.envs.sim.onto_road`, to 0.5 m inside its edge)
+            before they are executed; the CTT decoder cuts the roundabout's entries by up to ~3.5 m,
             and without this 62 % of CTT-greedy roundabout episodes ended off road.
             Traffic plans are left as decoded.
         follow_guard: cap the acceleration of agents that track a plan by IDM's
@@ -980,19 +980,26 @@ class DrivingCore:
         The target speed is the plan's speed at the end of the decision period; the
         lateral target is the one of :data:`PLAN_LATERAL_GRID` values in ``[-1, 1]`` lane
         widths whose lane path (:meth:`_lane_path`, the path the action executes) has the
-        smallest mean distance to the plan over the horizon. A path the action space
-        can express exactly (target speed within the 2 m/s² ramp of one period, lateral
-        target on the grid) comes back as its own action.
+        smallest mean distance to the plan over the horizon. With ``plan_on_road`` the
+        plan's waypoints that cut a curve off the road are first pulled back onto it, as
+        ``mode`` plans are (without this, fitting the roundabout plans the decoder cuts
+        short sent CTT-plan egos off the road in 27 % of 100 episodes; with it in none).
+        A path the action space can express exactly (target speed within the 2 m/s² ramp
+        of one period, lateral target on the grid, on the road) comes back as its own
+        action.
 
         Args:
             xy: ``(B, k, Tf, 2)`` planned positions, one per ``dt`` [m].
             speed: ``(B, k, Tf)`` planned speeds [m/s].
 
         Returns:
-            ``(B, k, 2)`` actions in ``[-1, 1]²``.
+            ``(B, k, 2)`` actions in ``[-1, 1]²``; the fit's mean distance [m] is left in
+            ``plan_fit_error`` ``(B, k)`` (how well the action space expresses the plan).
         """
         st = self.state
         assert st is not None
+        if self.cfg.plan_on_road:  # as mode plans are before they are executed
+            xy = onto_road(xy.flatten(1, 2), st.lane_xy, st.lane_width, st.lane_valid).view_as(xy)
         rows = torch.arange(self.num_envs)[:, None]
         lane, _ = self._aligned_lane(st)
         width = st.lane_width[rows, lane]
@@ -1010,6 +1017,7 @@ class DrivingCore:
             better = err < best_err - 1e-6
             a1 = torch.where(better, lat, a1)
             best_err = torch.where(better, err, best_err)
+        self.plan_fit_error = best_err
         return torch.stack([a0, a1], -1)
 
     def _mode_condition(self, actions: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:

@@ -602,7 +602,8 @@ def ship_policies(
     """Copy the seed-0 models of :data:`SHIP` planners of a finished benchmark into ``dest``.
 
     Writes ``dest/SCENARIO_PLANNER.zip`` (without the optimizer moments,
-    :func:`_slim_copy`) and merges their entries (algorithm, budget,
+    :func:`_slim_copy`) and merges their entries (algorithm, the env fields the policy
+    needs (``env``, e.g. ``plan_prior``), budget,
     wall time, decisions to 80 / 90 %, the held-out result, ``command``) into
     ``dest/policies.json``, the index :func:`ctt_rl.pretrained.shipped_policies` reads.
 
@@ -637,6 +638,7 @@ def ship_policies(
                 "algo": PLANNERS[planner][2],
                 "action_type": PLANNERS[planner][1],
                 "traffic": meta["traffic"],
+                "env": PLANNER_ENV.get(planner, {}),
                 "env_revision": meta.get("env_revision", 1),
                 "decisions": meta["decisions"],
                 "train_wall_s": meta["train_wall_s"],

@@ -100,7 +100,9 @@ def run_demo(
     for _, meta in sorted(shipped.items()):
         name = meta["planner"]
         print(f"[demo] evaluating the shipped {name} policy ({meta['decisions']} decisions)")
-        cfg = EnvConfig(scenario="merge", action_type=meta["action_type"], traffic="ctt")
+        cfg = EnvConfig(
+            scenario="merge", action_type=meta["action_type"], traffic="ctt", **meta.get("env", {})
+        )
         policy = sb3_policy(load_policy("merge", name))
         res = evaluate(policy, cfg, episodes=episodes, seed=seed, num_envs=episodes)
         rows.append({"planner": name, **res})

@@ -390,7 +390,7 @@ def test_plan_action_recovers_the_action_of_an_expressible_path() -> None:
     top = 1.2 * core.spec.ref_speed
     # a target speed the 2 m/s² ramp reaches within the decision period, lateral on the grid
     v_target = st.speed[:, :1] + torch.tensor([[1.5], [-1.0]])
-    lateral = torch.tensor([[0.3], [-0.6]])
+    lateral = torch.tensor([[0.3], [-0.2]])
     xy, sp = core._lane_path(st, lane, lateral * width, v_target)
     act = core.plan_action(xy, sp)
     torch.testing.assert_close(act[..., 0], 2 * v_target / top - 1, atol=1e-5, rtol=0)
