@@ -113,11 +113,18 @@ def render_episode(
     max_decisions: int | None = None,
     **env_kwargs: Any,
 ) -> dict[str, Any]:
-    """Play one episode, write its frames as a GIF and return its final metrics."""
+    """Play one episode, write its frames as a GIF and return its final metrics.
+
+    A rule baseline gets the env fields it needs (``BASELINE_ENV``, e.g. ``ctt_plan``'s
+    ``plan_prior``) unless ``env_kwargs`` sets them.
+    """
     import gymnasium as gym
 
     import ctt_rl  # noqa: F401  (registers the ids)
+    from ctt_rl.agents.baselines import BASELINE_ENV
     from ctt_rl.envs.render import write_gif
+
+    env_kwargs = {**BASELINE_ENV.get(policy, {}), **env_kwargs}
 
     env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
     obs, _ = env.reset(seed=seed)
@@ -148,6 +155,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--traffic", default="ctt")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-decisions", type=int, default=None)
+    p.add_argument(
+        "--plan-prior",
+        action="store_true",
+        help="trajectory actions: observe the CTT's plan (for policies trained with it)",
+    )
     p.add_argument("--out", required=True, type=Path, help="GIF path")
 
 
@@ -162,6 +174,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         max_decisions=args.max_decisions,
         action_type=args.action_type,
         traffic=args.traffic,
+        **({"plan_prior": True} if args.plan_prior else {}),
     )
     print(json.dumps(res, default=float))
     return 0

@@ -29,6 +29,14 @@ def test_render_writes_a_gif(tmp_path: Path, capsys) -> None:
         assert im.n_frames == 4 and im.size == (480, 480)
 
 
+def test_render_gives_ctt_plan_its_plan_prior_env(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "plan.gif"
+    args = ["render", "--env", "ctt_rl/Highway-v0", "--policy", "ctt_plan", "--out", str(out)]
+    assert main([*args, "--action-type", "trajectory", "--max-decisions", "2"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["frames"] == 3 and res["progress_m"] > 10.0
+
+
 def test_render_refuses_bad_policies(tmp_path: Path, capsys) -> None:
     base = ["render", "--env", "ctt_rl/Highway-v0", "--out", str(tmp_path / "x.gif")]
     assert main([*base, "--policy", "greedy", "--action-type", "meta"]) == 2
