@@ -50,8 +50,12 @@ def evaluate(
     seed: int = 10_000,
     num_envs: int = 8,
     model: Any = None,
+    core_cls: type[DrivingCore] = DrivingCore,
 ) -> dict[str, float]:
     """Mean metrics over ``episodes`` held-out episodes (module doc).
+
+    ``core_cls`` is the batched core to run (a :class:`DrivingCore` subclass, for
+    diagnostics that change how the ego executes its action).
 
     Returns:
         :data:`EVAL_KEYS` plus ``episodes`` and ``eval_decisions``: rates in ``[0, 1]``,
@@ -64,7 +68,7 @@ def evaluate(
 
     b = min(num_envs, episodes)
     needs = cfg.traffic == "ctt" or cfg.action_type == "mode"
-    core = DrivingCore(cfg, b, model=model or (shared_model(cfg.checkpoint) if needs else None))
+    core = core_cls(cfg, b, model=model or (shared_model(cfg.checkpoint) if needs else None))
     rng = np.random.default_rng(seed)
 
     def start(i: int) -> np.random.Generator:

@@ -1,0 +1,106 @@
+"""How much of the CTT's own plan the ``trajectory`` action space can express.
+
+``plan_prior`` (:class:`~ctt_rl.envs.core.EnvConfig`) fits the ego's plan in the CTT's
+most likely scene mode into a trajectory action (``[target speed, lateral target]``,
+:meth:`~ctt_rl.envs.core.DrivingCore.plan_action`), and ``ctt_plan`` plays that action.
+This diagnostic runs ``ctt_plan`` on held-out episodes and changes what the ego then
+executes, to separate the traffic model's plan from the action space it is squeezed
+into:
+
+* ``fitted``: the fitted action, as ``ctt_plan`` plays it;
+* ``exact``: the CTT's plan itself (positions and speeds; not a trajectory action);
+* ``ctt_path``: the plan's positions with the fitted action's speed profile;
+* ``ctt_speed``: the fitted action's lane path with the plan's speeds.
+
+It also reports the fit's mean distance over the decisions (median, 90th percentile and
+the share above 2 m). ``python -m ctt_rl.train.diagnose_plan_prior --scenario
+intersection --variants fitted exact --json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from ctt_rl.agents.baselines import baseline
+from ctt_rl.agents.evaluate import evaluate
+from ctt_rl.envs.core import DrivingCore, EnvConfig
+
+__all__ = ["VARIANTS", "diagnose", "main"]
+
+VARIANTS = ("fitted", "exact", "ctt_path", "ctt_speed")
+
+
+def _core_class(variant: str, fit_errors: list[float]) -> type[DrivingCore]:
+    """A core whose ego executes ``variant`` of the CTT's plan and records fit errors."""
+
+    class Core(DrivingCore):
+        def _prepare_plan_prior(self) -> None:
+            due = (self.since_replan >= self.cfg.replan_steps) & ~self.scene_done
+            super()._prepare_plan_prior()
+            if bool(due.any()):
+                fit_errors.extend(self.plan_fit_error[due].flatten().tolist())
+
+        def _ego_plan(self, actions: np.ndarray | None) -> None:
+            super()._ego_plan(actions)  # validates the action and builds its lane path
+            k = self.k
+            if variant in ("exact", "ctt_path"):
+                self.plan_xy[:, :k] = self.ml_plan_xy
+            if variant in ("exact", "ctt_speed"):
+                self.plan_speed[:, :k] = self.ml_plan_speed
+
+    return Core
+
+
+def diagnose(
+    scenario: str, variant: str, *, episodes: int = 100, num_envs: int = 8
+) -> dict[str, Any]:
+    """Held-out metrics of ``ctt_plan`` executed as ``variant``, and the fit errors.
+
+    Raises:
+        ValueError: an unknown variant.
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; valid: {', '.join(VARIANTS)}")
+    cfg = EnvConfig(scenario=scenario, action_type="trajectory", plan_prior=True)
+    errors: list[float] = []
+    res = evaluate(
+        baseline("ctt_plan")[0],
+        cfg,
+        episodes=episodes,
+        num_envs=num_envs,
+        core_cls=_core_class(variant, errors),
+    )
+    e = np.asarray(errors)
+    fit = {
+        "fit_decisions": int(e.size),
+        "fit_median_m": float(np.median(e)) if e.size else float("nan"),
+        "fit_p90_m": float(np.quantile(e, 0.9)) if e.size else float("nan"),
+        "fit_over_2m": float((e > 2.0).mean()) if e.size else float("nan"),
+    }
+    return {"scenario": scenario, "variant": variant, **res, **fit}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Print one JSON line per variant."""
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--num-envs", type=int, default=8)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    for v in args.variants:
+        res = diagnose(args.scenario, v, episodes=args.episodes, num_envs=args.num_envs)
+        print(json.dumps(res, default=float), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
