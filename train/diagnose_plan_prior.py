@@ -58,16 +58,23 @@ def _core_class(variant: str, fit_errors: list[float]) -> type[DrivingCore]:
 
 
 def diagnose(
-    scenario: str, variant: str, *, episodes: int = 100, num_envs: int = 8
+    scenario: str, variant: str, *, episodes: int = 100, num_envs: int = 8, **env: Any
 ) -> dict[str, Any]:
     """Held-out metrics of ``ctt_plan`` executed as ``variant``, and the fit errors.
+
+    Args:
+        scenario: a simulated scenario.
+        variant: one of :data:`VARIANTS`.
+        episodes: held-out episodes (the benchmark's seeds, 10 000 on).
+        num_envs: scenes run at once.
+        **env: further :class:`EnvConfig` fields (tests use small scenes).
 
     Raises:
         ValueError: an unknown variant.
     """
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; valid: {', '.join(VARIANTS)}")
-    cfg = EnvConfig(scenario=scenario, action_type="trajectory", plan_prior=True)
+    cfg = EnvConfig(scenario=scenario, action_type="trajectory", plan_prior=True, **env)
     errors: list[float] = []
     res = evaluate(
         baseline("ctt_plan")[0],
