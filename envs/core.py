@@ -977,19 +977,20 @@ class DrivingCore:
     def plan_action(self, xy: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
         """The ``trajectory`` action that comes closest to given plans of the controlled agents.
 
-        "Closest": the action's lane path (:meth:`_lane_path`, the path the action
-        executes) with the smallest mean distance to the plan over the horizon, found
-        coordinate-wise. First the target speed, among the plan's speeds at the end of
-        each decision period of the horizon (lateral target 0): a ramp-and-hold speed
-        profile that fits a plan which keeps accelerating needs a target beyond the
-        plan's speed one period ahead. Then the lateral target, among
-        :data:`PLAN_LATERAL_GRID` values in ``[-1, 1]`` lane widths. With
-        ``plan_on_road`` the plan's waypoints that cut a curve off the road are first
-        pulled back onto it, as ``mode`` plans are (without this, fitting the roundabout
-        plans the decoder cuts short sent CTT-plan egos off the road in 27 % of 100
-        episodes; with it in none). A path the action space can express exactly
-        (target speed reached within the first period at the 2 m/s² ramp and kept,
-        lateral target on the grid, on the road) comes back as its own action.
+        The target speed is the plan's speed at the end of the decision period; the
+        lateral target is the one of :data:`PLAN_LATERAL_GRID` values in ``[-1, 1]`` lane
+        widths whose lane path (:meth:`_lane_path`, the path the action executes) has the
+        smallest mean distance to the plan over the horizon. With ``plan_on_road`` the
+        plan's waypoints that cut a curve off the road are first pulled back onto it, as
+        ``mode`` plans are (without this, fitting the roundabout plans the decoder cuts
+        short sent CTT-plan egos off the road in 27 % of 100 episodes; with it in none).
+        Choosing the target speed by the same fit instead (among the plan's speeds at
+        the end of each period) helped ``ctt_plan`` on highway (success 0.22 → 0.32 over
+        100 held-out episodes) and hurt it on merge (0.43 → 0.39) and the roundabout
+        (0.46 → 0.04): it slows the ego now for a yield the plan makes seconds later.
+        A path the action space can express exactly (target speed within the 2 m/s² ramp
+        of one period, lateral target on the grid, on the road) comes back as its own
+        action.
 
         Args:
             xy: ``(B, k, Tf, 2)`` planned positions, one per ``dt`` [m].
@@ -1007,28 +1008,16 @@ class DrivingCore:
         lane, _ = self._aligned_lane(st)
         width = st.lane_width[rows, lane]
         top = 1.2 * self.spec.ref_speed
-        tf = min(self.num_fut, xy.shape[2])
-
-        def error(lateral: torch.Tensor, v_target: torch.Tensor) -> torch.Tensor:
-            path, _ = self._lane_path(st, lane, lateral * width, v_target)
-            return (path[:, :, :tf] - xy[:, :, :tf]).norm(dim=-1).mean(-1)
-
-        zero = torch.zeros_like(width)
-        ds = self.cfg.decision_steps
-        best_err = torch.full_like(zero, math.inf)
-        a0 = zero
-        for at in sorted({min(t, speed.shape[-1]) - 1 for t in range(ds, tf + ds, ds)}):
-            cand = (2 * speed[..., at] / top - 1).clamp(-1, 1)
-            err = error(zero, (cand + 1) / 2 * top)
-            better = err < best_err - 1e-6
-            a0 = torch.where(better, cand, a0)
-            best_err = torch.where(better, err, best_err)
+        at = min(self.cfg.decision_steps, speed.shape[-1]) - 1
+        a0 = (2 * speed[..., at] / top - 1).clamp(-1, 1)
         v_target = (a0 + 1) / 2 * top
-        best_err = torch.full_like(zero, math.inf)
-        a1 = zero
+        best_err = torch.full_like(a0, math.inf)
+        a1 = torch.zeros_like(a0)
+        tf = min(self.num_fut, xy.shape[2])
         n = self.PLAN_LATERAL_GRID
         for lat in (2 * i / (n - 1) - 1 for i in range(n)):
-            err = error(torch.full_like(zero, lat), v_target)
+            path, _ = self._lane_path(st, lane, lat * width, v_target)
+            err = (path[:, :, :tf] - xy[:, :, :tf]).norm(dim=-1).mean(-1)
             better = err < best_err - 1e-6
             a1 = torch.where(better, lat, a1)
             best_err = torch.where(better, err, best_err)
