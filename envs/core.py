@@ -194,8 +194,9 @@ class EnvConfig:
             CTT's most likely scene mode expressed as a ``trajectory`` action (what
             ``ctt_plan`` plays and a policy can learn on top of, the trajectory-level
             counterpart of ``mode_prior``). Needs ``replan_sec == decision_sec``. Off
-            by default: it moves the traffic's re-plan draw, so episodes differ from
-            ``plan_prior=False`` ones (in distribution they are the same).
+            by default: it moves the traffic's re-plan (and its random draw) from the
+            start of a decision to the observation before it, so with several scenes
+            per batch episodes can differ from ``plan_prior=False`` ones seed for seed.
         infeasible: a masked mode action ``"raise"`` s :class:`InvalidActionError`, or is
             ``"replace"`` d by the feasible mode with the highest prior (counted in the
             ``replaced_actions`` metric; for generic tools that sample unmasked actions).
