@@ -45,6 +45,7 @@ from torch import nn
 
 __all__ = [
     "PLAN_PRIOR_STD",
+    "PRIOR_ENV",
     "PRIOR_FLOOR",
     "MaskablePriorPolicy",
     "PlanPriorPolicy",
@@ -55,6 +56,9 @@ __all__ = [
 PRIOR_FLOOR = 1e-3
 """Smallest prior probability a feasible mode keeps (its log is -6.9): the correction
 can still raise a mode the CTT finds unlikely."""
+
+PRIOR_ENV: dict[str, dict[str, Any]] = {"trajectory": {"plan_prior": True}}
+"""action type -> :class:`~ctt_rl.envs.core.EnvConfig` fields its prior policy needs."""
 
 PLAN_PRIOR_STD = 0.3
 """Initial standard deviation of :class:`PlanPriorPolicy`'s actions (action units: 0.3

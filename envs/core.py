@@ -678,11 +678,12 @@ class DrivingCore:
         Args:
             st: state.
             lane: ``(B, k)`` lane index.
-            lateral_target: ``(B, k)`` [m], positive left.
+            lateral_target: ``(*C, B, k)`` [m], positive left; leading dimensions give
+                several lateral targets at once (the rest of the path is shared).
             target_speed: ``(B, k)`` [m/s].
 
         Returns:
-            ``(xy (B, k, Tf, 2), speed (B, k, Tf))``.
+            ``(xy (*C, B, k, Tf, 2), speed (B, k, Tf))``.
         """
         k, tf, dt = self.k, self.num_fut, self.cfg.dt
         b = st.batch_size
@@ -964,13 +965,18 @@ class DrivingCore:
         return xy, hd, sp, batch
 
     @torch.no_grad()
-    def _prepare_plan_prior(self) -> None:
-        """Re-plan the scenes that are due now and set ``plan_prior`` (``plan_prior``)."""
+    def _prepare_plan_prior(self) -> torch.Tensor:
+        """Re-plan the scenes that are due now and set their ``plan_prior``.
+
+        Returns:
+            ``(B,)`` bool: the scenes re-planned.
+        """
         due = (self.since_replan >= self.cfg.replan_steps) & ~self.scene_done
         if bool(due.any()):
             self._replan(None, due)
             act = self.plan_action(self.ml_plan_xy, self.ml_plan_speed)
             self.plan_prior = torch.where(due[:, None, None], act, self.plan_prior)
+        return due
 
     PLAN_LATERAL_GRID = 21
     """Lateral targets tried by :meth:`plan_action` (a step of 0.1 lane widths)."""
@@ -1016,9 +1022,11 @@ class DrivingCore:
         a1 = torch.zeros_like(a0)
         tf = min(self.num_fut, xy.shape[2])
         n = self.PLAN_LATERAL_GRID
-        for lat in (2 * i / (n - 1) - 1 for i in range(n)):
-            path, _ = self._lane_path(st, lane, lat * width, v_target)
-            err = (path[:, :, :tf] - xy[:, :, :tf]).norm(dim=-1).mean(-1)
+        lats = [2 * i / (n - 1) - 1 for i in range(n)]
+        grid = torch.tensor(lats, dtype=torch.float32)[:, None, None]
+        paths, _ = self._lane_path(st, lane, grid * width, v_target)  # (n, B, k, Tf, 2)
+        errs = (paths[..., :tf, :] - xy[:, :, :tf]).norm(dim=-1).mean(-1)  # (n, B, k)
+        for lat, err in zip(lats, errs, strict=True):
             better = err < best_err - 1e-6
             a1 = torch.where(better, lat, a1)
             best_err = torch.where(better, err, best_err)

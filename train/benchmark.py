@@ -49,6 +49,7 @@ import numpy as np
 
 from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES
 from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
+from ctt_rl.agents.prior import PRIOR_ENV
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig
 
@@ -79,7 +80,7 @@ PLANNERS: dict[str, tuple[str, str, str]] = {
 PRIOR_PLANNERS = frozenset({"mode_ppo_prior", "trajectory_ppo_prior"})
 """RL planners whose policy starts from the CTT's prior (:mod:`ctt_rl.agents.prior`)."""
 PLANNER_ENV: dict[str, dict[str, Any]] = {
-    "trajectory_ppo_prior": {"plan_prior": True},
+    **{p: PRIOR_ENV[PLANNERS[p][1]] for p in PRIOR_PLANNERS if PLANNERS[p][1] in PRIOR_ENV},
     **BASELINE_ENV,
 }
 """planner -> :class:`EnvConfig` fields it needs (trained and evaluated with them)."""

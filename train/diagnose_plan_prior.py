@@ -40,11 +40,11 @@ def _core_class(variant: str, fit_errors: list[float]) -> type[DrivingCore]:
     """A core whose ego executes ``variant`` of the CTT's plan and records fit errors."""
 
     class Core(DrivingCore):
-        def _prepare_plan_prior(self) -> None:
-            due = (self.since_replan >= self.cfg.replan_steps) & ~self.scene_done
-            super()._prepare_plan_prior()
+        def _prepare_plan_prior(self) -> torch.Tensor:
+            due = super()._prepare_plan_prior()
             if bool(due.any()):
                 fit_errors.extend(self.plan_fit_error[due].flatten().tolist())
+            return due
 
         def _ego_plan(self, actions: np.ndarray | None) -> None:
             super()._ego_plan(actions)  # validates the action and builds its lane path

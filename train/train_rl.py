@@ -175,9 +175,12 @@ def train_rl(
         raise FileNotFoundError(f"{ckpt}: nothing to resume")
     out.mkdir(parents=True, exist_ok=True)
     kw = {"action_type": action_type, "traffic": traffic, **(env_kwargs or {})}
-    if prior_logits and action_type == "trajectory":
-        if not kw.setdefault("plan_prior", True):
-            raise ValueError("prior_logits on trajectory actions needs plan_prior=True")
+    if prior_logits:
+        from ctt_rl.agents.prior import PRIOR_ENV
+
+        for key, value in PRIOR_ENV.get(action_type, {}).items():
+            if kw.setdefault(key, value) != value:
+                raise ValueError(f"prior_logits on {action_type} actions needs {key}={value}")
     cfg = EnvConfig(scenario=ENV_IDS[env_id], **kw)
     venv = CTTVecEnv(num_envs=num_envs, seed=seed, scenario=cfg.scenario, **kw)
     meta_path = out / "run.json"
