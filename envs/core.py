@@ -47,7 +47,13 @@ from ctt_rl.envs.idm import (
     idm_accel,
 )
 from ctt_rl.envs.memory import trim_heap
-from ctt_rl.envs.scenarios import SCENARIO_SPECS, ScenarioSpec, Start, sample_start
+from ctt_rl.envs.scenarios import (
+    SCENARIO_REVISIONS,
+    SCENARIO_SPECS,
+    ScenarioSpec,
+    Start,
+    sample_start,
+)
 from ctt_rl.envs.sim import (
     Scripted,
     SimConfig,
@@ -76,6 +82,7 @@ __all__ = [
     "EnvConfig",
     "InvalidActionError",
     "RewardWeights",
+    "revision_tag",
 ]
 
 ENV_REVISIONS: dict[str, int] = {"mode": 2, "trajectory": 1, "control": 2, "meta": 1}
@@ -88,6 +95,20 @@ Revision 2 of ``control``: CTT-driven cars track their plan from the pose it was
 ``control`` step restarted the tracked path at the car's current pose, so between
 re-plans it ran back to plan points already passed and the plan's speed changes (a
 braking plan) were not followed."""
+
+
+def revision_tag(scenario: str, action_type: str) -> str:
+    """Name tag of the environment revision episodes of ``scenario`` × ``action_type`` run on.
+
+    ``rA`` with ``A`` the action type's :data:`ENV_REVISIONS` entry, followed by ``_sS``
+    where the scenario's starts are at a revision ``S > 1``
+    (:data:`~ctt_rl.envs.scenarios.SCENARIO_REVISIONS`), so names from before scenario
+    revisions existed stay valid for unchanged scenarios.
+    """
+    tag = f"r{ENV_REVISIONS[action_type]}"
+    rev = SCENARIO_REVISIONS[scenario]
+    return tag if rev == 1 else f"{tag}_s{rev}"
+
 
 ACTION_TYPES: tuple[str, ...] = ("mode", "trajectory", "control", "meta")
 FOLLOW_GUARDS: tuple[str, ...] = ("off", "traffic", "all")

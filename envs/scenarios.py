@@ -17,6 +17,11 @@ traffic the CTT has learned:
 
 Agents are those valid at the start frame within ``agent_radius`` of the ego, nearest
 first, at most ``num_agents`` (ego first); nobody enters later (documented limitation).
+
+A highway-env start is kept only if it leaves room to succeed: at least the scenario's
+goal plus :data:`ROAD_MARGIN_M` of road ahead of the ego (:func:`road_ahead`); otherwise
+the next simulation is drawn. :data:`SCENARIO_REVISIONS` records which scenarios' starts
+that changed.
 """
 
 from __future__ import annotations
@@ -31,13 +36,17 @@ import numpy as np
 
 from ctt_rl.data.highway import SCENARIOS, TrafficConfig, simulate_episode
 from ctt_rl.data.recording import Recording
+from ctt_rl.scene import LaneRelation
 
 __all__ = [
     "ENV_SCENARIOS",
+    "ROAD_MARGIN_M",
+    "SCENARIO_REVISIONS",
     "SCENARIO_SPECS",
     "ScenarioSpec",
     "Start",
     "commonroad_dir",
+    "road_ahead",
     "sample_start",
     "start_from_recording",
 ]
@@ -104,6 +113,25 @@ SCENARIO_SPECS: dict[str, ScenarioSpec] = {
     ),
 }
 GOAL_FRACTION_NGSIM = 0.8
+
+ROAD_MARGIN_M = 10.0
+"""Road a highway-env start must leave ahead of the ego beyond the goal [m]."""
+
+SCENARIO_REVISIONS: dict[str, int] = {
+    "highway": 1,
+    "merge": 2,
+    "roundabout": 1,
+    "intersection": 2,
+    "ngsim": 1,
+}
+"""Revision of each scenario's episode starts. Bump a scenario's revision with every
+change that can alter its starts; training runs record it, and cached benchmark runs and
+evaluations are keyed by it (with :data:`~ctt_rl.envs.core.ENV_REVISIONS`). Revision 2
+of ``merge`` and ``intersection``: a start must leave ``goal_m + ROAD_MARGIN_M`` of road
+ahead of the ego (:func:`road_ahead`). Before, 18 of merge's first 100 held-out starts
+(seeds 10 000 on) and 4 of the intersection's had less road ahead than the goal, so no
+planner could succeed in them: the ego drove off the end of the map. Every highway and
+roundabout start had room, so theirs are unchanged."""
 
 
 @dataclass(frozen=True)
@@ -233,6 +261,61 @@ def start_from_recording(
     )
 
 
+def road_ahead(start: Start, cap: float = math.inf) -> float:
+    """The longest distance the ego of ``start`` can drive along the lane map [m].
+
+    Lane segments chain through :attr:`LaneRelation.NEXT`; a lane change to a
+    ``LEFT`` / ``RIGHT`` neighbour is allowed anywhere, counted as if the neighbour ran
+    alongside from the same start (an upper bound where neighbours are offset, exact for
+    the parallel lanes of highway-env's roads). The ego is on the lanes whose centreline
+    passes within half a lane width + 1 m of it and whose direction is within 60° of its
+    heading; it can drive the farthest of them from its projection on. Ring roads loop,
+    so the distance is capped at ``cap``.
+
+    Args:
+        start: the start (its lane map and the ego's last history frame).
+        cap: largest distance of interest [m] (finite for maps with loops).
+
+    Returns:
+        Distance [m], at most ``cap``; ``cap`` if the ego is on no lane (then it is not
+        judged: such starts begin off road, which the environment reports).
+    """
+    pts = start.lane_xysc[..., :2].astype(np.float64)  # (M, P, 2)
+    m = pts.shape[0]
+    if m == 0:
+        return cap
+    seg = np.linalg.norm(np.diff(pts, axis=1), axis=-1)  # (M, P-1)
+    length = seg.sum(-1)
+    rel = start.lane_relation
+    nxt = rel == int(LaneRelation.NEXT)
+    lat = (rel == int(LaneRelation.LEFT)) | (rel == int(LaneRelation.RIGHT))
+    # far[i]: longest drive from the start of lane i, a capped longest path (monotone);
+    # the cap leaves room for the ego's distance along its lane, taken off below
+    big = min(cap, 1e9) + float(length.max())
+    far = np.zeros(m)
+    for _ in range(100 * m + 10):
+        via_next = np.where(nxt, far[None], 0.0).max(-1)
+        via_side = np.where(lat, far[None], 0.0).max(-1)
+        new = np.minimum(big, np.maximum(length + via_next, via_side))
+        if np.array_equal(new, far):
+            break
+        far = new
+    xy = start.hist_xy[0, -1].astype(np.float64)
+    heading = float(start.hist_heading[0, -1])
+    a, d = pts[:, :-1], np.diff(pts, axis=1)
+    t = np.clip(((xy - a) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0.0, 1.0)
+    dist = np.linalg.norm(a + t[..., None] * d - xy, axis=-1)  # (M, P-1)
+    k = dist.argmin(-1)
+    rows = np.arange(m)
+    s = np.concatenate([np.zeros((m, 1)), seg.cumsum(-1)], -1)[rows, k] + t[rows, k] * seg[rows, k]
+    sin, cos = start.lane_xysc[rows, k, 2], start.lane_xysc[rows, k, 3]
+    aligned = np.cos(np.arctan2(sin, cos) - heading) > 0.5
+    on = (dist[rows, k] <= start.lane_width / 2 + 1.0) & aligned
+    if not on.any():
+        return cap
+    return float(min(cap, (far[on] - s[on]).max()))
+
+
 def commonroad_dir() -> Path:
     """Directory of the NGSIM CommonRoad files (``$CTT_RL_COMMONROAD`` or the shared data).
 
@@ -285,7 +368,8 @@ def sample_start(
         dt: simulation step [s] (a multiple of the 0.1 s log step).
         with_future: keep the logged future over the whole episode (for ``replay``;
             highway-env scenarios then simulate the episode length too).
-        attempts: highway-env episodes tried before giving up when the ego leaves.
+        attempts: highway-env episodes tried before giving up when the ego leaves or
+            the start leaves too little road ahead (module doc).
         episode_sec: the episode's time limit [s], which the logged future must cover
             (``None``: the scenario's own).
 
@@ -322,6 +406,7 @@ def sample_start(
         return start_from_recording(
             rec, ego, frame, num_agents=num_agents, num_hist=num_hist, num_fut=num_fut, step=step
         )
+    room = spec.goal_m + ROAD_MARGIN_M
     for _ in range(attempts):
         seed = int(rng.integers(2**62))
         lead = spec.warmup_sec + (num_hist - 1) * dt
@@ -329,7 +414,7 @@ def sample_start(
         rec, _ = simulate_episode(scenario, seed, TrafficConfig(duration=duration))
         frame = round(lead / log_dt)
         if rec.ego is not None and frame < rec.num_steps and rec.valid[rec.ego, frame]:
-            return start_from_recording(
+            start = start_from_recording(
                 rec,
                 rec.ego,
                 frame,
@@ -339,4 +424,9 @@ def sample_start(
                 step=step,
                 goal_m=spec.goal_m,
             )
-    raise RuntimeError(f"{scenario}: no episode kept its ego for {attempts} attempts")
+            if road_ahead(start, cap=room) >= room:  # room to succeed (module doc)
+                return start
+    raise RuntimeError(
+        f"{scenario}: no episode kept its ego with {room:.0f} m of road ahead for "
+        f"{attempts} attempts"
+    )

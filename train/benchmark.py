@@ -12,8 +12,8 @@ Every finished training run (``OUT/runs/SCENARIO/PLANNER/seedS/``) and every eva
 rerunning with the same settings only fills in what is missing.
 
 Outputs in ``OUT``: ``benchmark.csv``, ``benchmark.md``, ``curves_SCENARIO.png`` (held-out
-success against decisions) and ``gifs/SCENARIO_PLANNER_rREV.gif`` (one episode per
-planner, ``REV`` its action type's env revision);
+success against decisions) and ``gifs/SCENARIO_PLANNER_TAG.gif`` (one episode per
+planner, ``TAG`` the env revision tag :func:`~ctt_rl.envs.core.revision_tag`);
 ``--json`` prints ``{"rows": [...]}``.
 
 Planners: ``mode_ppo`` (MaskablePPO on ``mode``), ``mode_ppo_prior`` (the same with its
@@ -51,7 +51,8 @@ from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES
 from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
 from ctt_rl.agents.prior import PRIOR_ENV
 from ctt_rl.data.dataset import atomic_write_bytes
-from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig
+from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig, revision_tag
+from ctt_rl.envs.scenarios import SCENARIO_REVISIONS
 
 __all__ = ["PLANNERS", "PRIOR_PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
 
@@ -156,9 +157,9 @@ class BenchmarkConfig:
             raise ValueError("seeds, budget, episodes and eval_every must be >= 1")
 
 
-def _eval_file(cfg: BenchmarkConfig, action_type: str) -> str:
-    """File name of a cached held-out evaluation: its size and the env revision."""
-    return f"eval_{cfg.episodes}_r{ENV_REVISIONS[action_type]}.json"
+def _eval_file(cfg: BenchmarkConfig, scenario: str, action_type: str) -> str:
+    """File name of a cached held-out evaluation: its size and the env revision tag."""
+    return f"eval_{cfg.episodes}_{revision_tag(scenario, action_type)}.json"
 
 
 SETTINGS = "settings.json"
@@ -285,6 +286,13 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
                 f"environment, this is revision {ENV_REVISIONS[action_type]}; choose "
                 "another --out (its learning curve is stale)"
             )
+        had = info.get("scenario_revision", 1)
+        if had != SCENARIO_REVISIONS[scenario]:
+            raise ValueError(
+                f"{run} was trained on revision {had} of the {scenario!r} starts, this is "
+                f"revision {SCENARIO_REVISIONS[scenario]}; choose another --out (its "
+                "learning curve is stale)"
+            )
         _check_training(run, info, cfg, algo)
         if info.get("prior_logits", False) != (planner in PRIOR_PLANNERS):
             raise ValueError(
@@ -326,7 +334,7 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
         )
         return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
 
-    res = _cached(run / _eval_file(cfg, action_type), final_eval)
+    res = _cached(run / _eval_file(cfg, scenario, action_type), final_eval)
     return {
         **res,
         "train_wall_s": info["train_wall_s"],
@@ -357,14 +365,14 @@ def _shipped_run(
         model = load_policy(scenario, planner, cfg.policies_dir)
         return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
 
-    res = _cached(path / _eval_file(cfg, meta["action_type"]), final_eval)
+    res = _cached(path / _eval_file(cfg, scenario, meta["action_type"]), final_eval)
     keys = ("train_wall_s", "decisions_to_80", "decisions_to_90")
     return {**res, **{k: meta.get(k) for k in keys}, "model": meta["file"]}
 
 
 def _rule_run(cfg: BenchmarkConfig, scenario: str, planner: str) -> dict[str, Any]:
     policy, action_type = BASELINES[planner]
-    path = Path(cfg.out) / "runs" / scenario / planner / _eval_file(cfg, action_type)
+    path = Path(cfg.out) / "runs" / scenario / planner / _eval_file(cfg, scenario, action_type)
     env_cfg = EnvConfig(
         scenario=scenario, action_type=action_type, traffic=cfg.traffic, **_env_kwargs(cfg, planner)
     )
@@ -581,7 +589,7 @@ def _gifs(cfg: BenchmarkConfig, models: dict[tuple[str, str], str]) -> list[str]
             if kind == "anchor":
                 continue
             # the env revision in the name: a cached GIF of an older transition is stale
-            path = gif_dir / f"{scenario}_{planner}_r{ENV_REVISIONS[action_type]}.gif"
+            path = gif_dir / f"{scenario}_{planner}_{revision_tag(scenario, action_type)}.gif"
             if path.is_file():
                 paths.append(str(path))
                 continue
@@ -659,7 +667,7 @@ def ship_policies(
     for scenario in cfg.scenarios:
         for planner in (p for p in cfg.planners if p in SHIP):
             run = Path(cfg.out) / "runs" / scenario / planner / "seed0"
-            ev = run / _eval_file(cfg, PLANNERS[planner][1])
+            ev = run / _eval_file(cfg, scenario, PLANNERS[planner][1])
             if not ev.is_file():
                 raise FileNotFoundError(f"{ev}: run the benchmark to the end before --ship")
             meta = json.loads((run / "run.json").read_text())
@@ -675,6 +683,7 @@ def ship_policies(
                 "traffic": meta["traffic"],
                 "env": _env_kwargs(cfg, planner),  # what it was trained and evaluated on
                 "env_revision": meta.get("env_revision", 1),
+                "scenario_revision": meta.get("scenario_revision", 1),
                 "decisions": meta["decisions"],
                 "train_wall_s": meta["train_wall_s"],
                 "decisions_to_80": _reach(curve, 0.8),
@@ -702,7 +711,9 @@ def _write_card(path: Path, index: dict[str, dict[str, Any]]) -> None:
         "evaluation (episodes from seed 10 000 on, CTT traffic, deterministic actions).",
         "",
         "`env rev.` is the revision of the environment's action type the policy was trained",
-        "and evaluated on (`ctt_rl.envs.core.ENV_REVISIONS`).",
+        "and evaluated on (`ctt_rl.envs.core.ENV_REVISIONS`), followed by `sS` where it was",
+        "trained on revision `S > 1` of the scenario's starts",
+        "(`ctt_rl.envs.scenarios.SCENARIO_REVISIONS`).",
         "",
         "| policy | algo | env rev. | decisions | train wall [s] | episodes | "
         + " | ".join(keys)
@@ -711,7 +722,9 @@ def _write_card(path: Path, index: dict[str, dict[str, Any]]) -> None:
     ]
     for key, m in sorted(index.items()):
         h = m["held_out"]
-        rev = m.get("env_revision", 1)
+        rev = str(m.get("env_revision", 1))
+        if m.get("scenario_revision", 1) > 1:
+            rev += f" s{m['scenario_revision']}"
         cells = [key, m["algo"], rev, m["decisions"], m["train_wall_s"], h.get("episodes")]
         cells += [h.get(k) for k in keys]
         lines.append("| " + " | ".join(f(c) for c in cells) + " |")

@@ -31,6 +31,7 @@ from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
+from ctt_rl.envs.scenarios import SCENARIO_REVISIONS
 
 __all__ = ["main", "train_rl"]
 
@@ -69,7 +70,7 @@ class _Loop(BaseCallback):
             self.evaluate()
             self.next_eval += self.a["eval_every"]
         if n >= self.next_ckpt:
-            save(self.model, self.out)
+            save(self.model, self.out, self.cfg)
             wall = self.a["wall_before"] + time.perf_counter() - self.t0
             _write_json(
                 self.out / PROGRESS,
@@ -150,11 +151,17 @@ def _drop_rows_after(path: Path, decisions: int) -> None:
         atomic_write_bytes(path, "".join(r + "\n" for r in keep).encode())
 
 
-def save(model: Any, out: Path) -> None:
+def _revisions(cfg: EnvConfig) -> dict[str, int]:
+    """The environment revisions a run trains on (checked on ``--resume``)."""
+    return {"env": ENV_REVISIONS[cfg.action_type], "scenario": SCENARIO_REVISIONS[cfg.scenario]}
+
+
+def save(model: Any, out: Path, cfg: EnvConfig) -> None:
     """Write the model, the random states and an off-policy replay buffer atomically.
 
     The random states let ``--resume`` go on with new training episodes (SB3's ``load``
-    re-seeds everything from the run's seed, which would replay the first ones).
+    re-seeds everything from the run's seed, which would replay the first ones); they are
+    stored with the environment revisions of ``cfg``, which a resume must match.
     """
     tmp = out / "model.tmp.zip"
     model.save(str(tmp))
@@ -165,6 +172,7 @@ def save(model: Any, out: Path) -> None:
         "torch": torch.get_rng_state(),
         "numpy": np.random.get_state(),
         "random": random.getstate(),
+        "revisions": _revisions(cfg),
     }
     tmp = out / "rng.tmp.pt"
     torch.save(state, tmp)
@@ -238,6 +246,12 @@ def train_rl(
         wall_before, eval_wall_before = _wall_so_far(out)
         if (out / RNG).is_file():  # runs from before rng.pt restart the random streams
             state = torch.load(out / RNG, weights_only=False)
+            had = state.get("revisions", _revisions(cfg))  # older files: not recorded
+            if had != _revisions(cfg):
+                raise ValueError(
+                    f"{ckpt} was trained on environment revisions {had}, this is "
+                    f"{_revisions(cfg)}; choose another --out"
+                )
             if state["scenes"] is not None:
                 venv.set_rng_state(state["scenes"])
             torch.set_rng_state(state["torch"])
@@ -282,7 +296,7 @@ def train_rl(
     if remaining:
         model.learn(remaining, callback=loop, reset_num_timesteps=not resume, tb_log_name="run")
     wall = wall_before + time.perf_counter() - t0
-    save(model, out)
+    save(model, out, cfg)
     last = loop.evaluate() if remaining else loop.evaluate(model)
     meta = {
         "env": env_id,
@@ -302,6 +316,7 @@ def train_rl(
         "eval_wall_s": loop.eval_wall,  # ... which took this much of it
         "torch_threads": torch.get_num_threads(),
         "env_revision": ENV_REVISIONS[action_type],
+        "scenario_revision": SCENARIO_REVISIONS[cfg.scenario],
     }
     _write_json(meta_path, meta)
     return {**meta, "eval": last}

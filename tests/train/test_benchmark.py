@@ -70,6 +70,11 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
     meta.write_text(json.dumps({**info, "env_revision": ENV_REVISIONS["meta"] + 1}))
     with pytest.raises(ValueError, match=r"trained on revision \d+ of the 'meta' environment"):
         run_benchmark(cfg, progress=False)
+    # ... or on other episode starts of the scenario
+    assert info["scenario_revision"] == 1
+    meta.write_text(json.dumps({**info, "scenario_revision": 2}))
+    with pytest.raises(ValueError, match=r"trained on revision 2 of the 'highway' starts"):
+        run_benchmark(cfg, progress=False)
     meta.write_text(json.dumps(info))
     # ... and so is one trained with other training settings, or another anchor length
     with pytest.raises(ValueError, match=r"'num_envs': 2\}, this invocation asks .*'num_envs': 4"):
@@ -95,7 +100,9 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     assert list(index) == ["merge/trajectory_ppo"]
     meta = index["merge/trajectory_ppo"]
     assert meta["algo"] == "PPO" and meta["decisions"] >= 32 and meta["command"]
-    assert "| merge/trajectory_ppo | PPO |" in (dest / "POLICY_CARD.md").read_text()
+    # merge starts are at revision 2: the index and the card say so
+    assert meta["scenario_revision"] == 2
+    assert "| merge/trajectory_ppo | PPO | 1 s2 |" in (dest / "POLICY_CARD.md").read_text()
     assert meta["held_out"]["success_rate"] == trained["success_rate"]
     model = load_policy("merge", "trajectory_ppo", dest)
     assert model.n_steps == 8  # the benchmark's rollout length reached the algorithm

@@ -99,6 +99,12 @@ def test_resumed_run_goes_on_with_new_training_episodes(tmp_path: Path, monkeypa
         train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, resume=True, **bad)
     with pytest.raises(ValueError, match="seed=0 \\(asked: 1\\)"):
         train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, resume=True, seed=1, **kw)
+    # a checkpoint of other episode starts (an older scenario revision) is not resumed
+    state = torch.load(out / RNG, weights_only=False)
+    assert state["revisions"] == {"env": 1, "scenario": 2}
+    torch.save({**state, "revisions": {"env": 1, "scenario": 1}}, out / RNG)
+    with pytest.raises(ValueError, match="trained on environment revisions"):
+        train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, resume=True, **kw)
 
 
 def test_unmasked_algorithms_train_on_mode_actions(tmp_path: Path) -> None:

@@ -1,0 +1,69 @@
+"""Episode starts: the road a start leaves ahead of the ego (``road_ahead``) and the
+highway-env starts that ``sample_start`` keeps."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from helpers import straight_road_start
+
+from ctt_rl.envs.scenarios import (
+    ROAD_MARGIN_M,
+    SCENARIO_REVISIONS,
+    SCENARIO_SPECS,
+    road_ahead,
+    sample_start,
+)
+from ctt_rl.scene import LaneRelation
+
+
+def _cut(start, lane_rows: range, at: int):
+    """``start`` with the ``NEXT`` link from segment ``at`` to ``at + 1`` removed."""
+    rel = start.lane_relation.copy()
+    i = lane_rows[at]
+    rel[i, i + 1] = rel[i + 1, i] = int(LaneRelation.NONE)
+    return dataclasses.replace(start, lane_relation=rel)
+
+
+def test_road_ahead_of_a_straight_lane_is_the_distance_to_its_end():
+    # one lane from x = -100 to 200 in 50 m segments, the ego at x = 0
+    start = straight_road_start([(0.0, 0.0, 20.0)], lanes_y=(0.0,), length=300.0)
+    assert road_ahead(start) == pytest.approx(200.0, abs=1e-3)
+    assert road_ahead(start, cap=150.0) == 150.0
+    assert road_ahead(start, cap=200.0) == pytest.approx(200.0, abs=1e-3)  # the cap is no limit
+    mid = dataclasses.replace(start, hist_xy=start.hist_xy + np.float32([25.0, 0.0]))
+    assert road_ahead(mid, cap=180.0) == pytest.approx(175.0, abs=1e-3)  # halfway along a segment
+
+
+def test_a_lane_change_reaches_the_farther_neighbour():
+    # two lanes to x = 200; the ego's (left, y = 3.5) ends at x = 100, like a merge lane
+    start = straight_road_start([(0.0, 3.5, 20.0)], lanes_y=(0.0, 3.5), length=300.0)
+    nseg = 6
+    start = _cut(start, range(nseg, 2 * nseg), at=3)  # segment 3 ends at x = 100
+    assert road_ahead(start) == pytest.approx(200.0, abs=1e-3)
+    no_side = start.lane_relation.copy()
+    no_side[(no_side == LaneRelation.LEFT) | (no_side == LaneRelation.RIGHT)] = 0
+    alone = dataclasses.replace(start, lane_relation=no_side)
+    assert road_ahead(alone) == pytest.approx(100.0, abs=1e-3)
+
+
+def test_a_ring_road_is_capped_and_a_car_on_no_lane_is_not_judged():
+    start = straight_road_start([(0.0, 0.0, 20.0)], lanes_y=(0.0,), length=300.0)
+    rel = start.lane_relation.copy()
+    rel[5, 0] = int(LaneRelation.NEXT)  # the last segment leads back to the first
+    ring = dataclasses.replace(start, lane_relation=rel)
+    assert road_ahead(ring, cap=1000.0) == 1000.0
+    backwards = dataclasses.replace(start, hist_heading=np.full_like(start.hist_heading, math.pi))
+    assert road_ahead(backwards, cap=500.0) == 500.0
+
+
+def test_merge_starts_leave_room_for_the_goal():
+    # held-out merge episode 7: its first simulation starts the ego 171 m before the end of
+    # the road (x = 289 of 460), short of the 220 m goal; the next one is kept instead
+    room = SCENARIO_SPECS["merge"].goal_m + ROAD_MARGIN_M
+    rng = np.random.default_rng(np.random.SeedSequence([10_000, 7]))
+    start = sample_start("merge", rng, num_agents=12, num_hist=6, dt=0.2, with_future=False)
+    assert road_ahead(start) >= room
+    assert abs(float(start.hist_xy[0, -1, 0]) - 288.87) > 1.0
+    assert SCENARIO_REVISIONS["merge"] == 2
