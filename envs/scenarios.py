@@ -20,8 +20,8 @@ first, at most ``num_agents`` (ego first); nobody enters later (documented limit
 
 A highway-env start is kept only if it leaves room to succeed: at least the scenario's
 goal plus :data:`ROAD_MARGIN_M` of road ahead of the ego (:func:`road_ahead`); otherwise
-the next simulation is drawn. :data:`SCENARIO_REVISIONS` records which scenarios' starts
-that changed.
+the next simulation is drawn. :data:`SCENARIO_REVISIONS` records the scenarios whose starts
+this changed.
 """
 
 from __future__ import annotations
