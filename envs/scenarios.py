@@ -355,7 +355,7 @@ def sample_start(
     num_hist: int,
     dt: float,
     with_future: bool,
-    attempts: int = 8,
+    attempts: int = 32,
     episode_sec: float | None = None,
 ) -> Start:
     """Draw the initial traffic of one episode.
@@ -369,7 +369,8 @@ def sample_start(
         with_future: keep the logged future over the whole episode (for ``replay``;
             highway-env scenarios then simulate the episode length too).
         attempts: highway-env episodes tried before giving up when the ego leaves or
-            the start leaves too little road ahead (module doc).
+            the start leaves too little road ahead (module doc; about a third of merge
+            simulations do, so 8 in a row happen every few thousand starts).
         episode_sec: the episode's time limit [s], which the logged future must cover
             (``None``: the scenario's own).
 

@@ -67,3 +67,26 @@ def test_merge_starts_leave_room_for_the_goal():
     assert road_ahead(start) >= room
     assert abs(float(start.hist_xy[0, -1, 0]) - 288.87) > 1.0
     assert SCENARIO_REVISIONS["merge"] == 2
+
+
+def test_eight_short_merge_simulations_in_a_row_do_not_end_training():
+    # a scene generator of a training run (SeedSequence(0), scene 1, 40th episode) whose
+    # next 8 merge simulations all start too close to the end of the road; with 8 attempts
+    # this raised in the middle of a benchmark run
+    rng = np.random.default_rng()
+    rng.bit_generator.state = {
+        "bit_generator": "PCG64",
+        "state": {
+            "state": 177987717722107968000539857826332439200,
+            "inc": 329002041808208584022837328454739705169,
+        },
+        "has_uint32": 0,
+        "uinteger": 0,
+    }
+    kw = dict(num_agents=12, num_hist=6, dt=0.2, with_future=False)
+    state = rng.bit_generator.state
+    with pytest.raises(RuntimeError, match="230 m of road ahead for 8 attempts"):
+        sample_start("merge", rng, attempts=8, **kw)
+    rng.bit_generator.state = state
+    start = sample_start("merge", rng, **kw)
+    assert road_ahead(start) >= SCENARIO_SPECS["merge"].goal_m + ROAD_MARGIN_M
