@@ -33,9 +33,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ctt_rl.data.highway import SCENARIOS, TrafficConfig, simulate_episode
 from ctt_rl.data.recording import Recording
+from ctt_rl.geometry import project_to_polyline
 from ctt_rl.scene import LaneRelation
 
 __all__ = [
@@ -284,8 +286,10 @@ def road_ahead(start: Start, cap: float = math.inf) -> float:
     m = pts.shape[0]
     if m == 0:
         return cap
-    seg = np.linalg.norm(np.diff(pts, axis=1), axis=-1)  # (M, P-1)
-    length = seg.sum(-1)
+    proj = project_to_polyline(
+        torch.from_numpy(start.hist_xy[0, -1].astype(np.float64)), torch.from_numpy(pts)
+    )  # (M,): the ego on every lane
+    length = proj.length.numpy()
     rel = start.lane_relation
     nxt = rel == int(LaneRelation.NEXT)
     lat = (rel == int(LaneRelation.LEFT)) | (rel == int(LaneRelation.RIGHT))
@@ -300,17 +304,9 @@ def road_ahead(start: Start, cap: float = math.inf) -> float:
         if np.array_equal(new, far):
             break
         far = new
-    xy = start.hist_xy[0, -1].astype(np.float64)
-    heading = float(start.hist_heading[0, -1])
-    a, d = pts[:, :-1], np.diff(pts, axis=1)
-    t = np.clip(((xy - a) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0.0, 1.0)
-    dist = np.linalg.norm(a + t[..., None] * d - xy, axis=-1)  # (M, P-1)
-    k = dist.argmin(-1)
-    rows = np.arange(m)
-    s = np.concatenate([np.zeros((m, 1)), seg.cumsum(-1)], -1)[rows, k] + t[rows, k] * seg[rows, k]
-    sin, cos = start.lane_xysc[rows, k, 2], start.lane_xysc[rows, k, 3]
-    aligned = np.cos(np.arctan2(sin, cos) - heading) > 0.5
-    on = (dist[rows, k] <= start.lane_width / 2 + 1.0) & aligned
+    s = proj.s.clamp(min=0.0).minimum(proj.length).numpy()
+    facing = np.cos(proj.heading.numpy() - float(start.hist_heading[0, -1])) > 0.5
+    on = (proj.distance.numpy() <= start.lane_width / 2 + 1.0) & facing
     if not on.any():
         return cap
     return float(min(cap, (far[on] - s[on]).max()))

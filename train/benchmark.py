@@ -279,20 +279,16 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
                 f"{run} was trained for {info['steps']} decisions but this benchmark's "
                 f"budget is {cfg.budget}; choose another --out (a table mixes no budgets)"
             )
-        revision = info.get("env_revision", 1)  # runs before revisions were recorded
-        if revision != ENV_REVISIONS[action_type]:
-            raise ValueError(
-                f"{run} was trained on revision {revision} of the {action_type!r} "
-                f"environment, this is revision {ENV_REVISIONS[action_type]}; choose "
-                "another --out (its learning curve is stale)"
-            )
-        had = info.get("scenario_revision", 1)
-        if had != SCENARIO_REVISIONS[scenario]:
-            raise ValueError(
-                f"{run} was trained on revision {had} of the {scenario!r} starts, this is "
-                f"revision {SCENARIO_REVISIONS[scenario]}; choose another --out (its "
-                "learning curve is stale)"
-            )
+        # runs from before a revision was recorded are at revision 1
+        for key, what, want in (
+            ("env_revision", f"{action_type!r} environment", ENV_REVISIONS[action_type]),
+            ("scenario_revision", f"{scenario!r} starts", SCENARIO_REVISIONS[scenario]),
+        ):
+            if info.get(key, 1) != want:
+                raise ValueError(
+                    f"{run} was trained on revision {info.get(key, 1)} of the {what}, this "
+                    f"is revision {want}; choose another --out (its learning curve is stale)"
+                )
         _check_training(run, info, cfg, algo)
         if info.get("prior_logits", False) != (planner in PRIOR_PLANNERS):
             raise ValueError(

@@ -315,8 +315,7 @@ def train_rl(
         "train_wall_s": wall,  # periodic held-out evaluations included
         "eval_wall_s": loop.eval_wall,  # ... which took this much of it
         "torch_threads": torch.get_num_threads(),
-        "env_revision": ENV_REVISIONS[action_type],
-        "scenario_revision": SCENARIO_REVISIONS[cfg.scenario],
+        **{f"{k}_revision": v for k, v in _revisions(cfg).items()},
     }
     _write_json(meta_path, meta)
     return {**meta, "eval": last}
