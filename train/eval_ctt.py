@@ -4,6 +4,7 @@ Usage::
 
     ctt-rl eval-ctt --ckpt runs/ctt/ckpt_last.pt --data data/val/merge --json
         [--baseline-ckpt runs/nomode/ckpt_last.pt] [--modes K] [--autoregressive]
+        [--ranking marginal]
 
 :func:`evaluate` runs a model over every window of some datasets (shard by shard, in
 batches) and returns the :class:`~ctt_rl.metrics.MetricAccumulator` metrics;
@@ -30,7 +31,7 @@ from tqdm.auto import tqdm
 
 from ctt_rl.data.dataset import SceneDataset
 from ctt_rl.metrics import METRIC_KEYS, MetricAccumulator, constant_velocity
-from ctt_rl.model.ctt import CTT
+from ctt_rl.model.ctt import CTT, RANKINGS
 from ctt_rl.model.types import Prediction
 from ctt_rl.scene import SceneBatch
 
@@ -134,6 +135,7 @@ def evaluate(
     max_batches: int | None = None,
     autoregressive: bool = False,
     progress: bool = True,
+    ranking: str = "scorer",
 ) -> dict[str, float]:
     """Metrics of ``model.predict`` over every window of the datasets.
 
@@ -145,6 +147,7 @@ def evaluate(
         max_batches: stop after this many batches (the first ones, in dataset order).
         autoregressive: use the autoregressive decoder.
         progress: progress bar on stderr.
+        ranking: how the CTT ranks its candidates (:data:`~ctt_rl.model.ctt.RANKINGS`).
 
     Windows with fewer future frames than the model predicts are padded (the padded
     frames are not scored); other mismatches are a ``ValueError`` naming the dataset.
@@ -158,7 +161,7 @@ def evaluate(
     model.eval()
     try:
         return evaluate_predictor(
-            lambda b: model.predict(b, num_modes=k, autoregressive=autoregressive),
+            lambda b: model.predict(b, num_modes=k, autoregressive=autoregressive, ranking=ranking),
             dataset_dirs,
             frames=model.num_hist + model.num_fut,
             batch_size=batch_size,
@@ -194,6 +197,7 @@ def eval_report(
     autoregressive: bool = False,
     progress: bool = False,
     latency: bool = False,
+    ranking: str = "scorer",
 ) -> dict[str, Any]:
     """The CTT's metrics next to the baselines', on the same windows.
 
@@ -210,11 +214,15 @@ def eval_report(
         autoregressive: use the autoregressive decoder (CTT and no-mode model).
         progress: progress bars on stderr.
         latency: add ``"latency"``: :func:`predict_latency` on the first batch.
+        ranking: how the CTT ranks its candidate scene modes
+            (:data:`~ctt_rl.model.ctt.RANKINGS`; the no-mode model ranks its codes by
+            its own head either way).
 
     Returns:
         The CTT's metrics (:data:`~ctt_rl.metrics.METRIC_KEYS`), ``"checkpoint"``,
-        ``"num_modes"``, ``"autoregressive"``, and ``"baselines": {"constant_velocity":
-        {...}, "no_mode_latent": {...} or None}`` with the same metric keys.
+        ``"num_modes"``, ``"autoregressive"``, ``"ranking"``, and ``"baselines":
+        {"constant_velocity": {...}, "no_mode_latent": {...} or None}`` with the same
+        metric keys.
 
     Raises:
         FileNotFoundError: no checkpoint given and none shipped.
@@ -232,9 +240,11 @@ def eval_report(
     kw = {"batch_size": batch_size, "max_batches": max_batches, "progress": progress}
     k = num_modes or model.cfg.num_modes
     report: dict[str, Any] = evaluate(
-        model, data_dirs, num_modes=k, autoregressive=autoregressive, **kw
+        model, data_dirs, num_modes=k, autoregressive=autoregressive, ranking=ranking, **kw
     )
-    report.update({"checkpoint": name, "num_modes": k, "autoregressive": autoregressive})
+    report.update(
+        {"checkpoint": name, "num_modes": k, "autoregressive": autoregressive, "ranking": ranking}
+    )
     # on the same (padded) windows as the model, so the numbers compare
     cv = evaluate_predictor(
         constant_velocity,
@@ -321,6 +331,12 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baseline-ckpt", type=Path, default=None, help="a no-mode model")
     p.add_argument("--modes", type=int, default=None, help="K (default: the model's)")
     p.add_argument("--autoregressive", action="store_true", help="autoregressive decoder")
+    p.add_argument(
+        "--ranking",
+        choices=RANKINGS,
+        default="scorer",
+        help="rank the K modes by the joint scorer (the paper's) or by the factor marginals",
+    )
     p.add_argument("--batch-size", type=int, default=DEFAULT_BATCH)
     p.add_argument("--max-batches", type=int, default=None, help="evaluate the first N")
     p.add_argument("--latency", action="store_true", help="also time one prediction call")
@@ -351,6 +367,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         autoregressive=args.autoregressive,
         progress=not args.quiet,
         latency=args.latency,
+        ranking=args.ranking,
     )
     report = _clean(report)
     if args.json:
@@ -360,7 +377,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     cols = [("ctt", report), ("const-vel", base["constant_velocity"])]
     if base["no_mode_latent"] is not None:
         cols.append(("no-mode", base["no_mode_latent"]))
-    print(f"checkpoint {report['checkpoint']}  K={report['num_modes']}")
+    print(f"checkpoint {report['checkpoint']}  K={report['num_modes']}  ranking={args.ranking}")
     print(f"{'metric':<16}" + "".join(f"{c:>12}" for c, _ in cols))
     for key in METRIC_KEYS:
         cells = []

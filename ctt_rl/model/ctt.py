@@ -37,9 +37,14 @@ from ctt_rl.model.types import Prediction
 from ctt_rl.modes import Homotopy, final_lane_mode, homotopy, label_scene_modes
 from ctt_rl.scene import LaneRelation, SceneBatch
 
-__all__ = ["CTT", "Encoded", "Candidates"]
+__all__ = ["CTT", "Encoded", "Candidates", "RANKINGS"]
 
 NEG = -1e9
+
+RANKINGS = ("scorer", "marginal")
+"""How :meth:`CTT.predict` ranks its ``K`` candidate scene modes: ``"scorer"`` by the
+energy-based joint scorer ``g(SM)`` (the paper's, the default), ``"marginal"`` by the sum
+of the factors' marginal log-probabilities (the importance sampler's own order)."""
 
 
 @dataclass
@@ -936,6 +941,7 @@ class CTT(nn.Module):
         autoregressive: bool = False,
         chunk: int = 10,
         encoded: Encoded | None = None,
+        ranking: str = "scorer",
     ) -> Prediction:
         """``K`` scene modes, their probabilities and everyone's decoded futures.
 
@@ -951,17 +957,28 @@ class CTT(nn.Module):
             chunk: modes decoded at once (memory).
             encoded: ``self.encode(batch)`` when the caller already has it (the
                 environment encodes once per decision for the observation and reuses it).
+            ranking: one of :data:`RANKINGS`, what ``log_prob`` (and so ``ml_index``)
+                comes from; the candidates and their decodes do not depend on it.
 
         Returns:
             :class:`~ctt_rl.model.types.Prediction`.
+
+        Raises:
+            ValueError: an unknown ``ranking``, or ``"marginal"`` for the no-mode
+                baseline (it has no factor marginals of its own).
         """
+        if ranking not in RANKINGS:
+            raise ValueError(f"ranking must be one of {RANKINGS}, got {ranking!r}")
         k = num_modes or self.cfg.num_modes
         enc = self.encode(batch) if encoded is None else encoded
         b, n = enc.valid_now.shape
         if self.cfg.mode_supervision:
             cond = self._check_condition(batch, enc, condition)
             cand = self.sample_modes(batch, enc, k, condition=cond)
-            g = self.score_modes(batch, enc, cand)
+            if ranking == "scorer":
+                g = self.score_modes(batch, enc, cand)
+            else:
+                g = cand.marginal_logp.masked_fill(~cand.valid, NEG)
             logp = g.log_softmax(-1).masked_fill(~cand.valid, -math.inf)
             parts = [
                 self.decode(
@@ -987,6 +1004,8 @@ class CTT(nn.Module):
             )
         if condition is not None:
             raise ValueError("the no-mode baseline cannot be conditioned on scene modes")
+        if ranking != "scorer":
+            raise ValueError("the no-mode baseline ranks its codes by its own head only")
         k = min(k, self.cfg.num_modes)
         lat = self.latent[None, :k].expand(b, -1, -1)
         dec = self.decode(batch, enc, None, None, latent=lat, autoregressive=autoregressive)

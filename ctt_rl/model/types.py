@@ -19,8 +19,9 @@ class Prediction:
     Attributes:
         final_lane: ``(B, K, N)`` int64 final-lane factor of each mode, ``M`` = null.
         a2a: ``(B, K, N, N)`` int64 :class:`~ctt_rl.modes.Homotopy`, symmetric.
-        log_prob: ``(B, K)`` float32 log-probability of each mode (log-softmax of the
-            joint scorer over the ``K`` candidates; ``-inf`` where ``mode_valid`` is false).
+        log_prob: ``(B, K)`` float32 log-probability of each mode (log-softmax over the
+            ``K`` candidates of the joint scorer, or of the summed factor marginals with
+            ``predict(ranking="marginal")``; ``-inf`` where ``mode_valid`` is false).
         mode_valid: ``(B, K)`` bool, the candidate exists (fewer than ``K`` may exist).
         xy: ``(B, K, N, Tf, 2)`` float32 [m] decoded positions.
         heading: ``(B, K, N, Tf)`` float32 [rad].

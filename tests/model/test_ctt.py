@@ -173,6 +173,32 @@ def test_predict_pads_to_k_modes_when_few_combinations():
     assert len(modes) == TINY.values_per_factor  # the valid modes are distinct
 
 
+def test_marginal_ranking_reorders_only(model, batch):
+    # the same candidates and decodes; log_prob is the softmax of the summed factor
+    # marginals, so the most likely mode is every factor's argmax (the sampler's base)
+    with torch.no_grad():
+        ps = model.predict(batch)
+        pm = model.predict(batch, ranking="marginal")
+        cand = model.sample_modes(batch, model.encode(batch), K)
+    for f in ("final_lane", "a2a", "mode_valid", "xy", "speed"):
+        assert torch.equal(getattr(ps, f), getattr(pm, f)), f
+    want = cand.marginal_logp.masked_fill(~cand.valid, -1e9).log_softmax(-1)
+    assert torch.allclose(pm.log_prob[pm.mode_valid], want[cand.valid])
+    assert torch.isinf(pm.log_prob[~pm.mode_valid]).all()
+    now = batch.agent_valid[:, :, batch.current]
+    ml = pm.ml_index
+    rows = torch.arange(batch.batch_size)
+    lane = pm.final_lane[rows, ml]
+    assert torch.equal(lane[now], pm.a2l_marginal.argmax(-1)[now])
+    pair = now[:, :, None] & now[:, None, :] & ~torch.eye(now.shape[1], dtype=torch.bool)
+    assert torch.equal(pm.a2a[rows, ml][pair], pm.a2a_marginal.argmax(-1)[pair])
+    with pytest.raises(ValueError, match="ranking must be one of"):
+        model.predict(batch, ranking="energy")
+    baseline = build(dataclasses.replace(TINY, mode_supervision=False)).eval()
+    with pytest.raises(ValueError, match="no-mode baseline"):
+        baseline.predict(batch, ranking="marginal")
+
+
 # ---------------------------------------------------------------------- 2. invariance
 def test_scenes_have_no_label_ties():
     """Precondition of the invariance test: every label wins by a clear margin."""

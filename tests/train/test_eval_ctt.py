@@ -108,6 +108,27 @@ def test_eval_ctt_without_baseline_and_autoregressive(data, ckpts) -> None:
     assert rc == 0 and "ml_ade" in out and "const-vel" in out
 
 
+def test_eval_ctt_marginal_ranking(data, ckpts) -> None:
+    # the ranking moves the most likely mode only: the candidates (so min-over-K and
+    # cover), and the baselines, are the same as under the scorer
+    ctt, nomode = ckpts
+    argv = ["eval-ctt", "--ckpt", str(ctt), "--data", str(data), "--json", "--quiet"]
+    argv += ["--baseline-ckpt", str(nomode), "--modes", "3"]
+    reports = {}
+    for ranking in ("scorer", "marginal"):
+        rc, out, err = run_cli(argv + ["--ranking", ranking])
+        assert rc == 0, err
+        reports[ranking] = json.loads(out)
+        assert reports[ranking]["ranking"] == ranking
+    s, m = reports["scorer"], reports["marginal"]
+    for key in ("min_ade", "min_fde", "sm_cover", "sm_cover_agent", "collision_all"):
+        assert m[key] == pytest.approx(s[key]), key
+    assert m["baselines"] == s["baselines"]
+    with pytest.raises(SystemExit) as exit_info:  # argparse: usage error, exit 2
+        run_cli(argv + ["--ranking", "energy"])
+    assert exit_info.value.code == 2
+
+
 def test_baseline_must_be_a_no_mode_model(data, ckpts) -> None:
     ctt, _ = ckpts
     argv = ["eval-ctt", "--ckpt", str(ctt), "--data", str(data), "--json", "--quiet"]
