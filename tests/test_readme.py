@@ -1,0 +1,59 @@
+"""The README's examples: its Python blocks run, and its ``ctt-rl`` commands parse.
+
+A renamed option or a changed API otherwise leaves the README wrong without a test
+failing. The commands are parsed by the real ``ctt-rl`` parser (nothing is run: most are
+hour-long jobs); the Python blocks are executed as they stand.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from ctt_rl.cli import build_parser
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def blocks(lang: str) -> list[str]:
+    """The README's fenced code blocks of one language, in order."""
+    return re.findall(rf"^```{lang}\n(.*?)^```", README.read_text(), re.S | re.M)
+
+
+def commands() -> list[str]:
+    """Every ``ctt-rl`` command line of the shell blocks (continuations joined)."""
+    out = []
+    for block in blocks("sh"):
+        for line in block.replace("\\\n", " ").splitlines():
+            line = line.split("#", 1)[0].strip()
+            if line.startswith("ctt-rl "):
+                out.append(line)
+    return out
+
+
+def test_readme_has_examples() -> None:
+    assert len(blocks("python")) >= 1
+    assert len(commands()) >= 15
+
+
+@pytest.mark.parametrize("line", commands())
+def test_readme_command_parses(line: str) -> None:
+    argv = shlex.split(line)[1:]
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # argparse: an unknown option or a bad value
+        pytest.fail(f"README command does not parse (exit {e.code}): {line}")
+    assert args.command == argv[0]
+
+
+@pytest.mark.parametrize("index", range(len(blocks("python"))))
+def test_readme_python_block_runs(index: int) -> None:
+    code = blocks("python")[index]
+    namespace: dict = {"__name__": "readme"}
+    exec(compile(code, f"README.md python block {index}", "exec"), namespace)
+    env = namespace.get("env")
+    if env is not None:
+        env.close()
