@@ -461,6 +461,8 @@ class CTT(nn.Module):
             cand_l = torch.cat([g_l[:, None], cand_l], 1)[:, :k]
             cand_h = torch.cat([g_h[:, None], cand_h], 1)[:, :k]
             g_lp = (lp_l.gather(-1, g_l[..., None])[..., 0] * enc.valid_now).sum(-1)
+            g_ph = pair_lp.gather(-1, g_h[:, iu, ju][..., None])[..., 0]  # (B, P)
+            g_lp = g_lp + (g_ph * pv[:, 0]).sum(-1)
             cand_lp = torch.cat([g_lp[:, None], cand_lp], 1)[:, :k]
             cvalid = torch.cat([torch.ones_like(cvalid[:, :1]), cvalid], 1)[:, :k]
         return Candidates(cand_l, cand_h, cvalid, cand_lp)

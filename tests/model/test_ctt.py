@@ -390,7 +390,27 @@ def test_training_candidates_put_ground_truth_first():
                         cand.a2a[bi, i], gh[bi]
                     )
                     assert not same, "a sample repeats the ground truth"
+        if not diverse:  # every row's marginal_logp, the ground truth's too, sums all factors
+            assert torch.allclose(cand.marginal_logp, _summed_marginals(enc, cand), atol=1e-4)
     assert gl[1, 2] == b.num_lanes  # the off-lane agent's ground truth is the null lane
+
+
+def _summed_marginals(enc, cand) -> torch.Tensor:
+    """``(B, K)``: each candidate's lane and (i < j) homotopy log-marginals, valid agents."""
+    lp_l = enc.a2l_logits.log_softmax(-1)
+    lp_h = enc.a2a_logits.log_softmax(-1)
+    b, k, n = cand.final_lane.shape
+    out = torch.zeros(b, k)
+    for bi in range(b):
+        for c in range(k):
+            for i in range(n):
+                if not enc.valid_now[bi, i]:
+                    continue
+                out[bi, c] += lp_l[bi, i, cand.final_lane[bi, c, i]]
+                for j in range(i + 1, n):
+                    if enc.valid_now[bi, j]:
+                        out[bi, c] += lp_h[bi, i, j, cand.a2a[bi, c, i, j]]
+    return out
 
 
 # ------------------------------------------------------------------------ 5. gradients
