@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
+import warnings
 from pathlib import Path
 
 import pytest
@@ -104,10 +106,22 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     assert meta["scenario_revision"] == 2
     assert "| merge/trajectory_ppo | PPO | 1 s2 |" in (dest / "POLICY_CARD.md").read_text()
     assert meta["held_out"]["success_rate"] == trained["success_rate"]
-    model = load_policy("merge", "trajectory_ppo", dest)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # today's revisions: no warning
+        model = load_policy("merge", "trajectory_ppo", dest)
     assert model.n_steps == 8  # the benchmark's rollout length reached the algorithm
     with pytest.raises(KeyError, match="shipped: merge/trajectory_ppo"):
         load_policy("highway", "mode_ppo", dest)
+    # a policy of older merge starts still loads, with a warning naming both revisions
+    stale = json.loads((dest / "policies.json").read_text())
+    stale["merge/trajectory_ppo"]["scenario_revision"] = 1
+    stale_dir = tmp_path / "stale"
+    stale_dir.mkdir()
+    (stale_dir / "policies.json").write_text(json.dumps(stale))
+    name = Path(meta["file"]).name
+    shutil.copy(dest / name, stale_dir / name)
+    with pytest.warns(UserWarning, match="revision 1 of the merge starts.*at 2 and 1"):
+        load_policy("merge", "trajectory_ppo", stale_dir)
 
     # --quick's path: the shipped policy is evaluated, nothing is trained
     quick = BenchmarkConfig(
