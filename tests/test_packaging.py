@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -52,7 +53,7 @@ def test_shipped_checkpoint_loads_and_is_in_the_wheel(tmp_path):
 
 
 def test_every_shipped_policy_loads_and_acts_in_its_environment():
-    """The shipped policies exist for every scenario and fit today's observation space."""
+    """The shipped policies exist for every scenario, on today's revisions, and fit its spaces."""
     import gymnasium as gym
     import numpy as np
 
@@ -64,7 +65,9 @@ def test_every_shipped_policy_loads_and_acts_in_its_environment():
     for key, meta in sorted(shipped.items()):
         assert Path(meta["file"]).stat().st_size < 1_000_000, key
         assert meta["held_out"]["episodes"] >= 100 and meta["command"].startswith("ctt-rl ")
-        model = ctt_rl.load_policy(meta["scenario"], meta["planner"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # trained on today's scenario and action revisions
+            model = ctt_rl.load_policy(meta["scenario"], meta["planner"])
         env = gym.make(SCENARIO_IDS[meta["scenario"]], action_type=meta["action_type"])
         obs, _ = env.reset(seed=0)
         kw = {"action_masks": env.unwrapped.action_masks()} if meta["algo"] == "MaskablePPO" else {}
