@@ -1,4 +1,4 @@
-"""The README's examples: its Python blocks run, and its ``ctt-rl`` commands parse.
+"""The README's examples: its Python blocks run, and its (and docs/'s) ``ctt-rl`` commands parse.
 
 A renamed option or a changed API otherwise leaves the README wrong without a test
 failing. The commands are parsed by the real ``ctt-rl`` parser (nothing is run: most are
@@ -15,18 +15,23 @@ import pytest
 
 from ctt_rl.cli import build_parser
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+DOCS = sorted((ROOT / "docs").glob("*.md"))
 
 
-def blocks(lang: str) -> list[str]:
-    """The README's fenced code blocks of one language, in order."""
-    return re.findall(rf"^```{lang}\n(.*?)^```", README.read_text(), re.S | re.M)
+def blocks(lang: str, path: Path = README) -> list[str]:
+    """A markdown file's fenced code blocks of one language, in order."""
+    return re.findall(rf"^```{lang}\n(.*?)^```", path.read_text(), re.S | re.M)
 
 
 def commands() -> list[str]:
-    """Every ``ctt-rl`` command line of the shell blocks (continuations joined)."""
+    """Every ``ctt-rl`` command line of the README's and docs/'s shell blocks.
+
+    Continuation lines are joined and comments dropped.
+    """
     out = []
-    for block in blocks("sh"):
+    for block in (b for path in (README, *DOCS) for b in blocks("sh", path)):
         for line in block.replace("\\\n", " ").splitlines():
             line = line.split("#", 1)[0].strip()
             if line.startswith("ctt-rl "):
