@@ -88,9 +88,9 @@ def load_policy(scenario: str, planner: str, root: str | os.PathLike | None = No
     """Load the shipped ``planner`` policy (e.g. ``"mode_ppo"``) of ``scenario`` on CPU.
 
     Warns if the policy was trained on other revisions of the scenario's starts or of
-    its action type than the environment's today (``SCENARIO_REVISIONS``,
-    ``ENV_REVISIONS``): it still acts, but the results in its index entry were measured
-    on other episodes.
+    its action type than the environment's today
+    (:func:`~ctt_rl.envs.core.revision_record`): it still acts, but the results in its
+    index entry were measured on other episodes.
 
     Returns:
         The SB3 / sb3-contrib model (``predict`` works without an environment).
@@ -101,7 +101,7 @@ def load_policy(scenario: str, planner: str, root: str | os.PathLike | None = No
     import warnings
 
     from ctt_rl.agents.factory import algo_class
-    from ctt_rl.envs.core import ENV_REVISIONS, SCENARIO_REVISIONS
+    from ctt_rl.envs.core import revision_record
 
     policies = shipped_policies(root)
     key = f"{scenario}/{planner}"
@@ -109,14 +109,15 @@ def load_policy(scenario: str, planner: str, root: str | os.PathLike | None = No
         have = ", ".join(sorted(policies)) or "none"
         raise KeyError(f"no shipped policy {key!r}; shipped: {have}")
     meta = policies[key]
-    trained = (meta.get("scenario_revision", 1), meta.get("env_revision", 1))
-    today = (SCENARIO_REVISIONS[scenario], ENV_REVISIONS[meta["action_type"]])
+    today = revision_record(scenario, meta["action_type"])
+    trained = {k: meta.get(k, 1) for k in today}  # not recorded: revision 1
     if trained != today:
         warnings.warn(
-            f"shipped policy {key} was trained on revision {trained[0]} of the {scenario} "
-            f"starts and revision {trained[1]} of {meta['action_type']!r} actions; the "
-            f"environment is at {today[0]} and {today[1]}, so its recorded results do not "
-            "apply (re-ship it with `ctt-rl benchmark ... --ship`)",
+            f"shipped policy {key} was trained on revision {trained['scenario_revision']} "
+            f"of the {scenario} starts and revision {trained['env_revision']} of "
+            f"{meta['action_type']!r} actions; the environment is at "
+            f"{today['scenario_revision']} and {today['env_revision']}, so its recorded "
+            "results do not apply (re-ship it with `ctt-rl benchmark ... --ship`)",
             stacklevel=2,
         )
     return algo_class(meta["algo"]).load(meta["file"], device="cpu")

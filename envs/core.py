@@ -82,6 +82,7 @@ __all__ = [
     "EnvConfig",
     "InvalidActionError",
     "RewardWeights",
+    "revision_record",
     "revision_tag",
 ]
 
@@ -95,6 +96,19 @@ Revision 2 of ``control``: CTT-driven cars track their plan from the pose it was
 ``control`` step restarted the tracked path at the car's current pose, so between
 re-plans it ran back to plan points already passed and the plan's speed changes (a
 braking plan) were not followed."""
+
+
+def revision_record(scenario: str, action_type: str) -> dict[str, int]:
+    """Today's revisions of ``scenario`` × ``action_type``, as run and policy records keep them.
+
+    ``{"env_revision": ENV_REVISIONS[action_type], "scenario_revision":
+    SCENARIO_REVISIONS[scenario]}``: ``train-rl``'s ``run.json`` and the shipped-policy
+    index store these keys, and a record without one is at revision 1.
+    """
+    return {
+        "env_revision": ENV_REVISIONS[action_type],
+        "scenario_revision": SCENARIO_REVISIONS[scenario],
+    }
 
 
 def revision_tag(scenario: str, action_type: str) -> str:

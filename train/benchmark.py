@@ -51,8 +51,7 @@ from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES
 from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
 from ctt_rl.agents.prior import PRIOR_ENV
 from ctt_rl.data.dataset import atomic_write_bytes
-from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig, revision_tag
-from ctt_rl.envs.scenarios import SCENARIO_REVISIONS
+from ctt_rl.envs.core import EnvConfig, revision_record, revision_tag
 
 __all__ = ["PLANNERS", "PRIOR_PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
 
@@ -279,14 +278,14 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
                 f"{run} was trained for {info['steps']} decisions but this benchmark's "
                 f"budget is {cfg.budget}; choose another --out (a table mixes no budgets)"
             )
-        # runs from before a revision was recorded are at revision 1
-        for key, what, want in (
-            ("env_revision", f"{action_type!r} environment", ENV_REVISIONS[action_type]),
-            ("scenario_revision", f"{scenario!r} starts", SCENARIO_REVISIONS[scenario]),
-        ):
-            if info.get(key, 1) != want:
+        what = {
+            "env_revision": f"{action_type!r} environment",
+            "scenario_revision": f"{scenario!r} starts",
+        }
+        for key, want in revision_record(scenario, action_type).items():
+            if info.get(key, 1) != want:  # runs from before a revision was recorded: 1
                 raise ValueError(
-                    f"{run} was trained on revision {info.get(key, 1)} of the {what}, this "
+                    f"{run} was trained on revision {info.get(key, 1)} of the {what[key]}, this "
                     f"is revision {want}; choose another --out (its learning curve is stale)"
                 )
         _check_training(run, info, cfg, algo)

@@ -28,10 +28,9 @@ from tqdm.auto import tqdm
 from ctt_rl.agents.evaluate import evaluate, sb3_policy
 from ctt_rl.agents.factory import algo_class, make_model
 from ctt_rl.data.dataset import atomic_write_bytes
-from ctt_rl.envs.core import ENV_REVISIONS, EnvConfig
+from ctt_rl.envs.core import EnvConfig, revision_record
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
-from ctt_rl.envs.scenarios import SCENARIO_REVISIONS
 
 __all__ = ["main", "train_rl"]
 
@@ -153,7 +152,8 @@ def _drop_rows_after(path: Path, decisions: int) -> None:
 
 def _revisions(cfg: EnvConfig) -> dict[str, int]:
     """The environment revisions a run trains on (checked on ``--resume``)."""
-    return {"env": ENV_REVISIONS[cfg.action_type], "scenario": SCENARIO_REVISIONS[cfg.scenario]}
+    rec = revision_record(cfg.scenario, cfg.action_type)
+    return {k.removesuffix("_revision"): v for k, v in rec.items()}  # {"env", "scenario"}
 
 
 def save(model: Any, out: Path, cfg: EnvConfig) -> None:
@@ -315,7 +315,7 @@ def train_rl(
         "train_wall_s": wall,  # periodic held-out evaluations included
         "eval_wall_s": loop.eval_wall,  # ... which took this much of it
         "torch_threads": torch.get_num_threads(),
-        **{f"{k}_revision": v for k, v in _revisions(cfg).items()},
+        **revision_record(cfg.scenario, cfg.action_type),
     }
     _write_json(meta_path, meta)
     return {**meta, "eval": last}
