@@ -36,12 +36,16 @@ runs into the package with their budget, wall time and held-out result.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import fcntl
+import io
 import json
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -473,36 +477,95 @@ def _mean_rows(scenario: str, planner: str, runs: list[dict[str, Any]]) -> dict[
     return row
 
 
+class _Busy(Exception):
+    """Another benchmark process holds this run's lock (it is training or evaluating it)."""
+
+
+@contextlib.contextmanager
+def _run_lock(cfg: BenchmarkConfig, key: str, wait: bool) -> Iterator[None]:
+    """Hold ``OUT/locks/KEY.lock`` (``fcntl.flock``) while a run is built.
+
+    Two benchmark processes on one ``--out`` then split its runs between them instead of
+    training the same one twice; the lock goes with the process, so a killed run leaves
+    no stale lock behind.
+
+    Raises:
+        _Busy: if ``wait`` is false and another process holds the lock.
+    """
+    path = Path(cfg.out) / "locks" / f"{key}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            raise _Busy(key) from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]:
-    """Build (or complete) the benchmark table; returns ``{"rows": [...], "files": {...}}``."""
+    """Build (or complete) the benchmark table; returns ``{"rows": [...], "files": {...}}``.
+
+    Each run (a training seed with its evaluation, or a baseline's evaluation) is built
+    under a lock (:func:`_run_lock`): a run another process is building is put off and
+    waited for once everything free is done, so processes started on the same ``--out``
+    share the work and each ends with the whole table.
+    """
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     _check_settings(cfg)
-    rows: list[dict[str, Any]] = []
-    models: dict[tuple[str, str], str] = {}
     shipped: dict[str, dict[str, Any]] = {}
     if cfg.use_shipped:
         from ctt_rl.pretrained import shipped_policies
 
         shipped = shipped_policies(cfg.policies_dir)
+    # one unit per run: (scenario, planner, seed or None) -> its build function
+    units: dict[tuple[str, str], list[tuple[str, Any]]] = {}
     for scenario in cfg.scenarios:
         for planner in cfg.planners:
             kind = PLANNERS[planner][0]
             if kind == "anchor" and scenario != "highway":
                 continue
-            if progress:
-                print(f"[benchmark] {scenario} / {planner}", flush=True)
+            key = f"{scenario}_{planner}"
             if kind == "rl" and f"{scenario}/{planner}" in shipped:
-                runs = [_shipped_run(cfg, scenario, planner, shipped[f"{scenario}/{planner}"])]
-                models[(scenario, planner)] = runs[0]["model"]
+                meta = shipped[f"{scenario}/{planner}"]
+                todo = [(f"{key}_shipped", partial(_shipped_run, cfg, scenario, planner, meta))]
             elif kind == "rl":
-                runs = [_rl_run(cfg, scenario, planner, s) for s in range(cfg.seeds)]
-                models[(scenario, planner)] = runs[0]["model"]
+                todo = [
+                    (f"{key}_seed{s}", partial(_rl_run, cfg, scenario, planner, s))
+                    for s in range(cfg.seeds)
+                ]
             elif kind == "rule":
-                runs = [_rule_run(cfg, scenario, planner)]
+                todo = [(key, partial(_rule_run, cfg, scenario, planner))]
             else:
-                runs = [_anchor_run(cfg, s) for s in range(cfg.seeds)]
-            rows.append(_mean_rows(scenario, planner, runs))
+                todo = [(f"{key}_seed{s}", partial(_anchor_run, cfg, s)) for s in range(cfg.seeds)]
+            units[(scenario, planner)] = todo
+    done: dict[str, dict[str, Any]] = {}
+    for wait in (False, True):  # first every free run, then those other processes held
+        for todo in units.values():
+            for key, build in todo:
+                if key in done:
+                    continue
+                if progress:
+                    print(
+                        f"[benchmark] {key}" + (" (waiting for its lock)" if wait else ""),
+                        flush=True,
+                    )
+                try:
+                    with _run_lock(cfg, key, wait):
+                        done[key] = build()
+                except _Busy:
+                    if progress:
+                        print(f"[benchmark] {key}: another process builds it, later", flush=True)
+    rows: list[dict[str, Any]] = []
+    models: dict[tuple[str, str], str] = {}
+    for (scenario, planner), todo in units.items():
+        runs = [done[key] for key, _ in todo]
+        if "model" in runs[0] and PLANNERS[planner][0] == "rl":
+            models[(scenario, planner)] = runs[0]["model"]
+        rows.append(_mean_rows(scenario, planner, runs))
     files = _write_outputs(cfg, rows, models)
     return {"rows": rows, "files": files}
 
@@ -511,11 +574,13 @@ def _write_outputs(
     cfg: BenchmarkConfig, rows: list[dict[str, Any]], models: dict[tuple[str, str], str]
 ) -> dict[str, Any]:
     out = Path(cfg.out)
-    with open(out / "benchmark.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(ROW_KEYS))
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k) for k in ROW_KEYS})
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=list(ROW_KEYS))
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: r.get(k) for k in ROW_KEYS})
+    # whole files at once: another process on the same --out may write them too
+    atomic_write_bytes(out / "benchmark.csv", buf.getvalue().encode())
 
     def fmt(v: Any) -> str:
         if v is None:
@@ -526,7 +591,7 @@ def _write_outputs(
 
     md = ["| " + " | ".join(ROW_KEYS) + " |", "|" + "---|" * len(ROW_KEYS)]
     md += ["| " + " | ".join(fmt(r.get(k)) for k in ROW_KEYS) + " |" for r in rows]
-    (out / "benchmark.md").write_text("\n".join(md) + "\n")
+    atomic_write_bytes(out / "benchmark.md", ("\n".join(md) + "\n").encode())
     files: dict[str, Any] = {"csv": str(out / "benchmark.csv"), "md": str(out / "benchmark.md")}
     files["curves"] = _curves(cfg)
     if cfg.gifs:
@@ -585,20 +650,19 @@ def _gifs(cfg: BenchmarkConfig, models: dict[tuple[str, str], str]) -> list[str]
                 continue
             # the env revision in the name: a cached GIF of an older transition is stale
             path = gif_dir / f"{scenario}_{planner}_{revision_tag(scenario, action_type)}.gif"
-            if path.is_file():
-                paths.append(str(path))
-                continue
-            policy = models[(scenario, planner)] if kind == "rl" else planner
-            render_episode(
-                SCENARIO_IDS[scenario],
-                policy,
-                path,
-                seed=10_000,
-                algo=algo or "PPO",
-                action_type=action_type,
-                traffic=cfg.traffic,
-                **_env_kwargs(cfg, planner),
-            )
+            with _run_lock(cfg, f"gif_{path.stem}", wait=True):
+                if not path.is_file():
+                    policy = models[(scenario, planner)] if kind == "rl" else planner
+                    render_episode(
+                        SCENARIO_IDS[scenario],
+                        policy,
+                        path,
+                        seed=10_000,
+                        algo=algo or "PPO",
+                        action_type=action_type,
+                        traffic=cfg.traffic,
+                        **_env_kwargs(cfg, planner),
+                    )
             paths.append(str(path))
     return paths
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import threading
+import time
 import warnings
 from pathlib import Path
 
@@ -12,7 +14,7 @@ import pytest
 import torch
 
 from ctt_rl.envs.core import ENV_REVISIONS
-from ctt_rl.train.benchmark import BenchmarkConfig, run_benchmark
+from ctt_rl.train.benchmark import BenchmarkConfig, _Busy, run_benchmark
 
 torch.set_num_threads(1)
 
@@ -265,3 +267,35 @@ def test_settings_from_before_num_envs_was_recorded_take_the_invocations(tmp_pat
     assert json.loads((out / SETTINGS).read_text())["num_envs"] == 2
     with pytest.raises(ValueError, match="choose another --out"):
         _check_settings(tiny(out, num_envs=8))
+
+
+def test_processes_on_one_out_dir_share_the_runs_and_wait_for_each_other(tmp_path: Path) -> None:
+    from ctt_rl.train.benchmark import _eval_file, _rule_run, _run_lock
+
+    cfg = tiny(tmp_path / "bm", scenarios=("highway",), planners=("idm", "constant_speed"))
+    cfg = dataclasses.replace(cfg, gifs=False)
+    out = Path(cfg.out) / "runs/highway"
+    got: list[dict] = []
+    # "another process" holds constant_speed's run: the benchmark does idm first, then waits
+    with _run_lock(cfg, "highway_constant_speed", wait=False):
+        worker = threading.Thread(target=lambda: got.append(run_benchmark(cfg, progress=False)))
+        worker.start()
+        mine = _rule_run(cfg, "highway", "constant_speed")
+        idm_eval = out / "idm" / _eval_file(cfg, "highway", "control")
+        for _ in range(600):
+            if idm_eval.is_file():
+                break
+            time.sleep(0.5)
+        assert idm_eval.is_file() and worker.is_alive()
+        with pytest.raises(_Busy):  # the lock is the other process's while it holds it
+            with _run_lock(cfg, "highway_constant_speed", wait=False):
+                pass
+    cached = out / "constant_speed" / _eval_file(cfg, "highway", "trajectory")
+    stamp = cached.stat().st_mtime
+    worker.join(timeout=600)
+    rows = {r["planner"]: r for r in got[0]["rows"]}
+    # the waiting benchmark took the other process's result instead of evaluating again
+    assert rows["constant_speed"]["success_rate"] == mine["success_rate"]
+    assert rows["constant_speed"]["progress_m"] == mine["progress_m"]
+    assert cached.stat().st_mtime == stamp
+    assert [r["planner"] for r in got[0]["rows"]] == ["idm", "constant_speed"]
