@@ -55,7 +55,7 @@ from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES
 from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
 from ctt_rl.agents.prior import PRIOR_ENV
 from ctt_rl.data.dataset import atomic_write_bytes
-from ctt_rl.envs.core import EnvConfig, revision_record, revision_tag
+from ctt_rl.envs.core import TRAFFIC_POLICIES, EnvConfig, revision_record, revision_tag
 
 __all__ = ["PLANNERS", "PRIOR_PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
 
@@ -795,17 +795,78 @@ def _write_card(path: Path, index: dict[str, dict[str, Any]]) -> None:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl benchmark``."""
     d = BenchmarkConfig
-    p.add_argument("--out", type=Path, default=Path("out/benchmark"))
-    p.add_argument("--scenarios", nargs="+", default=list(d.scenarios))
-    p.add_argument("--planners", nargs="+", default=list(d.planners))
-    p.add_argument("--seeds", type=int, default=d.seeds)
-    p.add_argument("--budget", type=int, default=d.budget, help="training decisions per run")
-    p.add_argument("--episodes", type=int, default=d.episodes)
-    p.add_argument("--eval-every", type=int, default=d.eval_every)
-    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
-    p.add_argument("--num-envs", type=int, default=d.num_envs)
-    p.add_argument("--traffic", default=d.traffic)
-    p.add_argument("--anchor-steps", type=int, default=d.anchor_steps)
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out/benchmark"),
+        help="directory of the table and its run cache; rerunning fills in what is missing, "
+        "and processes started on the same one share its runs (default: %(default)s)",
+    )
+    p.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=list(d.scenarios),
+        choices=list(SCENARIO_IDS),
+        metavar="SCENARIO",
+        help=f"any of {', '.join(SCENARIO_IDS)} (default: all)",
+    )
+    p.add_argument(
+        "--planners",
+        nargs="+",
+        default=list(d.planners),
+        choices=list(PLANNERS),
+        metavar="PLANNER",
+        help=f"any of {', '.join(PLANNERS)} (default: all)",
+    )
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=d.seeds,
+        help="training seeds per RL planner, 0 .. SEEDS-1 (default: %(default)s)",
+    )
+    p.add_argument(
+        "--budget",
+        type=int,
+        default=d.budget,
+        help="training decisions per run (default: %(default)s)",
+    )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=d.episodes,
+        help="held-out evaluation episodes per run, seeds 10 000 on (default: %(default)s)",
+    )
+    p.add_argument(
+        "--eval-every",
+        type=int,
+        default=d.eval_every,
+        help="decisions between the periodic evaluations of the learning curves "
+        "(default: %(default)s)",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=d.eval_episodes,
+        help="episodes of each periodic evaluation (default: %(default)s)",
+    )
+    p.add_argument(
+        "--num-envs",
+        type=int,
+        default=d.num_envs,
+        help="scenes per batch, in training and evaluation (default: %(default)s)",
+    )
+    p.add_argument(
+        "--traffic",
+        default=d.traffic,
+        choices=TRAFFIC_POLICIES,
+        help="traffic policy of our environments (default: %(default)s)",
+    )
+    p.add_argument(
+        "--anchor-steps",
+        type=int,
+        default=d.anchor_steps,
+        help="training steps of highway-env's DQN recipe (default: %(default)s)",
+    )
     p.add_argument("--n-steps", type=int, default=None, help="PPO rollout length per scene")
     p.add_argument(
         "--env",
@@ -815,14 +876,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="an EnvConfig field for every environment, e.g. follow_guard=traffic (repeatable; "
         "an --out directory keeps the setting it was built with)",
     )
-    p.add_argument("--no-gifs", action="store_true")
+    p.add_argument("--no-gifs", action="store_true", help="write no GIF of an episode per planner")
     p.add_argument("--quick", action="store_true", help="a reduced run of a few minutes")
     p.add_argument(
         "--ship",
         action="store_true",
         help=f"copy the finished {' / '.join(SHIP)} policies into the package (ctt_rl/policies)",
     )
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help='print {"rows": [...]} as one JSON object')
 
 
 QUICK = {

@@ -299,3 +299,17 @@ def test_processes_on_one_out_dir_share_the_runs_and_wait_for_each_other(tmp_pat
     assert rows["constant_speed"]["progress_m"] == mine["progress_m"]
     assert cached.stat().st_mtime == stamp
     assert [r["planner"] for r in got[0]["rows"]] == ["idm", "constant_speed"]
+
+
+def test_unknown_planner_scenario_or_traffic_is_a_usage_error_naming_the_valid_ones(capsys) -> None:
+    from ctt_rl.train.benchmark import main
+
+    for argv, valid in (
+        (["--planners", "mode_ppo", "modeppo"], "trajectory_sac"),
+        (["--scenarios", "ringroad"], "roundabout"),
+        (["--traffic", "sumo"], "replay"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert valid in capsys.readouterr().err
