@@ -9,7 +9,10 @@ first reaches 80 % / 90 %, from the periodic evaluations; ``null`` if never).
 
 Every finished training run (``OUT/runs/SCENARIO/PLANNER/seedS/``) and every evaluation
 (``.../eval_E.json``) is cached, so the table can be built over several invocations;
-rerunning with the same settings only fills in what is missing.
+rerunning with the same settings only fills in what is missing. Each run is built under a
+lock (``OUT/locks/``), so several processes started on the same ``OUT`` split its runs
+between them (on a machine with the cores for it) and each ends with the whole table.
+Progress (one line per run as it starts and ends) goes to stderr.
 
 Outputs in ``OUT``: ``benchmark.csv``, ``benchmark.md``, ``curves_SCENARIO.png`` (held-out
 success against decisions) and ``gifs/SCENARIO_PLANNER_TAG.gif`` (one episode per
@@ -41,6 +44,7 @@ import csv
 import fcntl
 import io
 import json
+import sys
 import time
 import warnings
 from collections.abc import Iterator, Sequence
@@ -543,22 +547,30 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
                 todo = [(f"{key}_seed{s}", partial(_anchor_run, cfg, s)) for s in range(cfg.seeds)]
             units[(scenario, planner)] = todo
     done: dict[str, dict[str, Any]] = {}
+    total = sum(len(todo) for todo in units.values())
+
+    def say(msg: str) -> None:
+        if progress:  # stderr: ``--json`` keeps stdout for the rows
+            print(f"[benchmark {len(done)}/{total}] {msg}", file=sys.stderr, flush=True)
+
     for wait in (False, True):  # first every free run, then those other processes held
         for todo in units.values():
             for key, build in todo:
                 if key in done:
                     continue
-                if progress:
-                    print(
-                        f"[benchmark] {key}" + (" (waiting for its lock)" if wait else ""),
-                        flush=True,
-                    )
+                say(f"{key}: waiting for another process to finish it" if wait else key)
+                t0 = time.perf_counter()
                 try:
                     with _run_lock(cfg, key, wait):
                         done[key] = build()
                 except _Busy:
-                    if progress:
-                        print(f"[benchmark] {key}: another process builds it, later", flush=True)
+                    say(f"{key}: another process is building it; after the others")
+                    continue
+                r = done[key]
+                say(
+                    f"{key}: success {r['success_rate']:.2f}, collision {r['collision_rate']:.2f} "
+                    f"({time.perf_counter() - t0:.0f} s)"
+                )
     rows: list[dict[str, Any]] = []
     models: dict[tuple[str, str], str] = {}
     for (scenario, planner), todo in units.items():
@@ -930,10 +942,8 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
 def run_from_args(args: argparse.Namespace) -> int:
     """Run as parsed; print the rows (``--json``) or the markdown table."""
     cfg = config_from_args(args)
-    res = run_benchmark(cfg, progress=not args.json)
+    res = run_benchmark(cfg, progress=True)
     if args.ship:
-        import sys
-
         ship_policies(cfg, "ctt-rl " + " ".join(sys.argv[1:]))
     if args.json:
         print(json.dumps({"rows": res["rows"]}, default=float))

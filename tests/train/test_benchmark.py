@@ -313,3 +313,20 @@ def test_unknown_planner_scenario_or_traffic_is_a_usage_error_naming_the_valid_o
             main(argv)
         assert exc.value.code == 2
         assert valid in capsys.readouterr().err
+
+
+def test_json_flag_prints_only_the_rows_on_stdout_and_progress_on_stderr(
+    tmp_path: Path, capsys
+) -> None:
+    from ctt_rl.train.benchmark import ROW_KEYS, main
+
+    argv = ["--out", str(tmp_path / "bm"), "--scenarios", "highway", "--planners", "idm"]
+    argv += ["--episodes", "2", "--num-envs", "2", "--traffic", "idm", "--no-gifs", "--json"]
+    argv += ["--env", "num_agents=6", "--env", "episode_sec=3.0"]
+    assert main(argv) == 0
+    cap = capsys.readouterr()
+    rows = json.loads(cap.out)["rows"]
+    assert [(r["scenario"], r["planner"]) for r in rows] == [("highway", "idm")]
+    assert set(ROW_KEYS) <= set(rows[0])
+    assert "[benchmark 0/1] highway_idm" in cap.err
+    assert f"[benchmark 1/1] highway_idm: success {rows[0]['success_rate']:.2f}" in cap.err
