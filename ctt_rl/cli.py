@@ -22,6 +22,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from ctt_rl.argtypes import nonnegative_float, positive_float, positive_int
+
 __all__ = ["main", "build_parser"]
 
 
@@ -133,42 +135,86 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ctt-rl``."""
     from ctt_rl.data.highway import SCENARIOS
 
-    p = argparse.ArgumentParser(prog="ctt-rl", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(
+        prog="ctt-rl",
+        description="ctt-rl: the CTT traffic model, its driving environments and the planner "
+        "benchmark. `ctt-rl COMMAND --help` for a command's options; `ctt-rl demo` runs the "
+        "main job.",
+    )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     g = sub.add_parser("generate", help="simulate highway-env traffic logs into a dataset")
-    g.add_argument("--scenario", required=True, choices=SCENARIOS)
-    g.add_argument("--episodes", type=int, default=20)
-    g.add_argument("--out", required=True, type=Path)
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    g.add_argument("--episodes-per-shard", type=int, default=5)
-    g.add_argument("--duration", type=float, default=40.0, help="seconds per episode")
-    g.add_argument("--stride", type=float, default=1.0, help="seconds between windows")
+    g.add_argument("--scenario", required=True, choices=SCENARIOS, help="highway-env road")
+    g.add_argument(
+        "--episodes", type=positive_int, default=20, help="simulated episodes (default: 20)"
+    )
+    g.add_argument(
+        "--out", required=True, type=Path, help="dataset directory (resumes one it started)"
+    )
+    g.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default: 0)")
+    g.add_argument(
+        "--workers",
+        type=positive_int,
+        default=min(2, os.cpu_count() or 1),
+        help="processes (default: %(default)s)",
+    )
+    g.add_argument(
+        "--episodes-per-shard",
+        type=positive_int,
+        default=5,
+        help="episodes per shard file, the unit of resuming (default: 5)",
+    )
+    g.add_argument(
+        "--duration", type=positive_float, default=40.0, help="seconds per episode (default: 40)"
+    )
+    g.add_argument(
+        "--stride",
+        type=nonnegative_float,
+        default=1.0,
+        help="seconds between windows; 0: a window at every log step (default: 1)",
+    )
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     g.set_defaults(fn=_cmd_generate)
 
     i = sub.add_parser("import-commonroad", help="import CommonRoad XML files as a dataset")
-    i.add_argument("files", nargs="+")
-    i.add_argument("--out", required=True, type=Path)
-    i.add_argument("--stride", type=float, default=1.0, help="seconds between windows")
+    i.add_argument("files", nargs="+", help="CommonRoad scenario XML files")
+    i.add_argument("--out", required=True, type=Path, help="dataset directory")
     i.add_argument(
-        "--egos-per-time", type=int, default=1, help="windows per time, centred on different cars"
+        "--stride",
+        type=nonnegative_float,
+        default=1.0,
+        help="seconds between windows; 0: a window at every log step (default: 1)",
     )
-    i.add_argument("--quiet", action="store_true")
+    i.add_argument(
+        "--egos-per-time",
+        type=positive_int,
+        default=1,
+        help="windows per time, centred on different cars (default: 1)",
+    )
+    i.add_argument("--quiet", action="store_true", help="no progress bar")
     i.set_defaults(fn=_cmd_import)
 
     s = sub.add_parser("dataset-stats", help="scene-mode statistics of a dataset")
-    s.add_argument("dir", type=Path)
-    s.add_argument("--json", action="store_true")
-    s.add_argument("--radius", type=float, default=20.0, help="close-pair radius [m]")
+    s.add_argument("dir", type=Path, help="a dataset directory")
+    s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.add_argument(
+        "--radius", type=positive_float, default=20.0, help="close-pair radius [m] (default: 20)"
+    )
     s.set_defaults(fn=_cmd_stats)
 
     m = sub.add_parser("modes", help="label the scene modes of a CommonRoad file or dataset")
     m.add_argument("source", help="a CommonRoad XML file or a dataset directory")
-    m.add_argument("--json", action="store_true")
-    m.add_argument("--radius", type=float, default=20.0, help="close-pair radius [m]")
-    m.add_argument("--stride", type=float, default=1.0, help="seconds between windows")
+    m.add_argument("--json", action="store_true", help="print one JSON object")
+    m.add_argument(
+        "--radius", type=positive_float, default=20.0, help="close-pair radius [m] (default: 20)"
+    )
+    m.add_argument(
+        "--stride",
+        type=nonnegative_float,
+        default=1.0,
+        help="seconds between the windows cut from an XML file (a dataset keeps its own; "
+        "default: 1)",
+    )
     m.set_defaults(fn=_cmd_modes)
 
     from ctt_rl.train.demo import add_arguments as add_demo_arguments
@@ -222,7 +268,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.fn(args) or 0)
-    except (DatasetError, RecordingError, LanguageError, FileNotFoundError, ValueError) as e:
+    except (DatasetError, RecordingError, LanguageError, OSError, ValueError) as e:
+        # OSError: a missing file, an --out that is a file, no permission, a full disk
         print(f"ctt-rl {args.command}: error: {e}", file=sys.stderr)
         return 2
 

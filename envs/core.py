@@ -311,6 +311,8 @@ class EnvConfig:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"EnvConfig.{name} must be >= 1")
+        if self.episode_sec is not None and not self.episode_sec > 0:
+            raise ValueError(f"EnvConfig.episode_sec must be positive, got {self.episode_sec}")
         if self.infeasible not in ("raise", "replace"):
             raise ValueError(f"infeasible {self.infeasible!r}: choose 'raise' or 'replace'")
         if self.follow_guard not in FOLLOW_GUARDS:

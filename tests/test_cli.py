@@ -215,3 +215,78 @@ def test_import_commonroad_with_more_egos_and_a_shorter_stride(tmp_path: Path, c
     assert main(["import-commonroad", f, "--out", str(tmp_path / "b"), *args]) == 0
     many = json.loads(capsys.readouterr().out)["windows"]
     assert one >= 1 and many >= 5 * one
+
+
+# Bad values: (argv, the option the message names). Each is an argparse usage error
+# (exit 2) before any work starts or any folder is written.
+BAD_VALUES = [
+    (["generate", "--scenario", "merge", "--episodes", "0"], "--episodes"),
+    (["generate", "--scenario", "merge", "--duration", "-5"], "--duration"),
+    (["generate", "--scenario", "merge", "--workers", "-3"], "--workers"),
+    (["dataset-stats", "D", "--radius", "-5"], "--radius"),
+    (["eval-ctt", "--data", "D", "--modes", "-3"], "--modes"),
+    (["eval-ctt", "--data", "D", "--max-batches", "0"], "--max-batches"),
+    (["eval-ctt", "--data", "D", "--threads", "0"], "--threads"),
+    (["bench", "--seconds", "0"], "--seconds"),
+    (["bench", "--seconds", "nan"], "--seconds"),
+    (["train-ctt", "--data", "D", "--steps", "-1"], "--steps"),
+    (["train-ctt", "--data", "D", "--lr", "0"], "--lr"),
+    (["train-rl", "--env", "ctt_rl/Merge-v0", "--action-type", "mode", "--algo",
+      "MaskablePPO", "--steps", "-5"], "--steps"),
+    (["train-rl", "--env", "ctt_rl/Merge-v0", "--action-type", "mode", "--algo", "Foo",
+      "--steps", "5"], "--algo"),
+    (["render", "--env", "ctt_rl/Foo-v0"], "--env"),
+    (["render", "--env", "ctt_rl/Merge-v0", "--max-decisions", "-3"], "--max-decisions"),
+    (["benchmark", "--num-envs", "0"], "--num-envs"),
+    (["benchmark", "--n-steps", "x"], "--n-steps"),
+    (["demo", "--episodes", "0"], "--episodes"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("argv", "option"), BAD_VALUES, ids=lambda x: " ".join(x)[:60])
+def test_bad_values_are_usage_errors_naming_the_option(
+    argv: list[str], option: str, tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "out"
+    if argv[0] not in ("bench", "dataset-stats"):  # the commands that write an --out
+        argv = [*argv, "--out", str(out if argv[0] != "render" else out / "x.gif")]
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {option}" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_values_argparse_cannot_see_fail_before_anything_is_written(tmp_path: Path, capsys) -> None:
+    afile = tmp_path / "a_file"
+    afile.write_text("not a folder")
+    cases = [
+        # an --out that is a file: one line, not a FileExistsError traceback
+        (["generate", "--scenario", "merge", "--episodes", "1", "--out", str(afile)], "exists"),
+        # a network setting the config rejects
+        (["train-ctt", "--data", "D", "--out", str(tmp_path / "t"), "--heads", "0"], "heads"),
+        # an environment field with a bad value: before the --out is tied to it
+        (["benchmark", "--env", "follow_guard=bogus", "--out", str(tmp_path / "b")], "bogus"),
+        (["benchmark", "--env", "episode_sec=-1", "--out", str(tmp_path / "b")], "episode_sec"),
+        # a render target that is not a GIF, caught before the episode plays
+        (["render", "--env", "ctt_rl/Merge-v0", "--out", str(tmp_path)], ".gif"),
+    ]
+    for argv, needle in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert needle in err and "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "b").exists() and not (tmp_path / "t").exists()
+
+
+def test_a_file_that_is_no_checkpoint_is_named_in_one_line(tmp_path: Path, capsys) -> None:
+    from ctt_rl.model.checkpoint import CheckpointError, load_checkpoint
+
+    bad = tmp_path / "policy.zip"
+    import zipfile
+
+    with zipfile.ZipFile(bad, "w") as z:
+        z.writestr("data", "{}")
+    with pytest.raises(CheckpointError, match=r"not a ctt-rl-checkpoint checkpoint") as e:
+        load_checkpoint(bad)
+    assert "\n" not in str(e.value) and str(bad) in str(e.value)

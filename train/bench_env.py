@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ctt_rl.argtypes import positive_float, positive_int
 from ctt_rl.envs.memory import heap_trimming
 
 __all__ = ["bench", "ctt_call_flops", "highway_env_rate", "main", "our_rate", "soak"]
@@ -247,13 +248,31 @@ def soak(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl bench``."""
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--seconds", type=float, default=10.0, help="wall seconds per measurement")
-    p.add_argument("--scenario", default="highway")
-    p.add_argument("--no-profile", action="store_true")
+    from ctt_rl.envs.core import SCENARIO_SPECS
+
+    p.add_argument(
+        "--seconds",
+        type=positive_float,
+        default=10.0,
+        help="wall seconds per measurement (default: 10)",
+    )
+    p.add_argument(
+        "--scenario", default="highway", choices=list(SCENARIO_SPECS), help="(default: highway)"
+    )
+    p.add_argument(
+        "--no-profile", action="store_true", help="skip the torch.profiler table of a CTT step"
+    )
     p.add_argument("--soak", action="store_true", help="run the soak test instead")
-    p.add_argument("--soak-steps", type=int, default=100_000)
-    p.add_argument("--soak-envs", type=int, default=64)
-    p.add_argument("--threads", type=int, default=None, help="torch threads")
+    p.add_argument(
+        "--soak-steps",
+        type=positive_int,
+        default=100_000,
+        help="scene-steps of the soak (default: 100000)",
+    )
+    p.add_argument(
+        "--soak-envs", type=positive_int, default=64, help="scenes per batch in the soak"
+    )
+    p.add_argument("--threads", type=positive_int, default=None, help="torch threads")
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -58,6 +58,7 @@ import numpy as np
 from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES
 from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
 from ctt_rl.agents.prior import PRIOR_ENV
+from ctt_rl.argtypes import positive_int
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.core import TRAFFIC_POLICIES, EnvConfig, revision_record, revision_tag
 
@@ -160,8 +161,18 @@ class BenchmarkConfig:
         bad = [s for s in self.scenarios if s not in SCENARIO_IDS]
         if bad:
             raise ValueError(f"unknown scenario(s) {bad}; valid: {', '.join(SCENARIO_IDS)}")
-        if min(self.seeds, self.budget, self.episodes, self.eval_every) < 1:
-            raise ValueError("seeds, budget, episodes and eval_every must be >= 1")
+        counts = ("seeds", "budget", "episodes", "eval_every", "eval_episodes", "num_envs")
+        for name in (*counts, "anchor_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_steps is not None and self.n_steps < 1:
+            raise ValueError(f"n_steps must be >= 1, got {self.n_steps}")
+        # bad --env fields fail now, before settings.json ties the --out to them
+        for scenario in self.scenarios:
+            try:
+                EnvConfig(scenario=scenario, traffic=self.traffic, **dict(self.env_kwargs))
+            except TypeError as e:
+                raise ValueError(f"--env: {e}") from None
 
 
 def _eval_file(cfg: BenchmarkConfig, scenario: str, action_type: str) -> str:
@@ -832,38 +843,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--seeds",
-        type=int,
+        type=positive_int,
         default=d.seeds,
         help="training seeds per RL planner, 0 .. SEEDS-1 (default: %(default)s)",
     )
     p.add_argument(
         "--budget",
-        type=int,
+        type=positive_int,
         default=d.budget,
         help="training decisions per run (default: %(default)s)",
     )
     p.add_argument(
         "--episodes",
-        type=int,
+        type=positive_int,
         default=d.episodes,
         help="held-out evaluation episodes per run, seeds 10 000 on (default: %(default)s)",
     )
     p.add_argument(
         "--eval-every",
-        type=int,
+        type=positive_int,
         default=d.eval_every,
         help="decisions between the periodic evaluations of the learning curves "
         "(default: %(default)s)",
     )
     p.add_argument(
         "--eval-episodes",
-        type=int,
+        type=positive_int,
         default=d.eval_episodes,
         help="episodes of each periodic evaluation (default: %(default)s)",
     )
     p.add_argument(
         "--num-envs",
-        type=int,
+        type=positive_int,
         default=d.num_envs,
         help="scenes per batch, in training and evaluation (default: %(default)s)",
     )
@@ -875,11 +886,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--anchor-steps",
-        type=int,
+        type=positive_int,
         default=d.anchor_steps,
         help="training steps of highway-env's DQN recipe (default: %(default)s)",
     )
-    p.add_argument("--n-steps", type=int, default=None, help="PPO rollout length per scene")
+    p.add_argument(
+        "--n-steps",
+        type=positive_int,
+        default=None,
+        help="PPO rollout length per scene (default: the algorithm's, 128 for PPO)",
+    )
     p.add_argument(
         "--env",
         action="append",

@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from ctt_rl.argtypes import positive_int
+
 __all__ = ["add_arguments", "run_demo", "run_from_args"]
 
 PLANNERS = ("ctt_greedy", "random_mode", "constant_speed", "idm")
@@ -165,10 +167,21 @@ def run_demo(
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl demo``."""
-    p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--episodes", type=int, default=16, help="held-out episodes per planner")
-    p.add_argument("--seed", type=int, default=10_000)
-    p.add_argument("--gif-decisions", type=int, default=None, help="cut the GIF episode")
+    p.add_argument(
+        "--out", type=Path, default=Path("out/demo"), help="report directory (default: out/demo)"
+    )
+    p.add_argument(
+        "--episodes", type=positive_int, default=16, help="held-out episodes per planner"
+    )
+    p.add_argument(
+        "--seed", type=int, default=10_000, help="first held-out episode seed (default: 10000)"
+    )
+    p.add_argument(
+        "--gif-decisions",
+        type=positive_int,
+        default=None,
+        help="stop the GIF's episode after N decisions (default: play it to its end)",
+    )
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -14,7 +14,7 @@ into:
 
 It also reports the fit's mean distance over the decisions (median, 90th percentile and
 the share above 2 m). ``python -m ctt_rl.train.diagnose_plan_prior --scenario
-intersection --variants fitted exact --json``.
+intersection --variants fitted exact``.
 """
 
 from __future__ import annotations

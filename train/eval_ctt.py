@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
+from ctt_rl.argtypes import positive_int
 from ctt_rl.data.dataset import SceneDataset
 from ctt_rl.metrics import METRIC_KEYS, MetricAccumulator, constant_velocity
 from ctt_rl.model.ctt import CTT, RANKINGS
@@ -329,7 +330,7 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt", type=Path, default=None, help="default: the shipped checkpoint")
     p.add_argument("--data", nargs="+", required=True, help="dataset directories")
     p.add_argument("--baseline-ckpt", type=Path, default=None, help="a no-mode model")
-    p.add_argument("--modes", type=int, default=None, help="K (default: the model's)")
+    p.add_argument("--modes", type=positive_int, default=None, help="K (default: the model's)")
     p.add_argument("--autoregressive", action="store_true", help="autoregressive decoder")
     p.add_argument(
         "--ranking",
@@ -337,10 +338,17 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         default="scorer",
         help="rank the K modes by the joint scorer (the paper's) or by the factor marginals",
     )
-    p.add_argument("--batch-size", type=int, default=DEFAULT_BATCH)
-    p.add_argument("--max-batches", type=int, default=None, help="evaluate the first N")
+    p.add_argument(
+        "--batch-size",
+        type=positive_int,
+        default=DEFAULT_BATCH,
+        help="windows per model call (default: %(default)s)",
+    )
+    p.add_argument(
+        "--max-batches", type=positive_int, default=None, help="evaluate the first N batches"
+    )
     p.add_argument("--latency", action="store_true", help="also time one prediction call")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from ctt_rl.argtypes import positive_int
+
 __all__ = ["make_policy", "render_episode", "main"]
 
 POLICIES = ("random", "greedy", "idle")
@@ -124,6 +126,11 @@ def render_episode(
     from ctt_rl.agents.baselines import BASELINE_ENV
     from ctt_rl.envs.render import write_gif
 
+    if Path(out).suffix.lower() != ".gif" or Path(out).is_dir():
+        raise ValueError(f"--out {out}: give a .gif file path")  # before the episode plays
+    if max_decisions is not None and max_decisions < 1:
+        raise ValueError(f"max_decisions must be >= 1, got {max_decisions}")
+
     env_kwargs = {**BASELINE_ENV.get(policy, {}), **env_kwargs}
 
     env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
@@ -148,19 +155,32 @@ def render_episode(
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl render``."""
-    p.add_argument("--env", required=True, help="environment id, e.g. ctt_rl/Merge-v0")
-    p.add_argument("--policy", default="greedy", help=f"{', '.join(POLICIES)} or an SB3 .zip")
-    p.add_argument("--algo", default="PPO", help="SB3 class of a .zip policy")
-    p.add_argument("--action-type", default="mode")
-    p.add_argument("--traffic", default="ctt")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-decisions", type=int, default=None)
+    from ctt_rl.agents.baselines import BASELINES
+    from ctt_rl.envs.core import ACTION_TYPES, TRAFFIC_POLICIES
+    from ctt_rl.envs.registration import ENV_IDS
+
+    p.add_argument("--env", required=True, choices=sorted(ENV_IDS), help="environment id")
+    p.add_argument(
+        "--policy",
+        default="greedy",
+        help=f"{', '.join((*POLICIES, *BASELINES))} or an SB3 .zip (default: greedy)",
+    )
+    p.add_argument("--algo", default="PPO", help="SB3 class of a .zip policy (default: PPO)")
+    p.add_argument("--action-type", default="mode", choices=ACTION_TYPES, help="(default: mode)")
+    p.add_argument("--traffic", default="ctt", choices=TRAFFIC_POLICIES, help="(default: ctt)")
+    p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
+    p.add_argument(
+        "--max-decisions",
+        type=positive_int,
+        default=None,
+        help="stop the episode after N decisions (default: play it to its end)",
+    )
     p.add_argument(
         "--plan-prior",
         action="store_true",
         help="trajectory actions: observe the CTT's plan (for policies trained with it)",
     )
-    p.add_argument("--out", required=True, type=Path, help="GIF path")
+    p.add_argument("--out", required=True, type=Path, help="GIF path (.gif)")
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -51,6 +51,13 @@ import torch.distributed as dist
 from torch import nn
 from tqdm.auto import tqdm
 
+from ctt_rl.argtypes import (
+    attribute_docs,
+    nonnegative_float,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+)
 from ctt_rl.data.dataset import DatasetError, SceneDataset, atomic_write_bytes
 from ctt_rl.metrics import MetricAccumulator
 from ctt_rl.model.checkpoint import (
@@ -644,24 +651,63 @@ def _train(
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``ctt-rl train-ctt`` / ``python -m ctt_rl.train.train_ctt``."""
     d = TrainConfig
+    pos, nonneg = positive_int, nonnegative_int
     p.add_argument("--data", nargs="+", required=True, help="training dataset directories")
     p.add_argument("--val", nargs="+", default=[], help="validation dataset directories")
     p.add_argument("--out", required=True, type=Path, help="output directory")
-    p.add_argument("--steps", type=int, default=d.steps)
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch")
-    p.add_argument("--lr", type=float, default=d.lr)
-    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
-    p.add_argument("--warmup", type=int, default=d.warmup, help="warm-up steps")
+    p.add_argument(
+        "--steps", type=pos, default=d.steps, help="optimizer steps (default: %(default)s)"
+    )
+    p.add_argument(
+        "--batch-size", type=pos, default=d.batch_size, help="global batch (default: %(default)s)"
+    )
+    p.add_argument(
+        "--lr", type=positive_float, default=d.lr, help="peak learning rate (default: %(default)s)"
+    )
+    p.add_argument(
+        "--weight-decay",
+        type=nonnegative_float,
+        default=d.weight_decay,
+        help="AdamW weight decay (default: %(default)s)",
+    )
+    p.add_argument("--warmup", type=nonneg, default=d.warmup, help="warm-up steps")
     p.add_argument("--schedule", choices=("cosine", "constant"), default=d.schedule)
-    p.add_argument("--min-lr-ratio", type=float, default=d.min_lr_ratio)
-    p.add_argument("--grad-clip", type=float, default=d.grad_clip, help="0: no clipping")
+    p.add_argument(
+        "--min-lr-ratio",
+        type=nonnegative_float,
+        default=d.min_lr_ratio,
+        help="the cosine schedule's final learning rate over the peak (default: %(default)s)",
+    )
+    p.add_argument(
+        "--grad-clip", type=nonnegative_float, default=d.grad_clip, help="0: no clipping"
+    )
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--eval-every", type=int, default=d.eval_every)
-    p.add_argument("--ckpt-every", type=int, default=d.ckpt_every)
-    p.add_argument("--log-every", type=int, default=d.log_every)
-    p.add_argument("--val-batches", type=int, default=d.val_batches)
-    p.add_argument("--val-modes", type=int, default=None, help="default: --num-modes")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument(
+        "--eval-every",
+        type=pos,
+        default=d.eval_every,
+        help="steps between validations (default: %(default)s)",
+    )
+    p.add_argument(
+        "--ckpt-every",
+        type=pos,
+        default=d.ckpt_every,
+        help="steps between checkpoints (default: %(default)s)",
+    )
+    p.add_argument(
+        "--log-every",
+        type=pos,
+        default=d.log_every,
+        help="steps between TensorBoard scalars (default: %(default)s)",
+    )
+    p.add_argument(
+        "--val-batches",
+        type=pos,
+        default=d.val_batches,
+        help="validation batches per evaluation (default: %(default)s)",
+    )
+    p.add_argument("--val-modes", type=pos, default=None, help="default: --num-modes")
+    p.add_argument("--threads", type=pos, default=None, help="torch intra-op threads")
     p.add_argument("--device", choices=("cpu", "cuda"), default=d.device)
     p.add_argument("--resume", action="store_true", help="continue OUT/ckpt_last.pt")
     p.add_argument(
@@ -669,18 +715,34 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="warm-start from this checkpoint's weights (same model config); fresh optimizer",
     )
-    p.add_argument("--stop-after", type=int, default=None, help="stop (checkpointed) after N steps")
+    p.add_argument("--stop-after", type=pos, default=None, help="stop (checkpointed) after N steps")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("model (CTTConfig; defaults as there)")
+    docs = attribute_docs(CTTConfig)
     for f in dataclasses.fields(CTTConfig):
         dest = f"model_{f.name}"
+        what = docs.get(f.name, "").replace("``", "").replace("%", "%%")
         if isinstance(f.default, bool):
             if f.default:
                 flag = _BOOL_FLAGS.get(f.name, "--no-" + f.name.replace("_", "-"))
-                g.add_argument(flag, dest=dest, action="store_const", const=False, default=None)
+                g.add_argument(
+                    flag,
+                    dest=dest,
+                    action="store_const",
+                    const=False,
+                    default=None,
+                    help=f"sets {f.name}=False; {f.name}: {what}",
+                )
             else:
                 flag = "--" + f.name.replace("_", "-")
-                g.add_argument(flag, dest=dest, action="store_const", const=True, default=None)
+                g.add_argument(
+                    flag,
+                    dest=dest,
+                    action="store_const",
+                    const=True,
+                    default=None,
+                    help=what,
+                )
         else:
             g.add_argument(
                 "--" + f.name.replace("_", "-"),
@@ -688,7 +750,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
                 type=type(f.default),
                 default=None,
                 metavar=type(f.default).__name__.upper(),
-                help=f"default {f.default}",
+                help=f"{what} (default {f.default})",
             )
 
 

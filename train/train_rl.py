@@ -26,9 +26,10 @@ from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
 from ctt_rl.agents.evaluate import evaluate, sb3_policy
-from ctt_rl.agents.factory import algo_class, make_model
+from ctt_rl.agents.factory import ALGOS, algo_class, make_model
+from ctt_rl.argtypes import positive_int
 from ctt_rl.data.dataset import atomic_write_bytes
-from ctt_rl.envs.core import EnvConfig, revision_record
+from ctt_rl.envs.core import ACTION_TYPES, TRAFFIC_POLICIES, EnvConfig, revision_record
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
 
@@ -218,13 +219,23 @@ def train_rl(
     """
     if env_id not in ENV_IDS:
         raise ValueError(f"unknown env {env_id!r}; valid: {', '.join(ENV_IDS)}")
+    counts = {
+        "steps": steps,
+        "num_envs": num_envs,
+        "eval_every": eval_every,
+        "eval_episodes": eval_episodes,
+        "ckpt_every": ckpt_every,
+    }
+    for name, value in counts.items():
+        if value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    algo_class(algo)  # an unknown algorithm fails before anything is written
     out = Path(out)
     ckpt = out / MODEL
     if ckpt.exists() and not resume:
         raise ValueError(f"{out} holds a run ({MODEL}); pass --resume or choose another --out")
     if resume and not ckpt.exists():
         raise FileNotFoundError(f"{ckpt}: nothing to resume")
-    out.mkdir(parents=True, exist_ok=True)
     kw = {"action_type": action_type, "traffic": traffic, **(env_kwargs or {})}
     if action_type == "mode" and algo != "MaskablePPO":
         # an unmasked policy draws masked modes: the env plays a feasible one instead
@@ -235,7 +246,8 @@ def train_rl(
         for key, value in PRIOR_ENV.get(action_type, {}).items():
             if kw.setdefault(key, value) != value:
                 raise ValueError(f"prior_logits on {action_type} actions needs {key}={value}")
-    cfg = EnvConfig(scenario=ENV_IDS[env_id], **kw)
+    cfg = EnvConfig(scenario=ENV_IDS[env_id], **kw)  # bad fields fail here, before mkdir
+    out.mkdir(parents=True, exist_ok=True)
     venv = CTTVecEnv(num_envs=num_envs, seed=seed, scenario=cfg.scenario, **kw)
     meta_path = out / "run.json"
     wall_before = eval_wall_before = 0.0
@@ -323,21 +335,40 @@ def train_rl(
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl train-rl``."""
-    p.add_argument("--env", required=True, choices=sorted(ENV_IDS))
-    p.add_argument("--action-type", required=True)
-    p.add_argument("--algo", required=True)
-    p.add_argument("--steps", type=int, required=True, help="decisions in total")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--traffic", default="ctt")
-    p.add_argument("--num-envs", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--eval-every", type=int, default=2000)
-    p.add_argument("--eval-episodes", type=int, default=20)
-    p.add_argument("--ckpt-every", type=int, default=2000)
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--n-steps", type=int, default=None, help="PPO rollout length per env")
+    p.add_argument("--env", required=True, choices=sorted(ENV_IDS), help="environment id")
+    p.add_argument(
+        "--action-type",
+        required=True,
+        choices=ACTION_TYPES,
+        help="the ego's action space (each algorithm supports some: agents.factory.ALGOS)",
+    )
+    p.add_argument("--algo", required=True, choices=list(ALGOS), help="SB3 algorithm")
+    p.add_argument("--steps", type=positive_int, required=True, help="decisions in total")
+    p.add_argument("--out", required=True, type=Path, help="run directory")
+    p.add_argument(
+        "--traffic", default="ctt", choices=TRAFFIC_POLICIES, help="traffic (default: ctt)"
+    )
+    p.add_argument("--num-envs", type=positive_int, default=4, help="scenes per batch (default: 4)")
+    p.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
+    p.add_argument(
+        "--eval-every",
+        type=positive_int,
+        default=2000,
+        help="decisions between held-out evaluations (default: 2000)",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=positive_int,
+        default=20,
+        help="episodes per held-out evaluation (default: 20)",
+    )
+    p.add_argument(
+        "--ckpt-every", type=positive_int, default=2000, help="decisions between checkpoints"
+    )
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
+    p.add_argument("--n-steps", type=positive_int, default=None, help="PPO rollout length per env")
     p.add_argument(
         "--prior-logits",
         action="store_true",

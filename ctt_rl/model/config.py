@@ -73,11 +73,30 @@ class CTTConfig:
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.d_model % self.heads or self.d_edge < 1:
-            raise ValueError("d_model must be a multiple of heads; d_edge >= 1")
-        for name in ("enc_blocks", "refine_rounds", "dec_stride", "num_modes", "train_modes"):
+        for name in (
+            "d_model",
+            "d_edge",
+            "heads",
+            "enc_blocks",
+            "refine_rounds",
+            "dec_stride",
+            "dec_lanes",
+            "num_modes",
+            "train_modes",
+        ):
             if getattr(self, name) < 1:
-                raise ValueError(f"CTTConfig.{name} must be >= 1")
+                raise ValueError(f"CTTConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("scorer_rounds", "dec_layers", "decode_train_modes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"CTTConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.d_model % self.heads:
+            raise ValueError(f"d_model ({self.d_model}) must be a multiple of heads ({self.heads})")
+        weights = [f.name for f in dataclasses.fields(self) if f.name.startswith("w_")]
+        for name in (*weights, "dropout"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"CTTConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.dropout >= 1:
+            raise ValueError(f"CTTConfig.dropout must be < 1, got {self.dropout}")
         if not 1 <= self.values_per_factor or self.free_factors < 0:
             raise ValueError("values_per_factor >= 1 and free_factors >= 0")
 
