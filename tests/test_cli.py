@@ -226,7 +226,7 @@ BAD_VALUES = [
     (["dataset-stats", "D", "--radius", "-5"], "--radius"),
     (["eval-ctt", "--data", "D", "--modes", "-3"], "--modes"),
     (["eval-ctt", "--data", "D", "--max-batches", "0"], "--max-batches"),
-    (["eval-ctt", "--data", "D", "--threads", "0"], "--threads"),
+    (["eval-ctt", "--data", "D", "--threads", "-1"], "--threads"),
     (["bench", "--seconds", "0"], "--seconds"),
     (["bench", "--seconds", "nan"], "--seconds"),
     (["train-ctt", "--data", "D", "--steps", "-1"], "--steps"),

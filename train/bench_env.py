@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ctt_rl.argtypes import positive_float, positive_int
+from ctt_rl.argtypes import nonnegative_int, positive_float, positive_int
 from ctt_rl.envs.memory import heap_trimming
 
 __all__ = ["bench", "ctt_call_flops", "highway_env_rate", "main", "our_rate", "soak"]
@@ -272,7 +272,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--soak-envs", type=positive_int, default=64, help="scenes per batch in the soak"
     )
-    p.add_argument("--threads", type=positive_int, default=None, help="torch threads")
+    p.add_argument(
+        "--threads",
+        type=nonnegative_int,
+        default=None,
+        help="torch threads (0 or unset: torch's default)",
+    )
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -44,7 +44,9 @@ import csv
 import fcntl
 import io
 import json
+import os
 import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Iterator, Sequence
@@ -167,12 +169,22 @@ class BenchmarkConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_steps is not None and self.n_steps < 1:
             raise ValueError(f"n_steps must be >= 1, got {self.n_steps}")
-        # bad --env fields fail now, before settings.json ties the --out to them
+        # each planner's environment, as it will be built: bad --env fields (or ones a
+        # planner's own fields clash with) fail now, before settings.json ties the --out
         for scenario in self.scenarios:
-            try:
-                EnvConfig(scenario=scenario, traffic=self.traffic, **dict(self.env_kwargs))
-            except TypeError as e:
-                raise ValueError(f"--env: {e}") from None
+            for planner in self.planners:
+                kind, action_type, _ = PLANNERS[planner]
+                if kind == "anchor":
+                    continue
+                try:
+                    EnvConfig(
+                        scenario=scenario,
+                        action_type=action_type,
+                        traffic=self.traffic,
+                        **_env_kwargs(self, planner),
+                    )
+                except (TypeError, ValueError) as e:
+                    raise ValueError(f"{planner} on {scenario}: {e}") from None
 
 
 def _eval_file(cfg: BenchmarkConfig, scenario: str, action_type: str) -> str:
@@ -521,7 +533,7 @@ def _run_lock(cfg: BenchmarkConfig, key: str, wait: bool) -> Iterator[None]:
 
 
 def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]:
-    """Build (or complete) the benchmark table; returns ``{"rows": [...], "files": {...}}``.
+    """Build (or complete) the benchmark table: ``{"rows": [...], "files": {...}, "table": md}``.
 
     Each run (a training seed with its evaluation, or a baseline's evaluation) is built
     under a lock (:func:`_run_lock`): a run another process is building is put off and
@@ -530,13 +542,14 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
     """
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    _check_settings(cfg)
+    with _run_lock(cfg, "settings", wait=True):  # two first starts: one writes, one checks
+        _check_settings(cfg)
     shipped: dict[str, dict[str, Any]] = {}
     if cfg.use_shipped:
         from ctt_rl.pretrained import shipped_policies
 
         shipped = shipped_policies(cfg.policies_dir)
-    # one unit per run: (scenario, planner, seed or None) -> its build function
+    # (scenario, planner) -> its runs, each (lock key, build function)
     units: dict[tuple[str, str], list[tuple[str, Any]]] = {}
     for scenario in cfg.scenarios:
         for planner in cfg.planners:
@@ -569,7 +582,7 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
             for key, build in todo:
                 if key in done:
                     continue
-                say(f"{key}: waiting for another process to finish it" if wait else key)
+                say(f"{key}: after the others (another process held it)" if wait else key)
                 t0 = time.perf_counter()
                 try:
                     with _run_lock(cfg, key, wait):
@@ -589,13 +602,14 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
         if "model" in runs[0] and PLANNERS[planner][0] == "rl":
             models[(scenario, planner)] = runs[0]["model"]
         rows.append(_mean_rows(scenario, planner, runs))
-    files = _write_outputs(cfg, rows, models)
-    return {"rows": rows, "files": files}
+    files, table = _write_outputs(cfg, rows, models)
+    # "table": this invocation's rows as markdown (benchmark.md may be another process's)
+    return {"rows": rows, "files": files, "table": table}
 
 
 def _write_outputs(
     cfg: BenchmarkConfig, rows: list[dict[str, Any]], models: dict[tuple[str, str], str]
-) -> dict[str, Any]:
+) -> tuple[dict[str, Any], str]:
     out = Path(cfg.out)
     buf = io.StringIO(newline="")
     w = csv.DictWriter(buf, fieldnames=list(ROW_KEYS))
@@ -614,12 +628,13 @@ def _write_outputs(
 
     md = ["| " + " | ".join(ROW_KEYS) + " |", "|" + "---|" * len(ROW_KEYS)]
     md += ["| " + " | ".join(fmt(r.get(k)) for k in ROW_KEYS) + " |" for r in rows]
-    atomic_write_bytes(out / "benchmark.md", ("\n".join(md) + "\n").encode())
+    table = "\n".join(md) + "\n"
+    atomic_write_bytes(out / "benchmark.md", table.encode())
     files: dict[str, Any] = {"csv": str(out / "benchmark.csv"), "md": str(out / "benchmark.md")}
     files["curves"] = _curves(cfg)
     if cfg.gifs:
         files["gifs"] = _gifs(cfg, models)
-    return files
+    return files, table
 
 
 def _curves(cfg: BenchmarkConfig) -> list[str]:
@@ -655,8 +670,10 @@ def _curves(cfg: BenchmarkConfig) -> list[str]:
             ax.legend()
         path = Path(cfg.out) / f"curves_{scenario}.png"
         fig.tight_layout()
-        fig.savefig(path, dpi=100)
+        png = io.BytesIO()
+        fig.savefig(png, format="png", dpi=100)
         plt.close(fig)
+        atomic_write_bytes(path, png.getvalue())
         paths.append(str(path))
     return paths
 
@@ -706,7 +723,9 @@ def _slim_copy(src: Path, dst: Path) -> None:
 
     import torch
 
-    tmp = dst.with_suffix(".tmp")
+    fd, name = tempfile.mkstemp(dir=dst.parent, suffix=".tmp")
+    os.close(fd)
+    tmp = Path(name)
     with zipfile.ZipFile(src) as zin, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zout:
         for item in zin.infolist():
             data = zin.read(item.filename)
@@ -744,6 +763,12 @@ def ship_policies(
 
     dest = Path(dest) if dest is not None else POLICIES_DIR
     dest.mkdir(parents=True, exist_ok=True)
+    with open(dest / ".ship.lock", "w") as lock:  # processes finishing together ship in turn
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _ship_locked(cfg, command, dest)
+
+
+def _ship_locked(cfg: BenchmarkConfig, command: str, dest: Path) -> dict[str, dict[str, Any]]:
     index_path = dest / "policies.json"
     index = json.loads(index_path.read_text()) if index_path.is_file() else {}
     for scenario in cfg.scenarios:
@@ -964,7 +989,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"rows": res["rows"]}, default=float))
     else:
-        print((Path(cfg.out) / "benchmark.md").read_text())
+        print(res["table"])
         print(f"files: {json.dumps(res['files'])}")
     return 0
 

@@ -29,7 +29,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from ctt_rl.argtypes import positive_int
+from ctt_rl.argtypes import nonnegative_int, positive_int
 from ctt_rl.data.dataset import SceneDataset
 from ctt_rl.metrics import METRIC_KEYS, MetricAccumulator, constant_velocity
 from ctt_rl.model.ctt import CTT, RANKINGS
@@ -348,7 +348,12 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         "--max-batches", type=positive_int, default=None, help="evaluate the first N batches"
     )
     p.add_argument("--latency", action="store_true", help="also time one prediction call")
-    p.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
+    p.add_argument(
+        "--threads",
+        type=nonnegative_int,
+        default=None,
+        help="torch intra-op threads (0 or unset: torch's default)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 

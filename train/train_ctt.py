@@ -670,7 +670,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         default=d.weight_decay,
         help="AdamW weight decay (default: %(default)s)",
     )
-    p.add_argument("--warmup", type=nonneg, default=d.warmup, help="warm-up steps")
+    p.add_argument(
+        "--warmup", type=nonneg, default=d.warmup, help="warm-up steps (default: %(default)s)"
+    )
     p.add_argument("--schedule", choices=("cosine", "constant"), default=d.schedule)
     p.add_argument(
         "--min-lr-ratio",
@@ -707,7 +709,12 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         help="validation batches per evaluation (default: %(default)s)",
     )
     p.add_argument("--val-modes", type=pos, default=None, help="default: --num-modes")
-    p.add_argument("--threads", type=pos, default=None, help="torch intra-op threads")
+    p.add_argument(
+        "--threads",
+        type=nonneg,
+        default=None,
+        help="torch intra-op threads (0 or unset: torch's default)",
+    )
     p.add_argument("--device", choices=("cpu", "cuda"), default=d.device)
     p.add_argument("--resume", action="store_true", help="continue OUT/ckpt_last.pt")
     p.add_argument(

@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 
 from ctt_rl.agents.evaluate import evaluate, sb3_policy
 from ctt_rl.agents.factory import ALGOS, algo_class, make_model
-from ctt_rl.argtypes import positive_int
+from ctt_rl.argtypes import nonnegative_int, positive_int
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.core import ACTION_TYPES, TRAFFIC_POLICIES, EnvConfig, revision_record
 from ctt_rl.envs.registration import ENV_IDS
@@ -367,7 +367,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
+    p.add_argument(
+        "--threads",
+        type=nonnegative_int,
+        default=None,
+        help="torch intra-op threads (0 or unset: torch's default)",
+    )
     p.add_argument("--n-steps", type=positive_int, default=None, help="PPO rollout length per env")
     p.add_argument(
         "--prior-logits",

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from ctt_rl.envs.core import ENV_REVISIONS
-from ctt_rl.train.benchmark import BenchmarkConfig, _Busy, run_benchmark
+from ctt_rl.train.benchmark import BenchmarkConfig, run_benchmark
 
 torch.set_num_threads(1)
 
@@ -112,6 +112,23 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
         warnings.simplefilter("error")  # today's revisions: no warning
         model = load_policy("merge", "trajectory_ppo", dest)
     assert model.n_steps == 8  # the benchmark's rollout length reached the algorithm
+    # processes that finish together ship in turn: every copy whole, the index complete
+    errors: list[BaseException] = []
+
+    def ship() -> None:
+        try:
+            ship_policies(cfg, "ctt-rl benchmark (test)", dest)
+        except BaseException as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    shippers = [threading.Thread(target=ship) for _ in range(3)]
+    for t in shippers:
+        t.start()
+    for t in shippers:
+        t.join()
+    assert not errors and list(shipped_policies(dest)) == ["merge/trajectory_ppo"]
+    assert not list(dest.glob("*.tmp"))
+    load_policy("merge", "trajectory_ppo", dest)
     with pytest.raises(KeyError, match="shipped: merge/trajectory_ppo"):
         load_policy("highway", "mode_ppo", dest)
     # a policy of older merge starts still loads, with a warning naming both revisions
@@ -263,10 +280,13 @@ def test_settings_from_before_num_envs_was_recorded_take_the_invocations(tmp_pat
     out = tmp_path / "old"
     out.mkdir()
     (out / SETTINGS).write_text(json.dumps({"traffic": "idm", "env_kwargs": dict(SMALL)}))
-    _check_settings(tiny(out))
+    _check_settings(tiny(out, planners=("idm",)))
     assert json.loads((out / SETTINGS).read_text())["num_envs"] == 2
     with pytest.raises(ValueError, match="choose another --out"):
-        _check_settings(tiny(out, num_envs=8))
+        _check_settings(tiny(out, planners=("idm",), num_envs=8))
+    # planners whose environment cannot be built fail at once, naming the clash
+    with pytest.raises(ValueError, match="ctt_plan on highway: plan_prior needs .*'idm'"):
+        tiny(out, planners=("idm", "ctt_plan"))
 
 
 def test_processes_on_one_out_dir_share_the_runs_and_wait_for_each_other(tmp_path: Path) -> None:
@@ -286,13 +306,11 @@ def test_processes_on_one_out_dir_share_the_runs_and_wait_for_each_other(tmp_pat
             if idm_eval.is_file():
                 break
             time.sleep(0.5)
-        assert idm_eval.is_file() and worker.is_alive()
-        with pytest.raises(_Busy):  # the lock is the other process's while it holds it
-            with _run_lock(cfg, "highway_constant_speed", wait=False):
-                pass
+        assert idm_eval.is_file() and worker.is_alive()  # the free run done, waiting on ours
     cached = out / "constant_speed" / _eval_file(cfg, "highway", "trajectory")
     stamp = cached.stat().st_mtime
     worker.join(timeout=600)
+    assert got, "the benchmark thread failed (its traceback is above)"
     rows = {r["planner"]: r for r in got[0]["rows"]}
     # the waiting benchmark took the other process's result instead of evaluating again
     assert rows["constant_speed"]["success_rate"] == mine["success_rate"]
@@ -330,3 +348,30 @@ def test_json_flag_prints_only_the_rows_on_stdout_and_progress_on_stderr(
     assert set(ROW_KEYS) <= set(rows[0])
     assert "[benchmark 0/1] highway_idm" in cap.err
     assert f"[benchmark 1/1] highway_idm: success {rows[0]['success_rate']:.2f}" in cap.err
+
+
+def test_a_run_locked_by_another_process_is_busy_until_that_process_ends(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from ctt_rl.train.benchmark import _Busy, _run_lock
+
+    cfg = tiny(tmp_path / "bm", scenarios=("highway",), planners=("idm",))
+    path = Path(cfg.out) / "locks" / "highway_idm.lock"
+    path.parent.mkdir(parents=True)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'w'); "
+         "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)", str(path)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        with pytest.raises(_Busy):
+            with _run_lock(cfg, "highway_idm", wait=False):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with _run_lock(cfg, "highway_idm", wait=False):  # a killed holder leaves no stale lock
+        pass
