@@ -295,7 +295,9 @@ def _check_training(run: Path, info: dict[str, Any], cfg: BenchmarkConfig, algo:
         raise ValueError(f"{run} was trained with {said}; choose another --out")
 
 
-def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dict[str, Any]:
+def _rl_run(
+    cfg: BenchmarkConfig, scenario: str, planner: str, seed: int, progress: bool = False
+) -> dict[str, Any]:
     from ctt_rl.train.train_rl import MODEL, train_rl
 
     _, action_type, algo = PLANNERS[planner]
@@ -340,7 +342,7 @@ def _rl_run(cfg: BenchmarkConfig, scenario: str, planner: str, seed: int) -> dic
             eval_episodes=cfg.eval_episodes,
             ckpt_every=cfg.eval_every,
             resume=(run / MODEL).is_file(),
-            quiet=True,
+            quiet=not progress,  # the training's own bar, on stderr
             env_kwargs=_env_kwargs(cfg, planner),
             algo_kwargs=ppo_kwargs(algo, cfg.n_steps, cfg.num_envs),
             prior_logits=planner in PRIOR_PLANNERS,
@@ -562,7 +564,7 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
                 todo = [(f"{key}_shipped", partial(_shipped_run, cfg, scenario, planner, meta))]
             elif kind == "rl":
                 todo = [
-                    (f"{key}_seed{s}", partial(_rl_run, cfg, scenario, planner, s))
+                    (f"{key}_seed{s}", partial(_rl_run, cfg, scenario, planner, s, progress))
                     for s in range(cfg.seeds)
                 ]
             elif kind == "rule":

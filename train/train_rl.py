@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import random
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -56,7 +57,12 @@ class _Loop(BaseCallback):
     def _on_training_start(self) -> None:
         n = self.model.num_timesteps
         self.bar = tqdm(
-            total=self.total, initial=n, unit="dec", desc="train-rl", disable=self.a["quiet"]
+            total=self.total,
+            initial=n,
+            unit="dec",
+            desc=f"train-rl {self.out.parent.name}/{self.out.name}",
+            disable=self.a["quiet"],
+            mininterval=0.5 if sys.stderr.isatty() else 30.0,  # a log file: a line each 30 s
         )
         every_e, every_c = self.a["eval_every"], self.a["ckpt_every"]
         self.next_eval = (n // every_e + 1) * every_e

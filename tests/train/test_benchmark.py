@@ -338,16 +338,22 @@ def test_json_flag_prints_only_the_rows_on_stdout_and_progress_on_stderr(
 ) -> None:
     from ctt_rl.train.benchmark import ROW_KEYS, main
 
-    argv = ["--out", str(tmp_path / "bm"), "--scenarios", "highway", "--planners", "idm"]
-    argv += ["--episodes", "2", "--num-envs", "2", "--traffic", "idm", "--no-gifs", "--json"]
+    argv = ["--out", str(tmp_path / "bm"), "--scenarios", "highway"]
+    argv += ["--planners", "idm", "meta_dqn", "--seeds", "1", "--budget", "16"]
+    argv += ["--eval-every", "16", "--eval-episodes", "2", "--episodes", "2", "--num-envs", "2"]
+    argv += ["--traffic", "idm", "--no-gifs", "--json"]
     argv += ["--env", "num_agents=6", "--env", "episode_sec=3.0"]
     assert main(argv) == 0
     cap = capsys.readouterr()
     rows = json.loads(cap.out)["rows"]
-    assert [(r["scenario"], r["planner"]) for r in rows] == [("highway", "idm")]
+    assert [(r["scenario"], r["planner"]) for r in rows] == [
+        ("highway", "idm"),
+        ("highway", "meta_dqn"),
+    ]
     assert set(ROW_KEYS) <= set(rows[0])
-    assert "[benchmark 0/1] highway_idm" in cap.err
-    assert f"[benchmark 1/1] highway_idm: success {rows[0]['success_rate']:.2f}" in cap.err
+    assert "[benchmark 0/2] highway_idm" in cap.err
+    assert f"[benchmark 1/2] highway_idm: success {rows[0]['success_rate']:.2f}" in cap.err
+    assert "train-rl meta_dqn/seed0" in cap.err  # the training's own bar
 
 
 def test_a_run_locked_by_another_process_is_busy_until_that_process_ends(tmp_path: Path) -> None:
