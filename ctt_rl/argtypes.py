@@ -19,19 +19,23 @@ __all__ = [
 ]
 
 
+def _int(text: str, minimum: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < minimum:
+        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= {minimum}")
+    return value
+
+
 def positive_int(text: str) -> int:
     """An integer >= 1.
 
     Raises:
         argparse.ArgumentTypeError: otherwise.
     """
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 1")
-    return value
+    return _int(text, 1)
 
 
 def _float(text: str) -> float:
@@ -74,13 +78,7 @@ def nonnegative_int(text: str) -> int:
     Raises:
         argparse.ArgumentTypeError: otherwise.
     """
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 0")
-    return value
+    return _int(text, 0)
 
 
 def attribute_docs(cls: type) -> dict[str, str]:
