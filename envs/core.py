@@ -1011,12 +1011,12 @@ class DrivingCore:
         """
         assert self.model is not None and self.decision is not None
         batch, enc = self.decision["batch"], self.decision["enc"]
-        pred = self.model.predict(
+        prop = self.model.propose(
             batch, num_modes=self.cfg.num_modes, condition=condition, encoded=enc
         )
-        choice = self._sample_mode(pred.log_prob)
-        rows = torch.arange(batch.batch_size)
-        xy, hd, sp = pred.xy[rows, choice], pred.heading[rows, choice], pred.speed[rows, choice]
+        choice = self._sample_mode(prop.log_prob)
+        dec = self.model.decode(batch, enc, *prop.pick(choice[:, None]))
+        xy, hd, sp = dec["xy"][:, 0], dec["heading"][:, 0], dec["speed"][:, 0]
         self._set_plan(xy, sp, which)
         return xy, hd, sp, batch
 
@@ -1038,8 +1038,19 @@ class DrivingCore:
         batch = self.scene_batch()
         idx = torch.nonzero(which).flatten()
         whole = len(idx) == batch.batch_size
-        pred = self.model.predict(batch if whole else batch[idx], num_modes=self.cfg.num_modes)
+        sub = batch if whole else batch[idx]
+        prop = self.model.propose(sub, num_modes=self.cfg.num_modes)
         b = batch.batch_size
+        log_prob = prop.log_prob
+        if not whole:  # one draw per scene of the whole batch (rows not due: uniform)
+            log_prob = log_prob.new_zeros(b, log_prob.shape[1])
+            log_prob[idx] = prop.log_prob
+        choice = self._sample_mode(log_prob)[idx]
+        # decode only the drawn mode (and, for the plan prior, the most likely one): the
+        # decoder treats modes one by one, so these equal the K-mode decode's
+        ml = prop.log_prob.argmax(-1)
+        pick = torch.stack([choice, ml], 1) if self.cfg.plan_prior else choice[:, None]
+        dec = self.model.decode(sub, prop.enc, *prop.pick(pick))
 
         def spread(x: torch.Tensor) -> torch.Tensor:  # (len(idx), ...) -> (B, ...)
             if whole:
@@ -1048,15 +1059,12 @@ class DrivingCore:
             out[idx] = x
             return out
 
-        log_prob, pxy, psp = spread(pred.log_prob), spread(pred.xy), spread(pred.speed)
-        choice = self._sample_mode(log_prob)
-        rows = torch.arange(b)
-        self._set_plan(pxy[rows, choice], psp[rows, choice], which)
+        pxy, psp = spread(dec["xy"]), spread(dec["speed"])
+        self._set_plan(pxy[:, 0], psp[:, 0], which)
         if self.cfg.plan_prior:  # the controlled agents' plans in the most likely mode
-            ml = log_prob.argmax(-1)
             k, w = self.k, which[:, None, None]
-            self.ml_plan_xy = torch.where(w[..., None], pxy[rows, ml, :k], self.ml_plan_xy)
-            self.ml_plan_speed = torch.where(w, psp[rows, ml, :k], self.ml_plan_speed)
+            self.ml_plan_xy = torch.where(w[..., None], pxy[:, 1, :k], self.ml_plan_xy)
+            self.ml_plan_speed = torch.where(w, psp[:, 1, :k], self.ml_plan_speed)
 
     @torch.no_grad()
     def _prepare_plan_prior(self) -> torch.Tensor:

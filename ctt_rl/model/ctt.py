@@ -37,7 +37,7 @@ from ctt_rl.model.types import Prediction
 from ctt_rl.modes import Homotopy, final_lane_mode, homotopy, label_scene_modes
 from ctt_rl.scene import LaneRelation, SceneBatch
 
-__all__ = ["CTT", "Encoded", "Candidates", "RANKINGS"]
+__all__ = ["CTT", "Encoded", "Candidates", "Proposal", "RANKINGS"]
 
 NEG = -1e9
 
@@ -92,6 +92,35 @@ class Candidates:
     a2a: torch.Tensor
     valid: torch.Tensor
     marginal_logp: torch.Tensor
+
+
+@dataclass
+class Proposal:
+    """``K`` ranked candidate scene modes per scene, not decoded yet (:meth:`CTT.propose`).
+
+    Attributes:
+        final_lane: ``(B, K, N)`` int64 (``M`` = null).
+        a2a: ``(B, K, N, N)`` int64, symmetric, diagonal ``S``.
+        log_prob: ``(B, K)`` float32 log-probability of each candidate (``-inf`` where
+            ``mode_valid`` is false).
+        mode_valid: ``(B, K)`` bool.
+        enc: the scenes' encoding, for :meth:`CTT.decode`.
+    """
+
+    final_lane: torch.Tensor
+    a2a: torch.Tensor
+    log_prob: torch.Tensor
+    mode_valid: torch.Tensor
+    enc: Encoded
+
+    def pick(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The factors of candidates ``index`` (``(B, J)`` int64) to decode.
+
+        Returns:
+            ``final_lane (B, J, N)`` and ``a2a (B, J, N, N)``.
+        """
+        rows = torch.arange(index.shape[0], device=index.device)[:, None]
+        return self.final_lane[rows, index], self.a2a[rows, index]
 
 
 class _Block(nn.Module):
@@ -935,6 +964,52 @@ class CTT(nn.Module):
         return fl, hh
 
     @torch.no_grad()
+    def propose(
+        self,
+        batch: SceneBatch,
+        num_modes: int | None = None,
+        condition: tuple[torch.Tensor, torch.Tensor] | None = None,
+        encoded: Encoded | None = None,
+        ranking: str = "scorer",
+    ) -> Proposal:
+        """The ``K`` ranked candidate scene modes of :meth:`predict`, without decoding them.
+
+        A caller that executes one mode per scene (the environment's traffic) draws it
+        from ``log_prob`` and decodes only that one (:meth:`Proposal.pick`,
+        :meth:`decode`): the decoder treats every mode on its own, so those
+        trajectories equal :meth:`predict`'s for the same mode, at ``1 / K`` of the
+        decoding cost.
+
+        Args:
+            batch: the scenes.
+            num_modes: ``K`` (default ``cfg.num_modes``).
+            condition: as in :meth:`predict`.
+            encoded: ``self.encode(batch)`` when the caller already has it.
+            ranking: one of :data:`RANKINGS`.
+
+        Returns:
+            :class:`Proposal`.
+
+        Raises:
+            ValueError: an unknown ``ranking``, or the no-mode baseline (its latent
+                codes are not scene modes until decoded).
+        """
+        if ranking not in RANKINGS:
+            raise ValueError(f"ranking must be one of {RANKINGS}, got {ranking!r}")
+        if not self.cfg.mode_supervision:
+            raise ValueError("the no-mode baseline has no scene modes to propose; use predict")
+        k = num_modes or self.cfg.num_modes
+        enc = self.encode(batch) if encoded is None else encoded
+        cond = self._check_condition(batch, enc, condition)
+        cand = self.sample_modes(batch, enc, k, condition=cond)
+        if ranking == "scorer":
+            g = self.score_modes(batch, enc, cand)
+        else:
+            g = cand.marginal_logp.masked_fill(~cand.valid, NEG)
+        logp = g.log_softmax(-1).masked_fill(~cand.valid, -math.inf)
+        return Proposal(cand.final_lane, cand.a2a, logp, cand.valid, enc)
+
+    @torch.no_grad()
     def predict(
         self,
         batch: SceneBatch,
@@ -969,41 +1044,36 @@ class CTT(nn.Module):
             ValueError: an unknown ``ranking``, or ``"marginal"`` for the no-mode
                 baseline (it has no factor marginals of its own).
         """
-        if ranking not in RANKINGS:
-            raise ValueError(f"ranking must be one of {RANKINGS}, got {ranking!r}")
         k = num_modes or self.cfg.num_modes
-        enc = self.encode(batch) if encoded is None else encoded
-        b, n = enc.valid_now.shape
         if self.cfg.mode_supervision:
-            cond = self._check_condition(batch, enc, condition)
-            cand = self.sample_modes(batch, enc, k, condition=cond)
-            if ranking == "scorer":
-                g = self.score_modes(batch, enc, cand)
-            else:
-                g = cand.marginal_logp.masked_fill(~cand.valid, NEG)
-            logp = g.log_softmax(-1).masked_fill(~cand.valid, -math.inf)
+            prop = self.propose(batch, k, condition, encoded=encoded, ranking=ranking)
+            enc = prop.enc
             parts = [
                 self.decode(
                     batch,
                     enc,
-                    cand.final_lane[:, i : i + chunk],
-                    cand.a2a[:, i : i + chunk],
+                    prop.final_lane[:, i : i + chunk],
+                    prop.a2a[:, i : i + chunk],
                     autoregressive=autoregressive,
                 )
-                for i in range(0, cand.final_lane.shape[1], chunk)
+                for i in range(0, prop.final_lane.shape[1], chunk)
             ]
             dec = {key: torch.cat([p[key] for p in parts], 1) for key in parts[0]}
             return Prediction(
-                final_lane=cand.final_lane,
-                a2a=cand.a2a,
-                log_prob=logp,
-                mode_valid=cand.valid,
+                final_lane=prop.final_lane,
+                a2a=prop.a2a,
+                log_prob=prop.log_prob,
+                mode_valid=prop.mode_valid,
                 xy=dec["xy"],
                 heading=dec["heading"],
                 speed=dec["speed"],
                 a2l_marginal=enc.a2l_logits.softmax(-1),
                 a2a_marginal=enc.a2a_logits.softmax(-1),
             )
+        if ranking not in RANKINGS:
+            raise ValueError(f"ranking must be one of {RANKINGS}, got {ranking!r}")
+        enc = self.encode(batch) if encoded is None else encoded
+        b = enc.valid_now.shape[0]
         if condition is not None:
             raise ValueError("the no-mode baseline cannot be conditioned on scene modes")
         if ranking != "scorer":

@@ -173,6 +173,25 @@ def test_predict_pads_to_k_modes_when_few_combinations():
     assert len(modes) == TINY.values_per_factor  # the valid modes are distinct
 
 
+def test_propose_then_decode_picked_equals_predict(model, batch):
+    # the environment's traffic decodes only the mode it draws: the same candidates and
+    # probabilities as predict, and the picked decodes equal predict's for those modes
+    with torch.no_grad():
+        p = model.predict(batch)
+        prop = model.propose(batch)
+        for f in ("final_lane", "a2a", "log_prob", "mode_valid"):
+            assert torch.equal(getattr(p, f), getattr(prop, f)), f
+        b = batch.batch_size
+        pick = torch.stack([torch.arange(b) % K, torch.full((b,), K - 1)], 1)  # (B, 2)
+        dec = model.decode(batch, prop.enc, *prop.pick(pick))
+    rows = torch.arange(b)[:, None]
+    for f in ("xy", "heading", "speed"):
+        assert torch.allclose(dec[f], getattr(p, f)[rows, pick], atol=1e-6), f
+    baseline = build(dataclasses.replace(TINY, mode_supervision=False)).eval()
+    with pytest.raises(ValueError, match="no-mode baseline"):
+        baseline.propose(batch)
+
+
 def test_marginal_ranking_reorders_only(model, batch):
     # the same candidates and decodes; log_prob is the softmax of the summed factor
     # marginals, so the most likely mode is every factor's argmax (the sampler's base)
