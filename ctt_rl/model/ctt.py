@@ -143,21 +143,68 @@ class _Block(nn.Module):
         self.al_pool = AttnPool(d, e, h)
 
     def forward(self, enc: dict, masks: dict) -> dict:
+        """One block.
+
+        The agent-lane edges come packed: ``enc["e_al"]`` is ``(R, M, E)``, one row per
+        valid (scene, history frame, agent) of ``masks["rows"]`` (:class:`_Rows`), so the
+        per-edge work of the A→L update and pooling skips the padded agent slots and
+        frames (about half of a highway batch's). Their rows cannot reach a valid output
+        (every attention over agents or frames masks them), so packing changes none.
+        """
         x_a, x_l, e_aa, e_al, e_ll = enc["x_a"], enc["x_l"], enc["e_aa"], enc["e_al"], enc["e_ll"]
+        rows: _Rows = masks["rows"]
         x_a = self.t_att(x_a, x_a, masks["tt"])  # (B, N, Th, D) over time
         xt = x_a.transpose(1, 2)  # (B, Th, N, D)
         xt = self.aa_att(xt, xt, masks["aa"], e_aa)
         x_l = self.ll_att(x_l, x_l, masks["ll"], e_ll)
-        xt = self.al_att(xt, x_l[:, None], masks["al"], e_al)
-        x_l = self.la_att(
-            x_l, xt[:, -1], masks["al"][:, -1].transpose(1, 2), e_al[:, -1].transpose(1, 2)
-        )
+        xt = self.al_att(xt, x_l[:, None], masks["al"], rows.unpack(e_al))
+        now = rows.unpack(e_al, frame=-1)  # (B, N, M, E)
+        x_l = self.la_att(x_l, xt[:, -1], masks["al"][:, -1].transpose(1, 2), now.transpose(1, 2))
         if self.aa_upd is not None:
             e_aa = self.aa_upd(xt, xt, e_aa)
-        th = xt.shape[1]
-        e_al = self.al_upd(xt, x_l[:, None].expand(-1, th, -1, -1), e_al)
-        xt = self.al_pool(xt, e_al, masks["al"])
+        x_r = rows.pack(xt)  # (R, D)
+        l_r = x_l[rows.scene]  # (R, M, D), each row's scene's lanes
+        e_al = self.al_upd(x_r[:, None], l_r, e_al[:, None])[:, 0]
+        x_r = self.al_pool(x_r, e_al, rows.pack(masks["al"]))
+        xt = rows.scatter(xt, x_r)
         return {"x_a": xt.transpose(1, 2), "x_l": x_l, "e_aa": e_aa, "e_al": e_al, "e_ll": e_ll}
+
+
+class _Rows:
+    """The valid (scene, history frame, agent) rows of ``(B, Th, N, ...)`` tensors.
+
+    Args:
+        valid: ``(B, Th, N)`` bool.
+    """
+
+    def __init__(self, valid: torch.Tensor):
+        self.shape = valid.shape
+        self.index = valid.flatten().nonzero().flatten()  # (R,) into B * Th * N
+        th, n = valid.shape[1:]
+        self.scene = self.index // (th * n)  # (R,)
+        self.frame = self.index // n % th
+
+    def pack(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, Th, N, ...) -> (R, ...)``."""
+        return x.flatten(0, 2)[self.index]
+
+    def unpack(self, x: torch.Tensor, frame: int | None = None) -> torch.Tensor:
+        """``(R, ...) -> (B, Th, N, ...)``, zeros in the other rows.
+
+        With ``frame`` only that history frame: ``(B, N, ...)``.
+        """
+        b, th, n = self.shape
+        if frame is None:
+            out = x.new_zeros(b * th * n, *x.shape[1:])
+            return out.index_copy(0, self.index, x).view(b, th, n, *x.shape[1:])
+        sel = self.frame == frame % th
+        out = x.new_zeros(b * n, *x.shape[1:])
+        flat = self.scene[sel] * n + self.index[sel] % n
+        return out.index_copy(0, flat, x[sel]).view(b, n, *x.shape[1:])
+
+    def scatter(self, full: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``full (B, Th, N, ...)`` with its valid rows replaced by ``x (R, ...)``."""
+        return full.flatten(0, 2).index_copy(0, self.index, x).view_as(full)
 
 
 class CTT(nn.Module):
@@ -268,17 +315,19 @@ class CTT(nn.Module):
         )
         e_ll, m_ll = l2l_edges(batch)
         tt = valid_h[..., :, None] & valid_h[..., None, :]
-        masks = {"tt": tt, "aa": m_aa, "al": m_al, "ll": m_ll}
+        rows = _Rows(valid_h.transpose(1, 2))
+        masks = {"tt": tt, "aa": m_aa, "al": m_al, "ll": m_ll, "rows": rows}
         enc = {
             "x_a": x_a,
             "x_l": x_l,
             "e_aa": self.aa_in(e_aa),
-            "e_al": self.al_in(e_al),
+            "e_al": self.al_in(rows.pack(e_al)),
             "e_ll": self.ll_in(e_ll),
         }
         for blk in self.blocks:
             enc = blk(enc, masks)
-        x_a, x_l, e_aa, e_al = enc["x_a"], enc["x_l"], enc["e_aa"], enc["e_al"]
+        x_a, x_l, e_aa = enc["x_a"], enc["x_l"], enc["e_aa"]
+        e_al = rows.unpack(enc["e_al"])
         pooled_al = torch.cat([masked_mean(e_al, m_al, 1), e_al[:, -1]], -1)
         pooled_aa = torch.cat([masked_mean(e_aa, m_aa, 1), e_aa[:, -1]], -1)
         a2l_logits, a2a_logits = self._marginal_logits(

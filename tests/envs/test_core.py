@@ -42,13 +42,13 @@ def test_traffic_replan_of_out_of_step_scenes_runs_only_those_and_matches_the_wh
     before = core.plan_xy.clone()
 
     sizes: list[int] = []
-    predict = core.model.predict
+    propose = core.model.propose
 
     def spy(batch, **kw):
         sizes.append(batch.batch_size)
-        return predict(batch, **kw)
+        return propose(batch, **kw)
 
-    monkeypatch.setattr(core.model, "predict", spy)
+    monkeypatch.setattr(core.model, "propose", spy)
     core.step(_hold(core))
     assert sizes == [1]  # only the due scene went through the CTT
     assert torch.equal(core.plan_xy[1], whole[1])

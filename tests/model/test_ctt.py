@@ -192,6 +192,62 @@ def test_propose_then_decode_picked_equals_predict(model, batch):
         baseline.propose(batch)
 
 
+def test_padded_agents_and_frames_reach_no_valid_output(highway_batch):
+    # The encoder works on the valid (scene, frame, agent) rows only; what a padded row
+    # holds must not matter: garbage in every invalid history entry (padded agent slots,
+    # and an agent present now but missing at the first frames) changes no output of
+    # the agents present now.
+    model = build(batch=highway_batch).eval()
+    valid = highway_batch.agent_valid.clone()
+    now = valid[:, :, highway_batch.current]
+    n_late = int(now[0].nonzero()[-1])
+    valid[0, n_late, :2] = False  # missing at the first two history frames
+    assert (~valid[..., : highway_batch.num_hist] & now[..., None]).any()
+    assert (~now).any()
+    clean = dataclasses.replace(highway_batch, agent_valid=valid)
+    g = torch.Generator().manual_seed(0)
+    bad = ~valid
+    garbage = dataclasses.replace(
+        clean,
+        agent_xy=torch.where(
+            bad[..., None], torch.randn(valid.shape + (2,), generator=g) * 50, clean.agent_xy
+        ),
+        agent_heading=torch.where(
+            bad, torch.randn(valid.shape, generator=g) * 3, clean.agent_heading
+        ),
+        agent_speed=torch.where(bad, torch.rand(valid.shape, generator=g) * 30, clean.agent_speed),
+    )
+    with torch.no_grad():
+        p, q = model.predict(clean), model.predict(garbage)
+    assert torch.equal(p.log_prob, q.log_prob)
+    assert torch.equal(p.final_lane.transpose(1, 2)[now], q.final_lane.transpose(1, 2)[now])
+    pair = now[:, :, None] & now[:, None, :]
+    assert torch.equal(p.a2a.permute(0, 2, 3, 1)[pair], q.a2a.permute(0, 2, 3, 1)[pair])
+    for f in ("xy", "heading", "speed"):
+        assert torch.allclose(
+            getattr(p, f).transpose(1, 2)[now], getattr(q, f).transpose(1, 2)[now], atol=1e-5
+        ), f
+    assert torch.equal(p.a2l_marginal[now], q.a2l_marginal[now])
+
+
+def test_rows_pack_unpack_scatter():
+    from ctt_rl.model.ctt import _Rows
+
+    valid = torch.tensor([[[1, 0, 1], [0, 0, 1]], [[0, 1, 0], [1, 1, 1]]], dtype=torch.bool)
+    rows = _Rows(valid)  # (B=2, Th=2, N=3)
+    x = torch.arange(12.0).view(2, 2, 3, 1) + 1
+    packed = rows.pack(x)
+    assert packed[:, 0].tolist() == [1, 3, 6, 8, 10, 11, 12]
+    assert rows.scene.tolist() == [0, 0, 0, 1, 1, 1, 1]
+    assert rows.frame.tolist() == [0, 0, 1, 0, 1, 1, 1]
+    assert torch.equal(rows.unpack(packed), torch.where(valid[..., None], x, 0))
+    assert torch.equal(
+        rows.unpack(packed, frame=-1), torch.where(valid[:, -1, :, None], x[:, -1], 0)
+    )
+    assert torch.equal(rows.scatter(torch.zeros_like(x), packed), rows.unpack(packed))
+    assert torch.equal(rows.scatter(x, -packed), torch.where(valid[..., None], -x, x))
+
+
 def test_marginal_ranking_reorders_only(model, batch):
     # the same candidates and decodes; log_prob is the softmax of the summed factor
     # marginals, so the most likely mode is every factor's argmax (the sampler's base)
