@@ -116,6 +116,10 @@ def highway_env_rate(env_id: str, seconds: float) -> float:
 def ctt_call_flops(b: int = 64, repeats: int = 3) -> dict[str, float]:
     """FLOPs and GFLOP/s of one traffic CTT call (``B`` scenes of 16 agents, 32 lanes).
 
+    The call is the environment's own traffic re-plan of every scene
+    (``DrivingCore._replan_traffic``): encode, propose ``K`` modes, draw one per scene and
+    decode it.
+
     Returns:
         ``{"gflop", "seconds", "achieved_gflops", "matmul_gflops"}``; the matmul is a
         dense float32 ``2048 × 2048`` product timed in the same process.
@@ -124,16 +128,15 @@ def ctt_call_flops(b: int = 64, repeats: int = 3) -> dict[str, float]:
 
     core = _core("highway", "ctt", b)
     core.reset([np.random.default_rng(i) for i in range(b)])
-    batch = core.scene_batch()
-    model = core.model
+    every = torch.ones(b, dtype=torch.bool)
     with torch.no_grad():
         with FlopCounterMode(display=False) as counter:
-            model.predict(batch, num_modes=core.cfg.num_modes)
+            core._replan_traffic(every)
         flops = counter.get_total_flops()
         times = []
         for _ in range(repeats):
             t = time.perf_counter()
-            model.predict(batch, num_modes=core.cfg.num_modes)
+            core._replan_traffic(every)
             times.append(time.perf_counter() - t)
     sec = min(times)
     n = 2048
