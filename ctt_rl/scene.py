@@ -284,6 +284,29 @@ class Scene:
             out[f.name] = value
         return dataclasses.replace(self, **out)
 
+    def crop(self: T_, **sizes: int) -> T_:
+        """Keep the first ``sizes[name]`` entries of named dimensions (``N``, ``T``, ``M``).
+
+        The inverse of :meth:`pad`.
+
+        Raises:
+            ValueError: if a requested size is larger than the current one.
+        """
+        lead = 1 if self.BATCHED else 0
+        out = {}
+        for f in self.tensor_fields():
+            value = getattr(self, f.name)
+            index = [slice(None)] * value.dim()
+            for k, name in enumerate(f.metadata["spec"]):
+                if isinstance(name, str) and name in sizes:
+                    if sizes[name] > value.shape[lead + k]:
+                        raise ValueError(
+                            f"cannot crop {name} from {value.shape[lead + k]} to {sizes[name]}"
+                        )
+                    index[lead + k] = slice(0, sizes[name])
+            out[f.name] = value[tuple(index)]
+        return dataclasses.replace(self, **out)
+
 
 @dataclass(frozen=True)
 class SceneBatch(Scene):

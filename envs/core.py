@@ -241,6 +241,17 @@ class EnvConfig:
             by default: it moves the traffic's re-plan (and its random draw) from the
             start of a decision to the observation before it, so with several scenes
             per batch episodes can differ from ``plan_prior=False`` ones seed for seed.
+        crop_agents: run the CTT on the agent slots in use only: every CTT input is
+            cropped to the highest slot valid in its history window (the controlled
+            agents at least), and the plans of the slots above it stay as they were.
+            A batch is cropped to its fullest scene: merge and intersection batches
+            leave a third of 16 slots empty and step 1.3-1.5× faster, highway and
+            roundabout ones fill nearly all and gain nothing (docs/PERFORMANCE.md).
+            The CTT masks padded agents, so its outputs are the
+            same up to float rounding (shorter reductions over the agents), but
+            seeded episodes drift apart from those with ``False`` after a while: off
+            by default, so episodes stay those of today's revisions
+            (:data:`ENV_REVISIONS`).
         infeasible: a masked mode action ``"raise"`` s :class:`InvalidActionError`, or is
             ``"replace"`` d by the feasible mode with the highest prior (counted in the
             ``replaced_actions`` metric; for generic tools that sample unmasked actions).
@@ -275,6 +286,7 @@ class EnvConfig:
     plan_on_road: bool = True
     follow_guard: str = "off"
     plan_prior: bool = False
+    crop_agents: bool = False
     guard_params: IDMParams = GUARD_PARAMS
     infeasible: str = "raise"
     episode_sec: float | None = None
@@ -817,6 +829,15 @@ class DrivingCore:
             num_hist=NUM_HIST,
         )
 
+    def _ctt_batch(self) -> SceneBatch:
+        """:meth:`scene_batch`, cropped to the agent slots in use with ``crop_agents``."""
+        batch = self.scene_batch()
+        if not self.cfg.crop_agents:
+            return batch
+        used = batch.agent_valid[..., : batch.num_hist].any(-1)  # (B, N)
+        top = int(torch.where(used, torch.arange(1, batch.num_agents + 1), 0).amax())
+        return batch.crop(N=max(top, self.k))
+
     # ------------------------------------------------------------------ decisions
     def _relevant_agent(self, st: SimState) -> torch.Tensor:
         """``(B, k)`` index of each controlled agent's nearest other valid agent, -1 none."""
@@ -838,7 +859,7 @@ class DrivingCore:
             return
         st = self.state
         assert st is not None and self.model is not None
-        batch = self.scene_batch()
+        batch = self._ctt_batch()
         enc = self.model.encode(batch)
         a2l = enc.a2l_logits.softmax(-1)  # (B, N, L + 1)
         a2a = enc.a2a_logits.softmax(-1)  # (B, N, N, 3)
@@ -898,7 +919,7 @@ class DrivingCore:
         rep = r // self.num_envs
         lane_idx = dec["lane_idx"].repeat_interleave(rep, 0)
         rel = dec["relevant"].repeat_interleave(rep, 0)
-        n = self.cfg.num_agents
+        n = dec["batch"].num_agents
         final = torch.full((r, n), -1, dtype=torch.int64)
         chosen = lane_idx.gather(-1, lane_slot[..., None])[..., 0]
         final[:, :k] = torch.where(clamp, chosen, -1)
@@ -984,13 +1005,19 @@ class DrivingCore:
         return torch.multinomial(logits.softmax(-1), 1, generator=self._gen)[:, 0]
 
     def _set_plan(self, xy: torch.Tensor, speed: torch.Tensor, which: torch.Tensor) -> None:
-        """Everyone's plan in scenes ``which`` (``(B, N, Tf, 2)``, ``(B, N, Tf)``).
+        """Everyone's plan in scenes ``which`` (``(B, N', Tf, 2)``, ``(B, N', Tf)``).
 
         The agents' poses now become the plans' origins (:attr:`plan_origin_xy`): the
-        first point of the path an agent tracks until its scene's next plan.
+        first point of the path an agent tracks until its scene's next plan. Plans of
+        a cropped CTT input (``N' < N``, ``crop_agents``) leave the slots above ``N'``
+        as they were.
         """
         st = self.state
         assert st is not None
+        n = xy.shape[1]
+        if n < st.num_agents:
+            xy = torch.cat([xy, self.plan_xy[:, n:]], 1)
+            speed = torch.cat([speed, self.plan_speed[:, n:]], 1)
         w = which[:, None, None]
         self.plan_xy = torch.where(w[..., None], xy, self.plan_xy)
         self.plan_speed = torch.where(w, speed, self.plan_speed)
@@ -1035,7 +1062,7 @@ class DrivingCore:
         which = which & ~self.scene_done
         if not bool(which.any()):
             return
-        batch = self.scene_batch()
+        batch = self._ctt_batch()
         idx = torch.nonzero(which).flatten()
         whole = len(idx) == batch.batch_size
         sub = batch if whole else batch[idx]

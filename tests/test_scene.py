@@ -99,3 +99,13 @@ def test_to_moves_every_tensor_and_keeps_dtypes():
 def test_pad_refuses_to_shrink():
     with pytest.raises(ValueError, match="cannot pad"):
         small(3).pad(N=2)
+
+
+def test_crop_undoes_pad_and_refuses_to_grow():
+    b = collate([make_scene(torch.stack([track(0, 0.3, 20), track(12, 3.6, 22)]))])
+    big = b.pad(N=5, M=6)
+    back = big.crop(N=b.num_agents, M=b.num_lanes)
+    for f in b.tensor_fields():
+        assert torch.equal(getattr(back, f.name), getattr(b, f.name)), f.name
+    with pytest.raises(ValueError, match="cannot crop N"):
+        b.crop(N=b.num_agents + 1)

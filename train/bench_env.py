@@ -4,7 +4,8 @@ Throughput: simulated seconds per wall-clock second of our batched environments
 (``B = 1`` and ``B = 64`` scenes of 16 agents, ``ctt`` and ``idm`` traffic, trajectory
 actions at one decision per simulated second, the CTT re-planning once per simulated
 second) and, in the same process, of highway-env's own environments with random
-actions, plus the ratios. The CTT call is also measured in FLOPs
+actions, plus the ratios. ``ctt_crop_b64`` is ``ctt_b64`` with the CTT input cropped to
+the agent slots in use (``EnvConfig.crop_agents``, opt-in). The CTT call is also measured in FLOPs
 (``torch.utils.flop_counter``) and achieved GFLOP/s against a dense float32 matmul timed
 here, so the numbers say how close to the machine's limit the model runs.
 
@@ -41,12 +42,19 @@ __all__ = ["bench", "ctt_call_flops", "highway_env_rate", "main", "our_rate", "s
 HIGHWAY_ENV_IDS = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 
 
-def _core(scenario: str, traffic: str, b: int, action_type: str = "trajectory") -> Any:
+def _core(
+    scenario: str, traffic: str, b: int, action_type: str = "trajectory", **overrides: Any
+) -> Any:
     from ctt_rl.envs.core import DrivingCore, EnvConfig
     from ctt_rl.envs.gym_env import shared_model
 
     cfg = EnvConfig(
-        scenario=scenario, action_type=action_type, traffic=traffic, num_agents=16, num_modes=3
+        scenario=scenario,
+        action_type=action_type,
+        traffic=traffic,
+        num_agents=16,
+        num_modes=3,
+        **overrides,
     )
     model = shared_model(None) if traffic == "ctt" or action_type == "mode" else None
     return DrivingCore(cfg, b, model=model)
@@ -64,14 +72,27 @@ def _actions(core: Any, rng: np.random.Generator) -> np.ndarray:
 
 
 def our_rate(
-    scenario: str, traffic: str, b: int, seconds: float, action_type: str = "trajectory"
+    scenario: str,
+    traffic: str,
+    b: int,
+    seconds: float,
+    action_type: str = "trajectory",
+    **overrides: Any,
 ) -> dict[str, float]:
     """Simulated seconds per wall second of ``b`` scenes (resets excluded from timing).
+
+    Args:
+        scenario: the scenario.
+        traffic: the traffic policy.
+        b: scenes.
+        seconds: timed wall time [s].
+        action_type: the ego's action type.
+        **overrides: further :class:`~ctt_rl.envs.core.EnvConfig` fields.
 
     Returns:
         ``{"sim_s_per_s", "decisions", "wall_s"}``.
     """
-    core = _core(scenario, traffic, b, action_type)
+    core = _core(scenario, traffic, b, action_type, **overrides)
     rng = np.random.default_rng(0)
     core.reset([np.random.default_rng(i) for i in range(b)])
     sim = wall = 0.0
@@ -178,6 +199,8 @@ def bench(seconds: float = 10.0, scenario: str = "highway", profile: bool = True
     for traffic in ("ctt", "idm"):
         for b in (1, 64):
             ours[f"{traffic}_b{b}"] = our_rate(scenario, traffic, b, seconds)["sim_s_per_s"]
+    # the opt-in crop of the CTT input to the agent slots in use (EnvConfig.crop_agents)
+    ours["ctt_crop_b64"] = our_rate(scenario, "ctt", 64, seconds, crop_agents=True)["sim_s_per_s"]
     hwy = {eid: highway_env_rate(eid, seconds) for eid in HIGHWAY_ENV_IDS}
     base = hwy["highway-fast-v0"]
     out: dict[str, Any] = {

@@ -145,3 +145,47 @@ def test_a_finished_controlled_agent_keeps_its_traffic_plan(
     replanned, after = traffic_plans
     assert torch.equal(after[0, 0], replanned[0, 0])
     assert not torch.allclose(after[0, 1], replanned[0, 1])
+
+
+@pytest.mark.parametrize(
+    "action_type, k", [("trajectory", 1), ("mode", 1), ("mode", 2), ("control", 1)]
+)
+def test_crop_agents_runs_the_ctt_on_the_used_slots_and_matches_the_full_batch(
+    action_type: str, k: int
+) -> None:
+    # merge starts use fewer than 16 slots: the cropped CTT input is smaller, and the
+    # episodes equal the full batch's up to float rounding for the first decisions
+    def run(crop: bool) -> tuple[DrivingCore, list[torch.Tensor], list[np.ndarray]]:
+        cfg = EnvConfig(
+            scenario="merge",
+            action_type=action_type,
+            traffic="ctt",
+            num_agents=16,
+            num_controlled=k,
+            crop_agents=crop,
+        )
+        core = DrivingCore(cfg, 2, model=shared_model(None))
+        core.reset([np.random.default_rng(i) for i in range(2)])
+        rng = np.random.default_rng(0)
+        xs, masks = [], []
+        for _ in range(3 if action_type != "control" else 8):
+            if action_type == "mode":
+                m = core.action_masks()
+                masks.append(m)
+                a = np.array([[np.flatnonzero(m[i, j])[0] for j in range(k)] for i in range(2)])
+            else:
+                a = rng.uniform(-1, 1, (2, k, 2)).astype(np.float32)
+            core.step(a)
+            xs.append(core.state.xy.clone())
+        return core, xs, masks
+
+    full, xs_full, m_full = run(False)
+    crop, xs_crop, m_crop = run(True)
+    n_used = crop._ctt_batch().num_agents
+    assert k <= n_used < full._ctt_batch().num_agents == 16
+    for a, b in zip(xs_full, xs_crop, strict=True):
+        assert torch.allclose(a, b, atol=1e-3), (a - b).abs().max()
+    for a, b in zip(m_full, m_crop, strict=True):
+        assert np.array_equal(a, b)
+    # the slots the CTT did not see keep their plans
+    assert torch.isfinite(crop.plan_xy).all()
