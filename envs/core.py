@@ -246,7 +246,8 @@ class EnvConfig:
             agents at least), and the plans of the slots above it stay as they were.
             A batch is cropped to its fullest scene: merge and intersection batches
             leave a third of 16 slots empty and step 1.3-1.5× faster, highway and
-            roundabout ones fill nearly all and gain nothing (docs/PERFORMANCE.md).
+            roundabout ones fill nearly all and gain at most about 1.1×
+            (docs/PERFORMANCE.md).
             The CTT masks padded agents, so its outputs are the
             same up to float rounding (shorter reductions over the agents), but
             seeded episodes drift apart from those with ``False`` after a while: off
@@ -910,8 +911,9 @@ class DrivingCore:
             clamp: ``(R, k)`` bool, clamp this agent's factors (others stay free).
 
         Returns:
-            ``(final (R, N), a2a (R, N, N), homotopy (R, k))`` for scenes ``R`` that
-            repeat the decision's scenes (``R`` a multiple of ``B``, scene-major).
+            ``(final (R, N'), a2a (R, N', N'), homotopy (R, k))`` for scenes ``R`` that
+            repeat the decision's scenes (``R`` a multiple of ``B``, scene-major); ``N'``
+            is the decision's CTT input's agents (``N``, fewer with ``crop_agents``).
         """
         dec = self.decision
         assert dec is not None
@@ -940,7 +942,8 @@ class DrivingCore:
         each action is drawn among its ``K`` decodes that carry its factors, with one
         draw per (agent, action) whether decoded or not, so the generator advances the
         same way whatever the mask. With ``k = 1`` the decodes are kept
-        (``decision["plans"]``, NaN for actions not decoded) and executed by :meth:`step`.
+        (``decision["plans"]``, ``(B, A, N', Tf, ...)`` over the CTT input's ``N'`` agents,
+        NaN for actions not decoded) and executed by :meth:`step`.
         """
         assert self.model is not None
         b, k, na = mask.shape
@@ -1034,7 +1037,8 @@ class DrivingCore:
         Sets the plans of scenes ``which``, decoded under ``condition``.
 
         Returns:
-            ``(xy, heading, speed, batch)`` of the drawn modes and the CTT input.
+            ``(xy (B, N', Tf, 2), heading, speed (B, N', Tf), batch)`` of the drawn modes
+            and the CTT input (``N'`` its agents: ``N``, fewer with ``crop_agents``).
         """
         assert self.model is not None and self.decision is not None
         batch, enc = self.decision["batch"], self.decision["enc"]
@@ -1066,18 +1070,32 @@ class DrivingCore:
         idx = torch.nonzero(which).flatten()
         whole = len(idx) == batch.batch_size
         sub = batch if whole else batch[idx]
-        prop = self.model.propose(sub, num_modes=self.cfg.num_modes)
+        if self.model.cfg.mode_supervision:
+            prop = self.model.propose(sub, num_modes=self.cfg.num_modes)
+            sub_logp = prop.log_prob
+
+            def decoded(pick: torch.Tensor) -> dict[str, torch.Tensor]:
+                # only the picked modes: the decoder treats modes one by one, so these
+                # equal the K-mode decode's
+                return self.model.decode(sub, prop.enc, *prop.pick(pick))
+
+        else:  # the no-mode baseline's codes are modes only once decoded: decode all K
+            pred = self.model.predict(sub, num_modes=self.cfg.num_modes)
+            sub_logp = pred.log_prob
+
+            def decoded(pick: torch.Tensor) -> dict[str, torch.Tensor]:
+                rows = torch.arange(pick.shape[0])[:, None]
+                return {"xy": pred.xy[rows, pick], "speed": pred.speed[rows, pick]}
+
         b = batch.batch_size
-        log_prob = prop.log_prob
+        log_prob = sub_logp
         if not whole:  # one draw per scene of the whole batch (rows not due: uniform)
             log_prob = log_prob.new_zeros(b, log_prob.shape[1])
-            log_prob[idx] = prop.log_prob
+            log_prob[idx] = sub_logp
         choice = self._sample_mode(log_prob)[idx]
-        # decode only the drawn mode (and, for the plan prior, the most likely one): the
-        # decoder treats modes one by one, so these equal the K-mode decode's
-        ml = prop.log_prob.argmax(-1)
-        pick = torch.stack([choice, ml], 1) if self.cfg.plan_prior else choice[:, None]
-        dec = self.model.decode(sub, prop.enc, *prop.pick(pick))
+        # the drawn mode (and, for the plan prior, the most likely one)
+        ml = sub_logp.argmax(-1)
+        dec = decoded(torch.stack([choice, ml], 1) if self.cfg.plan_prior else choice[:, None])
 
         def spread(x: torch.Tensor) -> torch.Tensor:  # (len(idx), ...) -> (B, ...)
             if whole:

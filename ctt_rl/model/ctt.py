@@ -55,7 +55,8 @@ class Encoded:
         x_a: ``(B, N, Th, D)`` agent tokens.
         x_l: ``(B, M, D)`` lane tokens.
         e_aa: ``(B, Th, N, N, E)`` a2a edges; ``m_aa`` their mask.
-        e_al: ``(B, Th, N, M, E)`` a2l edges; ``m_al`` their mask.
+        e_al: ``(B, Th, N, M, E)`` a2l edges (zero in the rows of invalid agent
+            frames, which the encoder skips); ``m_al`` their mask.
         valid_now: ``(B, N)`` agents valid at the current frame.
         a2l_logits: ``(B, N, M + 1)`` marginal final-lane logits (null last, fixed 0;
             uniform in the no-mode baseline).
@@ -194,6 +195,8 @@ class _Rows:
         With ``frame`` only that history frame: ``(B, N, ...)``.
         """
         b, th, n = self.shape
+        if frame is not None and not -th <= frame < th:
+            raise IndexError(f"frame {frame} out of range for {th} history frames")
         if frame is None:
             out = x.new_zeros(b * th * n, *x.shape[1:])
             return out.index_copy(0, self.index, x).view(b, th, n, *x.shape[1:])

@@ -187,5 +187,49 @@ def test_crop_agents_runs_the_ctt_on_the_used_slots_and_matches_the_full_batch(
         assert torch.allclose(a, b, atol=1e-3), (a - b).abs().max()
     for a, b in zip(m_full, m_crop, strict=True):
         assert np.array_equal(a, b)
-    # the slots the CTT did not see keep their plans
-    assert torch.isfinite(crop.plan_xy).all()
+    # the slots the CTT does not see keep their plans
+    before = crop.plan_xy.clone()
+    if action_type == "mode":
+        m = crop.action_masks()
+        a = np.array([[np.flatnonzero(m[i, j])[0] for j in range(k)] for i in range(2)])
+    else:
+        a = np.zeros((2, k, 2), np.float32)
+    for _ in range(crop.cfg.replan_steps if action_type == "control" else 1):  # a re-plan
+        crop.step(a)
+    assert not torch.equal(crop.plan_xy[:, :n_used], before[:, :n_used])
+    assert torch.equal(crop.plan_xy[:, n_used:], before[:, n_used:])
+
+
+@pytest.mark.parametrize("plan_prior", [False, True])
+def test_no_mode_baseline_drives_the_traffic(plan_prior: bool) -> None:
+    # a checkpoint trained without mode supervision has no factors to propose: the
+    # traffic decodes its K latent codes and draws among them
+    from ctt_rl.model.config import CTTConfig
+    from ctt_rl.model.ctt import CTT
+
+    ref = shared_model(None)
+    torch.manual_seed(0)
+    cfg = CTTConfig(d_model=16, d_edge=8, heads=2, enc_blocks=1, mode_supervision=False)
+    baseline = CTT(cfg, ref.lane_points, ref.num_hist, ref.num_fut, ref.dt).eval()
+    env_cfg = EnvConfig(
+        scenario="merge",
+        action_type="trajectory",
+        traffic="ctt",
+        num_agents=6,
+        plan_prior=plan_prior,
+    )
+    core = DrivingCore(env_cfg, 2, model=baseline)
+    core.reset([np.random.default_rng(i) for i in range(2)])
+    batch = core.scene_batch()
+    with torch.no_grad():
+        pred = baseline.predict(batch, num_modes=env_cfg.num_modes)
+    gen = core._gen.get_state()
+    choice = core._sample_mode(pred.log_prob)
+    core._gen.set_state(gen)
+    core._replan_traffic(torch.ones(2, dtype=torch.bool))
+    rows = torch.arange(2)
+    assert torch.equal(core.plan_xy, pred.xy[rows, choice])
+    if plan_prior:
+        assert torch.equal(core.ml_plan_xy, pred.xy[rows, pred.ml_index, : core.k])
+    obs, reward, *_ = core.step(np.zeros((2, 1, 2), np.float32))
+    assert all(np.isfinite(v).all() for v in obs.values()) and np.isfinite(reward).all()

@@ -11,7 +11,7 @@ from PIL import Image
 
 from ctt_rl.cli import main
 from ctt_rl.envs.memory import heap_trimming
-from ctt_rl.train.bench_env import ctt_call_flops, our_rate, soak
+from ctt_rl.train.bench_env import CROP_SETTINGS, crop_speedup, ctt_call_flops, our_rate, soak
 
 torch.set_num_threads(1)
 
@@ -58,3 +58,16 @@ def test_soak_counts_non_finite_values_and_memory() -> None:
     assert np.isfinite(res["rss_growth"]) and np.isfinite(res["rss_mid_growth"])
     assert res["heap_trimming"] == heap_trimming()
     assert 0 < res["rss_first_mb"] and 0 < res["rss_mid_mb"] and 0 < res["rss_last_mb"]
+
+
+def test_crop_speedup_measures_both_settings_off_and_on() -> None:
+    small = {
+        "mode_b2": {"b": 2, "action_type": "mode", "num_agents": 8},
+        "trajectory_b2": {"b": 2, "action_type": "trajectory"},
+    }
+    assert set(CROP_SETTINGS) == {"mode_b8", "trajectory_b64"}
+    res = crop_speedup(seconds=0.2, scenarios=("merge",), repeats=1, settings=small)
+    assert set(res) == {"merge"} and set(res["merge"]) == set(small)
+    for row in res["merge"].values():
+        assert row["off"] > 0 and row["on"] > 0
+        assert abs(row["speedup"] - row["on"] / row["off"]) < 1e-9

@@ -186,7 +186,7 @@ def test_propose_then_decode_picked_equals_predict(model, batch):
         dec = model.decode(batch, prop.enc, *prop.pick(pick))
     rows = torch.arange(b)[:, None]
     for f in ("xy", "heading", "speed"):
-        assert torch.allclose(dec[f], getattr(p, f)[rows, pick], atol=1e-6), f
+        assert torch.equal(dec[f], getattr(p, f)[rows, pick]), f
     baseline = build(dataclasses.replace(TINY, mode_supervision=False)).eval()
     with pytest.raises(ValueError, match="no-mode baseline"):
         baseline.propose(batch)
@@ -224,8 +224,8 @@ def test_padded_agents_and_frames_reach_no_valid_output(highway_batch):
     pair = now[:, :, None] & now[:, None, :]
     assert torch.equal(p.a2a.permute(0, 2, 3, 1)[pair], q.a2a.permute(0, 2, 3, 1)[pair])
     for f in ("xy", "heading", "speed"):
-        assert torch.allclose(
-            getattr(p, f).transpose(1, 2)[now], getattr(q, f).transpose(1, 2)[now], atol=1e-5
+        assert torch.equal(
+            getattr(p, f).transpose(1, 2)[now], getattr(q, f).transpose(1, 2)[now]
         ), f
     assert torch.equal(p.a2l_marginal[now], q.a2l_marginal[now])
 
@@ -246,6 +246,8 @@ def test_rows_pack_unpack_scatter():
     )
     assert torch.equal(rows.scatter(torch.zeros_like(x), packed), rows.unpack(packed))
     assert torch.equal(rows.scatter(x, -packed), torch.where(valid[..., None], -x, x))
+    with pytest.raises(IndexError, match="out of range"):
+        rows.unpack(packed, frame=2)
 
 
 def test_marginal_ranking_reorders_only(model, batch):

@@ -17,7 +17,7 @@ from helpers import tiny_ctt_config, tiny_merge_dataset
 import ctt_rl.pretrained
 from ctt_rl.cli import main
 from ctt_rl.data.dataset import SceneDataset
-from ctt_rl.metrics import METRIC_KEYS
+from ctt_rl.metrics import METRIC_KEYS, relabel
 from ctt_rl.model.checkpoint import load_model
 from ctt_rl.model.config import CTTConfig
 from ctt_rl.model.ctt import CTT
@@ -204,3 +204,40 @@ def test_latency_script_times_one_and_64_scenes(data, ckpts, capsys) -> None:
     assert set(out) == {"b1", "b64"}
     assert out["b64"]["batch_size"] == 64 and out["b1"]["batch_size"] == 1
     assert out["b64"]["one_shot_s"] > 0 and out["b64"]["autoregressive_s"] > 0
+
+
+def test_diagnose_ranking_variants(data, ckpts, capsys) -> None:
+    from ctt_rl.train.diagnose_ranking import VARIANTS, consistent_first
+    from ctt_rl.train.diagnose_ranking import main as diag_main
+
+    ctt, nomode = ckpts
+    argv = ["--ckpt", str(ctt), "--data", str(data), "--modes", "3", "--threads", "1"]
+    assert diag_main([*argv, "--max-batches", "1"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["variant"] for r in rows] == list(VARIANTS)
+    for r in rows:
+        assert set(METRIC_KEYS) <= set(r) and 0 <= r["sm_ml_correct_agent"] <= 1
+    # a re-ranking: the same candidates and decodes, so the cover does not move
+    by = {r["variant"]: r for r in rows}
+    assert by["consistent_scorer"]["sm_cover_agent"] == by["scorer"]["sm_cover_agent"]
+    assert by["consistent_marginal"]["min_ade"] == by["marginal"]["min_ade"]
+    # consistent-first puts a consistent candidate on top wherever one exists
+    model = load_model(ctt).eval()
+    batch = SceneDataset(data).shard(0)
+    with torch.no_grad():
+        raw = model.predict(batch, num_modes=3)
+    pred = consistent_first(batch, raw)
+    b = batch.batch_size
+    assert torch.allclose(pred.log_prob.exp().sum(-1), torch.ones(b), atol=1e-5)
+    rel = relabel(batch, raw.xy, raw.heading, raw.speed)
+    now = batch.agent_valid[:, :, batch.current]
+    same = (rel.final_lane == raw.final_lane) | ~now[:, None]  # (B, K, N)
+    pair = now[:, :, None] & now[:, None, :]
+    same_h = ((rel.a2a == raw.a2a) | ~pair[:, None]).flatten(2)
+    ok = same.all(-1) & same_h.all(-1) & raw.mode_valid
+    rows = torch.arange(b)
+    has = ok.any(-1)
+    assert ok[rows, pred.ml_index][has].all()
+    assert torch.equal(pred.ml_index[~has], raw.ml_index[~has])
+    with pytest.raises(SystemExit):
+        diag_main(["--ckpt", str(nomode), "--data", str(data)])
