@@ -9,6 +9,9 @@ the agent slots in use (``EnvConfig.crop_agents``, opt-in). The CTT call is also
 (``torch.utils.flop_counter``) and achieved GFLOP/s against a dense float32 matmul timed
 here, so the numbers say how close to the machine's limit the model runs.
 
+Crop (``--crop``): the same CTT throughput with ``EnvConfig.crop_agents`` off and on,
+alternating in one process, per scenario (:func:`crop_speedup`).
+
 Soak (``--soak``): ``--soak-steps`` environment steps (scene-steps) with CTT traffic,
 counting non-finite observations / rewards and the resident-memory growth from the
 first to the last 10 % of the run (mean RSS; ``rss_growth``, must stay under 5 %). The
@@ -37,7 +40,16 @@ from tqdm.auto import tqdm
 from ctt_rl.argtypes import nonnegative_int, positive_float, positive_int
 from ctt_rl.envs.memory import heap_trimming
 
-__all__ = ["bench", "ctt_call_flops", "highway_env_rate", "main", "our_rate", "soak"]
+__all__ = [
+    "CROP_SETTINGS",
+    "bench",
+    "crop_speedup",
+    "ctt_call_flops",
+    "highway_env_rate",
+    "main",
+    "our_rate",
+    "soak",
+]
 
 HIGHWAY_ENV_IDS = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 
@@ -48,14 +60,8 @@ def _core(
     from ctt_rl.envs.core import DrivingCore, EnvConfig
     from ctt_rl.envs.gym_env import shared_model
 
-    cfg = EnvConfig(
-        scenario=scenario,
-        action_type=action_type,
-        traffic=traffic,
-        num_agents=16,
-        num_modes=3,
-        **overrides,
-    )
+    fields = {"num_agents": 16, "num_modes": 3, **overrides}
+    cfg = EnvConfig(scenario=scenario, action_type=action_type, traffic=traffic, **fields)
     model = shared_model(None) if traffic == "ctt" or action_type == "mode" else None
     return DrivingCore(cfg, b, model=model)
 
@@ -219,6 +225,51 @@ def bench(seconds: float = 10.0, scenario: str = "highway", profile: bool = True
     return out
 
 
+CROP_SETTINGS: dict[str, dict[str, Any]] = {
+    "mode_b8": {"b": 8, "action_type": "mode", "num_agents": 12},
+    "trajectory_b64": {"b": 64, "action_type": "trajectory"},
+}
+"""The settings ``--crop`` compares: ``mode`` decisions of 8 scenes of the default 12
+agents (RL training's) and ``trajectory`` actions with CTT traffic, 64 scenes of 16."""
+
+
+def crop_speedup(
+    seconds: float = 10.0,
+    scenarios: Sequence[str] | None = None,
+    repeats: int = 2,
+    settings: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Throughput with ``crop_agents`` off and on, alternating in this process.
+
+    Args:
+        seconds: wall seconds per measurement.
+        scenarios: scenarios (default: every highway-env one).
+        repeats: off / on pairs per setting (their rates are averaged).
+        settings: ``{name: {"b", "action_type", EnvConfig fields...}}`` (default
+            :data:`CROP_SETTINGS`).
+
+    Returns:
+        ``{scenario: {setting: {"off", "on", "speedup"}}}`` in simulated seconds per
+        wall second.
+    """
+    scenarios = scenarios or ("highway", "merge", "roundabout", "intersection")
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for sc in scenarios:
+        out[sc] = {}
+        for name, kw in (settings or CROP_SETTINGS).items():
+            fields = {k: v for k, v in kw.items() if k not in ("b", "action_type")}
+            rates: dict[bool, list[float]] = {False: [], True: []}
+            for _ in range(repeats):
+                for crop in (False, True):
+                    r = our_rate(
+                        sc, "ctt", kw["b"], seconds, kw["action_type"], crop_agents=crop, **fields
+                    )
+                    rates[crop].append(r["sim_s_per_s"])
+            off, on = float(np.mean(rates[False])), float(np.mean(rates[True]))
+            out[sc][name] = {"off": off, "on": on, "speedup": on / off}
+    return out
+
+
 def _rss_bytes() -> int:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
@@ -288,7 +339,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-profile", action="store_true", help="skip the torch.profiler table of a CTT step"
     )
-    p.add_argument("--soak", action="store_true", help="run the soak test instead")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--soak", action="store_true", help="run the soak test instead")
+    which.add_argument(
+        "--crop",
+        action="store_true",
+        help="instead: CTT throughput with crop_agents off and on, per scenario (--seconds each)",
+    )
     p.add_argument(
         "--soak-steps",
         type=positive_int,
@@ -312,6 +369,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.soak:
         res = soak(args.soak_steps, args.soak_envs, args.scenario, progress=not args.json)
+    elif args.crop:
+        res = crop_speedup(args.seconds)
     else:
         res = bench(args.seconds, args.scenario, profile=not args.no_profile)
     if args.json:
