@@ -149,8 +149,9 @@ class _Block(nn.Module):
         The agent-lane edges come packed: ``enc["e_al"]`` is ``(R, M, E)``, one row per
         valid (scene, history frame, agent) of ``masks["rows"]`` (:class:`_Rows`), so the
         per-edge work of the A→L update and pooling skips the padded agent slots and
-        frames (about half of a highway batch's). Their rows cannot reach a valid output
-        (every attention over agents or frames masks them), so packing changes none.
+        frames (about half of a highway batch's). Those rows cannot reach a valid output
+        (every attention over agents or frames masks them), so packing changes no
+        output of a valid row, bit for bit.
         """
         x_a, x_l, e_aa, e_al, e_ll = enc["x_a"], enc["x_l"], enc["e_aa"], enc["e_al"], enc["e_ll"]
         rows: _Rows = masks["rows"]
