@@ -237,7 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ctt_rl.train.bench_env import add_arguments as add_bench_arguments
     from ctt_rl.train.render_env import add_arguments as add_render_arguments
 
-    b = sub.add_parser("bench", help="environment throughput vs highway-env; --soak test")
+    b = sub.add_parser(
+        "bench", help="environment throughput vs highway-env; --soak test; --crop comparison"
+    )
     add_bench_arguments(b)
     b.set_defaults(fn=_delegate("bench_env"))
 

@@ -246,8 +246,9 @@ class EnvConfig:
             agents at least), and the plans of the slots above it stay as they were.
             A batch is cropped to its fullest scene: merge and intersection batches
             leave a third of 16 slots empty and step 1.3-1.55× faster, roundabout
-            ones fill nearly all and gain nothing, highway ones 1.0-1.6× depending
-            on the batch (docs/PERFORMANCE.md).
+            ones fill nearly all and gain nothing; highway ``trajectory`` batches
+            gain 1.1-1.6× depending on the batch, highway ``mode`` ones nothing
+            (docs/PERFORMANCE.md).
             The CTT masks padded agents, so its outputs are the
             same up to float rounding (shorter reductions over the agents), but
             seeded episodes drift apart from those with ``False`` after a while: off

@@ -249,8 +249,8 @@ def crop_speedup(
             :data:`CROP_SETTINGS`).
 
     Returns:
-        ``{scenario: {setting: {"off", "on", "speedup"}}}`` in simulated seconds per
-        wall second.
+        ``{scenario: {setting: {"off", "on", "speedup"}}}``: ``off`` and ``on`` in
+        simulated seconds per wall second, ``speedup = on / off``.
     """
     scenarios = scenarios or ("highway", "merge", "roundabout", "intersection")
     out: dict[str, dict[str, dict[str, float]]] = {}
@@ -259,8 +259,8 @@ def crop_speedup(
         for name, kw in (settings or CROP_SETTINGS).items():
             fields = {k: v for k, v in kw.items() if k not in ("b", "action_type")}
             rates: dict[bool, list[float]] = {False: [], True: []}
-            for _ in range(repeats):
-                for crop in (False, True):
+            for rep in range(repeats):  # off first, then on first: no order favoured
+                for crop in (False, True) if rep % 2 == 0 else (True, False):
                     r = our_rate(
                         sc, "ctt", kw["b"], seconds, kw["action_type"], crop_agents=crop, **fields
                     )
@@ -344,7 +344,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     which.add_argument(
         "--crop",
         action="store_true",
-        help="instead: CTT throughput with crop_agents off and on, per scenario (--seconds each)",
+        help="instead: CTT throughput with crop_agents off and on, in every scenario "
+        "(--seconds each; --scenario does not apply)",
     )
     p.add_argument(
         "--soak-steps",

@@ -41,9 +41,10 @@ VARIANTS = ("scorer", "marginal", "refine5_scorer", "consistent_scorer", "consis
 def consistent_first(batch: SceneBatch, pred: Prediction) -> Prediction:
     """``pred`` with the candidates whose decode carries their own mode ranked first.
 
-    The log-probabilities of the inconsistent candidates drop by ``1e4`` before a fresh
-    log-softmax, so each group keeps its order and the most likely mode is the first
-    consistent one (the first of all when none is).
+    In scenes with a consistent candidate, the log-probabilities of the inconsistent ones
+    drop by ``1e4`` (in float64, so no tie is broken by rounding) before a fresh
+    log-softmax: each group keeps its order and the most likely mode is the first
+    consistent one. Scenes without one are returned as they were.
     """
     rel = relabel(batch, pred.xy, pred.heading, pred.speed)
     now = batch.agent_valid[:, :, batch.current]
@@ -51,8 +52,11 @@ def consistent_first(batch: SceneBatch, pred: Prediction) -> Prediction:
     pair = now[:, :, None] & now[:, None, :]
     a2a_ok = ((rel.a2a == pred.a2a) | ~pair[:, None]).flatten(2).all(-1)
     ok = lane_ok & a2a_ok & pred.mode_valid
-    logp = pred.log_prob.nan_to_num(neginf=-1e9) + torch.where(ok, 0.0, -1e4)
-    logp = logp.log_softmax(-1).masked_fill(~pred.mode_valid, float("-inf"))
+    has = ok.any(-1, keepdim=True)
+    shift = torch.where(ok | ~has, 0.0, -1e4).double()
+    logp = (pred.log_prob.double().nan_to_num(neginf=-1e9) + shift).log_softmax(-1)
+    logp = torch.where(has, logp.to(pred.log_prob.dtype), pred.log_prob)
+    logp = logp.masked_fill(~pred.mode_valid, float("-inf"))
     return dataclasses.replace(pred, log_prob=logp)
 
 
@@ -92,26 +96,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=positive_int, default=2, help="torch threads")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    if args.ckpt is None:
-        from ctt_rl.pretrained import load_pretrained
+    from ctt_rl.data.dataset import DatasetError
+    from ctt_rl.model.checkpoint import CheckpointError, load_model
+    from ctt_rl.pretrained import load_pretrained
 
-        model = load_pretrained()
-    else:
-        from ctt_rl.model.checkpoint import load_model
-
-        model = load_model(args.ckpt)
+    try:
+        model = load_pretrained() if args.ckpt is None else load_model(args.ckpt)
+    except (CheckpointError, OSError) as e:
+        p.error(str(e))
     model.eval()
     if not model.cfg.mode_supervision:
         p.error("the checkpoint is a no-mode baseline: it has no scene-mode candidates to rank")
     for name in args.variants:
         t = time.perf_counter()
-        r = evaluate_predictor(
-            predictor(model, name, args.modes),
-            args.data,
-            max_batches=args.max_batches,
-            progress=False,
-            desc=name,
-        )
+        try:
+            r = evaluate_predictor(
+                predictor(model, name, args.modes),
+                args.data,
+                max_batches=args.max_batches,
+                progress=False,
+                desc=name,
+            )
+        except DatasetError as e:
+            p.error(str(e))
         print(json.dumps({"variant": name, "wall_s": round(time.perf_counter() - t, 1), **r}))
     return 0
 

@@ -221,23 +221,32 @@ def test_diagnose_ranking_variants(data, ckpts, capsys) -> None:
     by = {r["variant"]: r for r in rows}
     assert by["consistent_scorer"]["sm_cover_agent"] == by["scorer"]["sm_cover_agent"]
     assert by["consistent_marginal"]["min_ade"] == by["marginal"]["min_ade"]
-    # consistent-first puts a consistent candidate on top wherever one exists
+    # consistent-first: make mode 2 (not the most likely) the only one whose factors are
+    # its decode's own labels; it goes on top, the others keep their order behind it
     model = load_model(ctt).eval()
     batch = SceneDataset(data).shard(0)
     with torch.no_grad():
         raw = model.predict(batch, num_modes=3)
-    pred = consistent_first(batch, raw)
-    b = batch.batch_size
-    assert torch.allclose(pred.log_prob.exp().sum(-1), torch.ones(b), atol=1e-5)
     rel = relabel(batch, raw.xy, raw.heading, raw.speed)
-    now = batch.agent_valid[:, :, batch.current]
-    same = (rel.final_lane == raw.final_lane) | ~now[:, None]  # (B, K, N)
-    pair = now[:, :, None] & now[:, None, :]
-    same_h = ((rel.a2a == raw.a2a) | ~pair[:, None]).flatten(2)
-    ok = same.all(-1) & same_h.all(-1) & raw.mode_valid
-    rows = torch.arange(b)
-    has = ok.any(-1)
-    assert ok[rows, pred.ml_index][has].all()
-    assert torch.equal(pred.ml_index[~has], raw.ml_index[~has])
+    fl, hh = (rel.final_lane + 1) % (batch.num_lanes + 1), (rel.a2a + 1) % 3  # all wrong
+    fl[:, 2], hh[:, 2] = rel.final_lane[:, 2], rel.a2a[:, 2]
+    lp = torch.log_softmax(torch.tensor([[0.0, -1.0, -2.0]]).expand(batch.batch_size, 3), -1)
+    made = dataclasses.replace(raw, final_lane=fl, a2a=hh, log_prob=lp)
+    out = consistent_first(batch, made)
+    assert (out.ml_index == 2).all()
+    assert (out.log_prob[:, 0] > out.log_prob[:, 1]).all()  # the others keep their order
+    assert torch.allclose(out.log_prob.exp().sum(-1), torch.ones(batch.batch_size), atol=1e-5)
+    # a scene without a consistent mode is left as it was; an invalid mode stays -inf
+    made.mode_valid[0, 2] = False
+    made.log_prob[0] = torch.log_softmax(torch.tensor([0.0, -1.0, -math.inf]), -1)
+    out = consistent_first(batch, made)
+    assert torch.equal(out.log_prob[0], made.log_prob[0])
+    assert torch.isneginf(out.log_prob[0, 2])
+    rc = None
+    try:
+        diag_main(["--ckpt", str(data / "missing.pt"), "--data", str(data)])
+    except SystemExit as e:
+        rc = e.code
+    assert rc == 2
     with pytest.raises(SystemExit):
         diag_main(["--ckpt", str(nomode), "--data", str(data)])
