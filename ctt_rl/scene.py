@@ -258,25 +258,34 @@ class Scene:
         """The static fields by name (for saving)."""
         return {f.name: getattr(self, f.name) for f in self.static_fields()}
 
+    def _resized(
+        self, value: torch.Tensor, spec: tuple, sizes: dict[str, int], verb: str
+    ) -> list[int]:
+        """``value``'s shape with the named dimensions of ``sizes`` set.
+
+        ``verb`` ``"pad"`` may only grow them, ``"crop"`` only shrink them; ``ValueError``
+        otherwise.
+        """
+        lead = 1 if self.BATCHED else 0
+        target = list(value.shape)
+        for k, name in enumerate(spec):
+            if isinstance(name, str) and name in sizes:
+                have = value.shape[lead + k]
+                if (sizes[name] < have) if verb == "pad" else (sizes[name] > have):
+                    raise ValueError(f"cannot {verb} {name} from {have} to {sizes[name]}")
+                target[lead + k] = sizes[name]
+        return target
+
     def pad(self: T_, **sizes: int) -> T_:
         """Pad named dimensions (``N``, ``T``, ``M``) up to ``sizes`` with padding values.
 
         Raises:
             ValueError: if a requested size is smaller than the current one.
         """
-        lead = 1 if self.BATCHED else 0
         out = {}
         for f in self.tensor_fields():
             value = getattr(self, f.name)
-            spec = f.metadata["spec"]
-            target = list(value.shape)
-            for k, name in enumerate(spec):
-                if isinstance(name, str) and name in sizes:
-                    if sizes[name] < value.shape[lead + k]:
-                        raise ValueError(
-                            f"cannot pad {name} from {value.shape[lead + k]} to {sizes[name]}"
-                        )
-                    target[lead + k] = sizes[name]
+            target = self._resized(value, f.metadata["spec"], sizes, "pad")
             if list(value.shape) != target:
                 new = torch.full(target, f.metadata["pad"], dtype=value.dtype, device=value.device)
                 new[tuple(slice(0, s) for s in value.shape)] = value
@@ -292,19 +301,11 @@ class Scene:
         Raises:
             ValueError: if a requested size is larger than the current one.
         """
-        lead = 1 if self.BATCHED else 0
         out = {}
         for f in self.tensor_fields():
             value = getattr(self, f.name)
-            index = [slice(None)] * value.dim()
-            for k, name in enumerate(f.metadata["spec"]):
-                if isinstance(name, str) and name in sizes:
-                    if sizes[name] > value.shape[lead + k]:
-                        raise ValueError(
-                            f"cannot crop {name} from {value.shape[lead + k]} to {sizes[name]}"
-                        )
-                    index[lead + k] = slice(0, sizes[name])
-            out[f.name] = value[tuple(index)]
+            target = self._resized(value, f.metadata["spec"], sizes, "crop")
+            out[f.name] = value[tuple(slice(0, s) for s in target)]
         return dataclasses.replace(self, **out)
 
 
