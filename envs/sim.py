@@ -334,8 +334,16 @@ class SimState:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     def replace(self: S_, **changes: Any) -> S_:
-        """Return a copy with some fields replaced (validated again)."""
-        return dataclasses.replace(self, **changes)
+        """Return a copy with some fields replaced (validated again).
+
+        The copy keeps :func:`lane_candidates` computed on ``self`` when the tensors they
+        depend on are the same, unmodified ones.
+        """
+        new = dataclasses.replace(self, **changes)
+        kept = _kept_lanes(self)
+        if kept is not None and _lane_key(new) == _lane_key(self):
+            _remember_lanes(new, kept)
+        return new
 
     def map_tensors(self: S_, fn: Callable[[torch.Tensor], torch.Tensor]) -> S_:
         """Apply ``fn(tensor) -> tensor`` to every field."""
@@ -382,19 +390,28 @@ class SimState:
         Returns:
             The mixed state: ``other`` itself where ``mask`` is all true, ``self`` where
             it is all false (the same values, and whatever was computed on them once,
-            such as :func:`lane_candidates`, is kept).
+            such as :func:`lane_candidates`, is kept). When both states hold their lane
+            candidates, the mixed state holds the mixed ones.
         """
         if bool(mask.all()):
             return other
         if not bool(mask.any()):
             return self
 
-        def pick(name: str, mine: torch.Tensor) -> torch.Tensor:
-            theirs = getattr(other, name)
+        def pick(theirs: torch.Tensor, mine: torch.Tensor) -> torch.Tensor:
             m = mask.view(-1, *([1] * (mine.dim() - 1)))
             return torch.where(m, theirs, mine)
 
-        return dataclasses.replace(self, **{k: pick(k, v) for k, v in self.tensors().items()})
+        mixed = dataclasses.replace(
+            self, **{k: pick(getattr(other, k), v) for k, v in self.tensors().items()}
+        )
+        # The lane candidates are computed per scene: mixing both states' ones is
+        # exactly what computing them on the mixed state would give.
+        mine, theirs = _kept_lanes(self), _kept_lanes(other)
+        if mine is not None and theirs is not None:
+            proj = type(mine[0])(*(pick(t, s) for t, s in zip(theirs[0], mine[0], strict=True)))
+            _remember_lanes(mixed, (proj, pick(theirs[1], mine[1]), pick(theirs[2], mine[2])))
+        return mixed
 
     @classmethod
     def cat(cls, states: Sequence[SimState]) -> SimState:
@@ -481,13 +498,21 @@ def lane_candidates(state: SimState) -> tuple[PolylineProjection, torch.Tensor, 
     Returns:
         ``(projection, lane, ok)`` with fields ``(B, N, C)`` (:func:`near_lane_projection`).
     """
-    key = _lane_key(state)
-    memo = state.__dict__.get("_lane_candidates")
-    if memo is not None and memo[0] == key:
-        return memo[1]
-    res = near_lane_projection(state.xy, state.lane_xy, state.lane_valid)
-    _remember_lanes(state, res)
+    res = _kept_lanes(state)
+    if res is None:
+        res = near_lane_projection(state.xy, state.lane_xy, state.lane_valid)
+        _remember_lanes(state, res)
     return res
+
+
+def _kept_lanes(
+    state: SimState,
+) -> tuple[PolylineProjection, torch.Tensor, torch.Tensor] | None:
+    """The lane candidates kept on ``state`` if they are still its own, else ``None``."""
+    memo = state.__dict__.get("_lane_candidates")
+    if memo is not None and memo[0] == _lane_key(state):
+        return memo[1]
+    return None
 
 
 def _remember_lanes(

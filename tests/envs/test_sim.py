@@ -122,6 +122,34 @@ def test_lane_candidates_are_computed_once_per_state_and_stay_right():
     assert s.where(torch.tensor([True]), nxt) is nxt
 
 
+def test_where_mixes_the_lane_candidates_of_both_states():
+    xy = torch.tensor(
+        [[[0.0, 0.2], [30.0, 6.0]], [[5.0, 3.0], [50.0, 0.5]], [[9.0, 7.2], [1.0, 1.0]]]
+    )
+    s = state_of(xy, 0.3, 5.0)
+    nxt = step(s, zeros(s) + 1.0, zeros(s) + 0.4, 10 * DT)
+    lane_candidates(s), lane_candidates(nxt)  # both hold theirs
+    mask = torch.tensor([True, False, True])
+    mixed = s.where(mask, nxt)
+    kept = mixed.__dict__["_lane_candidates"][1]  # carried over, not computed
+    fresh = near_lane_projection(mixed.xy, mixed.lane_xy, mixed.lane_valid)
+    for got, want in zip((*kept[0], *kept[1:]), (*fresh[0], *fresh[1:]), strict=True):
+        assert torch.equal(got, want)
+    assert lane_candidates(mixed) is kept
+    # without candidates on one side the mixed state computes its own when asked
+    made = state_of(xy + 1.0, 0.0, 5.0)
+    assert lane_candidates(made) is made.__dict__["_lane_candidates"][1]  # create() kept its
+    # replace() keeps them only while positions and map are the same tensors
+    assert lane_candidates(made.replace(speed=made.speed + 1)) is lane_candidates(made)
+    shifted = made.replace(xy=made.xy + 5.0)
+    assert "_lane_candidates" not in shifted.__dict__
+    bare = SimState(**made.tensors())
+    other = s.where(mask, bare)
+    assert "_lane_candidates" not in other.__dict__
+    got = lane_candidates(other)
+    assert torch.equal(got[1], near_lane_projection(other.xy, other.lane_xy, other.lane_valid)[1])
+
+
 # ---------------------------------------------------------------------------- physics
 def test_straight_line_analytic():
     h, v0, a = 0.7, 5.0, 1.0
