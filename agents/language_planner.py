@@ -46,10 +46,14 @@ class LanguagePlanner:
             raise ValueError("LanguagePlanner needs action_type='mode'")
         s = dec["batch"][scene]
         start = label_scene_modes(s).current_lane
+        # agent ids are the env's slots; a cropped CTT input (crop_agents) holds only the
+        # first ones, and the slots above hold no agent (no start lane: M)
+        n = _num_slots(core)
+        start = torch.cat([start, start.new_full((n - s.num_agents,), s.num_lanes)])
         return parse_scene_mode(
             self.instruction,
             s.lane_id,
-            num_agents=s.num_agents,
+            num_agents=n,
             start_lane=start,
             lane_relation=s.lane_relation,
         )
@@ -61,11 +65,12 @@ class LanguagePlanner:
         if dec is None:
             raise ValueError("LanguagePlanner needs action_type='mode'")
         batch = dec["batch"]
-        b, n, m = batch.batch_size, batch.num_agents, batch.num_lanes
+        b, n, m = batch.batch_size, _num_slots(core), batch.num_lanes
         parts = [self.constraints(core, i).to_factors(n, m) for i in range(b)]
         final = torch.stack([p[0] for p in parts])
         a2a = torch.stack([p[1] for p in parts])
-        here = batch.agent_valid[:, :, batch.current]
+        here = torch.zeros(b, n, dtype=torch.bool)
+        here[:, : batch.num_agents] = batch.agent_valid[:, :, batch.current]
         pair = here[:, :, None] & here[:, None, :]
         eye = torch.eye(n, dtype=torch.bool)[None]
         absent = ((final >= 0) & ~here).any(-1) | ((a2a >= 0) & ~pair & ~eye).flatten(1).any(-1)
@@ -76,6 +81,8 @@ class LanguagePlanner:
                 f"scene {i} (present: {torch.nonzero(here[i]).flatten().tolist()})"
             )
         a2a = torch.where(pair, a2a, -1)  # the diagonal S of absent agents is not a factor
+        nb = batch.num_agents  # every agent named is among the CTT input's (checked above)
+        final, a2a = final[:, :nb], a2a[:, :nb, :nb]
         assert core.model is not None
         pred = core.model.predict(
             batch, num_modes=core.cfg.num_modes, condition=(final, a2a), encoded=dec["enc"]
@@ -96,3 +103,9 @@ class LanguagePlanner:
         choice = score.argmax(-1)
         self.last = {"final_lane": final, "a2a": a2a, "ego_lane": ego_lane, "ego_h": ego_h}
         return choice.numpy()[:, None]
+
+
+def _num_slots(core: DrivingCore) -> int:
+    """The env's agent slots (the ids an instruction may name)."""
+    assert core.state is not None
+    return core.state.num_agents

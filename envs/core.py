@@ -416,6 +416,12 @@ class DrivingCore:
         self.needs_model = cfg.traffic == "ctt" or cfg.action_type == "mode"
         self.model = (model if model is not None else _model_for(cfg)) if self.needs_model else None
         if self.model is not None:
+            if cfg.action_type == "mode" and not self.model.cfg.mode_supervision:
+                raise ValueError(
+                    "action_type='mode' needs a CTT trained with mode supervision: the "
+                    "no-mode baseline's latent codes are not scene modes it can be "
+                    "conditioned on (use it as traffic with another action type)"
+                )
             nf = self.model.num_fut
             if abs(self.model.dt - cfg.dt) > 1e-6 or self.model.num_hist != NUM_HIST:
                 raise ValueError(

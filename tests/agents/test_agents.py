@@ -98,6 +98,27 @@ def test_language_planner_follows_an_instruction() -> None:
         LanguagePlanner("Ego flies to the moon")(core, np.random.default_rng(0))
 
 
+def test_language_planner_with_cropped_ctt_input() -> None:
+    # crop_agents hands the CTT only the slots in use: an instruction naming an empty
+    # slot is refused as on the full input (the agent is not on the road), and one
+    # naming a present agent gives the same choice as without the crop
+    from ctt_rl.agents.language_planner import LanguagePlanner
+
+    choices = {}
+    for crop in (False, True):
+        cfg = EnvConfig(scenario="merge", action_type="mode", crop_agents=crop, **FAST)
+        core = DrivingCore(cfg, 2, model=shared_model(None))
+        core.reset([np.random.default_rng(i) for i in range(2)])
+        n_used = core.decision["batch"].num_agents
+        assert n_used < core.state.num_agents if crop else n_used == core.state.num_agents
+        choices[crop] = LanguagePlanner("Ego does not pass agent 1")(core, np.random.default_rng(0))
+        empty = core.state.num_agents - 1  # the last slot: no car in either scene
+        assert not core.state.valid[:, empty].any()
+        with pytest.raises(ValueError, match="not on the road"):
+            LanguagePlanner(f"Ego does not pass agent {empty}")(core, np.random.default_rng(0))
+    assert np.array_equal(choices[False], choices[True])
+
+
 def _prior_model(algo: str = "MaskablePPO") -> tuple[object, CTTVecEnv]:
     venv = CTTVecEnv(num_envs=2, seed=0, scenario="merge", action_type="mode", **FAST)
     model = make_model(

@@ -3,6 +3,8 @@ re-plans, per-episode mode metrics, long replay episodes, finished controlled ag
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -233,3 +235,8 @@ def test_no_mode_baseline_drives_the_traffic(plan_prior: bool) -> None:
         assert torch.equal(core.ml_plan_xy, pred.xy[rows, pred.ml_index, : core.k])
     obs, reward, *_ = core.step(np.zeros((2, 1, 2), np.float32))
     assert all(np.isfinite(v).all() for v in obs.values()) and np.isfinite(reward).all()
+    # mode actions condition the CTT on scene modes, which this model has not: refused
+    # when the env is built, not at its first reset
+    mode_cfg = dataclasses.replace(env_cfg, action_type="mode", plan_prior=False)
+    with pytest.raises(ValueError, match="needs a CTT trained with mode supervision"):
+        DrivingCore(mode_cfg, 1, model=baseline)
