@@ -42,6 +42,7 @@ from ctt_rl.scene import LaneRelation
 
 __all__ = [
     "ENV_SCENARIOS",
+    "NGSIM_MIN_EGO_SEC",
     "ROAD_MARGIN_M",
     "SCENARIO_REVISIONS",
     "SCENARIO_SPECS",
@@ -115,6 +116,9 @@ SCENARIO_SPECS: dict[str, ScenarioSpec] = {
     ),
 }
 GOAL_FRACTION_NGSIM = 0.8
+NGSIM_MIN_EGO_SEC = 3.0
+"""Logged future an ``ngsim`` ego must have at its start [s]: its episode lasts that long
+at least (revision 2 of the ``ngsim`` starts)."""
 
 ROAD_MARGIN_M = 10.0
 """Road a highway-env start must leave ahead of the ego beyond the goal [m]."""
@@ -124,7 +128,7 @@ SCENARIO_REVISIONS: dict[str, int] = {
     "merge": 2,
     "roundabout": 1,
     "intersection": 2,
-    "ngsim": 1,
+    "ngsim": 2,
 }
 """Revision of each scenario's episode starts. Bump a scenario's revision with every
 change that can alter its starts; training runs record it, and cached benchmark runs and
@@ -133,7 +137,11 @@ of ``merge`` and ``intersection``: a start must leave ``goal_m + ROAD_MARGIN_M``
 ahead of the ego (:func:`road_ahead`). Before, 18 of merge's first 100 held-out starts
 (seeds 10 000 on) and 4 of the intersection's had less road ahead than the goal, so no
 planner could succeed in them: the ego drove off the end of the map. Every highway and
-roundabout start had room, so theirs are unchanged."""
+roundabout start had room, so theirs are unchanged. Revision 2 of ``ngsim``: the ego is
+drawn among the vehicles logged for :data:`NGSIM_MIN_EGO_SEC` from the start frame on.
+Before, the ego only had to be present at the start: of the starts drawn with
+``default_rng(0)`` to ``default_rng(399)``, 68 had less than 3 s of logged ego future, 21
+less than 1.6 s, and one none (its episode ended, won, after one step)."""
 
 
 @dataclass(frozen=True)
@@ -388,20 +396,37 @@ def sample_start(
     num_fut = math.ceil(episode_sec / dt)
     if scenario == "ngsim":
         min_hist = (num_hist - 1) * step
-        min_steps = min_hist + 3 * round(1.0 / log_dt)  # at least 3 s of episode
+        horizon = round(NGSIM_MIN_EGO_SEC / log_dt)
+        min_steps = min_hist + horizon
         logs = _ngsim_logs(min_steps)
         if not logs:
             raise RuntimeError(f"no CommonRoad log in {commonroad_dir()} has {min_steps} steps")
-        rec = _load_log(logs[int(rng.integers(len(logs)))])
-        last = rec.num_steps - 1 - 3 * round(1.0 / log_dt)
-        frame = int(rng.integers(min_hist, last + 1))
-        here = np.flatnonzero(rec.valid[:, frame] & rec.valid[:, frame - min_hist])
-        pos = rec.xy[here, frame]
-        near = (np.linalg.norm(pos[:, None] - pos[None], axis=-1) < 60.0).sum(1)
-        top = here[np.argsort(-near, kind="stable")[:3]]
-        ego = int(top[int(rng.integers(len(top)))])
-        return start_from_recording(
-            rec, ego, frame, num_agents=num_agents, num_hist=num_hist, num_fut=num_fut, step=step
+        for _ in range(attempts):
+            rec = _load_log(logs[int(rng.integers(len(logs)))])
+            last = rec.num_steps - 1 - horizon
+            frame = int(rng.integers(min_hist, last + 1))
+            present = rec.valid[:, frame] & rec.valid[:, frame - min_hist]
+            # the ego must be logged over the whole horizon: its log is the episode
+            logged = rec.valid[:, frame : frame + horizon + 1].all(1)
+            cand = np.flatnonzero(present & logged)
+            if cand.size == 0:
+                continue
+            pos = rec.xy[np.flatnonzero(present), frame]
+            near = (np.linalg.norm(rec.xy[cand, frame][:, None] - pos[None], axis=-1) < 60.0)
+            top = cand[np.argsort(-near.sum(1), kind="stable")[:3]]
+            ego = int(top[int(rng.integers(len(top)))])
+            return start_from_recording(
+                rec,
+                ego,
+                frame,
+                num_agents=num_agents,
+                num_hist=num_hist,
+                num_fut=num_fut,
+                step=step,
+            )
+        raise RuntimeError(
+            f"ngsim: no drawn frame had a vehicle logged for {NGSIM_MIN_EGO_SEC:.0f} s "
+            f"in {attempts} attempts"
         )
     room = spec.goal_m + ROAD_MARGIN_M
     for _ in range(attempts):

@@ -90,3 +90,20 @@ def test_eight_short_merge_simulations_in_a_row_do_not_end_training():
     rng.bit_generator.state = state
     start = sample_start("merge", rng, **kw)
     assert road_ahead(start) >= SCENARIO_SPECS["merge"].goal_m + ROAD_MARGIN_M
+
+
+def test_ngsim_egos_are_logged_for_the_minimum_episode():
+    # the real logs: an ego is drawn among the vehicles logged NGSIM_MIN_EGO_SEC ahead, so
+    # its episode cannot end (won) after one step; default_rng(100) drew an ego with no
+    # logged future before revision 2
+    from ctt_rl.envs.scenarios import NGSIM_MIN_EGO_SEC
+
+    assert SCENARIO_REVISIONS["ngsim"] == 2
+    dt = 0.2
+    for seed in (100, *range(12)):
+        start = sample_start(
+            "ngsim", np.random.default_rng(seed), num_agents=8, num_hist=6, dt=dt, with_future=True
+        )
+        logged = start.fut_valid[0].sum() * dt
+        assert logged >= NGSIM_MIN_EGO_SEC - 1e-6, (seed, logged)
+        assert start.hist_valid[0].all()  # present over its history too
