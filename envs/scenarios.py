@@ -412,7 +412,7 @@ def sample_start(
             if cand.size == 0:
                 continue
             pos = rec.xy[np.flatnonzero(present), frame]
-            near = (np.linalg.norm(rec.xy[cand, frame][:, None] - pos[None], axis=-1) < 60.0)
+            near = np.linalg.norm(rec.xy[cand, frame][:, None] - pos[None], axis=-1) < 60.0
             top = cand[np.argsort(-near.sum(1), kind="stable")[:3]]
             ego = int(top[int(rng.integers(len(top)))])
             return start_from_recording(
