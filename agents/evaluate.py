@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from ctt_rl.envs.core import DrivingCore, EnvConfig
 
@@ -53,11 +54,13 @@ def evaluate(
     num_envs: int = 8,
     model: Any = None,
     core_cls: type[DrivingCore] = DrivingCore,
+    progress: bool | str = False,
 ) -> dict[str, float]:
     """Mean metrics over ``episodes`` held-out episodes (module doc).
 
     ``core_cls`` is the batched core to run (a :class:`DrivingCore` subclass, for
-    diagnostics that change how the ego executes its action).
+    diagnostics that change how the ego executes its action). ``progress``: a progress
+    bar of the finished episodes on stderr (a string: its label).
 
     Returns:
         :data:`EVAL_KEYS` plus ``episodes`` and ``eval_decisions``: rates in ``[0, 1]``,
@@ -81,6 +84,13 @@ def evaluate(
     next_ep = b
     rows: dict[int, dict[str, float]] = {}
     decisions = 0
+    bar = tqdm(
+        total=episodes,
+        desc=progress if isinstance(progress, str) else "evaluate",
+        unit="episode",
+        disable=not progress,
+        leave=False,
+    )
     while (episode >= 0).any():
         active = episode >= 0
         _, _, term, trunc, info = core.step(policy(core, rng))
@@ -90,6 +100,7 @@ def evaluate(
             m = {k: float(v[i, 0]) for k, v in info["metrics"].items()}
             t = max(float(core.ep_t[i]) * cfg.dt, cfg.dt)
             rows[int(episode[i])] = {**m, "mean_speed": m["progress_m"] / t}
+        bar.update(len(done))
         # exactly `episodes` episodes: finished scenes take the next ones while any are
         # left, the rest stop (done scenes are not stepped)
         reset = list(done[: max(0, episodes - next_ep)])
@@ -98,6 +109,7 @@ def evaluate(
             episode[reset] = np.arange(next_ep, next_ep + len(reset))
             core.reset([start(int(episode[i])) for i in reset], reset)
             next_ep += len(reset)
+    bar.close()
     assert sorted(rows) == list(range(episodes))
     rows = [rows[i] for i in range(episodes)]
 

@@ -369,7 +369,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.soak:
-        res = soak(args.soak_steps, args.soak_envs, args.scenario, progress=not args.json)
+        res = soak(args.soak_steps, args.soak_envs, args.scenario)  # the bar: stderr
     elif args.crop:
         res = crop_speedup(args.seconds)
     else:

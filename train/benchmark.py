@@ -9,9 +9,12 @@ first reaches 80 % / 90 %, from the periodic evaluations; ``null`` if never).
 
 Every finished training run (``OUT/runs/SCENARIO/PLANNER/seedS/``) and every evaluation
 (``.../eval_E.json``) is cached, so the table can be built over several invocations;
-rerunning with the same settings only fills in what is missing. Each run is built under a
-lock (``OUT/locks/``), so several processes started on the same ``OUT`` split its runs
-between them (on a machine with the cores for it) and each ends with the whole table.
+rerunning with the same settings only fills in what is missing. Each invocation writes the
+table of the scenarios and planners it is given (cached runs of others stay cached, out
+of that table): name all of them in the last invocation to get the whole table. Each run
+is built under a lock (``OUT/locks/``), so several processes started on the same ``OUT``
+split its runs between them (on a machine with the cores for it) and each ends with the
+whole table.
 Progress (one line per run as it starts and ends) goes to stderr.
 
 Outputs in ``OUT``: ``benchmark.csv``, ``benchmark.md``, ``curves_SCENARIO.png`` (held-out
@@ -360,7 +363,13 @@ def _rl_run(
             traffic=cfg.traffic,
             **_env_kwargs(cfg, planner),
         )
-        return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
+        return evaluate(
+            sb3_policy(model),
+            env_cfg,
+            episodes=cfg.episodes,
+            num_envs=cfg.num_envs,
+            progress=progress and f"{scenario} {planner} seed {seed}",
+        )
 
     res = _cached(run / _eval_file(cfg, scenario, action_type), final_eval)
     return {
@@ -373,7 +382,7 @@ def _rl_run(
 
 
 def _shipped_run(
-    cfg: BenchmarkConfig, scenario: str, planner: str, meta: dict[str, Any]
+    cfg: BenchmarkConfig, scenario: str, planner: str, meta: dict[str, Any], progress: bool = False
 ) -> dict[str, Any]:
     """Evaluate a shipped policy (cached under the hash of its file)."""
     import hashlib
@@ -391,14 +400,22 @@ def _shipped_run(
 
     def final_eval() -> dict:
         model = load_policy(scenario, planner, cfg.policies_dir)
-        return evaluate(sb3_policy(model), env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs)
+        return evaluate(
+            sb3_policy(model),
+            env_cfg,
+            episodes=cfg.episodes,
+            num_envs=cfg.num_envs,
+            progress=progress and f"{scenario} shipped {planner}",
+        )
 
     res = _cached(path / _eval_file(cfg, scenario, meta["action_type"]), final_eval)
     keys = ("train_wall_s", "decisions_to_80", "decisions_to_90")
     return {**res, **{k: meta.get(k) for k in keys}, "model": meta["file"]}
 
 
-def _rule_run(cfg: BenchmarkConfig, scenario: str, planner: str) -> dict[str, Any]:
+def _rule_run(
+    cfg: BenchmarkConfig, scenario: str, planner: str, progress: bool = False
+) -> dict[str, Any]:
     policy, action_type = BASELINES[planner]
     path = Path(cfg.out) / "runs" / scenario / planner / _eval_file(cfg, scenario, action_type)
     env_cfg = EnvConfig(
@@ -406,7 +423,13 @@ def _rule_run(cfg: BenchmarkConfig, scenario: str, planner: str) -> dict[str, An
     )
     res = _cached(
         path,
-        lambda: evaluate(policy, env_cfg, episodes=cfg.episodes, num_envs=cfg.num_envs),
+        lambda: evaluate(
+            policy,
+            env_cfg,
+            episodes=cfg.episodes,
+            num_envs=cfg.num_envs,
+            progress=progress and f"{scenario} {planner}",
+        ),
     )
     return {**res, "train_wall_s": 0.0, "decisions_to_80": None, "decisions_to_90": None}
 
@@ -561,14 +584,19 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
             key = f"{scenario}_{planner}"
             if kind == "rl" and f"{scenario}/{planner}" in shipped:
                 meta = shipped[f"{scenario}/{planner}"]
-                todo = [(f"{key}_shipped", partial(_shipped_run, cfg, scenario, planner, meta))]
+                todo = [
+                    (
+                        f"{key}_shipped",
+                        partial(_shipped_run, cfg, scenario, planner, meta, progress),
+                    )
+                ]
             elif kind == "rl":
                 todo = [
                     (f"{key}_seed{s}", partial(_rl_run, cfg, scenario, planner, s, progress))
                     for s in range(cfg.seeds)
                 ]
             elif kind == "rule":
-                todo = [(key, partial(_rule_run, cfg, scenario, planner))]
+                todo = [(key, partial(_rule_run, cfg, scenario, planner, progress))]
             else:
                 todo = [(f"{key}_seed{s}", partial(_anchor_run, cfg, s)) for s in range(cfg.seeds)]
             units[(scenario, planner)] = todo
@@ -850,7 +878,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=Path,
         default=Path("out/benchmark"),
         help="directory of the table and its run cache; rerunning fills in what is missing, "
-        "and processes started on the same one share its runs (default: %(default)s)",
+        "and processes started on the same one share its runs; the table written holds the "
+        "--scenarios and --planners of this invocation (default: %(default)s)",
     )
     p.add_argument(
         "--scenarios",

@@ -96,7 +96,7 @@ def run_demo(
         policy, action_type = BASELINES[name]
         print(f"[demo] evaluating {name} on {episodes} held-out merge episodes (CTT traffic)")
         cfg = EnvConfig(scenario="merge", action_type=action_type, traffic="ctt")
-        res = evaluate(policy, cfg, episodes=episodes, seed=seed, num_envs=episodes)
+        res = evaluate(policy, cfg, episodes=episodes, seed=seed, num_envs=episodes, progress=name)
         rows.append({"planner": name, **res})
     shipped = {k: m for k, m in shipped_policies().items() if m["scenario"] == "merge"}
     for _, meta in sorted(shipped.items()):
@@ -106,7 +106,7 @@ def run_demo(
             scenario="merge", action_type=meta["action_type"], traffic="ctt", **meta.get("env", {})
         )
         policy = sb3_policy(load_policy("merge", name))
-        res = evaluate(policy, cfg, episodes=episodes, seed=seed, num_envs=episodes)
+        res = evaluate(policy, cfg, episodes=episodes, seed=seed, num_envs=episodes, progress=name)
         rows.append({"planner": name, **res})
     note = (
         f"shipped RL policies: {', '.join(m['planner'] for m in shipped.values())}"

@@ -281,3 +281,18 @@ def test_evaluation_scores_the_same_episodes_whatever_the_batch() -> None:
     four = evaluate(policy, cfg, episodes=6, num_envs=4)
     assert one["episodes"] == four["episodes"] == 6
     np.testing.assert_equal(one, four)  # NaN mode consistency compares equal
+
+
+def test_evaluate_progress_bar_goes_to_stderr_and_changes_nothing(capsys) -> None:
+    from ctt_rl.agents.evaluate import evaluate
+
+    cfg = EnvConfig(
+        scenario="highway", action_type="trajectory", traffic="idm", num_agents=6, episode_sec=2
+    )
+    policy = baseline("constant_speed")[0]
+    quiet = evaluate(policy, cfg, episodes=3, num_envs=2)
+    assert capsys.readouterr().err == ""
+    shown = evaluate(policy, cfg, episodes=3, num_envs=2, progress="held-out")
+    out = capsys.readouterr()
+    assert "held-out" in out.err and "/3 [" in out.err and out.out == ""
+    np.testing.assert_equal(quiet, shown)
