@@ -11,9 +11,12 @@ fixed by the id); an unknown one is an error that lists the valid ones.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
+import numbers
 import weakref
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -21,14 +24,17 @@ import numpy as np
 from gymnasium import spaces
 
 from ctt_rl.envs.core import META_ACTIONS, DrivingCore, EnvConfig
+from ctt_rl.envs.scenarios import Start
 
 __all__ = [
     "DrivingEnv",
     "DrivingVectorEnv",
     "ModeActionSpace",
+    "ModeVectorActionSpace",
     "action_space",
     "make_config",
     "observation_space",
+    "render_fps",
     "shared_model",
 ]
 
@@ -81,13 +87,42 @@ def observation_space(cfg: EnvConfig) -> spaces.Dict:
     return spaces.Dict(d)
 
 
-class ModeActionSpace(spaces.Discrete):
+class _CoreLink:
+    """A weak link from a space to the :class:`DrivingCore` whose masks it samples by.
+
+    The link is dropped when the space is pickled (a ``weakref`` does not pickle: SB3's
+    ``save``, Gymnasium's async vector envs): an unpickled space samples uniformly, as a
+    plain ``Discrete`` / ``MultiDiscrete`` does. ``copy.deepcopy`` keeps the link.
+    """
+
+    _core: weakref.ref | None
+
+    def _live_core(self) -> DrivingCore | None:
+        """The linked core once it has been reset, else ``None``."""
+        core = self._core() if self._core is not None else None
+        return core if core is not None and core.state is not None else None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_core": None}
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> Any:
+        new = self.__class__.__new__(self.__class__)
+        memo[id(self)] = new
+        new.__dict__.update(copy.deepcopy(self.__dict__, memo))  # weakrefs copy as is
+        return new
+
+
+class ModeActionSpace(_CoreLink, spaces.Discrete):
     """The ``mode`` actions; :meth:`sample` without a mask draws a *feasible* one.
 
     The space holds every mode index (``contains`` is the plain ``Discrete`` test); an
-    unmasked ``sample()`` asks the environment which modes are feasible now, so generic
-    tools (Gymnasium's ``check_env``, PettingZoo's tests, random rollouts) never pick a
-    mode the environment would reject.
+    unmasked ``sample()`` draws among the modes the environment's current decision allows
+    (``action_masks()``), so a random rollout that samples after each ``reset`` / ``step``
+    never picks a mode the environment would reject. Before the first ``reset``, and in a
+    space without a core (an unpickled one, a vector env's ``single_action_space``), it
+    draws uniformly. A sample taken before a ``reset`` is feasible for the state before
+    it, not necessarily for the new episode's (Gymnasium's ``check_env`` samples its step
+    action before resetting: use ``infeasible="replace"`` there).
     """
 
     def __init__(self, n: int, core: DrivingCore | None = None, agent: int = 0, seed=None):
@@ -97,9 +132,28 @@ class ModeActionSpace(spaces.Discrete):
 
     def sample(self, mask: Any = None, probability: Any = None) -> np.int64:
         """A uniform feasible action (scene 0 of the core), or as ``Discrete.sample``."""
-        core = self._core() if self._core is not None else None
-        if mask is None and probability is None and core is not None and core.state is not None:
+        core = self._live_core()
+        if mask is None and probability is None and core is not None:
             mask = core.action_masks()[0, self._agent].astype(np.int8)
+        return super().sample(mask=mask, probability=probability)
+
+
+class ModeVectorActionSpace(_CoreLink, spaces.MultiDiscrete):
+    """The batched ``mode`` actions of :class:`DrivingVectorEnv`, ``(B,)``.
+
+    An unmasked :meth:`sample` draws a feasible mode per scene (:class:`ModeActionSpace`'s
+    rules, scene by scene); the action of a scene waiting for its autoreset is ignored.
+    """
+
+    def __init__(self, num_envs: int, n: int, core: DrivingCore | None = None, seed=None):
+        super().__init__(np.full(num_envs, n, dtype=np.int64), seed=seed)
+        self._core = weakref.ref(core) if core is not None else None
+
+    def sample(self, mask: Any = None, probability: Any = None) -> np.ndarray:
+        """Uniform feasible actions (agent 0 of every scene), or as ``MultiDiscrete``."""
+        core = self._live_core()
+        if mask is None and probability is None and core is not None:
+            mask = tuple(m.astype(np.int8) for m in core.action_masks()[:, 0])
         return super().sample(mask=mask, probability=probability)
 
 
@@ -110,6 +164,39 @@ def action_space(cfg: EnvConfig, core: DrivingCore | None = None, agent: int = 0
     if cfg.action_type == "meta":
         return spaces.Discrete(len(META_ACTIONS))
     return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+
+def render_fps(cfg: EnvConfig) -> int:
+    """Frames per second of one frame per step: ``1 / dt`` (``control``), ``1 / decision_sec``.
+
+    The rate at which the frames of successive steps play in simulated time (as
+    ``train/render_env.py`` writes its GIFs).
+    """
+    if cfg.action_type == "control":
+        return round(1 / cfg.dt)
+    return max(1, round(1 / cfg.decision_sec))
+
+
+def _check_single_agent(cfg: EnvConfig, name: str) -> None:
+    """Raise unless ``cfg`` controls one agent per scene (the Gymnasium / SB3 envs)."""
+    if cfg.num_controlled != 1:
+        raise ValueError(
+            f"{name} controls one agent per scene, got num_controlled={cfg.num_controlled}; "
+            "use parallel_env for several"
+        )
+
+
+def _reset_start(options: dict[str, Any] | None) -> Any:
+    """The ``start`` of reset ``options`` (``None``: draw one).
+
+    Raises:
+        ValueError: on unknown options.
+    """
+    options = options or {}
+    unknown = set(options) - {"start"}
+    if unknown:
+        raise ValueError(f"unknown reset options {sorted(unknown)}; valid: start")
+    return options.get("start")
 
 
 def _info(info: dict[str, Any], b: int, c: int = 0) -> dict[str, Any]:
@@ -131,12 +218,11 @@ class DrivingEnv(gym.Env):
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
         self.cfg = make_config(**kwargs)
-        if self.cfg.num_controlled != 1:
-            raise ValueError("DrivingEnv controls one agent; use parallel_env for several")
+        _check_single_agent(self.cfg, "DrivingEnv")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r}: choose {self.metadata['render_modes']}")
         self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": round(1 / self.cfg.dt)}
+        self.metadata = {**self.metadata, "render_fps": render_fps(self.cfg)}
         self.core = _core(self.cfg, 1)
         self.observation_space = observation_space(self.cfg)
         self.action_space = action_space(self.cfg, self.core)
@@ -154,11 +240,7 @@ class DrivingEnv(gym.Env):
         :class:`~ctt_rl.envs.scenarios.Start` (a hand-built scene) instead of a drawn one.
         """
         super().reset(seed=seed)
-        options = options or {}
-        unknown = set(options) - {"start"}
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; valid: start")
-        start = options.get("start")
+        start = _reset_start(options)
         obs = self.core.reset([self.np_random], starts=[start] if start is not None else None)
         info = {"metrics": {k: v[0, 0].item() for k, v in self.core.metrics().items()}}
         if self.render_mode == "human":
@@ -211,7 +293,10 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
 
     After an episode ends in a scene, the next :meth:`step` resets that scene (its
     action is ignored) and returns the first observation of the new episode with reward
-    0, as Gymnasium's ``AutoresetMode.NEXT_STEP`` prescribes.
+    0, as Gymnasium's ``AutoresetMode.NEXT_STEP`` prescribes. A step whose actions are
+    rejected (:class:`~ctt_rl.envs.core.InvalidActionError`) can be retried: the scenes it
+    reset are not reset again. ``mode`` actions: ``action_space.sample()`` draws a
+    feasible mode per scene (:class:`ModeVectorActionSpace`).
     """
 
     metadata = {
@@ -222,35 +307,73 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
 
     def __init__(self, num_envs: int = 1, render_mode: str | None = None, **kwargs: Any):
         self.cfg = make_config(**kwargs)
+        _check_single_agent(self.cfg, "DrivingVectorEnv")
         self.num_envs = num_envs
         self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": render_fps(self.cfg)}
         self.core = _core(self.cfg, num_envs)
         self.single_observation_space = observation_space(self.cfg)
         self.single_action_space = action_space(self.cfg)
         self.observation_space = gym.vector.utils.batch_space(
             self.single_observation_space, num_envs
         )
-        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        if self.cfg.action_type == "mode":
+            self.action_space = ModeVectorActionSpace(
+                num_envs, self.cfg.num_mode_actions, self.core
+            )
+        else:
+            self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self._rngs: list[np.random.Generator] = []
         self._needs_reset = np.zeros(num_envs, dtype=bool)
+        # scenes of _needs_reset already reset by a step whose actions were rejected
+        self._reset_done = np.zeros(num_envs, dtype=bool)
 
     def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {k: v[:, 0].copy() for k, v in obs.items()}
 
     def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+        self,
+        *,
+        seed: int | Sequence[int] | None = None,
+        options: dict[str, Any] | None = None,
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Reset every scene; an int seed is spread over the scenes (``SeedSequence``)."""
-        if seed is None or isinstance(seed, int):
-            root = np.random.SeedSequence(seed)
-            seqs = root.spawn(self.num_envs)
+        """Reset every scene.
+
+        Args:
+            seed: an int is spread over the scenes (``SeedSequence(seed).spawn``), a
+                sequence gives one seed per scene; ``None`` goes on with the scenes'
+                generators (fresh entropy on the first reset), as Gymnasium does.
+            options: ``{"start": start}``: start every scene from a given
+                :class:`~ctt_rl.envs.scenarios.Start`, or from ``start[i]`` for a
+                sequence of ``B`` starts (later autoresets draw their starts).
+
+        Raises:
+            ValueError: on unknown options, or seeds / starts not one per scene.
+        """
+        start = _reset_start(options)
+        starts = None
+        if isinstance(start, Start):
+            starts = [start] * self.num_envs
+        elif start is not None:
+            ok = isinstance(start, Sequence) and len(start) == self.num_envs
+            if not (ok and all(isinstance(x, Start) for x in start)):
+                raise ValueError(
+                    f"reset option start: give a Start or a sequence of {self.num_envs} "
+                    f"Starts (one per scene), got {type(start).__name__}"
+                )
+            starts = list(start)
+        if seed is None and self._rngs:
+            pass  # go on with the scenes' generators
+        elif seed is None or isinstance(seed, numbers.Integral):
+            root = np.random.SeedSequence(None if seed is None else int(seed))
+            self._rngs = [np.random.default_rng(s) for s in root.spawn(self.num_envs)]
         else:
             if len(seed) != self.num_envs:
                 raise ValueError(f"{len(seed)} seeds for {self.num_envs} environments")
-            seqs = [np.random.SeedSequence(s) for s in seed]
-        self._rngs = [np.random.default_rng(s) for s in seqs]
-        obs = self.core.reset(list(self._rngs))
+            self._rngs = [np.random.default_rng(np.random.SeedSequence(s)) for s in seed]
+        obs = self.core.reset(list(self._rngs), starts=starts)
         self._needs_reset[:] = False
+        self._reset_done[:] = False
         return self._obs(obs), {}
 
     def step(
@@ -261,9 +384,12 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
             raise RuntimeError("call reset() before step()")
         b = self.num_envs
         actions = np.asarray(actions)
+        pending = self._needs_reset & ~self._reset_done
+        if pending.any():
+            idx = np.flatnonzero(pending)
+            self.core.reset([self._rngs[i] for i in idx], list(idx))
+            self._reset_done |= pending
         todo = np.flatnonzero(self._needs_reset)
-        if todo.size:
-            self.core.reset([self._rngs[i] for i in todo], list(todo))
         # the scenes reset now start with the next step: frozen (not stepped) for this one
         self.core.scene_done[todo] = True
         reward = np.zeros(b, dtype=np.float64)
@@ -288,6 +414,7 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
         finally:
             self.core.scene_done[todo] = False
         self._needs_reset = term | trunc
+        self._reset_done[:] = False
         out = {
             "metrics": {k: v[:, 0].copy() for k, v in info["metrics"].items()},
             "reward_terms": {k: v[:, 0].copy() for k, v in info.get("reward_terms", {}).items()},

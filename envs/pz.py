@@ -18,7 +18,13 @@ from typing import Any
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from ctt_rl.envs.gym_env import _core, action_space, make_config, observation_space
+from ctt_rl.envs.gym_env import (
+    _core,
+    action_space,
+    make_config,
+    observation_space,
+    render_fps,
+)
 
 __all__ = ["DrivingParallelEnv"]
 
@@ -44,6 +50,7 @@ class DrivingParallelEnv(ParallelEnv):
     ) -> None:
         self.cfg = make_config(scenario=scenario, num_controlled=num_controlled, **kwargs)
         self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": render_fps(self.cfg)}
         self.core = _core(self.cfg, 1)
         self.possible_agents = [f"agent_{i}" for i in range(num_controlled)]
         self.agents: list[str] = []
@@ -58,7 +65,7 @@ class DrivingParallelEnv(ParallelEnv):
         return self._obs_space
 
     def action_space(self, agent: str) -> Any:
-        """The action space of ``agent`` (``mode``: unmasked samples are feasible)."""
+        """The action space of ``agent`` (``mode``: unmasked samples are feasible now)."""
         return self._act_spaces[agent]
 
     def _split(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
@@ -71,10 +78,16 @@ class DrivingParallelEnv(ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict]]:
-        """Start an episode (``seed`` seeds the start and the CTT draws)."""
+        """Start an episode (``seed`` seeds the start and the CTT draws).
+
+        ``options``: ``{"start": start}`` starts from a given
+        :class:`~ctt_rl.envs.scenarios.Start`, as in the single-agent env. Other keys
+        are ignored: PettingZoo's API test resets with options of its own.
+        """
+        start = (options or {}).get("start")
         if seed is not None or self._rng is None:
             self._rng = np.random.default_rng(seed)
-        obs = self.core.reset([self._rng])
+        obs = self.core.reset([self._rng], starts=[start] if start is not None else None)
         self.agents = list(self.possible_agents)
         masks = self.core.action_masks()[0]
         infos = {a: self._mask_info(masks, i) for i, a in enumerate(self.possible_agents)}

@@ -31,12 +31,11 @@ def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0)
     Returns:
         ``(size, size, 3)`` uint8 RGB.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
+    # a Figure on its own Agg canvas: the process-wide backend (a user's window or
+    # notebook) is left alone
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from matplotlib.patches import Polygon
+    from matplotlib.patches import Circle, Polygon
 
     st = core.state
     if st is None:
@@ -84,7 +83,7 @@ def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0)
     if dec is not None:
         j, h = int(dec["relevant"][i, 0]), int(dec["homotopy"][i, 0])
         if j >= 0 and valid[j]:
-            ax.add_patch(matplotlib.patches.Circle(xy[j], 4.0, fill=False, ec="#f58231", lw=1.5))
+            ax.add_patch(Circle(xy[j], 4.0, fill=False, ec="#f58231", lw=1.5))
             ax.text(xy[j, 0], xy[j, 1] + 5, _HOMOTOPY[h], color="#f58231", ha="center")
     t = float(core.ep_t[i]) * core.cfg.dt
     ax.text(

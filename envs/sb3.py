@@ -15,7 +15,13 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from ctt_rl.envs.gym_env import _core, action_space, make_config, observation_space
+from ctt_rl.envs.gym_env import (
+    _check_single_agent,
+    _core,
+    action_space,
+    make_config,
+    observation_space,
+)
 
 __all__ = ["CTTVecEnv"]
 
@@ -31,6 +37,7 @@ class CTTVecEnv(VecEnv):
 
     def __init__(self, num_envs: int = 1, seed: int | None = None, **kwargs: Any) -> None:
         self.cfg = make_config(**kwargs)
+        _check_single_agent(self.cfg, "CTTVecEnv")
         self.core = _core(self.cfg, num_envs)
         super().__init__(num_envs, observation_space(self.cfg), action_space(self.cfg))
         self._seed = seed
