@@ -350,8 +350,9 @@ class EnvConfig:
             raise ValueError("obs_lane_points >= 2 and mode_temperature >= 0")
         if isinstance(self.reward, dict):
             object.__setattr__(self, "reward", RewardWeights(**self.reward))
-        if isinstance(self.guard_params, dict):
-            object.__setattr__(self, "guard_params", IDMParams(**self.guard_params))
+        for name in ("idm_params", "guard_params"):
+            if isinstance(getattr(self, name), dict):
+                object.__setattr__(self, name, IDMParams(**getattr(self, name)))
 
     @property
     def spec(self) -> ScenarioSpec:
@@ -1187,14 +1188,45 @@ class DrivingCore:
         self.plan_fit_error = best_err
         return torch.stack([a0, a1], -1)
 
+    def _check_actions(self, actions: Any) -> np.ndarray:
+        """``actions`` as ``(B, k)`` (``mode``, ``meta``) or ``(B, k, 2)``, checked.
+
+        Every check runs before :meth:`step` changes anything (a traffic re-plan draws
+        from the generator), so a rejected step leaves the environment as it was.
+
+        Raises:
+            InvalidActionError: on the wrong number of values, non-numbers, non-finite
+                values, or discrete actions that are not integers in the space.
+        """
+        cfg, b, k = self.cfg, self.num_envs, self.k
+        kind = cfg.action_type
+        discrete = kind in ("mode", "meta")
+        want = (b, k) if discrete else (b, k, 2)
+        a = np.asarray(actions)
+        if a.size != math.prod(want):
+            raise InvalidActionError(
+                f"{kind} actions: expected {math.prod(want)} values {want}, got shape {a.shape}"
+            )
+        try:
+            f = a.astype(np.float64)
+        except (TypeError, ValueError):
+            raise InvalidActionError(f"{kind} actions must be numbers, got {a.dtype}") from None
+        if not np.isfinite(f).all():
+            raise InvalidActionError(f"{kind} actions must be finite")
+        if not discrete:
+            return a.reshape(want)
+        n = cfg.num_mode_actions if kind == "mode" else len(META_ACTIONS)
+        if (f != np.round(f)).any() or ((f < 0) | (f >= n)).any():
+            raise InvalidActionError(
+                f"{kind} actions must be integers in [0, {n}); got {a.reshape(want).tolist()}"
+            )
+        return f.astype(np.int64).reshape(want)
+
     def _mode_condition(self, actions: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         dec = self.decision
         assert dec is not None
         b, k = self.num_envs, self.k
-        a = torch.as_tensor(actions, dtype=torch.int64).reshape(b, k)
-        na = self.cfg.num_mode_actions
-        if ((a < 0) | (a >= na)).any():
-            raise InvalidActionError(f"mode actions must lie in [0, {na}); got {a.tolist()}")
+        a = torch.as_tensor(actions, dtype=torch.int64).reshape(b, k)  # checked by step
         ok = dec["mask"].gather(-1, a[..., None])[..., 0]
         if not bool(ok.all()) and self.cfg.infeasible == "replace":
             best = torch.where(dec["mask"], dec["prior"], -1.0).argmax(-1)
@@ -1229,16 +1261,11 @@ class DrivingCore:
         lane, _ = self._aligned_lane(st)
         width = st.lane_width[rows, lane]
         if cfg.action_type == "trajectory":
-            a = torch.as_tensor(actions, dtype=torch.float32).reshape(b, k, 2)
-            if not bool(torch.isfinite(a).all()):
-                raise InvalidActionError("trajectory actions must be finite")
-            a = a.clamp(-1, 1)
+            a = torch.as_tensor(actions, dtype=torch.float32).reshape(b, k, 2).clamp(-1, 1)
             v_target = (a[..., 0] + 1) / 2 * 1.2 * self.spec.ref_speed
             xy, sp = self._lane_path(st, lane, a[..., 1] * width, v_target)
         else:  # meta
-            a = torch.as_tensor(actions, dtype=torch.int64).reshape(b, k)
-            if ((a < 0) | (a >= len(META_ACTIONS))).any():
-                raise InvalidActionError(f"meta actions must lie in [0, 5); got {a.tolist()}")
+            a = torch.as_tensor(actions, dtype=torch.int64).reshape(b, k)  # checked by step
             self._advance_meta_lane(st)
             ml = self.meta_lane
             rel = st.lane_relation[rows, ml]  # (B, k, M)
@@ -1340,7 +1367,7 @@ class DrivingCore:
         st = self.state
         assert st is not None, "reset() first"
         cfg, k, b = self.cfg, self.k, self.num_envs
-        actions = np.asarray(actions)
+        actions = self._check_actions(actions)  # before anything changes
         live = ~self.scene_done
         stepped = live[:, None] & ~self.done  # agents whose decision this is
 
@@ -1398,10 +1425,7 @@ class DrivingCore:
                     self._replan_traffic(self.since_replan >= cfg.replan_steps)
             accel, yaw, scripted = self._traffic_controls(st)
             if cfg.action_type == "control":
-                a = torch.as_tensor(actions, dtype=torch.float32).reshape(b, k, 2)
-                if not bool(torch.isfinite(a).all()):
-                    raise InvalidActionError("control actions must be finite")
-                a = a.clamp(-1, 1)
+                a = torch.as_tensor(actions, dtype=torch.float32).reshape(b, k, 2).clamp(-1, 1)
                 bd = self.sim_cfg.bounds
                 lo, hi = bd.accel
                 ca = torch.where(a[..., 0] >= 0, a[..., 0] * hi, -a[..., 0] * lo)

@@ -240,3 +240,50 @@ def test_no_mode_baseline_drives_the_traffic(plan_prior: bool) -> None:
     mode_cfg = dataclasses.replace(env_cfg, action_type="mode", plan_prior=False)
     with pytest.raises(ValueError, match="needs a CTT trained with mode supervision"):
         DrivingCore(mode_cfg, 1, model=baseline)
+
+
+def test_idm_params_may_be_a_dict_like_the_other_parameter_groups() -> None:
+    from ctt_rl.envs.idm import IDMParams
+
+    cfg = EnvConfig(traffic="idm", idm_params={"time_headway": 2.0}, guard_params={"delta": 3.0})
+    assert cfg.idm_params == IDMParams(time_headway=2.0)
+    assert cfg.guard_params == IDMParams(delta=3.0)
+
+
+@pytest.mark.parametrize(
+    ("action_type", "bad", "match"),
+    [
+        ("trajectory", np.full((2, 1, 2), np.nan, np.float32), "finite"),
+        ("trajectory", np.zeros((2, 1, 3), np.float32), "expected 4 values"),
+        ("control", np.array([[[0.0, np.inf]], [[0.0, 0.0]]]), "finite"),
+        ("meta", np.array([[0.9], [1.0]]), r"integers in \[0, 5\)"),
+        ("meta", np.array([[5], [1]]), r"integers in \[0, 5\)"),
+        ("mode", np.array([[np.nan], [0.0]]), "finite"),
+        ("trajectory", np.array([["a", "b"], ["c", "d"]]), "numbers"),
+    ],
+)
+def test_a_rejected_step_changes_nothing(action_type: str, bad: np.ndarray, match: str) -> None:
+    # every action check runs before the step touches the state or draws from the
+    # generator (CTT traffic re-plans first): the retried step is the one never rejected
+    from ctt_rl.envs.core import InvalidActionError
+
+    cfg = EnvConfig(
+        scenario="merge", action_type=action_type, traffic="ctt", num_agents=6, num_modes=2
+    )
+    good = (
+        np.zeros((2, 1), np.int64)
+        if action_type in ("mode", "meta")
+        else np.full((2, 1, 2), 0.3, np.float32)
+    )
+    runs = []
+    for reject_first in (False, True):
+        core = DrivingCore(cfg, 2, model=shared_model(None))
+        core.reset([np.random.default_rng(i) for i in range(2)])
+        if reject_first:
+            with pytest.raises(InvalidActionError, match=match):
+                core.step(bad)
+        obs, reward, *_ = core.step(good)
+        runs.append((obs, reward, core.state.xy.clone(), core._gen.get_state()))
+    (o1, r1, x1, g1), (o2, r2, x2, g2) = runs
+    assert all(np.array_equal(o1[k], o2[k]) for k in o1) and np.array_equal(r1, r2)
+    assert torch.equal(x1, x2) and torch.equal(g1, g2)
