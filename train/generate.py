@@ -4,12 +4,14 @@ Both write the same format (:mod:`ctt_rl.data.dataset`). A generation run is spl
 jobs of ``episodes_per_shard`` episodes, one shard each; every episode is seeded from
 ``(seed, scenario, episode)``, so the data do not depend on the number of workers or on
 interruptions. Rerunning the same command resumes: finished shards are verified and
-kept, the rest are produced.
+kept, the rest are produced; more episodes extend a dataset, fewer are refused (use a
+new ``--out``). An import resumes only from the same files (matched by content).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import sys
@@ -57,6 +59,15 @@ class GenerateConfig:
         check_scenario(self.scenario)
         if self.episodes < 1 or self.episodes_per_shard < 1:
             raise ValueError("episodes and episodes_per_shard must be >= 1")
+        w, dt = self.window, self.traffic.dt
+        fut = w.num_fut if w.min_fut_sec is None else max(1, round(w.min_fut_sec / w.step_sec))
+        needed = (w.num_hist - 1 + fut) * w.ratio(dt) + 1  # log frames of one window
+        if round(self.traffic.duration / dt) < needed:  # simulate_episode logs this many
+            raise ValueError(
+                f"duration {self.traffic.duration:g} s is too short for one window "
+                f"({w.hist_sec:g} s history + {fut * w.step_sec:g} s future at a {dt:g} s "
+                f"log step): give --duration {needed * dt:.4g} or more"
+            )
 
     def settings(self) -> dict:
         """What determines the data (everything but the episode count)."""
@@ -98,8 +109,11 @@ def _run_job(args: tuple[GenerateConfig, int, str]) -> dict:
         scenes += cut_windows(rec, cfg.window)
         vehicles += info["vehicles"]
         crashes += info["crashes"]
-    if not scenes:
-        raise RuntimeError(f"job {job}: episodes {list(episodes)} produced no window")
+    if not scenes:  # e.g. every episode ended early: its ego left the road or crashed
+        raise DatasetError(
+            f"job {job}: episodes {list(episodes)} produced no window; simulate longer "
+            "episodes (--duration) or put more of them in a shard (--episodes-per-shard)"
+        )
     batch = _pad(collate(scenes), cfg.window)
     return write_shard(
         Path(out) / f"shard-{job:05d}.pt",
@@ -136,19 +150,31 @@ def generate_dataset(
 
     Args:
         cfg: what to generate.
-        out: the dataset directory (created; resumed when it holds the same settings).
+        out: the dataset directory (created; resumed when it holds the same settings,
+            extended when ``cfg`` asks for more episodes than it holds).
         workers: processes (``> 1`` uses a process pool).
         progress: show a progress bar on stderr.
 
     Returns:
         The final manifest.
+
+    Raises:
+        DatasetError: ``out`` holds a dataset of other settings or of more episodes
+            (shrinking it would leave its other shards unlisted), before anything is
+            written.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     settings = cfg.settings()
     jobs = -(-cfg.episodes // cfg.episodes_per_shard)
     done = _existing(out, settings, "highway-env")
-    # drop shards of a larger earlier run, and partial last shards of a smaller one
+    had = read_manifest(out).get("episodes", 0) if (out / "manifest.json").exists() else 0
+    if had > cfg.episodes:
+        raise DatasetError(
+            f"{out}: holds a dataset of {had} episodes, more than the {cfg.episodes} asked; "
+            "choose another --out (or delete it first)"
+        )
+    # drop partial last shards of a smaller earlier run (the run extends them)
     done = {
         j: r
         for j, r in done.items()
@@ -201,6 +227,39 @@ def generate_dataset(
     return save(complete=True)
 
 
+def _file_record(path: str) -> dict[str, str]:
+    """What identifies an imported file: its name and the SHA-256 of its content."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return {"name": os.path.basename(path), "sha256": digest.hexdigest()}
+
+
+def _check_sources(out: Path, files: list[dict[str, str]]) -> None:
+    """Refuse to resume an import into ``out`` that was made from other files.
+
+    Raises:
+        DatasetError: naming the files ``out`` was imported from.
+    """
+    if not (out / "manifest.json").exists():
+        return
+    manifest = read_manifest(out)
+    had = manifest.get("settings", {}).get("files")
+    if manifest.get("kind") != "commonroad" or had == files:
+        return  # another kind is refused by _existing
+    if had and all(isinstance(h, str) for h in had):  # imports that recorded names only
+        raise DatasetError(
+            f"{out}: holds an import that recorded only its files' names ({', '.join(had)}), "
+            "not their content; import into another --out"
+        )
+    names = ", ".join(str(h.get("name")) if isinstance(h, dict) else str(h) for h in had or [])
+    raise DatasetError(
+        f"{out}: holds a dataset imported from other files ({names or 'none'}; matched by "
+        "content); choose another --out or delete it first"
+    )
+
+
 def import_commonroad(
     files: Sequence[str | os.PathLike],
     out: str | os.PathLike,
@@ -214,12 +273,14 @@ def import_commonroad(
 
     Recordings shorter than a full window keep whatever future they have (at least
     ``window.min_fut_sec``, default 0.4 s: two model steps); missing frames are padded
-    invalid.
+    invalid. The manifest records each file's name and SHA-256: rerunning the import
+    into ``out`` resumes only from files of the same content.
 
     Raises:
         FileNotFoundError / CommonRoadError: naming the bad file, before anything is
             written.
-        DatasetError: if a file yields no window at all.
+        DatasetError: if a file yields no window at all, or ``out`` holds a dataset
+            imported from other files or with other settings.
     """
     from ctt_rl.data.commonroad import load_commonroad
 
@@ -228,16 +289,17 @@ def import_commonroad(
     files = [str(f) for f in files]
     if not files:
         raise ValueError("import_commonroad() needs at least one file")
-    settings: dict[str, Any] = {
-        "files": [os.path.basename(f) for f in files],
-        "window": dataclasses.asdict(window),
-        "lane_points": lane_points,
-        "max_segment_length": max_segment_length,
-    }
     recs = [
         load_commonroad(f, num_points=lane_points, max_segment_length=max_segment_length)
         for f in tqdm(files, desc="read commonroad", unit="file", disable=not progress)
     ]
+    settings: dict[str, Any] = {
+        "files": [_file_record(f) for f in files],
+        "window": dataclasses.asdict(window),
+        "lane_points": lane_points,
+        "max_segment_length": max_segment_length,
+    }
+    _check_sources(out, settings["files"])
     out.mkdir(parents=True, exist_ok=True)
     done = _existing(out, settings, "commonroad")
     for j, rec in enumerate(recs):

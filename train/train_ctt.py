@@ -762,7 +762,11 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """The :class:`TrainConfig` of parsed :func:`add_train_arguments` options."""
+    """The :class:`TrainConfig` of parsed :func:`add_train_arguments` options.
+
+    ``--threads 0`` (like leaving it unset) keeps torch's default thread count:
+    ``num_threads=None``.
+    """
     model = {
         f.name: getattr(args, f"model_{f.name}")
         for f in dataclasses.fields(CTTConfig)
@@ -786,7 +790,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         log_every=args.log_every,
         val_batches=args.val_batches,
         val_modes=args.val_modes,
-        num_threads=args.threads,
+        num_threads=args.threads or None,  # --threads 0: torch's default, as documented
         device=args.device,
         init=args.init,
         model=dataclasses.replace(CTTConfig(), **model),

@@ -226,13 +226,14 @@ def test_extending_redoes_a_partial_last_shard(tmp_path: Path) -> None:
     assert SceneDataset(out).load_all().batch_size == sum(r["windows"] for r in after["shards"])
 
 
-def test_fewer_episodes_shrink_the_manifest(copy_of_base: Path) -> None:
+def test_fewer_episodes_are_refused_not_shrunk(copy_of_base: Path) -> None:
+    """A smaller rerun would list 2 of the 4 episodes and leave the other shards unlisted."""
     out = copy_of_base
-    before = read_manifest(out)
-    after = generate_dataset(cfg(episodes=2), out, progress=False)
-    assert after["complete"] is True and after["planned_shards"] == 2
-    assert after["shards"] == before["shards"][:2]
-    assert len(SceneDataset(out)) == sum(r["windows"] for r in before["shards"][:2])
+    before = (out / "manifest.json").read_bytes()
+    with pytest.raises(DatasetError, match="holds a dataset of 4 episodes, more than the 2"):
+        generate_dataset(cfg(episodes=2), out, progress=False)
+    assert (out / "manifest.json").read_bytes() == before
+    assert len(shard_files(out)) == 4 and SceneDataset(out).num_shards == 4
 
 
 def test_unknown_scenario_lists_the_valid_names(tmp_path: Path) -> None:
