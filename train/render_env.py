@@ -8,13 +8,17 @@ likely feasible mode under the CTT prior — the CTT-greedy baseline), ``idle`` 
 and speed: ``meta`` IDLE, ``trajectory`` ``[current speed, 0]``, ``control`` zero; for
 ``mode`` the most likely lane with free homotopy), a rule baseline of
 :mod:`ctt_rl.agents.baselines` (``ctt_greedy``, ``random_mode``, ``constant_speed``,
-``idm``), or the path of a stable-baselines3 ``.zip`` (``--algo`` names its class).
+``idm``), or the path of a stable-baselines3 ``.zip``. A ``.zip`` is played with the
+algorithm and action type it was trained with (:func:`policy_info`: the shipped
+policies' index, a train-rl run's ``run.json``, the zip itself); ``--algo`` /
+``--action-type`` that contradict them are an error.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -23,16 +27,66 @@ import numpy as np
 
 from ctt_rl.argtypes import positive_int
 
-__all__ = ["make_policy", "render_episode", "main"]
+__all__ = ["make_policy", "policy_info", "render_episode", "main"]
 
 POLICIES = ("random", "greedy", "idle")
 
 
-def make_policy(env: Any, policy: str, algo: str = "PPO", seed: int = 0) -> Callable:
+def policy_info(policy: str | os.PathLike) -> dict[str, Any]:
+    """What an SB3 ``.zip`` policy was trained as (``algo``, ``action_type``, ...).
+
+    The keys known of ``algo``, ``action_type`` and ``plan_prior``: from the shipped
+    policies' index (:func:`ctt_rl.pretrained.shipped_policies`) for a shipped zip,
+    from the ``run.json`` beside a ``ctt-rl train-rl`` checkpoint, and for what those
+    leave open from the zip itself (:func:`~ctt_rl.train.train_rl.checkpoint_info`).
+    """
+    from ctt_rl.pretrained import shipped_policies
+    from ctt_rl.train.train_rl import MODEL, checkpoint_info
+
+    path = Path(policy).resolve()
+    info: dict[str, Any] = {}
+    try:
+        shipped = shipped_policies()
+    except FileNotFoundError:  # a broken install: the zips themselves still tell
+        shipped = {}
+    for meta in shipped.values():
+        if Path(meta["file"]).resolve() == path:
+            info.update({k: meta[k] for k in ("algo", "action_type") if k in meta})
+    run = path.parent / "run.json"
+    if not info and path.name == MODEL and run.is_file():
+        meta = json.loads(run.read_text())
+        info.update({k: meta[k] for k in ("algo", "action_type", "plan_prior") if k in meta})
+    for key, value in checkpoint_info(path).items():
+        info.setdefault(key, value)
+    return info
+
+
+def _agree(policy: str, flag: str, given: Any, known: Any) -> Any:
+    """``given`` (or ``known`` when not given); an error when they differ."""
+    if given is None:
+        return known
+    if known is not None and given != known:
+        raise ValueError(
+            f"{policy} was trained with {flag} {known}, not {given}; pass {flag} {known} "
+            "or leave it out"
+        )
+    return given
+
+
+def make_policy(env: Any, policy: str, algo: str | None = None, seed: int = 0) -> Callable:
     """``obs -> action`` for a policy name or an SB3 checkpoint path.
 
+    Args:
+        env: the environment the policy acts in.
+        policy: a name (:data:`POLICIES`, a rule baseline) or an SB3 ``.zip``.
+        algo: the SB3 class of a ``.zip`` (default: the one it was trained with,
+            :func:`policy_info`).
+        seed: seeds the random choices of ``random``.
+
     Raises:
-        ValueError: for an unknown policy, or ``greedy`` without ``mode`` actions.
+        ValueError: for an unknown policy, ``greedy`` without ``mode`` actions, or a
+            ``.zip`` of another algorithm than ``algo`` or trained on other
+            observations / actions than ``env``'s.
         FileNotFoundError: for a checkpoint path that does not exist.
     """
     core = env.unwrapped.core
@@ -85,6 +139,9 @@ def make_policy(env: Any, policy: str, algo: str = "PPO", seed: int = 0) -> Call
         raise ValueError(f"unknown policy {policy!r}; choose {names} or an SB3 .zip")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such policy checkpoint")
+    algo = _agree(policy, "--algo", algo, policy_info(path).get("algo"))
+    if algo is None:
+        raise ValueError(f"{path}: cannot tell its SB3 algorithm; pass --algo")
     import stable_baselines3 as sb3
 
     cls = getattr(sb3, algo, None)
@@ -95,7 +152,24 @@ def make_policy(env: Any, policy: str, algo: str = "PPO", seed: int = 0) -> Call
             cls = getattr(sb3_contrib, algo)
         except (ImportError, AttributeError) as e:
             raise ValueError(f"unknown SB3 algorithm {algo!r}") from e
-    model = cls.load(str(path), device="cpu")
+    try:
+        model = cls.load(str(path), device="cpu")
+    except (AssertionError, AttributeError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: cannot load it as a {algo} policy ({e})") from e
+    bad = [
+        what
+        for what, have, want in (
+            ("observations", model.observation_space, env.observation_space),
+            ("actions", model.action_space, env.action_space),
+        )
+        if have != want
+    ]
+    if bad:
+        raise ValueError(
+            f"{path} was trained on other {' and '.join(bad)} than this env's "
+            f"(action_type={at!r}, plan_prior={core.cfg.plan_prior}, its other fields); "
+            "check --action-type / --plan-prior"
+        )
 
     def act(obs: dict) -> Any:
         kw = {"action_masks": env.unwrapped.action_masks()} if algo == "MaskablePPO" else {}
@@ -111,14 +185,19 @@ def render_episode(
     out: str | Path,
     *,
     seed: int = 0,
-    algo: str = "PPO",
+    algo: str | None = None,
     max_decisions: int | None = None,
     **env_kwargs: Any,
 ) -> dict[str, Any]:
     """Play one episode, write its frames as a GIF and return its final metrics.
 
     A rule baseline gets the env fields it needs (``BASELINE_ENV``, e.g. ``ctt_plan``'s
-    ``plan_prior``) unless ``env_kwargs`` sets them.
+    ``plan_prior``) unless ``env_kwargs`` sets them. A ``.zip`` policy gets the
+    algorithm (``algo=None``), action type and ``plan_prior`` it was trained with
+    (:func:`policy_info`) unless given; given ones that contradict them are an error.
+
+    Raises:
+        ValueError: a bad ``out``, policy or setting (:func:`make_policy`).
     """
     import gymnasium as gym
 
@@ -132,6 +211,16 @@ def render_episode(
         raise ValueError(f"max_decisions must be >= 1, got {max_decisions}")
 
     env_kwargs = {**BASELINE_ENV.get(policy, {}), **env_kwargs}
+    if Path(policy).suffix == ".zip" and Path(policy).is_file():
+        info = policy_info(policy)
+        algo = _agree(policy, "--algo", algo, info.get("algo"))
+        action_type = env_kwargs.get("action_type")
+        action_type = _agree(policy, "--action-type", action_type, info.get("action_type"))
+        if action_type is not None:
+            env_kwargs["action_type"] = action_type
+        if info.get("plan_prior"):
+            env_kwargs.setdefault("plan_prior", True)
+    env_kwargs = {k: v for k, v in env_kwargs.items() if v is not None}
 
     env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
     obs, _ = env.reset(seed=seed)
@@ -165,8 +254,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="greedy",
         help=f"{', '.join((*POLICIES, *BASELINES))} or an SB3 .zip (default: greedy)",
     )
-    p.add_argument("--algo", default="PPO", help="SB3 class of a .zip policy (default: PPO)")
-    p.add_argument("--action-type", default="mode", choices=ACTION_TYPES, help="(default: mode)")
+    p.add_argument(
+        "--algo",
+        default=None,
+        help="SB3 class of a .zip policy (default: the one it was trained with)",
+    )
+    p.add_argument(
+        "--action-type",
+        default=None,
+        choices=ACTION_TYPES,
+        help="(default: a .zip policy's own, else mode)",
+    )
     p.add_argument("--traffic", default="ctt", choices=TRAFFIC_POLICIES, help="(default: ctt)")
     p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
     p.add_argument(

@@ -7,16 +7,25 @@
 progress ... against decisions), checkpoints to ``OUT/model.zip`` (plus the replay
 buffer of SAC / DQN) every ``--ckpt-every`` decisions and at the end, and ``--resume``
 continues from the checkpoint. One environment step is one decision of the ego.
+
+What defines what a run trains (:data:`SETTINGS`: env, action type, algorithm, traffic,
+...) is recorded in ``run.json`` and with every checkpoint in ``progress.json``; a
+``--resume`` that asks for other settings is refused, naming them. A fresh run into an
+``--out`` holding the logs of a run stopped before its first checkpoint starts them anew.
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import os
+import pickletools
 import random
+import shutil
 import sys
 import time
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -34,13 +43,28 @@ from ctt_rl.envs.core import ACTION_TYPES, TRAFFIC_POLICIES, EnvConfig, revision
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
 
-__all__ = ["main", "train_rl"]
+__all__ = ["SETTINGS", "checkpoint_info", "main", "train_rl"]
 
 MODEL = "model.zip"
 BUFFER = "replay_buffer.pkl"
 PROGRESS = "progress.json"  # decisions and wall time at the last checkpoint
 RNG = "rng.pt"  # random states at the last checkpoint: scene starts, torch, numpy, random
 EVAL_SEED = 10_000  # held-out episode starts; training uses seeds from --seed
+EVAL_LOG = "eval.jsonl"
+TB_DIR = "tb"
+SETTINGS = (
+    "env",
+    "action_type",
+    "algo",
+    "traffic",
+    "num_envs",
+    "seed",
+    "prior_logits",
+    "env_kwargs",
+    "algo_kwargs",
+)
+"""What defines what a run trains (``run.json`` and ``progress.json`` record it; a
+``--resume`` must ask for the same)."""
 
 
 class _Loop(BaseCallback):
@@ -73,14 +97,20 @@ class _Loop(BaseCallback):
         if self.bar is not None:
             self.bar.update(n - self.bar.n)
         if n >= self.next_eval:
-            self.evaluate()
+            if n < self.total:  # at the budget the final evaluation, of the saved model, logs
+                self.evaluate()
             self.next_eval += self.a["eval_every"]
         if n >= self.next_ckpt:
             save(self.model, self.out, self.cfg)
             wall = self.a["wall_before"] + time.perf_counter() - self.t0
             _write_json(
                 self.out / PROGRESS,
-                {"decisions": n, "train_wall_s": wall, "eval_wall_s": self.eval_wall},
+                {
+                    "decisions": n,
+                    "train_wall_s": wall,
+                    "eval_wall_s": self.eval_wall,
+                    "settings": self.a["settings"],
+                },
             )
             self.next_ckpt += self.a["ckpt_every"]
         return True
@@ -107,7 +137,7 @@ class _Loop(BaseCallback):
             self.eval_wall += time.perf_counter() - t0
         row = {"decisions": model.num_timesteps, **res}
         row["wall_s"] = self.a["wall_before"] + time.perf_counter() - self.t0
-        with open(self.out / "eval.jsonl", "a") as f:
+        with open(self.out / EVAL_LOG, "a") as f:
             f.write(json.dumps(row) + "\n")
         if attached:
             for k, v in res.items():
@@ -142,7 +172,7 @@ def _wall_so_far(out: Path) -> tuple[float, float]:
             seen.append((int(d.get("decisions", 0)), walls))
     if seen:
         return max(seen)[1]
-    rows = (out / "eval.jsonl").read_text().splitlines() if (out / "eval.jsonl").is_file() else []
+    rows = (out / EVAL_LOG).read_text().splitlines() if (out / EVAL_LOG).is_file() else []
     rows = [r for r in rows if r.strip()]
     return (float(json.loads(rows[-1]).get("wall_s", 0.0)) if rows else 0.0), 0.0
 
@@ -155,6 +185,118 @@ def _drop_rows_after(path: Path, decisions: int) -> None:
     keep = [r for r in rows if json.loads(r)["decisions"] <= decisions]
     if len(keep) != len(rows):
         atomic_write_bytes(path, "".join(r + "\n" for r in keep).encode())
+
+
+def _plain(obj: Any) -> Any:
+    """``obj`` as it reads back from JSON (tuples become lists), for comparisons."""
+    return json.loads(json.dumps(obj, default=float))
+
+
+def _recorded(out: Path) -> dict[str, Any]:
+    """The :data:`SETTINGS` the run in ``out`` recorded (those it did: older runs less)."""
+    had: dict[str, Any] = {}
+    if (out / PROGRESS).is_file():
+        had.update(json.loads((out / PROGRESS).read_text()).get("settings", {}))
+    if (out / "run.json").is_file():
+        meta = json.loads((out / "run.json").read_text())
+        had.update({k: meta[k] for k in SETTINGS if k in meta})
+    return had
+
+
+def checkpoint_info(path: str | os.PathLike) -> dict[str, Any]:
+    """What an SB3 ``.zip`` tells of itself, read without unpickling anything.
+
+    ``algo`` (a key of :data:`~ctt_rl.agents.factory.ALGOS`) from its policy class
+    (``Maskable*``: ``MaskablePPO``) and the hyperparameters saved with it;
+    ``action_type`` from its action space where that tells: ``mode`` (the masked mode
+    space), ``meta`` (a plain ``Discrete``), ``trajectory`` (a ``Box`` with a
+    ``plan_prior`` observation; a ``Box`` alone is ``trajectory`` or ``control``);
+    ``plan_prior``: whether it observes the CTT's plan.
+
+    Returns:
+        The keys the file tells (none for a file that is no SB3 zip).
+    """
+    try:
+        with zipfile.ZipFile(path) as z:
+            data = json.loads(z.read("data"))
+        raw = base64.b64decode(data["policy_class"][":serialized:"])
+        names = [arg for _, arg, _ in pickletools.genops(raw) if isinstance(arg, str)]
+    except (OSError, KeyError, TypeError, ValueError, zipfile.BadZipFile):
+        return {}
+    info: dict[str, Any] = {}
+    if names and names[-1].startswith("Maskable"):
+        info["algo"] = "MaskablePPO"
+    elif "n_epochs" in data:
+        info["algo"] = "PPO"
+    elif "target_entropy" in data:
+        info["algo"] = "SAC"
+    elif "exploration_final_eps" in data:
+        info["algo"] = "DQN"
+    action = str(data.get("action_space", {}).get(":type:", ""))
+    observed = data.get("observation_space", {}).get("spaces")  # the spaces' repr
+    if isinstance(observed, str):
+        info["plan_prior"] = "'plan_prior'" in observed
+    if action.endswith(".ModeActionSpace'>"):
+        info["action_type"] = "mode"
+    elif action.endswith(".Discrete'>"):
+        info["action_type"] = "meta"
+    elif info.get("plan_prior"):
+        info["action_type"] = "trajectory"
+    return info
+
+
+def _said(bad: dict[str, tuple[Any, Any]]) -> str:
+    return ", ".join(f"{k}={have} (asked: {v})" for k, (have, v) in bad.items())
+
+
+def _resume_settings(out: Path, asked: dict[str, Any]) -> dict[str, Any]:
+    """The :data:`SETTINGS` a resume of the run in ``out`` trains with.
+
+    ``asked`` is checked against what the run recorded (runs from before the record:
+    against what its checkpoint tells, :func:`checkpoint_info`); empty ``env_kwargs``
+    and ``algo_kwargs`` (not given) are the recorded ones, given ``algo_kwargs`` are
+    added to them (:func:`train_rl` checks them against the checkpoint).
+
+    Raises:
+        ValueError: naming every setting that differs from the run's.
+    """
+    had = _recorded(out)
+    for key, value in checkpoint_info(out / MODEL).items():
+        had.setdefault(key, value)
+    asked = dict(asked)
+    if not asked["env_kwargs"] and "env_kwargs" in had:
+        asked["env_kwargs"] = had["env_kwargs"]
+    asked["algo_kwargs"] = {**had.get("algo_kwargs", {}), **asked["algo_kwargs"]}
+    bad: dict[str, tuple[Any, Any]] = {}
+    for key in SETTINGS:
+        if key == "algo_kwargs" or key not in had or _plain(asked[key]) == _plain(had[key]):
+            continue
+        if key == "env_kwargs":  # name the fields that differ
+            have, want = _plain(had[key]), _plain(asked[key])
+            for k in sorted(set(have) | set(want)):
+                if have.get(k, "unset") != want.get(k, "unset"):
+                    bad[f"env_kwargs.{k}"] = (have.get(k, "unset"), want.get(k, "unset"))
+        else:
+            bad[key] = (had[key], asked[key])
+    if bad:
+        raise ValueError(
+            f"{out / MODEL} was trained with {_said(bad)}; resume it with those or choose "
+            "another --out"
+        )
+    return asked
+
+
+def _start_fresh(out: Path) -> None:
+    """Remove what a run in ``out`` stopped before its first checkpoint left behind.
+
+    Its learning curve, TensorBoard events and progress records would otherwise mix
+    with the new run's (``train-ctt`` empties its ``log.jsonl`` the same way).
+    """
+    for name in (PROGRESS, RNG, BUFFER, "run.json"):
+        (out / name).unlink(missing_ok=True)
+    if (out / TB_DIR).is_dir():
+        shutil.rmtree(out / TB_DIR)
+    (out / EVAL_LOG).write_text("")
 
 
 def _revisions(cfg: EnvConfig) -> dict[str, int]:
@@ -219,8 +361,15 @@ def train_rl(
     (:mod:`ctt_rl.agents.prior`; on ``trajectory`` actions the env gets
     ``plan_prior=True``); ``run.json`` records it as ``"prior_logits"``.
 
+    ``resume`` continues the checkpoint with the run's recorded :data:`SETTINGS`: asking
+    for others (another env, traffic, action type, algorithm, ...) is an error naming
+    them; ``env_kwargs`` / ``algo_kwargs`` not given (``None`` or empty) are the run's.
+    A resume of a run that has reached ``steps`` trains nothing and evaluates again,
+    replacing the final row of ``eval.jsonl`` (one row per decision count).
+
     Raises:
-        ValueError: unknown env id, or ``OUT`` holding a run without ``resume``.
+        ValueError: unknown env id, ``OUT`` holding a run without ``resume``, or a
+            ``resume`` asking for other settings than the run's.
         FileNotFoundError: ``resume`` without a checkpoint.
     """
     if env_id not in ENV_IDS:
@@ -242,6 +391,21 @@ def train_rl(
         raise ValueError(f"{out} holds a run ({MODEL}); pass --resume or choose another --out")
     if resume and not ckpt.exists():
         raise FileNotFoundError(f"{ckpt}: nothing to resume")
+    settings = {
+        "env": env_id,
+        "action_type": action_type,
+        "algo": algo,
+        "traffic": traffic,
+        "num_envs": num_envs,
+        "seed": seed,
+        "prior_logits": prior_logits,
+        "env_kwargs": dict(env_kwargs or {}),
+        "algo_kwargs": dict(algo_kwargs or {}),
+    }
+    given_algo_kwargs = settings["algo_kwargs"]
+    if resume:  # before anything is built: a mismatch is an error, not a relabelled run
+        settings = _resume_settings(out, settings)
+    env_kwargs, algo_kwargs = settings["env_kwargs"], settings["algo_kwargs"]
     kw = {"action_type": action_type, "traffic": traffic, **(env_kwargs or {})}
     if action_type == "mode" and algo != "MaskablePPO":
         # an unmasked policy draws masked modes: the env plays a feasible one instead
@@ -254,6 +418,8 @@ def train_rl(
                 raise ValueError(f"prior_logits on {action_type} actions needs {key}={value}")
     cfg = EnvConfig(scenario=ENV_IDS[env_id], **kw)  # bad fields fail here, before mkdir
     out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        _start_fresh(out)
     venv = CTTVecEnv(num_envs=num_envs, seed=seed, scenario=cfg.scenario, **kw)
     meta_path = out / "run.json"
     wall_before = eval_wall_before = 0.0
@@ -275,7 +441,6 @@ def train_rl(
             torch.set_rng_state(state["torch"])
             np.random.set_state(state["numpy"])
             random.setstate(state["random"])
-        _drop_rows_after(out / "eval.jsonl", model.num_timesteps)
         from ctt_rl.agents.prior import is_prior_policy
 
         if is_prior_policy(model.policy) != prior_logits:
@@ -284,21 +449,21 @@ def train_rl(
                 "same way (--prior-logits) or choose another --out"
             )
         # a resumed run keeps the checkpoint's settings: asking for others is an error
-        asked = {"seed": seed, **(algo_kwargs or {})}
+        asked = {"seed": seed, **given_algo_kwargs}
         bad = {k: (getattr(model, k, None), v) for k, v in asked.items()}
         bad = {k: hv for k, hv in bad.items() if hv[0] != hv[1]}
         if bad:
-            said = ", ".join(f"{k}={have} (asked: {v})" for k, (have, v) in bad.items())
-            raise ValueError(f"{ckpt} was trained with {said}; resume it with those")
+            raise ValueError(f"{ckpt} was trained with {_said(bad)}; resume it with those")
+        _drop_rows_after(out / EVAL_LOG, model.num_timesteps)
     else:
         model = make_model(
             algo,
             venv,
             action_type,
             seed=seed,
-            tensorboard_log=str(out / "tb"),
+            tensorboard_log=str(out / TB_DIR),
             prior_logits=prior_logits,
-            **(algo_kwargs or {}),
+            **algo_kwargs,
         )
     args = {
         "eval_every": eval_every,
@@ -307,6 +472,7 @@ def train_rl(
         "quiet": quiet,
         "wall_before": wall_before,
         "eval_wall_before": eval_wall_before,
+        "settings": _plain(settings),
     }
     loop = _Loop(out, cfg, steps, args)
     t0 = time.perf_counter()
@@ -315,6 +481,9 @@ def train_rl(
         model.learn(remaining, callback=loop, reset_num_timesteps=not resume, tb_log_name="run")
     wall = wall_before + time.perf_counter() - t0
     save(model, out, cfg)
+    # the saved model's row replaces any at its decision count (a periodic evaluation
+    # of the policy before its last update, the final one of an earlier resume)
+    _drop_rows_after(out / EVAL_LOG, model.num_timesteps - 1)
     last = loop.evaluate() if remaining else loop.evaluate(model)
     meta = {
         "env": env_id,
@@ -327,7 +496,8 @@ def train_rl(
         "num_envs": num_envs,
         "eval_every": eval_every,
         "eval_episodes": eval_episodes,
-        "algo_kwargs": algo_kwargs or {},
+        "env_kwargs": _plain(env_kwargs),
+        "algo_kwargs": _plain(algo_kwargs),
         "seed": seed,
         "decisions": model.num_timesteps,
         "train_wall_s": wall,  # periodic held-out evaluations included

@@ -36,7 +36,7 @@ def test_train_rl_evaluates_checkpoints_and_resumes(tmp_path: Path) -> None:
     res = train_rl("ctt_rl/Merge-v0", "meta", "PPO", 64, out, **kw)
     assert res["decisions"] == 64 and (out / "model.zip").is_file()
     rows = [json.loads(line) for line in (out / "eval.jsonl").read_text().splitlines()]
-    assert [r["decisions"] for r in rows] == [32, 64, 64]  # periodic + final
+    assert [r["decisions"] for r in rows] == [32, 64]  # periodic, final (one row each)
     assert all(0 <= r["success_rate"] <= 1 and r["episodes"] == 2 for r in rows)
     assert any((out / "tb").rglob("events.out.tfevents.*"))
     with pytest.raises(ValueError, match="pass --resume"):
@@ -56,7 +56,7 @@ def test_train_rl_evaluates_checkpoints_and_resumes(tmp_path: Path) -> None:
     assert again["decisions"] == 96 and (out / "run.json").is_file()
     assert again["train_wall_s"] >= progress["train_wall_s"]
     rows = [json.loads(line) for line in (out / "eval.jsonl").read_text().splitlines()]
-    assert [r["decisions"] for r in rows][-2:] == [96, 96]
+    assert [r["decisions"] for r in rows] == [32, 64, 96]  # the final row replaced
 
 
 def test_train_rl_cli_masked_modes(tmp_path: Path, capsys) -> None:
