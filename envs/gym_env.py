@@ -5,8 +5,9 @@
   (``gym.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")``), Gymnasium's
   next-step autoreset.
 
-Keyword arguments are the fields of :class:`~ctt_rl.envs.core.EnvConfig` (``scenario`` is
-fixed by the id); an unknown one is an error that lists the valid ones.
+Keyword arguments are the fields of :class:`~ctt_rl.envs.core.EnvConfig`; an unknown one
+is an error that lists the valid ones. ``scenario`` is fixed by the id: passing another one
+(``gym.make("ctt_rl/Highway-v0", scenario="merge")``) is an error.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ctt_rl.envs.core import META_ACTIONS, DrivingCore, EnvConfig
+from ctt_rl.envs.core import META_ACTIONS, REWARD_TERMS, DrivingCore, EnvConfig
+from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.scenarios import Start
 
 __all__ = [
@@ -41,18 +43,46 @@ __all__ = [
 _FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
 
 
-def make_config(**kwargs: Any) -> EnvConfig:
+def make_config(env_id: str | None = None, **kwargs: Any) -> EnvConfig:
     """An :class:`EnvConfig` from keyword arguments.
+
+    Args:
+        env_id: the Gymnasium id the environment is made from (:data:`ENV_IDS`; the
+            registered ids pass it): it fixes ``scenario``, which may then be left out or
+            repeated but not contradicted. ``None``: ``scenario`` is free.
+        **kwargs: :class:`EnvConfig` fields.
 
     Raises:
         TypeError: naming unknown keywords and listing the valid ones.
+        ValueError: an unknown ``env_id``, or a ``scenario`` other than the id's.
     """
     unknown = sorted(set(kwargs) - set(_FIELDS))
     if unknown:
         raise TypeError(
             f"unknown keyword argument(s) {', '.join(unknown)}; valid: {', '.join(_FIELDS)}"
         )
+    if env_id is not None:
+        if env_id not in ENV_IDS:
+            raise ValueError(f"unknown env_id {env_id!r}; valid: {', '.join(ENV_IDS)}")
+        fixed = ENV_IDS[env_id]
+        scenario = kwargs.setdefault("scenario", fixed)
+        if scenario != fixed:
+            other = [i for i, s in ENV_IDS.items() if s == scenario]
+            hint = f"use {other[0]}" if other else f"ids: {', '.join(ENV_IDS)}"
+            raise ValueError(
+                f"{env_id} fixes scenario={fixed!r}, got scenario={scenario!r}; {hint}"
+            )
     return EnvConfig(**kwargs)
+
+
+def _check_render_mode(render_mode: str | None, modes: Sequence[str], name: str) -> None:
+    """Raise unless ``render_mode`` is ``None`` or one of ``modes``.
+
+    Raises:
+        ValueError: naming the valid modes.
+    """
+    if render_mode is not None and render_mode not in modes:
+        raise ValueError(f"{name}: render_mode {render_mode!r}: choose None or {list(modes)}")
 
 
 @functools.lru_cache(maxsize=4)
@@ -212,15 +242,25 @@ class DrivingEnv(gym.Env):
     ``info`` of :meth:`step` holds ``reward_terms`` (every named term, unweighted) and
     ``metrics`` (:meth:`DrivingCore.metrics`); :meth:`action_masks` gives the feasible
     mode actions (sb3-contrib's MaskablePPO calls it).
+
+    Args:
+        render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
+        env_id: the id ``gym.make`` made it from (the registered ids pass it): it fixes
+            ``scenario`` (:func:`make_config`).
+        **kwargs: :class:`~ctt_rl.envs.core.EnvConfig` fields.
+
+    Raises:
+        ValueError: an unknown ``render_mode``, a ``scenario`` the id contradicts.
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 5}
 
-    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        self.cfg = make_config(**kwargs)
+    def __init__(
+        self, render_mode: str | None = None, env_id: str | None = None, **kwargs: Any
+    ) -> None:
+        self.cfg = make_config(env_id, **kwargs)
         _check_single_agent(self.cfg, "DrivingEnv")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r}: choose {self.metadata['render_modes']}")
+        _check_render_mode(render_mode, self.metadata["render_modes"], "DrivingEnv")
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": render_fps(self.cfg)}
         self.core = _core(self.cfg, 1)
@@ -297,6 +337,16 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
     rejected (:class:`~ctt_rl.envs.core.InvalidActionError`) can be retried: the scenes it
     reset are not reset again. ``mode`` actions: ``action_space.sample()`` draws a
     feasible mode per scene (:class:`ModeVectorActionSpace`).
+
+    Args:
+        num_envs: ``B``.
+        render_mode: ``None`` or ``"rgb_array"``.
+        env_id: the id ``gym.make_vec`` made it from (the registered ids pass it): it
+            fixes ``scenario`` (:func:`make_config`).
+        **kwargs: :class:`~ctt_rl.envs.core.EnvConfig` fields.
+
+    Raises:
+        ValueError: an unknown ``render_mode``, a ``scenario`` the id contradicts.
     """
 
     metadata = {
@@ -305,9 +355,16 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
         "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP,
     }
 
-    def __init__(self, num_envs: int = 1, render_mode: str | None = None, **kwargs: Any):
-        self.cfg = make_config(**kwargs)
+    def __init__(
+        self,
+        num_envs: int = 1,
+        render_mode: str | None = None,
+        env_id: str | None = None,
+        **kwargs: Any,
+    ) -> None:
+        self.cfg = make_config(env_id, **kwargs)
         _check_single_agent(self.cfg, "DrivingVectorEnv")
+        _check_render_mode(render_mode, self.metadata["render_modes"], "DrivingVectorEnv")
         self.num_envs = num_envs
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": render_fps(self.cfg)}
@@ -331,13 +388,17 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
     def _obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {k: v[:, 0].copy() for k, v in obs.items()}
 
+    def _metrics(self) -> dict[str, np.ndarray]:
+        """``{name: (B,)}`` episode-so-far metrics of every scene's ego."""
+        return {k: v[:, 0].copy() for k, v in self.core.metrics().items()}
+
     def reset(
         self,
         *,
         seed: int | Sequence[int] | None = None,
         options: dict[str, Any] | None = None,
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Reset every scene.
+        """Reset every scene; ``info["metrics"]`` holds ``{name: (B,)}`` as :meth:`step`'s.
 
         Args:
             seed: an int is spread over the scenes (``SeedSequence(seed).spawn``), a
@@ -374,12 +435,17 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
         obs = self.core.reset(list(self._rngs), starts=starts)
         self._needs_reset[:] = False
         self._reset_done[:] = False
-        return self._obs(obs), {}
+        return self._obs(obs), {"metrics": self._metrics()}
 
     def step(
         self, actions: Any
     ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict]:
-        """One decision in every scene (scenes that ended last step are reset instead)."""
+        """One decision in every scene (scenes that ended last step are reset instead).
+
+        ``info`` holds ``metrics`` and ``reward_terms`` (every term of
+        :data:`~ctt_rl.envs.core.REWARD_TERMS`), ``{name: (B,)}``; a scene being reset
+        has reward terms 0.
+        """
         if not self._rngs:
             raise RuntimeError("call reset() before step()")
         b = self.num_envs
@@ -410,14 +476,15 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
                 trunc[live] = tr[live]
             else:
                 obs = self.core.observe()
-                info = {"reward_terms": {}, "metrics": self.core.metrics()}
+                zeros = {t: np.zeros((b, 1), dtype=np.float32) for t in REWARD_TERMS}
+                info = {"reward_terms": zeros, "metrics": self.core.metrics()}
         finally:
             self.core.scene_done[todo] = False
         self._needs_reset = term | trunc
         self._reset_done[:] = False
         out = {
             "metrics": {k: v[:, 0].copy() for k, v in info["metrics"].items()},
-            "reward_terms": {k: v[:, 0].copy() for k, v in info.get("reward_terms", {}).items()},
+            "reward_terms": {k: v[:, 0].copy() for k, v in info["reward_terms"].items()},
         }
         return self._obs(obs), reward, term, trunc, out
 

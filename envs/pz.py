@@ -8,17 +8,22 @@ pair chosen by two agents the lower index wins), and one joint decode drives eve
 An agent leaves ``agents`` when it collides, leaves the road or reaches the goal; its
 car is then driven by the traffic policy. All agents are truncated at the time limit.
 Feasible mode actions are in ``infos[agent]["action_mask"]`` (PettingZoo's convention);
-an infeasible one raises :class:`~ctt_rl.envs.core.InvalidActionError`.
+an infeasible one raises :class:`~ctt_rl.envs.core.InvalidActionError`. :meth:`state` is
+the global state for centralised critics: every controlled car's observation, flattened
+and concatenated (``state_space``).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from ctt_rl.envs.gym_env import (
+    _check_render_mode,
     _core,
     action_space,
     make_config,
@@ -32,11 +37,18 @@ __all__ = ["DrivingParallelEnv"]
 class DrivingParallelEnv(ParallelEnv):
     """``k`` controlled cars in one scene (module doc); kwargs: :class:`EnvConfig` fields.
 
+    ``observation_spaces`` / ``action_spaces`` map every possible agent to the space
+    :meth:`observation_space` / :meth:`action_space` return for it (the same objects).
+    ``state_space`` is the ``Box`` of :meth:`state`.
+
     Args:
         scenario: scenario name.
         num_controlled: ``k``.
         render_mode: ``None`` or ``"rgb_array"``.
         **kwargs: other :class:`~ctt_rl.envs.core.EnvConfig` fields.
+
+    Raises:
+        ValueError: an unknown ``render_mode``.
     """
 
     metadata = {"name": "ctt_rl_driving_v0", "render_modes": ["rgb_array"], "render_fps": 5}
@@ -49,24 +61,53 @@ class DrivingParallelEnv(ParallelEnv):
         **kwargs: Any,
     ) -> None:
         self.cfg = make_config(scenario=scenario, num_controlled=num_controlled, **kwargs)
+        _check_render_mode(render_mode, self.metadata["render_modes"], "DrivingParallelEnv")
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": render_fps(self.cfg)}
         self.core = _core(self.cfg, 1)
         self.possible_agents = [f"agent_{i}" for i in range(num_controlled)]
         self.agents: list[str] = []
-        self._obs_space = observation_space(self.cfg)
-        self._act_spaces = {
+        obs_space = observation_space(self.cfg)
+        self.observation_spaces = dict.fromkeys(self.possible_agents, obs_space)
+        self.action_spaces = {
             a: action_space(self.cfg, self.core, i) for i, a in enumerate(self.possible_agents)
         }
+        flat = spaces.flatten_space(obs_space)
+        self.state_space = spaces.Box(
+            np.tile(flat.low, num_controlled),
+            np.tile(flat.high, num_controlled),
+            dtype=flat.dtype,
+        )
+        self._last_obs: dict[str, np.ndarray] | None = None
         self._rng: np.random.Generator | None = None
 
     def observation_space(self, agent: str) -> Any:
         """The Dict observation space (the same for every agent)."""
-        return self._obs_space
+        return self.observation_spaces[agent]
 
     def action_space(self, agent: str) -> Any:
         """The action space of ``agent`` (``mode``: unmasked samples are feasible now)."""
-        return self._act_spaces[agent]
+        return self.action_spaces[agent]
+
+    def state(self) -> np.ndarray:
+        """The global state: every controlled car's observation, ``state_space``.
+
+        The observations of ``agent_0 ... agent_{k-1}`` (as :meth:`step` returns them, also
+        of agents that have left ``agents``, whose cars the traffic policy drives on),
+        each flattened in its Dict's key order (``gymnasium.spaces.flatten``), end to end.
+
+        Raises:
+            RuntimeError: before :meth:`reset`.
+        """
+        if self._last_obs is None:
+            raise RuntimeError("call reset() before state()")
+        space = self.observation_spaces[self.possible_agents[0]]
+        return np.concatenate(
+            [
+                spaces.flatten(space, {k: v[0, i] for k, v in self._last_obs.items()})
+                for i in range(self.cfg.num_controlled)
+            ]
+        )
 
     def _split(self, obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
         return {
@@ -88,6 +129,7 @@ class DrivingParallelEnv(ParallelEnv):
         if seed is not None or self._rng is None:
             self._rng = np.random.default_rng(seed)
         obs = self.core.reset([self._rng], starts=[start] if start is not None else None)
+        self._last_obs = obs
         self.agents = list(self.possible_agents)
         masks = self.core.action_masks()[0]
         infos = {a: self._mask_info(masks, i) for i, a in enumerate(self.possible_agents)}
@@ -122,6 +164,7 @@ class DrivingParallelEnv(ParallelEnv):
                 if a in self.agents:
                     arr[0, i] = np.asarray(actions[a], dtype=np.float32)
         obs, reward, term, trunc, info = self.core.step(arr)
+        self._last_obs = obs
         live = list(self.agents)
         all_obs = {
             a: {key: v[0, i].copy() for key, v in obs.items()}
@@ -144,10 +187,11 @@ class DrivingParallelEnv(ParallelEnv):
         return {a: all_obs[a] for a in live}, rewards, terms, truncs, infos
 
     def render(self) -> np.ndarray | None:
-        """``(H, W, 3)`` uint8 frame (``rgb_array``)."""
+        """``(H, W, 3)`` uint8 frame (``rgb_array``); ``None`` (a warning) without a mode."""
         from ctt_rl.envs.render import render_scene
 
-        if self.render_mode != "rgb_array":
+        if self.render_mode is None:
+            gym.logger.warn("render() without render_mode; pass render_mode='rgb_array'")
             return None
         return render_scene(self.core, 0)
 

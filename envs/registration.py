@@ -17,7 +17,11 @@ ENV_IDS: dict[str, str] = {
 
 
 def register_envs() -> None:
-    """Register :data:`ENV_IDS` (idempotent); ``scenario`` is fixed by the id."""
+    """Register :data:`ENV_IDS` (idempotent); ``scenario`` is fixed by the id.
+
+    Every id passes its own ``env_id`` to the entry points, which reject a ``scenario``
+    keyword contradicting it (``gym.make`` would otherwise let it override the id's).
+    """
     for env_id, scenario in ENV_IDS.items():
         if env_id in gym.registry:
             continue
@@ -25,5 +29,5 @@ def register_envs() -> None:
             id=env_id,
             entry_point="ctt_rl.envs.gym_env:DrivingEnv",
             vector_entry_point="ctt_rl.envs.gym_env:DrivingVectorEnv",
-            kwargs={"scenario": scenario},
+            kwargs={"scenario": scenario, "env_id": env_id},
         )

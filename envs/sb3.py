@@ -4,11 +4,18 @@
 finished scenes are reset inside :meth:`step_wait`, the last observation of the finished
 episode is in ``infos[i]["terminal_observation"]``, ``infos[i]["TimeLimit.truncated"]``
 marks time-limit ends, and ``env_method("action_masks")`` gives MaskablePPO the
-feasible mode actions.
+feasible mode actions. ``render_mode="rgb_array"``: :meth:`get_images` draws every scene
+(SB3's ``render()`` tiles them).
+
+The scenes share one adapter: :meth:`get_attr` reads its attributes (the same value for
+every index), :meth:`set_attr` and :meth:`env_method` (but for the per-scene
+``action_masks``) act on all scenes at once and refuse a subset of them.
 """
 
 from __future__ import annotations
 
+import numbers
+import warnings
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -16,11 +23,13 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from ctt_rl.envs.gym_env import (
+    _check_render_mode,
     _check_single_agent,
     _core,
     action_space,
     make_config,
     observation_space,
+    render_fps,
 )
 
 __all__ = ["CTTVecEnv"]
@@ -32,18 +41,30 @@ class CTTVecEnv(VecEnv):
     Args:
         num_envs: ``B``.
         seed: base seed (scene ``i``'s episodes come from ``SeedSequence(seed).spawn``).
+        render_mode: ``None`` or ``"rgb_array"`` (:meth:`get_images`).
         **kwargs: :class:`~ctt_rl.envs.core.EnvConfig` fields.
+
+    Raises:
+        ValueError: an unknown ``render_mode``.
     """
 
-    def __init__(self, num_envs: int = 1, seed: int | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        num_envs: int = 1,
+        seed: int | None = None,
+        render_mode: str | None = None,
+        **kwargs: Any,
+    ) -> None:
         self.cfg = make_config(**kwargs)
         _check_single_agent(self.cfg, "CTTVecEnv")
+        _check_render_mode(render_mode, ["rgb_array"], "CTTVecEnv")
+        self.render_mode = render_mode  # read by VecEnv.__init__ (get_attr)
         self.core = _core(self.cfg, num_envs)
         super().__init__(num_envs, observation_space(self.cfg), action_space(self.cfg))
+        self.metadata["render_fps"] = render_fps(self.cfg)
         self._seed = seed
         self._rngs = self._make_rngs(seed)
         self._actions: np.ndarray | None = None
-        self.render_mode = None
 
     def _make_rngs(self, seed: int | None) -> list[np.random.Generator]:
         return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(self.num_envs)]
@@ -52,10 +73,24 @@ class CTTVecEnv(VecEnv):
         return {k: v[:, 0].copy() for k, v in obs.items()}
 
     def seed(self, seed: int | None = None) -> Sequence[None | int]:
-        """Seed the next :meth:`reset`."""
-        self._seed = seed
-        self._rngs = self._make_rngs(seed)
-        return [seed] * self.num_envs
+        """Seed the next :meth:`reset` (and the autoresets after it).
+
+        Scene ``i`` draws its episodes from ``SeedSequence(seed).spawn(num_envs)[i]`` (as
+        the constructor's ``seed``), so one root seed seeds every scene, each its own
+        stream; SB3's ``seed + i`` per scene is not used (it would change the episodes
+        a seed gives).
+
+        Args:
+            seed: the root seed; ``None`` draws one (fresh entropy).
+
+        Returns:
+            The root seed used, once per scene (an int also for ``None``:
+            ``seed(returned[0])`` repeats the episodes).
+        """
+        root = np.random.SeedSequence(seed)
+        self._seed = int(root.entropy)
+        self._rngs = self._make_rngs(self._seed)
+        return [self._seed] * self.num_envs
 
     def rng_state(self) -> list[dict[str, Any]]:
         """The state of every scene's episode-start generator (for checkpoints)."""
@@ -118,23 +153,67 @@ class CTTVecEnv(VecEnv):
         """``(B, A)`` feasible actions."""
         return self.core.action_masks()[:, 0]
 
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        """One ``(H, W, 3)`` uint8 frame per scene (``render_mode="rgb_array"``).
+
+        Without that mode: a warning and ``None`` per scene (SB3's ``DummyVecEnv``).
+        """
+        if self.render_mode != "rgb_array":
+            warnings.warn(
+                f"The render mode is {self.render_mode}, but get_images() needs "
+                "render_mode='rgb_array'",
+                stacklevel=2,
+            )
+            return [None] * self.num_envs
+        from ctt_rl.envs.render import render_scene
+
+        return [render_scene(self.core, i) for i in range(self.num_envs)]
+
     def _indices(self, indices: None | int | Iterable[int]) -> list[int]:
+        """The scene indices of SB3's ``indices`` argument.
+
+        Raises:
+            IndexError: an index outside ``[0, num_envs)``.
+        """
         if indices is None:
             return list(range(self.num_envs))
-        if isinstance(indices, int):
-            return [indices]
-        return list(indices)
+        if isinstance(indices, numbers.Integral):
+            idx = [int(indices)]
+        else:
+            idx = [int(i) for i in indices]
+        bad = [i for i in idx if not 0 <= i < self.num_envs]
+        if bad:
+            raise IndexError(f"env indices {bad} outside [0, {self.num_envs})")
+        return idx
+
+    def _all_scenes(self, indices: None | int | Iterable[int], what: str) -> list[int]:
+        """``indices`` if they cover every scene.
+
+        Raises:
+            ValueError: a subset of the scenes (they share one adapter and core).
+        """
+        idx = self._indices(indices)
+        if set(idx) != set(range(self.num_envs)):
+            raise ValueError(
+                f"{what}: the {self.num_envs} scenes share one adapter, so it applies to all "
+                f"of them; got indices {idx} (pass indices=None)"
+            )
+        return idx
 
     def get_attr(self, attr_name: str, indices: None | int | Iterable[int] = None) -> list[Any]:
         """The attribute of this adapter, once per index (scenes share the adapter)."""
-        if attr_name == "render_mode":
-            return [None for _ in self._indices(indices)]
         return [getattr(self, attr_name) for _ in self._indices(indices)]
 
     def set_attr(
         self, attr_name: str, value: Any, indices: None | int | Iterable[int] = None
     ) -> None:
-        """Set an attribute on the adapter."""
+        """Set an attribute on the adapter, so for every scene.
+
+        Raises:
+            ValueError: ``indices`` a subset of the scenes.
+            IndexError: an index outside ``[0, num_envs)``.
+        """
+        self._all_scenes(indices, f"set_attr({attr_name!r})")
         setattr(self, attr_name, value)
 
     def env_method(
@@ -144,11 +223,19 @@ class CTTVecEnv(VecEnv):
         indices: None | int | Iterable[int] = None,
         **method_kwargs: Any,
     ) -> list[Any]:
-        """``action_masks`` per scene; other methods are called on the adapter."""
+        """``action_masks`` per scene; other methods once on the adapter, for all scenes.
+
+        The adapter method's result is repeated once per index.
+
+        Raises:
+            ValueError: ``indices`` a subset of the scenes for an adapter method.
+            IndexError: an index outside ``[0, num_envs)``.
+        """
         idx = self._indices(indices)
         if method_name == "action_masks":
             masks = self.action_masks()
             return [masks[i] for i in idx]
+        self._all_scenes(idx, f"env_method({method_name!r})")
         result = getattr(self, method_name)(*method_args, **method_kwargs)
         return [result for _ in idx]
 

@@ -1,6 +1,8 @@
 """Fixes of the environment API layer: picklable mode action spaces, the vector env's
 seeding, reset options, feasible samples and retry of a rejected step, rendering that
-leaves matplotlib's backend alone, frame rates and single-agent checks."""
+leaves matplotlib's backend alone, frame rates and single-agent checks; scenarios fixed by
+the id, the vector env's reset metrics and stable reward-term keys, the parallel env's
+space dicts, state and render mode, and the SB3 adapter's indices, seeds and frames."""
 
 from __future__ import annotations
 
@@ -209,3 +211,136 @@ def test_parallel_env_reset_options_like_the_single_env() -> None:
         np.testing.assert_array_equal(obs["agent_0"][k], one[k])
     again, _ = pz.reset(seed=0, options={"start": start, "other": 1})  # PettingZoo's test does
     np.testing.assert_array_equal(again["agent_0"]["ego"], obs["agent_0"]["ego"])
+
+
+def test_a_scenario_contradicting_the_id_is_an_error() -> None:
+    from ctt_rl.envs.gym_env import DrivingEnv, make_config
+
+    msg = r"ctt_rl/Highway-v0 fixes scenario='highway', got scenario='merge'; use ctt_rl/Merge-v0"
+    with pytest.raises(ValueError, match=msg):
+        gym.make("ctt_rl/Highway-v0", scenario="merge", **TINY)
+    for mode in ("vector_entry_point", "sync"):  # DrivingVectorEnv, and Gymnasium's own
+        with pytest.raises(ValueError, match=msg):
+            gym.make_vec("ctt_rl/Highway-v0", 2, vectorization_mode=mode, scenario="merge")
+    with pytest.raises(ValueError, match="got scenario='nowhere'; ids: ctt_rl/Highway-v0"):
+        gym.make("ctt_rl/Highway-v0", scenario="nowhere", **TINY)
+    with pytest.raises(ValueError, match="unknown env_id 'ctt_rl/Nowhere-v0'; valid:"):
+        make_config("ctt_rl/Nowhere-v0")
+    # the id's own scenario may be repeated; the spec re-makes the env; no id, no constraint
+    env = gym.make("ctt_rl/Highway-v0", scenario="highway", action_type="meta", **TINY)
+    assert env.unwrapped.cfg.scenario == "highway"
+    assert gym.make(env.spec).unwrapped.cfg.scenario == "highway"
+    assert _vec(scenario="Roundabout", action_type="meta").unwrapped.cfg.scenario == "roundabout"
+    assert DrivingEnv(scenario="merge", action_type="meta", **TINY).cfg.scenario == "merge"
+
+
+def test_vector_reset_info_holds_the_metrics_and_step_info_keys_are_stable() -> None:
+    from ctt_rl.envs.core import REWARD_TERMS
+
+    env = _vec(scenario="Highway", action_type="meta", episode_sec=2.0)
+    _, info = env.reset(seed=0)
+    single = gym.make("ctt_rl/Highway-v0", action_type="meta", episode_sec=2.0, **TINY)
+    _, one = single.reset(seed=0)
+    assert set(info) == {"metrics"} and set(info["metrics"]) == set(one["metrics"])
+    for k, v in info["metrics"].items():
+        assert v.shape == (2,)
+        np.testing.assert_array_equal(v, env.unwrapped.core.metrics()[k][:, 0])
+    assert (info["metrics"]["decisions"] == 0).all()
+    infos = []
+    for _ in range(3):  # both scenes end at step 2: step 3 only resets them
+        _, r, term, trunc, step_info = env.step(np.array([1, 1]))
+        infos.append(step_info)
+    assert not (r.any() or term.any() or trunc.any())
+    for step_info in infos:
+        assert set(step_info["metrics"]) == set(info["metrics"])
+        assert tuple(step_info["reward_terms"]) == REWARD_TERMS
+    for v in infos[2]["reward_terms"].values():
+        assert v.shape == (2,) and v.dtype == np.float32 and not v.any()
+    assert infos[1]["reward_terms"]["progress"].dtype == np.float32
+
+
+def test_parallel_env_space_dicts_state_and_render_mode() -> None:
+    from gymnasium import spaces
+
+    with pytest.raises(ValueError, match=r"render_mode 'human': choose None or \['rgb_array'\]"):
+        parallel_env(scenario="merge", num_controlled=2, render_mode="human", **TINY)
+    pz = parallel_env(
+        scenario="merge", num_controlled=2, action_type="meta", render_mode="rgb_array", **TINY
+    )
+    assert set(pz.observation_spaces) == set(pz.action_spaces) == set(pz.possible_agents)
+    for a in pz.possible_agents:
+        assert pz.observation_spaces[a] is pz.observation_space(a)
+        assert pz.action_spaces[a] is pz.action_space(a)
+    with pytest.raises(RuntimeError, match=r"reset\(\) before state\(\)"):
+        pz.state()
+    obs, _ = pz.reset(seed=0)
+    space = pz.observation_space("agent_0")
+    expect = np.concatenate([spaces.flatten(space, obs[a]) for a in pz.possible_agents])
+    state = pz.state()
+    assert isinstance(pz.state_space, spaces.Box) and state.shape == pz.state_space.shape
+    assert state.dtype == np.float32 and pz.state_space.contains(state)
+    np.testing.assert_array_equal(state, expect)
+    obs, *_ = pz.step(dict.fromkeys(pz.agents, 1))
+    after = pz.state()
+    assert pz.state_space.contains(after) and not np.array_equal(after, state)
+    np.testing.assert_array_equal(after[: expect.size // 2], spaces.flatten(space, obs["agent_0"]))
+    frame = pz.render()
+    assert frame.dtype == np.uint8 and frame.shape == (480, 480, 3)
+    quiet = parallel_env(scenario="merge", num_controlled=2, action_type="meta", **TINY)
+    quiet.reset(seed=0)
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert quiet.render() is None
+
+
+def _sb3(**kw):
+    from ctt_rl.envs.sb3 import CTTVecEnv
+
+    return CTTVecEnv(num_envs=2, scenario="highway", action_type="meta", **{**TINY, **kw})
+
+
+def test_sb3_set_attr_and_env_method_refuse_a_subset_of_the_shared_scenes() -> None:
+    venv = _sb3(seed=0)
+    venv.set_attr("tag", 1)
+    venv.set_attr("tag", 2, indices=[1, 0])
+    assert venv.get_attr("tag") == [2, 2] and venv.get_attr("tag", indices=1) == [2]
+    with pytest.raises(ValueError, match=r"set_attr\('tag'\): the 2 scenes share one adapter"):
+        venv.set_attr("tag", 3, indices=[0])
+    assert venv.get_attr("tag") == [2, 2]  # nothing was set
+    with pytest.raises(IndexError, match=r"env indices \[2\] outside \[0, 2\)"):
+        venv.set_attr("tag", 3, indices=[0, 1, 2])
+    with pytest.raises(ValueError, match=r"env_method\('seed'\): the 2 scenes share"):
+        venv.env_method("seed", 0, indices=0)
+    venv.reset()
+    masks = venv.env_method("action_masks", indices=np.int64(1))  # per scene: any subset
+    assert len(masks) == 1 and masks[0].shape == (5,)
+
+
+def test_sb3_seed_returns_the_seed_used_and_none_draws_a_repeatable_one() -> None:
+    venv = _sb3(seed=3)
+    first = venv.reset()
+    assert venv.seed(3) == [3, 3]
+    np.testing.assert_array_equal(venv.reset()["ego"], first["ego"])  # the constructor's seed
+    drawn = venv.seed()
+    assert len(drawn) == 2 and drawn[0] == drawn[1] and isinstance(drawn[0], int)
+    a = venv.reset()
+    venv.seed(drawn[0])
+    np.testing.assert_array_equal(venv.reset()["ego"], a["ego"])
+
+
+def test_sb3_rgb_array_renders_every_scene() -> None:
+    with pytest.raises(ValueError, match=r"CTTVecEnv: render_mode 'human'"):
+        _sb3(render_mode="human")
+    venv = _sb3(seed=0, render_mode="rgb_array")
+    assert venv.render_mode == "rgb_array" and venv.get_attr("render_mode") == ["rgb_array"] * 2
+    assert "rgb_array" in venv.metadata["render_modes"] and venv.metadata["render_fps"] == 1
+    venv.reset()
+    frames = venv.get_images()
+    assert len(frames) == 2
+    assert all(f.dtype == np.uint8 and f.shape == (480, 480, 3) for f in frames)
+    tiled = venv.render()
+    assert tiled.dtype == np.uint8 and tiled.ndim == 3 and tiled.size >= 2 * frames[0].size
+    quiet = _sb3(seed=0)
+    assert quiet.render_mode is None
+    quiet.reset()
+    with pytest.warns(UserWarning, match="get_images\\(\\) needs render_mode='rgb_array'"):
+        assert quiet.get_images() == [None, None]
