@@ -11,7 +11,9 @@ refinement rounds, or autoregressive) → unicycle dynamics.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -35,7 +37,7 @@ from ctt_rl.model.features import (
 from ctt_rl.model.layers import MLP, AttnPool, EdgeAttention, EdgeUpdate, masked_mean
 from ctt_rl.model.types import Prediction
 from ctt_rl.modes import Homotopy, final_lane_mode, homotopy, label_scene_modes
-from ctt_rl.scene import LaneRelation, SceneBatch
+from ctt_rl.scene import LaneRelation, Scene, SceneBatch
 
 __all__ = ["CTT", "Encoded", "Candidates", "Proposal", "RANKINGS"]
 
@@ -965,17 +967,58 @@ class CTT(nn.Module):
         return total, {k: float(v.detach()) for k, v in terms.items()}
 
     # ------------------------------------------------------------------ prediction
+    def _check_call(
+        self, batch: SceneBatch, num_modes: Any, chunk: Any = 1, encoded: Any = None
+    ) -> int:
+        """``K`` of a :meth:`predict` / :meth:`propose` call, after checking its arguments.
+
+        Raises:
+            TypeError: ``batch`` is not a :class:`~ctt_rl.scene.SceneBatch` (an unbatched
+                :class:`~ctt_rl.scene.Scene` included), ``encoded`` is not an
+                :class:`Encoded`, or ``num_modes`` / ``chunk`` is not an integer.
+            ValueError: ``num_modes`` or ``chunk`` below 1.
+        """
+        if not isinstance(batch, SceneBatch):
+            hint = (
+                "; batch a single scene with ctt_rl.scene.collate([scene])"
+                if isinstance(batch, Scene)
+                else ""
+            )
+            raise TypeError(f"batch must be a SceneBatch, got {type(batch).__name__}{hint}")
+        if encoded is not None and not isinstance(encoded, Encoded):
+            raise TypeError(
+                f"encoded must be an Encoded (model.encode(batch)), got {type(encoded).__name__}"
+            )
+        _check_positive_int("chunk", chunk)
+        if num_modes is None:
+            return self.cfg.num_modes
+        return _check_positive_int(
+            "num_modes", num_modes, f" or None (the model's {self.cfg.num_modes})"
+        )
+
     def _check_condition(
         self, batch: SceneBatch, enc: Encoded, condition: tuple[torch.Tensor, torch.Tensor] | None
     ) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """Validate a ``(final_lane (B, N), a2a (B, N, N))`` condition; ``ValueError`` if bad."""
-        if condition is None:
+        """Validate a ``(final_lane (B, N), a2a (B, N, N))`` condition; ``ValueError`` if bad.
+
+        ``None`` and ``(None, None)`` are no condition; one ``None`` leaves all its factors
+        free. Agents absent at the current frame have no factors: their entries must be
+        ``-1`` (free) or what a :class:`~ctt_rl.model.types.Prediction` holds for them
+        (``final_lane`` null ``M``, ``a2a`` ``S``, so a predicted mode can be fed back),
+        and are returned as ``-1``: they change no output.
+        """
+        if _no_condition(condition):
             return None
         b, n = enc.valid_now.shape
         m = batch.num_lanes
         if not isinstance(condition, (tuple, list)) or len(condition) != 2:
             raise ValueError("condition must be a pair (final_lane (B, N), a2a (B, N, N))")
-        raw = [torch.as_tensor(x, device=enc.x_l.device) for x in condition]
+        dev = enc.x_l.device
+        free = (torch.full((b, n), -1, device=dev), torch.full((b, n, n), -1, device=dev))
+        raw = [
+            f if x is None else torch.as_tensor(x, device=dev)
+            for x, f in zip(condition, free, strict=True)
+        ]
         for name, x in zip(("final_lane", "a2a"), raw, strict=True):
             if x.is_floating_point() and not torch.equal(x, x.round()):
                 raise ValueError(f"condition {name} must hold integers, got {x.dtype} fractions")
@@ -995,12 +1038,17 @@ class CTT(nn.Module):
                 "condition a2a values must be -1 (free) or a Homotopy class 0..2 (S, CW, CCW), "
                 f"got {sorted(set(hh[(hh < -1) | (hh > 2)].tolist()))}"
             )
-        absent = ((fl >= 0) | (hh >= 0).any(-1) | (hh >= 0).any(-2)) & ~enc.valid_now
+        # absent agents have no factors: a Prediction's null lane / S for them mean free
+        gone = ~enc.valid_now
+        fl = fl.masked_fill(gone & (fl == m), -1)
+        hh = hh.masked_fill((gone[:, :, None] | gone[:, None, :]) & (hh == Homotopy.S), -1)
+        absent = ((fl >= 0) | (hh >= 0).any(-1) | (hh >= 0).any(-2)) & gone
         if absent.any():
             bi, ai = (int(i) for i in absent.nonzero()[0])
             raise ValueError(
                 f"condition fixes a factor of agent {ai} of scene {bi}, which is not present "
-                "at the current frame"
+                f"at the current frame; pass -1 (free) for it (or the null lane {m} as "
+                "final_lane and S in its a2a row and column, as a Prediction holds)"
             )
         lane_ok = F.pad(batch.lane_valid, (0, 1), value=True).gather(1, fl.clamp_min(0))
         if ((fl >= 0) & ~lane_ok).any():
@@ -1044,14 +1092,17 @@ class CTT(nn.Module):
             :class:`Proposal`.
 
         Raises:
-            ValueError: an unknown ``ranking``, or the no-mode baseline (its latent
-                codes are not scene modes until decoded).
+            TypeError: ``batch`` is not a :class:`~ctt_rl.scene.SceneBatch` (collate a
+                single :class:`~ctt_rl.scene.Scene`), or ``num_modes`` is not an integer.
+            ValueError: ``num_modes < 1``, a bad ``condition``, an unknown ``ranking``,
+                or the no-mode baseline (its latent codes are not scene modes until
+                decoded).
         """
+        k = self._check_call(batch, num_modes, encoded=encoded)
         if ranking not in RANKINGS:
             raise ValueError(f"ranking must be one of {RANKINGS}, got {ranking!r}")
         if not self.cfg.mode_supervision:
             raise ValueError("the no-mode baseline has no scene modes to propose; use predict")
-        k = num_modes or self.cfg.num_modes
         enc = self.encode(batch) if encoded is None else encoded
         cond = self._check_condition(batch, enc, condition)
         cand = self.sample_modes(batch, enc, k, condition=cond)
@@ -1079,12 +1130,16 @@ class CTT(nn.Module):
 
         Args:
             batch: scenes (as built by :mod:`ctt_rl.data`).
-            num_modes: ``K`` (default ``cfg.num_modes``).
+            num_modes: ``K >= 1`` (``None``: ``cfg.num_modes``).
             condition: ``(final_lane (B, N), a2a (B, N, N))`` int64 with ``-1`` for free
                 factors (:meth:`ctt_rl.language.ModeConstraints.to_factors` builds it);
-                every returned mode honours the fixed ones.
+                every returned mode honours the fixed ones. ``None`` or ``(None, None)``:
+                unconditioned; one ``None`` element leaves all its factors free. Agents
+                absent at the current frame take ``-1`` or the values a Prediction gives
+                them (null lane ``M``, ``S``), so ``(p.final_lane[:, k], p.a2a[:, k])``
+                of a prediction ``p`` is a valid condition.
             autoregressive: use the autoregressive decoder.
-            chunk: modes decoded at once (memory).
+            chunk: modes decoded at once (memory), ``>= 1``.
             encoded: ``self.encode(batch)`` when the caller already has it (the
                 environment encodes once per decision for the observation and reuses it).
             ranking: one of :data:`RANKINGS`, what ``log_prob`` (and so ``ml_index``)
@@ -1094,10 +1149,14 @@ class CTT(nn.Module):
             :class:`~ctt_rl.model.types.Prediction`.
 
         Raises:
-            ValueError: an unknown ``ranking``, or ``"marginal"`` for the no-mode
-                baseline (it has no factor marginals of its own).
+            TypeError: ``batch`` is not a :class:`~ctt_rl.scene.SceneBatch` (collate a
+                single :class:`~ctt_rl.scene.Scene`), or ``num_modes`` / ``chunk`` is not
+                an integer.
+            ValueError: ``num_modes`` or ``chunk`` below 1, a bad ``condition``, an
+                unknown ``ranking``, ``"marginal"`` for the no-mode baseline (it has no
+                factor marginals of its own), or a condition for it.
         """
-        k = num_modes or self.cfg.num_modes
+        k = self._check_call(batch, num_modes, chunk, encoded)
         if self.cfg.mode_supervision:
             prop = self.propose(batch, k, condition, encoded=encoded, ranking=ranking)
             enc = prop.enc
@@ -1127,7 +1186,7 @@ class CTT(nn.Module):
             raise ValueError(f"ranking must be one of {RANKINGS}, got {ranking!r}")
         enc = self.encode(batch) if encoded is None else encoded
         b = enc.valid_now.shape[0]
-        if condition is not None:
+        if not _no_condition(condition):
             raise ValueError("the no-mode baseline cannot be conditioned on scene modes")
         if ranking != "scorer":
             raise ValueError("the no-mode baseline ranks its codes by its own head only")
@@ -1153,6 +1212,23 @@ class CTT(nn.Module):
             a2l_marginal=a2l_m,
             a2a_marginal=a2a_m,
         )
+
+
+def _no_condition(condition: Any) -> bool:
+    """``condition`` is ``None`` or ``(None, None)`` (no factor fixed)."""
+    if condition is None:
+        return True
+    pair = isinstance(condition, (tuple, list)) and len(condition) == 2
+    return pair and condition[0] is None and condition[1] is None
+
+
+def _check_positive_int(name: str, value: Any, alt: str = "") -> int:
+    """``value`` as an int ``>= 1``; ``TypeError`` for a non-integer, ``ValueError`` below 1."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an int >= 1{alt}, got {value!r}")
+    if value < 1:
+        raise ValueError(f"{name} must be >= 1{alt}, got {value}")
+    return int(value)
 
 
 def _append_null(lane_logit: torch.Tensor) -> torch.Tensor:
