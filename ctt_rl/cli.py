@@ -16,15 +16,46 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import os
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from ctt_rl.argtypes import nonnegative_float, positive_float, positive_int
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "jsonable", "strict_json"]
+
+EXIT_BROKEN_PIPE = 128 + 13
+"""Exit status when stdout's reader went away (``ctt-rl modes DIR | head``): what a shell
+reports for a program killed by ``SIGPIPE``."""
+
+
+def jsonable(x: Any) -> Any:
+    """``x`` with every NaN / infinite float (in nested dicts, lists, tuples) as ``None``.
+
+    JSON has no NaN or infinity (``json.dumps`` writes them as ``NaN`` / ``Infinity``,
+    which strict parsers reject).
+    """
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    return x
+
+
+def strict_json(obj: Any) -> str:
+    """``obj`` as one line of strict JSON (what every ``--json`` / JSON summary prints).
+
+    NaN and infinities become ``null``; other values JSON cannot hold (NumPy or torch
+    scalars) are converted with ``float``.
+    """
+    plain = json.loads(json.dumps(obj, default=float))  # NumPy / torch scalars: numbers
+    return json.dumps(jsonable(plain), allow_nan=False)
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
@@ -45,7 +76,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t
     windows = sum(r["windows"] for r in manifest["shards"])
     print(
-        json.dumps(
+        strict_json(
             {
                 "out": str(args.out),
                 "scenario": args.scenario,
@@ -66,7 +97,7 @@ def _cmd_import(args: argparse.Namespace) -> int:
     window = WindowConfig(min_fut_sec=0.4, stride_sec=args.stride, egos_per_time=args.egos_per_time)
     manifest = import_commonroad(args.files, args.out, window, progress=not args.quiet)
     windows = sum(r["windows"] for r in manifest["shards"])
-    print(json.dumps({"out": str(args.out), "files": len(args.files), "windows": windows}))
+    print(strict_json({"out": str(args.out), "files": len(args.files), "windows": windows}))
     return 0
 
 
@@ -79,7 +110,7 @@ def _cmd_stats(args: argparse.Namespace) -> int:
     stats["shards"] = ds.num_shards
     stats["kind"] = ds.manifest.get("kind")
     if args.json:
-        print(json.dumps(stats))
+        print(strict_json(stats))
     else:
         width = max(len(k) for k in stats)
         for k, v in stats.items():
@@ -109,7 +140,7 @@ def _cmd_modes(args: argparse.Namespace) -> int:
     batch = _load_windows(args.source, args.stride)
     report = {"source": args.source, "windows": window_report(batch, radius=args.radius)}
     if args.json:
-        print(json.dumps(report))
+        print(strict_json(report))
         return 0
     for w in report["windows"]:
         print(f"t0={w['t0']:.1f}s ego={w['ego']}")
@@ -261,15 +292,40 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _silence_stdout() -> None:
+    """Point stdout's file descriptor at ``/dev/null`` once its reader is gone.
+
+    The interpreter's final flush then raises no second ``BrokenPipeError``.
+    """
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation: not a file
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+    finally:
+        os.close(devnull)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``ctt-rl``; expected errors print one line and exit with status 2."""
+    """Run ``ctt-rl``; expected errors print one line and exit with status 2.
+
+    A closed stdout (``ctt-rl modes DIR | head``) ends the command quietly with
+    :data:`EXIT_BROKEN_PIPE`, as the Python docs recommend for ``SIGPIPE``.
+    """
     from ctt_rl.data.dataset import DatasetError
     from ctt_rl.data.recording import RecordingError
     from ctt_rl.language import LanguageError
 
     args = build_parser().parse_args(argv)
     try:
-        return int(args.fn(args) or 0)
+        rc = int(args.fn(args) or 0)
+        sys.stdout.flush()  # a closed pipe fails here, not at the interpreter's exit
+        return rc
+    except BrokenPipeError:
+        _silence_stdout()
+        return EXIT_BROKEN_PIPE
     except (DatasetError, RecordingError, LanguageError, OSError, ValueError) as e:
         # OSError: a missing file, an --out that is a file, no permission, a full disk
         print(f"ctt-rl {args.command}: error: {e}", file=sys.stderr)

@@ -33,25 +33,65 @@ def load_pretrained(path: str | os.PathLike | None = None, map_location: Any = "
 
     Args:
         path: a checkpoint file; default :data:`PRETRAINED_PATH`.
-        map_location: where to put the weights.
+        map_location: where to put the weights (``"cpu"``, ``"cuda"``, ``"cuda:1"``, a
+            ``torch.device``, or anything ``torch.load`` takes).
 
     Returns:
         The network, in eval mode.
 
     Raises:
-        FileNotFoundError: if the file does not exist, saying how to make one.
+        FileNotFoundError: no checkpoint shipped (saying how to make one), or ``path``
+            does not exist.
+        IsADirectoryError: ``path`` is a directory.
+        ValueError: ``map_location`` names a CUDA device this machine does not have.
         CheckpointError: if it exists but is corrupt or inconsistent.
     """
     from ctt_rl.model.checkpoint import load_model
 
-    target = Path(path) if path is not None else PRETRAINED_PATH
-    if not target.is_file():
-        raise FileNotFoundError(
-            f"no shipped checkpoint at {target}; train one with "
-            "`ctt-rl train-ctt --data DIR [DIR ...] --val DIR --out OUT --steps N` and pass "
-            f"--ckpt OUT/ckpt_last.pt (or copy it to {target})"
-        )
+    if path is None:
+        target = PRETRAINED_PATH
+        if not target.is_file():
+            raise FileNotFoundError(
+                f"no shipped checkpoint at {target}; train one with "
+                "`ctt-rl train-ctt --data DIR [DIR ...] --val DIR --out OUT --steps N` and "
+                f"pass --ckpt OUT/ckpt_last.pt (or copy it to {target})"
+            )
+    else:
+        target = Path(path)
+        if target.is_dir():
+            inside = target / "ckpt_last.pt"
+            hint = f" (a training run's: {inside})" if inside.is_file() else ""
+            raise IsADirectoryError(
+                f"{target}: is a directory, not a checkpoint file; pass a .pt file{hint}"
+            )
+        if not target.is_file():
+            raise FileNotFoundError(f"{target}: checkpoint file is missing (no such file)")
+    _check_device(map_location)
     return load_model(target, map_location=map_location)
+
+
+def _check_device(map_location: Any) -> None:
+    """``ValueError`` if ``map_location`` names a CUDA device this machine does not have."""
+    import torch
+
+    if not isinstance(map_location, (str, torch.device)):
+        return  # a dict or a function: torch.load's business
+    try:
+        device = torch.device(map_location)
+    except RuntimeError as e:
+        raise ValueError(f"map_location {map_location!r}: not a device ({e})") from e
+    if device.type != "cuda":
+        return
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"map_location {str(map_location)!r}: CUDA is not available on this machine; "
+            "load the checkpoint with map_location='cpu'"
+        )
+    if device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(
+            f"map_location {str(map_location)!r}: this machine has "
+            f"{torch.cuda.device_count()} CUDA device(s)"
+        )
 
 
 def shipped_policies(root: str | os.PathLike | None = None) -> dict[str, dict[str, Any]]:

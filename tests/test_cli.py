@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -202,6 +203,8 @@ def test_demo_writes_a_report_plot_and_gif(tmp_path: Path, capsys) -> None:
         if meta["scenario"] == "merge":
             assert f"| {meta['planner']} |" in text
     assert "Ego ends on lane" in text and 'Instruction "Ego does not pass agent 1"' in text
+    # the text is episode 0's first decision, and the GIF starts from episode 0's start
+    assert "first scene mode in episode 0 (seed 10000, where the GIF starts)" in text
     for name in ("report.md", "planners.png", "merge_ctt_greedy.gif"):
         assert (out / name).is_file(), name
     assert "files:" in text
@@ -290,3 +293,30 @@ def test_a_file_that_is_no_checkpoint_is_named_in_one_line(tmp_path: Path, capsy
     with pytest.raises(CheckpointError, match=r"not a ctt-rl-checkpoint checkpoint") as e:
         load_checkpoint(bad)
     assert "\n" not in str(e.value) and str(bad) in str(e.value)
+
+
+def test_a_closed_stdout_ends_quietly(monkeypatch, capsys) -> None:
+    """``ctt-rl modes ... | head``: no "error: [Errno 32] Broken pipe", no exit 2."""
+    from ctt_rl import cli
+
+    def closed(args) -> int:
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(cli, "_cmd_modes", closed)
+    assert main(["modes", "anything"]) == cli.EXIT_BROKEN_PIPE == 141
+    assert capsys.readouterr().err == ""
+
+
+def test_modes_into_a_closed_pipe_subprocess(generated) -> None:
+    out = generated[0]
+    exe = Path(sys.executable).parent / "ctt-rl"
+    r, w = os.pipe()
+    os.close(r)  # the reader is gone before anything is written
+    try:
+        res = subprocess.run(
+            [str(exe), "modes", str(out)], stdout=w, stderr=subprocess.PIPE, timeout=120
+        )
+    finally:
+        os.close(w)
+    assert res.returncode == 141, res.stderr
+    assert res.stderr == b"", res.stderr

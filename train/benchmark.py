@@ -870,9 +870,24 @@ def _write_card(path: Path, index: dict[str, dict[str, Any]]) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+class _Given(argparse.Action):
+    """Store an option's value and record that it was given (``--quick`` keeps it)."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        setattr(namespace, self.dest, values)
+        namespace.given = {*getattr(namespace, "given", ()), self.dest}
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl benchmark``."""
     d = BenchmarkConfig
+    p.set_defaults(given=frozenset())
     p.add_argument(
         "--out",
         type=Path,
@@ -883,6 +898,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--scenarios",
+        action=_Given,
         nargs="+",
         default=list(d.scenarios),
         choices=list(SCENARIO_IDS),
@@ -899,24 +915,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--seeds",
+        action=_Given,
         type=positive_int,
         default=d.seeds,
         help="training seeds per RL planner, 0 .. SEEDS-1 (default: %(default)s)",
     )
     p.add_argument(
         "--budget",
+        action=_Given,
         type=positive_int,
         default=d.budget,
         help="training decisions per run (default: %(default)s)",
     )
     p.add_argument(
         "--episodes",
+        action=_Given,
         type=positive_int,
         default=d.episodes,
         help="held-out evaluation episodes per run, seeds 10 000 on (default: %(default)s)",
     )
     p.add_argument(
         "--eval-every",
+        action=_Given,
         type=positive_int,
         default=d.eval_every,
         help="decisions between the periodic evaluations of the learning curves "
@@ -924,12 +944,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--eval-episodes",
+        action=_Given,
         type=positive_int,
         default=d.eval_episodes,
         help="episodes of each periodic evaluation (default: %(default)s)",
     )
     p.add_argument(
         "--num-envs",
+        action=_Given,
         type=positive_int,
         default=d.num_envs,
         help="scenes per batch, in training and evaluation (default: %(default)s)",
@@ -942,6 +964,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--anchor-steps",
+        action=_Given,
         type=positive_int,
         default=d.anchor_steps,
         help="training steps of highway-env's DQN recipe (default: %(default)s)",
@@ -986,8 +1009,9 @@ QUICK = {
 def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
     """The :class:`BenchmarkConfig` of parsed options.
 
-    ``--quick`` sets the sizes of :data:`QUICK` wherever an option is left at its
-    default (``--quick --scenarios roundabout`` runs the roundabout only).
+    ``--quick`` sets the sizes of :data:`QUICK` wherever an option is not given on the
+    command line, even with its default value (``--quick --scenarios roundabout`` runs
+    the roundabout only, ``--quick --episodes 100`` evaluates 100 episodes).
     """
     kw: dict[str, Any] = {
         "out": str(args.out),
@@ -1006,8 +1030,8 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         "env_kwargs": tuple(sorted(parse_env_fields(args.env).items())),
     }
     if args.quick:  # reduced sizes, except for the options given on the command line
-        defaults = BenchmarkConfig(out=kw["out"])
-        kw.update({k: v for k, v in QUICK.items() if k not in kw or kw[k] == getattr(defaults, k)})
+        given = getattr(args, "given", frozenset())
+        kw.update({k: v for k, v in QUICK.items() if k not in given})
     return BenchmarkConfig(**kw)
 
 
@@ -1018,7 +1042,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.ship:
         ship_policies(cfg, "ctt-rl " + " ".join(sys.argv[1:]))
     if args.json:
-        print(json.dumps({"rows": res["rows"]}, default=float))
+        from ctt_rl.cli import strict_json
+
+        print(strict_json({"rows": res["rows"]}))
     else:
         print(res["table"])
         print(f"files: {json.dumps(res['files'])}")

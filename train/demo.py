@@ -6,12 +6,20 @@ ego) and the shipped RL policies of merge (mode- and trajectory-level PPO,
 then writes to ``--out``:
 
 * ``report.md``: the table (success, collision, off-road, progress, speed, jerk, mode
-  consistency) and the ego's first scene mode of the GIF episode in plain English;
+  consistency) and the ego's first scene mode in episode 0 in plain English;
 * ``planners.png``: success and collision rate per planner;
 * the mode chosen for the instruction "Ego does not pass agent 1" by the
   :class:`~ctt_rl.agents.language_planner.LanguagePlanner`;
-* ``merge_ctt_greedy.gif``: one CTT-greedy episode (target lane in green, the relevant
-  car ringed with the chosen homotopy, everyone's decoded plan).
+* ``merge_ctt_greedy.gif``: a CTT-greedy episode from episode 0's start (target lane in
+  green, the relevant car ringed with the chosen homotopy, everyone's decoded plan). It
+  plays on its own and the table's episodes in a batch, so the two need not stay
+  identical after the first decisions.
+
+Episode ``i`` of the table starts from ``SeedSequence([seed, i])``
+(:func:`ctt_rl.agents.evaluate.evaluate`); the GIF's ``env.reset(seed=seed)`` draws from
+``SeedSequence(seed)``, the same generator as ``SeedSequence([seed, 0])`` for every seed
+below ``2**96`` (NumPy pads entropy shorter than its pool with zeros), so both start
+episode 0 alike (:func:`gif_starts_episode_0`; the report says so only where it holds).
 """
 
 from __future__ import annotations
@@ -25,14 +33,25 @@ import numpy as np
 
 from ctt_rl.argtypes import positive_int
 
-__all__ = ["add_arguments", "run_demo", "run_from_args"]
+__all__ = ["add_arguments", "episode_rng", "gif_starts_episode_0", "run_demo", "run_from_args"]
 
 PLANNERS = ("ctt_greedy", "random_mode", "constant_speed", "idm")
 KEYS = ("success_rate", "collision_rate", "offroad_rate", "progress_m", "mean_speed", "jerk")
 
 
+def episode_rng(seed: int, episode: int = 0) -> np.random.Generator:
+    """The generator episode ``episode`` of the table starts from (``evaluate``'s)."""
+    return np.random.default_rng(np.random.SeedSequence([seed, episode]))
+
+
+def gif_starts_episode_0(seed: int) -> bool:
+    """Whether ``env.reset(seed=seed)`` (the GIF) starts where the table's episode 0 does."""
+    gif = np.random.default_rng(seed)  # gymnasium's np_random(seed)
+    return gif.bit_generator.state == episode_rng(seed, 0).bit_generator.state
+
+
 def _first_decision(seed: int, planner: Any) -> str:
-    """The ego's scene mode chosen by ``planner`` at an episode's first decision, as text."""
+    """The ego's scene mode chosen by ``planner`` at episode 0's first decision, as text."""
     import torch
 
     from ctt_rl.envs.core import DrivingCore, EnvConfig
@@ -40,7 +59,7 @@ def _first_decision(seed: int, planner: Any) -> str:
     from ctt_rl.language import describe_scene_mode
 
     core = DrivingCore(EnvConfig(scenario="merge", action_type="mode"), 1, model=shared_model(None))
-    core.reset([np.random.default_rng(seed)])
+    core.reset([episode_rng(seed, 0)])
     a = planner(core, np.random.default_rng(0))
     dec = core.decision
     assert dec is not None
@@ -129,7 +148,9 @@ def run_demo(
         lines.append(f"| {r['planner']} | " + " | ".join(vals) + " |")
     lines += [
         "",
-        f"The CTT-greedy ego's first scene mode in episode 0: *{text}*",
+        f"The CTT-greedy ego's first scene mode in episode 0 (seed {seed}"
+        + (", where the GIF starts" if gif_starts_episode_0(seed) else "; the GIF starts elsewhere")
+        + f"): *{text}*",
         "",
         f'Instruction "{instruction}" (parsed by ctt_rl.language, CTT ranks the rest): '
         f"*{followed}*",

@@ -16,8 +16,6 @@ latent model (a checkpoint trained with ``--no-mode-supervision``, when given).
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import os
 import statistics
 import sys
@@ -30,7 +28,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ctt_rl.argtypes import nonnegative_int, positive_int
-from ctt_rl.data.dataset import SceneDataset
+from ctt_rl.data.dataset import DatasetError, SceneDataset
 from ctt_rl.metrics import METRIC_KEYS, MetricAccumulator, constant_velocity
 from ctt_rl.model.ctt import CTT, RANKINGS
 from ctt_rl.model.types import Prediction
@@ -40,6 +38,7 @@ __all__ = [
     "evaluate",
     "evaluate_predictor",
     "eval_report",
+    "modes_used",
     "predict_latency",
     "add_eval_arguments",
     "run_from_args",
@@ -95,7 +94,8 @@ def evaluate_predictor(
         :meth:`MetricAccumulator.compute` (keys :data:`~ctt_rl.metrics.METRIC_KEYS`).
 
     Raises:
-        DatasetError: for a missing or bad dataset.
+        DatasetError: for a missing or bad dataset, or datasets without a single window
+            (nothing to evaluate).
         ValueError: naming the dataset, if its windows do not fit the predictor.
     """
     if batch_size < 1:
@@ -103,6 +103,9 @@ def evaluate_predictor(
     if not dataset_dirs:
         raise ValueError("evaluation needs at least one dataset directory")
     datasets = [SceneDataset(d) for d in dataset_dirs]
+    if not any(r["windows"] for ds in datasets for r in ds.records):
+        names = ", ".join(str(ds.root) for ds in datasets)
+        raise DatasetError(f"{names}: no windows to evaluate (the dataset is empty)")
     acc = MetricAccumulator()
     bar = tqdm(
         total=_num_batches(datasets, batch_size, max_batches),
@@ -156,7 +159,7 @@ def evaluate(
     Returns:
         :meth:`MetricAccumulator.compute` (keys :data:`~ctt_rl.metrics.METRIC_KEYS`).
     """
-    k = num_modes or model.cfg.num_modes
+    k = model.cfg.num_modes if num_modes is None else num_modes
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -176,15 +179,23 @@ def evaluate(
 
 
 def _load(ckpt: str | os.PathLike | CTT | None) -> tuple[CTT, str]:
+    from ctt_rl import pretrained
+
     if isinstance(ckpt, CTT):
         return ckpt, "<model>"
     if ckpt is None:
-        from ctt_rl import pretrained
-
         return pretrained.load_pretrained(), str(pretrained.PRETRAINED_PATH)
-    from ctt_rl.model.checkpoint import load_model
+    return pretrained.load_pretrained(ckpt), str(ckpt)
 
-    return load_model(ckpt), str(ckpt)
+
+def modes_used(model: CTT, num_modes: int | None) -> int:
+    """The ``K`` that ``model.predict(..., num_modes=num_modes)`` returns.
+
+    The CTT returns ``num_modes`` candidates (``None``: ``cfg.num_modes``); the no-mode
+    baseline has only its ``cfg.num_modes`` latent codes, so it returns at most that many.
+    """
+    k = model.cfg.num_modes if num_modes is None else num_modes
+    return k if model.cfg.mode_supervision else min(k, model.cfg.num_modes)
 
 
 def eval_report(
@@ -208,8 +219,9 @@ def eval_report(
         data_dirs: dataset directories.
         baseline_ckpt: a no-mode latent model's checkpoint (trained with
             ``mode_supervision=False``), or ``None``.
-        num_modes: ``K`` for the CTT and the no-mode model (default: each model's
-            ``cfg.num_modes``; the no-mode model has at most its ``num_modes`` codes).
+        num_modes: ``K`` for the CTT and the no-mode model (default: ``ckpt``'s
+            ``cfg.num_modes``; a no-mode model has at most its ``num_modes`` codes, and
+            its entry reports the ``K`` it used: :func:`modes_used`).
         batch_size: windows per call.
         max_batches: stop after this many batches (the first ones, in dataset order).
         autoregressive: use the autoregressive decoder (CTT and no-mode model).
@@ -221,13 +233,16 @@ def eval_report(
 
     Returns:
         The CTT's metrics (:data:`~ctt_rl.metrics.METRIC_KEYS`), ``"checkpoint"``,
-        ``"num_modes"``, ``"autoregressive"``, ``"ranking"``, and ``"baselines":
+        ``"num_modes"`` (the ``K`` its predictions had), ``"autoregressive"``,
+        ``"ranking"``, and ``"baselines":
         {"constant_velocity": {...}, "no_mode_latent": {...} or None}`` with the same
         metric keys.
 
     Raises:
-        FileNotFoundError: no checkpoint given and none shipped.
+        FileNotFoundError: no checkpoint given and none shipped, or a missing file.
+        IsADirectoryError: a checkpoint path that is a directory.
         CheckpointError: a bad checkpoint, or a baseline that is not a no-mode model.
+        DatasetError: a bad dataset, or no windows to evaluate.
     """
     from ctt_rl.model.checkpoint import CheckpointError
 
@@ -239,12 +254,17 @@ def eval_report(
             "baseline with --no-mode-supervision"
         )
     kw = {"batch_size": batch_size, "max_batches": max_batches, "progress": progress}
-    k = num_modes or model.cfg.num_modes
+    k = model.cfg.num_modes if num_modes is None else num_modes
     report: dict[str, Any] = evaluate(
         model, data_dirs, num_modes=k, autoregressive=autoregressive, ranking=ranking, **kw
     )
     report.update(
-        {"checkpoint": name, "num_modes": k, "autoregressive": autoregressive, "ranking": ranking}
+        {
+            "checkpoint": name,
+            "num_modes": modes_used(model, k),
+            "autoregressive": autoregressive,
+            "ranking": ranking,
+        }
     )
     # on the same (padded) windows as the model, so the numbers compare
     cv = evaluate_predictor(
@@ -258,7 +278,7 @@ def eval_report(
     if baseline is not None:
         nm = evaluate(baseline, data_dirs, num_modes=k, autoregressive=autoregressive, **kw)
         nm["checkpoint"] = base_name
-        nm["num_modes"] = min(k, baseline.cfg.num_modes)
+        nm["num_modes"] = modes_used(baseline, k)
     report["baselines"] = {"constant_velocity": cv, "no_mode_latent": nm}
     if latency:
         _, first = next(_batches([SceneDataset(data_dirs[0])], batch_size, 1))
@@ -287,11 +307,12 @@ def predict_latency(
     Returns:
         ``{"one_shot_s", "autoregressive_s"}`` (median seconds per call),
         ``{"one_shot_min_s", "autoregressive_min_s"}``, and ``"batch_size"``,
-        ``"num_modes"``, ``"repeats"``, ``"threads"``.
+        ``"num_modes"`` (the ``K`` predicted, :func:`modes_used`), ``"repeats"``,
+        ``"threads"``.
     """
     if repeats < 1:
         raise ValueError("repeats must be >= 1")
-    k = num_modes or model.cfg.num_modes
+    k = model.cfg.num_modes if num_modes is None else num_modes
     device = next(model.parameters()).device
     batch = batch.to(device)
     was_training = model.training
@@ -316,7 +337,7 @@ def predict_latency(
     out.update(
         {
             "batch_size": batch.batch_size,
-            "num_modes": k,
+            "num_modes": modes_used(model, k),
             "repeats": repeats,
             "threads": torch.get_num_threads(),
         }
@@ -358,14 +379,6 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def _clean(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    return x
-
-
 def run_from_args(args: argparse.Namespace) -> int:
     """Evaluate as parsed options say and print the report."""
     if args.threads:
@@ -382,9 +395,11 @@ def run_from_args(args: argparse.Namespace) -> int:
         latency=args.latency,
         ranking=args.ranking,
     )
-    report = _clean(report)
+    from ctt_rl.cli import jsonable, strict_json
+
+    report = jsonable(report)
     if args.json:
-        print(json.dumps(report))
+        print(strict_json(report))
         return 0
     base = report["baselines"]
     cols = [("ctt", report), ("const-vel", base["constant_velocity"])]
@@ -410,15 +425,13 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m ctt_rl.train.eval_ctt``; expected errors print one line, exit 2."""
-    from ctt_rl.data.dataset import DatasetError
-
     p = argparse.ArgumentParser(prog="python -m ctt_rl.train.eval_ctt", description=__doc__)
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     add_eval_arguments(p)
     args = p.parse_args(argv)
     try:
         return run_from_args(args)
-    except (DatasetError, FileNotFoundError, ValueError) as e:
+    except (DatasetError, OSError, ValueError) as e:
         print(f"eval-ctt: error: {e}", file=sys.stderr)
         return 2
 

@@ -294,7 +294,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         traffic=args.traffic,
         **({"plan_prior": True} if args.plan_prior else {}),
     )
-    print(json.dumps(res, default=float))
+    from ctt_rl.cli import strict_json
+
+    print(strict_json(res))  # NaN / inf: null
     return 0
 
 

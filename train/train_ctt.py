@@ -27,7 +27,13 @@ Outputs in ``out``::
 
 ``resume=True`` continues from ``ckpt_last.pt`` exactly: model, optimizer, scheduler,
 Python / NumPy / torch RNG states, data position and step are restored, so N steps then
-N resumed steps give the same parameters as 2N steps in one go (same thread count).
+N resumed steps give the same parameters as 2N steps in one go (same thread count). The
+settings must be those of the run (the data directories compare as resolved paths, so
+``--data train`` resumes a run of ``--data /abs/train``), except for :data:`RESUMABLE`.
+``--resume`` without ``--steps`` keeps the run's total; another ``--steps`` extends (or
+ends) the run there: the LR schedule is then laid over the new total from the step
+reached, so a cosine schedule's LR jumps to the new curve (a note on stderr says by how
+much); it equals a run started with that total only with the constant schedule.
 """
 
 from __future__ import annotations
@@ -87,11 +93,14 @@ __all__ = [
 LAST = "ckpt_last.pt"
 LOG = "log.jsonl"
 TB_DIR = "tb"
-# settings that may change when resuming (they do not change what is being trained)
+# settings that may change when resuming (they do not change what is being trained;
+# ``steps`` extends or ends the run, re-laying the LR schedule over the new total)
 RESUMABLE = frozenset(
     {"steps", "out", "val", "eval_every", "ckpt_every", "log_every", "val_batches", "val_modes"}
     | {"num_threads", "device"}
 )
+# settings holding paths: compared as resolved paths when resuming
+PATH_SETTINGS = ("data", "init")
 # CLI spellings of CTTConfig booleans that default to True
 _BOOL_FLAGS = {
     "mode_supervision": "--no-mode-supervision",
@@ -108,7 +117,9 @@ class TrainConfig:
         data: training dataset directories (all their windows are used).
         out: output directory (checkpoints, logs).
         val: validation dataset directories (none: no validation).
-        steps: optimisation steps in total.
+        steps: optimisation steps in total (the cosine schedule ends there). Resuming
+            with another value extends or ends the run, with the schedule re-laid over
+            the new total from the step reached (module doc).
         batch_size: windows per step (global, over all processes).
         lr: peak learning rate of AdamW.
         weight_decay: AdamW weight decay (not applied to biases and norm weights).
@@ -407,6 +418,21 @@ def _param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
     ]
 
 
+def _resolved(value: Any) -> Any:
+    """A path setting (a path, a list of them, or ``None``) with every path resolved."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple)):
+        return [os.path.realpath(v) for v in value]
+    return os.path.realpath(value)
+
+
+def _same_setting(key: str, stored: Any, now: Any) -> bool:
+    if key in PATH_SETTINGS:  # relative paths: against the current directory
+        return _resolved(stored) == _resolved(now)
+    return stored == now
+
+
 def _check_resumable(path: Path, stored: dict | None, cfg: TrainConfig) -> None:
     if stored is None:
         raise CheckpointError(f"{path}: not a training checkpoint (no train_config in meta)")
@@ -414,13 +440,32 @@ def _check_resumable(path: Path, stored: dict | None, cfg: TrainConfig) -> None:
     diff = [
         f"{k} (checkpoint {stored.get(k)!r}, now {now.get(k)!r})"
         for k in sorted(set(stored) | set(now))
-        if k not in RESUMABLE and k != "model" and stored.get(k) != now.get(k)
+        if k not in RESUMABLE and k != "model" and not _same_setting(k, stored.get(k), now.get(k))
     ]
     if diff:
         raise CheckpointError(
             f"{path}: the run was trained with other settings: {', '.join(diff)}; resume with "
             "the same settings or choose another --out"
         )
+
+
+def _note_new_total(stored: dict, cfg: TrainConfig, step: int, main: bool) -> None:
+    """Say on stderr how a resumed run's LR moves when ``steps`` changed (cosine only)."""
+    before = stored.get("steps")
+    if not main or before == cfg.steps or cfg.schedule != "cosine" or step + 1 >= cfg.steps:
+        return
+    # the first resumed step runs at the checkpoint's LR; the scheduler sets the next one
+    new = cfg.lr * lr_factor(step + 1, cfg)
+    was = ""
+    if isinstance(before, int):
+        old = cfg.lr * lr_factor(step + 1, dataclasses.replace(cfg, steps=before))
+        was = f" instead of {old:.3g}"
+    print(
+        f"train-ctt: note: resuming at step {step} with steps {cfg.steps} (the run had "
+        f"{before}): the cosine schedule now ends at step {cfg.steps}; step {step + 2} runs "
+        f"at LR {new:.3g}{was}",
+        file=sys.stderr,
+    )
 
 
 def train(
@@ -446,8 +491,9 @@ def train(
         "val_windows", "world_size", "wall_s", "steps_per_s"}``.
 
     Raises:
-        CheckpointError: resuming without a checkpoint, from a run with other settings,
-            or starting fresh over an existing run.
+        CheckpointError: resuming without a checkpoint, from a run with other settings
+            (:data:`RESUMABLE` may differ; ``steps`` extends the run, module doc), or
+            starting fresh over an existing run.
         DatasetError: for bad datasets.
         FloatingPointError: if the loss becomes non-finite.
     """
@@ -521,6 +567,7 @@ def _train(
         sampler.load(payload["epoch_state"], last)
         step = int(payload["step"])
         restore_rng_state(payload["rng_state"])
+        _note_new_total(payload["meta"]["train_config"], cfg, step, dist_.main)
     elif cfg.init is not None:
         load_into(model, cfg.init)  # CheckpointError names the differing config keys
     start_step = step
@@ -656,7 +703,11 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val", nargs="+", default=[], help="validation dataset directories")
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument(
-        "--steps", type=pos, default=d.steps, help="optimizer steps (default: %(default)s)"
+        "--steps",
+        type=pos,
+        default=None,
+        help=f"optimizer steps in total (default: {d.steps}; with --resume: the run's). "
+        "Another total on --resume extends the run, re-laying the LR schedule over it",
     )
     p.add_argument(
         "--batch-size", type=pos, default=d.batch_size, help="global batch (default: %(default)s)"
@@ -765,7 +816,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The :class:`TrainConfig` of parsed :func:`add_train_arguments` options.
 
     ``--threads 0`` (like leaving it unset) keeps torch's default thread count:
-    ``num_threads=None``.
+    ``num_threads=None``. ``--steps`` left out is the run's total with ``--resume`` (read
+    from ``OUT/ckpt_last.pt``), else :attr:`TrainConfig.steps`.
+
+    Raises:
+        CheckpointError: ``--resume`` without ``--steps`` and an unreadable checkpoint.
     """
     model = {
         f.name: getattr(args, f"model_{f.name}")
@@ -776,7 +831,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         data=tuple(args.data),
         val=tuple(args.val),
         out=str(args.out),
-        steps=args.steps,
+        steps=_steps_from_args(args),
         batch_size=args.batch_size,
         lr=args.lr,
         weight_decay=args.weight_decay,
@@ -797,13 +852,27 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     )
 
 
+def _steps_from_args(args: argparse.Namespace) -> int:
+    """``--steps``; left out: the resumed run's total, else :attr:`TrainConfig.steps`."""
+    if args.steps is not None:
+        return args.steps
+    last = Path(args.out) / LAST
+    if getattr(args, "resume", False) and last.is_file():
+        stored = load_checkpoint(last).get("meta", {}).get("train_config") or {}
+        if isinstance(stored.get("steps"), int):
+            return stored["steps"]
+    return TrainConfig.steps  # resuming without a checkpoint: train() says so
+
+
 def run_from_args(args: argparse.Namespace) -> int:
     """Train as parsed options say; print one JSON summary line (rank 0)."""
+    from ctt_rl.cli import strict_json
+
     cfg = config_from_args(args)
     res = train(cfg, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after)
     if int(os.environ.get("RANK", "0")) == 0:
         summary = {k: v for k, v in res.items() if k != "losses"}
-        print(json.dumps(_jsonable(summary)))
+        print(strict_json(summary))
     return 0
 
 

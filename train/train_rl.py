@@ -582,7 +582,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         algo_kwargs=algo_kwargs,
         prior_logits=args.prior_logits,
     )
-    print(json.dumps(res, default=float))
+    from ctt_rl.cli import strict_json
+
+    print(strict_json(res))  # NaN / inf: null
     return 0
 
 

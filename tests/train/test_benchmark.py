@@ -180,6 +180,10 @@ def test_quick_flag_evaluates_shipped_policies_at_reduced_sizes() -> None:
     # options given on the command line are kept
     mine = config_from_args(p.parse_args(["--quick", "--out", "x", "--scenarios", "roundabout"]))
     assert mine.scenarios == ("roundabout",) and mine.budget == QUICK["budget"]
+    # also when the value given is the default
+    same = config_from_args(p.parse_args(["--quick", "--out", "x", "--episodes", "100"]))
+    assert same.episodes == 100 == BenchmarkConfig(out="x").episodes
+    assert same.budget == QUICK["budget"]
     full = config_from_args(p.parse_args(["--out", "x", "--n-steps", "16"]))
     assert not full.use_shipped and full.n_steps == 16 and full.budget == 100_000
 
