@@ -122,15 +122,36 @@ def _run_job(args: tuple[GenerateConfig, int, str]) -> dict:
     )
 
 
+def _differences(had: dict, want: dict, limit: int = 4) -> str:
+    """The settings that differ, ``key: had -> asked`` (nested keys dotted), the first few."""
+
+    def flat(d: Any, prefix: str = "") -> dict[str, Any]:
+        if not isinstance(d, dict):
+            return {prefix[:-1]: d}
+        return {k: v for key, sub in d.items() for k, v in flat(sub, f"{prefix}{key}.").items()}
+
+    a, b = flat(json.loads(json.dumps(had))), flat(json.loads(json.dumps(want)))
+    keys = [k for k in sorted(set(a) | set(b)) if a.get(k, "unset") != b.get(k, "unset")]
+    said = [f"{k}: {a.get(k, 'unset')} -> {b.get(k, 'unset')}" for k in keys[:limit]]
+    more = f", and {len(keys) - limit} more" if len(keys) > limit else ""
+    return "; ".join(said) + more if keys else "the same values in another form"
+
+
 def _existing(out: Path, settings: dict, kind: str) -> dict[int, dict]:
     """Verified shards of an earlier run with the same settings (for resuming)."""
     if not (out / "manifest.json").exists():
         return {}
     manifest = read_manifest(out)
-    if manifest.get("kind") != kind or manifest.get("settings") != settings:
+    if manifest.get("kind") != kind:
         raise DatasetError(
-            f"{out}: holds a dataset made with other settings; choose another --out or "
-            "delete it first"
+            f"{out}: holds a {manifest.get('kind')} dataset, not a {kind} one; choose another "
+            "--out or delete it first"
+        )
+    if manifest.get("settings") != settings:
+        diff = _differences(manifest.get("settings") or {}, settings)
+        raise DatasetError(
+            f"{out}: holds a dataset made with other settings ({diff}); choose another --out "
+            "or delete it first"
         )
     done = {}
     for r in manifest.get("shards", []):

@@ -180,15 +180,15 @@ def test_rerun_with_other_settings_is_refused(copy_of_base: Path) -> None:
     out = copy_of_base
     before = (out / "manifest.json").read_bytes()
     files = {f.name: f.read_bytes() for f in shard_files(out)}
-    for other in (
-        cfg(seed=7),
-        cfg(traffic=TrafficConfig(duration=9.0)),
-        cfg(scenario="highway"),
-        cfg(episodes_per_shard=2),
+    for other, named in (
+        (cfg(seed=7), "seed: "),
+        (cfg(traffic=TrafficConfig(duration=9.0)), "traffic.duration: "),
+        (cfg(scenario="highway"), "scenario: merge -> highway"),
+        (cfg(episodes_per_shard=2), "episodes_per_shard: "),
     ):
         with pytest.raises(DatasetError, match="other settings") as e:
             generate_dataset(other, out, progress=False)
-        assert str(out) in str(e.value)
+        assert str(out) in str(e.value) and named in str(e.value)  # names what differs
     assert (out / "manifest.json").read_bytes() == before
     assert {f.name: f.read_bytes() for f in shard_files(out)} == files
 
