@@ -145,13 +145,17 @@ def project_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> Polylin
     """
     a = polyline[..., :-1, :]  # (..., P-1, 2)
     d = polyline[..., 1:, :] - a
-    seg_len = d.norm(dim=-1).clamp_min(1e-6)  # (..., P-1)
+    raw_len = d.norm(dim=-1)
+    seg_len = raw_len.clamp_min(1e-6)  # (..., P-1)
     u = d / seg_len[..., None]
     rel = points[..., None, :] - a  # (..., P-1, 2)
     along = (rel * u).sum(-1)
     across = u[..., 0] * rel[..., 1] - u[..., 1] * rel[..., 0]
     clamped = torch.minimum(along.clamp_min(0), seg_len)
     dist2 = (along - clamped) ** 2 + across**2
+    # a repeated point (zero-length segment) has no direction: u = 0 would put every
+    # point on it; its distance is the distance to the point
+    dist2 = torch.where(raw_len > 1e-6, dist2, (rel * rel).sum(-1))
     k = dist2.argmin(-1, keepdim=True)  # (..., 1)
     cum = torch.cat([torch.zeros_like(seg_len[..., :1]), seg_len.cumsum(-1)], -1)
 

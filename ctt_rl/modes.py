@@ -284,6 +284,9 @@ class SceneModes:
 def _last_valid(valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Index of the last true entry along the last dim, and whether there is one."""
     t = valid.shape[-1]
+    if t == 0:  # no frames (a scene without future): none is valid
+        z = torch.zeros(valid.shape[:-1], dtype=torch.int64, device=valid.device)
+        return z, z.bool()
     idx = torch.arange(t, device=valid.device).expand_as(valid)
     last = torch.where(valid, idx, torch.full_like(idx, -1)).amax(-1)
     return last.clamp_min(0), last >= 0
@@ -315,7 +318,7 @@ def label_scene_modes(scene: Scene, th: ModeThresholds = DEFAULT_THRESHOLDS) -> 
 
     fut_valid = scene.agent_valid[..., c + 1 :]
     last, has_fut = _last_valid(fut_valid)
-    last = last + c + 1
+    last = (last + c + 1).clamp_max(scene.agent_xy.shape[-2] - 1)  # no future: any frame
     gather_t = last[..., None, None].expand(*last.shape, 1, 2)
     xy_f = torch.gather(scene.agent_xy, -2, gather_t)  # (..., N, 1, 2)
     h_f = torch.gather(scene.agent_heading, -1, last[..., None])  # (..., N, 1)

@@ -93,3 +93,17 @@ def test_resample_polyline_equal_spacing():
 def test_polyline_headings():
     line = torch.tensor([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
     assert torch.allclose(polyline_headings(line), torch.tensor([0.0, math.pi / 2, math.pi / 2]))
+
+
+def test_a_repeated_point_is_a_point_not_a_magnet():
+    # a zero-length segment has no direction; it used to give distance 0 to every point
+    line = torch.tensor([[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
+    pts = torch.tensor([[100.0, 50.0], [5.0, 8.0], [15.0, -6.0], [10.0, 3.0]])
+    p = project_to_polyline(pts, line)
+    want = torch.tensor([math.hypot(80.0, 50.0), 8.0, 6.0, 3.0])
+    assert torch.allclose(p.distance, want)
+    assert torch.allclose(p.s, torch.tensor([100.0, 5.0, 15.0, 10.0]))
+    assert torch.allclose(p.lateral, torch.tensor([50.0, 8.0, -6.0, 3.0]))
+    # a polyline that is one point repeated: the distance to that point
+    one = project_to_polyline(torch.tensor([33.0, 43.0]), torch.full((5, 2), 3.0))
+    assert torch.allclose(one.distance, torch.tensor(50.0))

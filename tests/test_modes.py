@@ -219,3 +219,15 @@ def test_margins_are_differentiable_gradcheck():
     traj.grad = None
     hom(traj)[0, 1, Homotopy.CW].backward()
     assert traj.grad.abs().sum() > 0
+
+
+def test_a_scene_without_future_frames_has_no_final_lane():
+    xy = torch.stack([track(0, LANE_Y[MIDDLE], 20.0), track(-30, LANE_Y[LEFT], 22.0)])
+    t = NUM_HIST  # history only
+    s = make_scene(xy[:, :t], num_hist=t)
+    for scene in (s, collate([s, s])):
+        m = label_scene_modes(scene)
+        m_lanes = scene.num_lanes
+        assert not m.final_valid.any() and (m.final_lane == m_lanes).all()
+        assert (m.current_lane[..., 0] == MIDDLE).all()  # the history is still labelled
+        assert (m.a2a == Homotopy.S).all() and not m.a2a_valid.any()
