@@ -210,10 +210,10 @@ def _tracks(scenario: Any, path: str, speed_source: str = "positions") -> dict[s
     """Stack every dynamic obstacle's states on the common time grid ``0 .. S-1``.
 
     ``speed_source="positions"`` takes the speed from the motion of the positions
-    (central differences), ``"file"`` the states' recorded velocity. The NGSIM files'
-    recorded velocities are 15-30 % above the speed at which the positions move (ratio
-    0.71-0.83 in 12 of the 16 files), so the default keeps speeds consistent with the
-    trajectories that the model and the labels see.
+    (central differences), ``"file"`` the states' recorded velocity. In the 16 NGSIM files
+    the two agree (median ratio of the positions' speed to the recorded one 0.97-1.00,
+    over vehicles faster than 2 m/s); the default keeps speeds consistent with the
+    trajectories that the model and the labels see whatever a file records.
     """
     if speed_source not in ("positions", "file"):
         raise ValueError(f"speed_source must be 'positions' or 'file', got {speed_source!r}")
@@ -293,8 +293,8 @@ def load_commonroad(
         num_points: ``P``, points per lane segment.
         max_segment_length: longest lane segment [m]; longer lanelets are cut.
         speed_source: ``"positions"`` (default: speed of the positions' motion) or
-            ``"file"`` (the recorded velocities, which in these NGSIM files run 15-30 %
-            above the positions' speed).
+            ``"file"`` (the recorded velocities; in these NGSIM files they agree with the
+            positions' speed to within 3 %).
 
     Returns:
         :class:`Recording` with ``V`` = number of dynamic obstacles and ``S`` = last

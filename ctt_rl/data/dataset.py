@@ -132,11 +132,23 @@ def read_shard(path: Path, record: dict | None = None) -> SceneBatch:
         raise DatasetError(
             f"{path}: shard version {payload.get('version')}, this code reads {VERSION}"
         )
+    statics = payload.get("statics")
+    need = {f.name for f in SceneBatch.static_fields()}
+    if not isinstance(statics, dict) or not need <= set(statics):
+        have = sorted(statics) if isinstance(statics, dict) else statics
+        raise DatasetError(f"{path}: shard lacks its static fields {sorted(need)} (has {have})")
+    if not isinstance(payload.get("tensors"), dict):
+        raise DatasetError(f"{path}: shard holds no tensors")
     tensors = {k: v.to(torch.int64) if k in _STORAGE else v for k, v in payload["tensors"].items()}
     try:
-        return SceneBatch(**tensors, **payload["statics"])
+        batch = SceneBatch(**tensors, **statics)
     except (TypeError, ValueError) as e:
         raise DatasetError(f"{path}: invalid scene data ({e})") from e
+    if record is not None and "windows" in record and batch.batch_size != record["windows"]:
+        raise DatasetError(
+            f"{path}: {batch.batch_size} windows, the manifest says {record['windows']}"
+        )
+    return batch
 
 
 def read_manifest(root: Path) -> dict:
@@ -155,8 +167,18 @@ def read_manifest(root: Path) -> dict:
         manifest = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise DatasetError(f"{path}: unreadable manifest ({e})") from e
-    if manifest.get("format") != FORMAT:
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise DatasetError(f"{path}: not a {FORMAT} manifest")
+    if manifest.get("version") != VERSION:
+        raise DatasetError(
+            f"{path}: dataset version {manifest.get('version')}, this code reads {VERSION}"
+        )
+    shards = manifest.get("shards", [])
+    keys = ("file", "windows", "bytes", "sha256")
+    if not isinstance(shards, list) or not all(
+        isinstance(r, dict) and all(k in r for k in keys) for r in shards
+    ):
+        raise DatasetError(f"{path}: malformed shard list (each record needs {', '.join(keys)})")
     return manifest
 
 
@@ -189,6 +211,12 @@ class SceneDataset:
                 "same command to resume it"
             )
         self.records: list[dict] = list(self.manifest.get("shards", []))
+        planned = self.manifest.get("planned_shards")
+        if self.manifest.get("complete", False) and planned not in (None, len(self.records)):
+            raise DatasetError(
+                f"{self.root}: the manifest says complete but lists {len(self.records)} of "
+                f"{planned} planned shards"
+            )
 
     def __len__(self) -> int:
         """Number of windows."""

@@ -345,3 +345,50 @@ def test_failed_atomic_write_keeps_the_old_file(tmp_path: Path, monkeypatch) -> 
         write_manifest(tmp_path, {"complete": True, "shards": []})
     assert target.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["manifest.json"]
+
+
+def _save_payload(path: Path, **payload) -> None:
+    buf = io.BytesIO()
+    torch.save({"format": FORMAT, "version": VERSION, **payload}, buf)
+    path.write_bytes(buf.getvalue())
+
+
+def test_a_shard_without_its_statics_is_rejected_not_defaulted(tmp_path: Path) -> None:
+    # missing statics used to take the SceneBatch defaults (dt, num_hist) silently
+    batch = make_batch(b=1)
+    path = tmp_path / "s.pt"
+    _save_payload(path, tensors=batch.tensors(), statics={})
+    with pytest.raises(DatasetError, match="static fields") as e:
+        read_shard(path)
+    assert str(path) in str(e.value)
+
+
+def test_a_record_whose_window_count_is_wrong_is_an_error(tmp_path: Path) -> None:
+    (_, rec), *_ = _dataset(tmp_path, shards=1)
+    with pytest.raises(DatasetError, match="1 windows, the manifest says 4"):
+        read_shard(tmp_path / rec["file"], {**rec, "windows": 4})
+
+
+def test_a_complete_manifest_missing_shards_is_an_error(tmp_path: Path) -> None:
+    _dataset(tmp_path, shards=3)
+    m = read_manifest(tmp_path)
+    write_manifest(tmp_path, {**m, "shards": m["shards"][:2]})
+    with pytest.raises(DatasetError, match="complete but lists 2 of 3 planned shards"):
+        SceneDataset(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("[1, 2]", "not a ctt-rl-scenes manifest"),
+        (json.dumps({"format": FORMAT, "version": 99, "shards": []}), "dataset version 99"),
+        (
+            json.dumps({"format": FORMAT, "version": VERSION, "shards": [{"file": "x"}]}),
+            "malformed shard list",
+        ),
+    ],
+)
+def test_malformed_manifests_are_dataset_errors(tmp_path: Path, text: str, match: str) -> None:
+    (tmp_path / "manifest.json").write_text(text)
+    with pytest.raises(DatasetError, match=match):
+        read_manifest(tmp_path)
