@@ -295,19 +295,8 @@ def test_a_file_that_is_no_checkpoint_is_named_in_one_line(tmp_path: Path, capsy
     assert "\n" not in str(e.value) and str(bad) in str(e.value)
 
 
-def test_a_closed_stdout_ends_quietly(monkeypatch, capsys) -> None:
-    """``ctt-rl modes ... | head``: no "error: [Errno 32] Broken pipe", no exit 2."""
-    from ctt_rl import cli
-
-    def closed(args) -> int:
-        raise BrokenPipeError(32, "Broken pipe")
-
-    monkeypatch.setattr(cli, "_cmd_modes", closed)
-    assert main(["modes", "anything"]) == cli.EXIT_BROKEN_PIPE == 141
-    assert capsys.readouterr().err == ""
-
-
 def test_modes_into_a_closed_pipe_subprocess(generated) -> None:
+    """``ctt-rl modes ... | head``: no "error: [Errno 32] Broken pipe", no exit 2."""
     out = generated[0]
     exe = Path(sys.executable).parent / "ctt-rl"
     r, w = os.pipe()
