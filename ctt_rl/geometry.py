@@ -154,8 +154,11 @@ def project_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> Polylin
     clamped = torch.minimum(along.clamp_min(0), seg_len)
     dist2 = (along - clamped) ** 2 + across**2
     # a repeated point (zero-length segment) has no direction: u = 0 would put every
-    # point on it; its distance is the distance to the point
-    dist2 = torch.where(raw_len > 1e-6, dist2, (rel * rel).sum(-1))
+    # point on it; its distance is the distance to the point (checked first: maps built
+    # by build_lane_map have none, and this runs in every simulation step)
+    point = raw_len <= 1e-6
+    if bool(point.any()):
+        dist2 = torch.where(point, (rel * rel).sum(-1), dist2)
     k = dist2.argmin(-1, keepdim=True)  # (..., 1)
     cum = torch.cat([torch.zeros_like(seg_len[..., :1]), seg_len.cumsum(-1)], -1)
 

@@ -115,6 +115,25 @@ def tiny_ctt_config():
     )
 
 
+TINY_RL_ENV = {"num_agents": 6, "num_modes": 2, "episode_sec": 4.0}
+"""Env fields of the tiny ``train_rl`` runs (:func:`tiny_rl_options`)."""
+
+
+def tiny_rl_options(**over) -> dict:
+    """``train_rl`` options of a run of seconds: IDM traffic, 2 small scenes, short PPO."""
+    kw = {
+        "traffic": "idm",
+        "num_envs": 2,
+        "eval_every": 32,
+        "eval_episodes": 2,
+        "ckpt_every": 32,
+        "quiet": True,
+        "env_kwargs": TINY_RL_ENV,
+        "algo_kwargs": {"n_steps": 16, "batch_size": 16, "n_epochs": 1},
+    }
+    return {**kw, **over}
+
+
 def tiny_merge_dataset(out):
     """Generate 2 merge episodes of 8 s (a few windows in 2 shards) into ``out``."""
     from ctt_rl.data.highway import TrafficConfig

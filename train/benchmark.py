@@ -298,6 +298,31 @@ def _check_training(run: Path, info: dict[str, Any], cfg: BenchmarkConfig, algo:
         raise ValueError(f"{run} was trained with {said}; choose another --out")
 
 
+def _held_out(
+    cfg: BenchmarkConfig,
+    scenario: str,
+    planner: str,
+    action_type: str,
+    policy: Any,
+    progress: bool,
+    label: str,
+) -> dict[str, Any]:
+    """The held-out evaluation of a planner's ``policy`` (the benchmark's env fields)."""
+    env_cfg = EnvConfig(
+        scenario=scenario,
+        action_type=action_type,
+        traffic=cfg.traffic,
+        **_env_kwargs(cfg, planner),
+    )
+    return evaluate(
+        policy,
+        env_cfg,
+        episodes=cfg.episodes,
+        num_envs=cfg.num_envs,
+        progress=progress and label,
+    )
+
+
 def _rl_run(
     cfg: BenchmarkConfig, scenario: str, planner: str, seed: int, progress: bool = False
 ) -> dict[str, Any]:
@@ -357,19 +382,8 @@ def _rl_run(
         from ctt_rl.agents.factory import algo_class
 
         model = algo_class(algo).load(str(run / MODEL), device="cpu")
-        env_cfg = EnvConfig(
-            scenario=scenario,
-            action_type=action_type,
-            traffic=cfg.traffic,
-            **_env_kwargs(cfg, planner),
-        )
-        return evaluate(
-            sb3_policy(model),
-            env_cfg,
-            episodes=cfg.episodes,
-            num_envs=cfg.num_envs,
-            progress=progress and f"{scenario} {planner} seed {seed}",
-        )
+        label = f"{scenario} {planner} seed {seed}"
+        return _held_out(cfg, scenario, planner, action_type, sb3_policy(model), progress, label)
 
     res = _cached(run / _eval_file(cfg, scenario, action_type), final_eval)
     return {
@@ -391,22 +405,11 @@ def _shipped_run(
 
     digest = hashlib.sha256(Path(meta["file"]).read_bytes()).hexdigest()[:12]
     path = Path(cfg.out) / "runs" / scenario / planner / f"shipped_{digest}"
-    env_cfg = EnvConfig(
-        scenario=scenario,
-        action_type=meta["action_type"],
-        traffic=cfg.traffic,
-        **_env_kwargs(cfg, planner),
-    )
 
     def final_eval() -> dict:
-        model = load_policy(scenario, planner, cfg.policies_dir)
-        return evaluate(
-            sb3_policy(model),
-            env_cfg,
-            episodes=cfg.episodes,
-            num_envs=cfg.num_envs,
-            progress=progress and f"{scenario} shipped {planner}",
-        )
+        policy = sb3_policy(load_policy(scenario, planner, cfg.policies_dir))
+        label = f"{scenario} shipped {planner}"
+        return _held_out(cfg, scenario, planner, meta["action_type"], policy, progress, label)
 
     res = _cached(path / _eval_file(cfg, scenario, meta["action_type"]), final_eval)
     keys = ("train_wall_s", "decisions_to_80", "decisions_to_90")
@@ -418,18 +421,9 @@ def _rule_run(
 ) -> dict[str, Any]:
     policy, action_type = BASELINES[planner]
     path = Path(cfg.out) / "runs" / scenario / planner / _eval_file(cfg, scenario, action_type)
-    env_cfg = EnvConfig(
-        scenario=scenario, action_type=action_type, traffic=cfg.traffic, **_env_kwargs(cfg, planner)
-    )
+    label = f"{scenario} {planner}"
     res = _cached(
-        path,
-        lambda: evaluate(
-            policy,
-            env_cfg,
-            episodes=cfg.episodes,
-            num_envs=cfg.num_envs,
-            progress=progress and f"{scenario} {planner}",
-        ),
+        path, lambda: _held_out(cfg, scenario, planner, action_type, policy, progress, label)
     )
     return {**res, "train_wall_s": 0.0, "decisions_to_80": None, "decisions_to_90": None}
 

@@ -64,6 +64,7 @@ from ctt_rl.argtypes import (
     positive_float,
     positive_int,
 )
+from ctt_rl.cli import jsonable
 from ctt_rl.data.dataset import DatasetError, SceneDataset, atomic_write_bytes
 from ctt_rl.metrics import MetricAccumulator
 from ctt_rl.model.checkpoint import (
@@ -322,17 +323,6 @@ class _LossModule(nn.Module):
 
 
 # ---------------------------------------------------------------------------- logging
-def _jsonable(x: Any) -> Any:
-    """NaN / inf floats become ``None`` (JSON has no NaN)."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
-
-
 class _Logger:
     """JSONL log plus TensorBoard scalars (rank 0 only; a no-op elsewhere)."""
 
@@ -370,7 +360,7 @@ class _Logger:
         if not self.enabled:
             return
         with self.path.open("a") as f:
-            f.write(json.dumps(_jsonable({"kind": kind, "step": step, **scalars})) + "\n")
+            f.write(json.dumps(jsonable({"kind": kind, "step": step, **scalars})) + "\n")
         if self.writer is not None:
             for k, v in scalars.items():
                 self.writer.add_scalar(f"{kind}/{k}", v, step)
@@ -599,7 +589,7 @@ def _train(
     def checkpoint(at: int) -> Path:
         meta = {"train_config": cfg.to_dict(), "world_size": dist_.world}
         if last_val is not None:
-            meta["val"] = _jsonable(last_val)
+            meta["val"] = jsonable(last_val)
         blob = checkpoint_bytes(
             model,
             optimizer=opt,
@@ -635,7 +625,7 @@ def _train(
             scalars = dict(zip(names, vec.tolist(), strict=True))
             if not math.isfinite(scalars["loss"]):
                 raise FloatingPointError(
-                    f"non-finite loss at step {step + 1} ({_jsonable(scalars)}); resume from "
+                    f"non-finite loss at step {step + 1} ({jsonable(scalars)}); resume from "
                     f"{last} with a lower --lr"
                 )
             scalars["lr"] = opt.param_groups[0]["lr"]

@@ -8,7 +8,7 @@ import dataclasses
 
 import pytest
 import torch
-from helpers import DT, NUM_FUT, NUM_HIST, make_scene, straight_lanes, track
+from helpers import DT, NUM_FUT, NUM_HIST, make_scene, straight_lanes, tiny_ctt_config, track
 
 from ctt_rl.model.config import CTTConfig
 from ctt_rl.model.ctt import CTT
@@ -17,19 +17,7 @@ from ctt_rl.scene import SceneBatch, collate
 
 torch.set_num_threads(1)
 
-TINY = CTTConfig(
-    d_model=16,
-    d_edge=8,
-    heads=2,
-    enc_blocks=1,
-    scorer_rounds=2,
-    refine_rounds=1,
-    num_modes=4,
-    train_modes=4,
-    decode_train_modes=1,
-    free_factors=2,
-    values_per_factor=2,
-)
+TINY = dataclasses.replace(tiny_ctt_config(), scorer_rounds=2)
 
 
 def build(cfg: CTTConfig = TINY) -> CTT:

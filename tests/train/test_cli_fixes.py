@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import TINY_RL_ENV, tiny_rl_options
 
 from ctt_rl.cli import build_parser, main
 from ctt_rl.data.dataset import DatasetError, read_manifest, write_manifest
@@ -26,23 +27,14 @@ torch.set_num_threads(1)
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "commonroad"
 US101 = DATA / "USA_US101-1_1_T-1.xml"  # 61 steps (6.0 s), 2 vehicles
 LANKER_SHORT = DATA / "USA_Lanker-1_4_T-1.xml"  # 16 steps
-SMALL = {"num_agents": 6, "num_modes": 2, "episode_sec": 4.0}
 MERGE = "ctt_rl/Merge-v0"
 
 
 def tiny(**over) -> dict:
-    """``train_rl`` options of a run of seconds: IDM traffic, 2 small scenes, short PPO."""
-    kw = {
-        "traffic": "idm",
-        "num_envs": 2,
-        "eval_every": 1000,
-        "eval_episodes": 1,
-        "ckpt_every": 1000,
-        "quiet": True,
-        "env_kwargs": SMALL,
-        "algo_kwargs": {"n_steps": 8, "batch_size": 16, "n_epochs": 1},
-    }
-    return {**kw, **over}
+    """:func:`tiny_rl_options` with rare evaluations and checkpoints, 8-step rollouts."""
+    base = {"eval_every": 1000, "eval_episodes": 1, "ckpt_every": 1000}
+    algo = {"n_steps": 8, "batch_size": 16, "n_epochs": 1}
+    return tiny_rl_options(**{**base, "algo_kwargs": algo, **over})
 
 
 def decisions(out: Path) -> list[int]:
@@ -63,7 +55,7 @@ def test_resume_refuses_other_settings_naming_them(tmp_path: Path) -> None:
         ({"action_type": "trajectory"}, r"action_type=meta \(asked: trajectory\)"),
         ({"algo": "DQN"}, r"algo=PPO \(asked: DQN\)"),
         ({"num_envs": 3}, r"num_envs=2 \(asked: 3\)"),
-        ({"env_kwargs": {**SMALL, "num_agents": 8}}, r"env_kwargs.num_agents=6 \(asked: 8\)"),
+        ({"env_kwargs": {**TINY_RL_ENV, "num_agents": 8}}, r"env_kwargs.num_agents=6 \(asked: 8\)"),
     ]
     for change, message in asked:
         kw = {"env_id": MERGE, "action_type": "meta", "algo": "PPO", **tiny(), **change}
@@ -84,12 +76,12 @@ def test_resume_refuses_other_settings_naming_them(tmp_path: Path) -> None:
         train_rl(MERGE, "meta", "DQN", 32, out, resume=True, **tiny(algo_kwargs={}))
     # the recorded env_kwargs and algo_kwargs are reused when not given
     res = train_rl(MERGE, "meta", "PPO", 32, out, resume=True, **tiny(ckpt_every=16))
-    assert res["decisions"] == 32 and res["env_kwargs"] == SMALL
+    assert res["decisions"] == 32 and res["env_kwargs"] == TINY_RL_ENV
     again = train_rl(
         MERGE, "meta", "PPO", 48, out, resume=True, **tiny(env_kwargs=None, algo_kwargs=None)
     )
     assert again["decisions"] == 48
-    assert again["env_kwargs"] == SMALL
+    assert again["env_kwargs"] == TINY_RL_ENV
     assert again["algo_kwargs"] == {"n_steps": 8, "batch_size": 16, "n_epochs": 1}
 
 
@@ -178,7 +170,13 @@ def test_checkpoint_info_of_each_algorithm(algo, action_type, want, tmp_path: Pa
 
     kw = {"infeasible": "replace"} if action_type == "mode" else {}
     venv = CTTVecEnv(
-        num_envs=1, seed=0, scenario="merge", traffic="idm", action_type=action_type, **SMALL, **kw
+        num_envs=1,
+        seed=0,
+        scenario="merge",
+        traffic="idm",
+        action_type=action_type,
+        **TINY_RL_ENV,
+        **kw,
     )
     extra = {"buffer_size": 64} if algo in ("DQN", "SAC") else {"n_steps": 8, "batch_size": 8}
     make_model(algo, venv, action_type, **extra).save(str(tmp_path / "m.zip"))

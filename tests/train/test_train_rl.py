@@ -7,32 +7,17 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import TINY_RL_ENV, tiny_rl_options
 
 from ctt_rl.cli import main
 from ctt_rl.train.train_rl import train_rl
 
 torch.set_num_threads(1)
-SMALL = {"num_agents": 6, "num_modes": 2, "episode_sec": 4.0}
-
-
-def tiny(**over) -> dict:
-    """``train_rl`` options of a run of seconds: IDM traffic, 2 small scenes, short PPO."""
-    kw = {
-        "traffic": "idm",
-        "num_envs": 2,
-        "eval_every": 32,
-        "eval_episodes": 2,
-        "ckpt_every": 32,
-        "quiet": True,
-        "env_kwargs": SMALL,
-        "algo_kwargs": {"n_steps": 16, "batch_size": 16, "n_epochs": 1},
-    }
-    return {**kw, **over}
 
 
 def test_train_rl_evaluates_checkpoints_and_resumes(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    kw = tiny()
+    kw = tiny_rl_options()
     res = train_rl("ctt_rl/Merge-v0", "meta", "PPO", 64, out, **kw)
     assert res["decisions"] == 64 and (out / "model.zip").is_file()
     rows = [json.loads(line) for line in (out / "eval.jsonl").read_text().splitlines()]
@@ -79,10 +64,12 @@ def test_resumed_run_goes_on_with_new_training_episodes(tmp_path: Path, monkeypa
     from ctt_rl.train.train_rl import RNG
 
     out = tmp_path / "run"
-    kw = tiny(eval_every=1000, eval_episodes=1)
+    kw = tiny_rl_options(eval_every=1000, eval_episodes=1)
     train_rl("ctt_rl/Merge-v0", "meta", "PPO", 32, out, **kw)
     saved = torch.load(out / RNG, weights_only=False)["scenes"]
-    fresh = CTTVecEnv(num_envs=2, seed=0, scenario="merge", traffic="idm", **SMALL).rng_state()
+    fresh = CTTVecEnv(
+        num_envs=2, seed=0, scenario="merge", traffic="idm", **TINY_RL_ENV
+    ).rng_state()
     assert saved != fresh  # the first leg drew its episodes
     seen: list = []
     reset = CTTVecEnv.reset
@@ -111,6 +98,6 @@ def test_unmasked_algorithms_train_on_mode_actions(tmp_path: Path) -> None:
     """PPO and DQN draw masked modes; their env replaces those instead of raising."""
     for algo in ("PPO", "DQN"):
         ppo = {"n_steps": 8, "batch_size": 16} if algo == "PPO" else {}
-        kw = tiny(eval_every=1000, eval_episodes=1, ckpt_every=1000, algo_kwargs=ppo)
+        kw = tiny_rl_options(eval_every=1000, eval_episodes=1, ckpt_every=1000, algo_kwargs=ppo)
         res = train_rl("ctt_rl/Highway-v0", "mode", algo, 16, tmp_path / algo, **kw)
         assert res["decisions"] == 16
