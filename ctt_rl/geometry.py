@@ -1,4 +1,4 @@
-"""Pure, batched torch geometry: angle wrapping, relative poses, polyline projection.
+"""Pure, batched torch geometry: angles, poses, polylines and oriented-box collisions.
 
 All functions broadcast over leading dimensions and are differentiable in their
 floating-point inputs (almost everywhere).
@@ -19,6 +19,8 @@ __all__ = [
     "polyline_headings",
     "PolylineProjection",
     "project_to_polyline",
+    "collisions",
+    "pair_frame_collisions",
 ]
 
 
@@ -178,3 +180,138 @@ def project_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> Polylin
         length=cum[..., -1:].expand(shape)[..., 0],
         segment=k.squeeze(-1),
     )
+
+
+def _box_frames(heading: torch.Tensor) -> torch.Tensor:
+    """``(..., 2, 2)`` rows: each box's forward and left unit axes."""
+    cos, sin = torch.cos(heading), torch.sin(heading)
+    return torch.stack([torch.stack([cos, sin], -1), torch.stack([-sin, cos], -1)], -2)
+
+
+def _sat_overlap(
+    d: torch.Tensor,
+    f_i: torch.Tensor,
+    f_j: torch.Tensor,
+    half_i: torch.Tensor,
+    half_j: torch.Tensor,
+) -> torch.Tensor:
+    """Separating-axis overlap of box pairs (all broadcastable on the leading dims).
+
+    Args:
+        d: ``(..., 2)`` centre of ``j`` minus centre of ``i`` [m].
+        f_i: ``(..., 2, 2)`` axes of ``i`` (:func:`_box_frames`).
+        f_j: ``(..., 2, 2)`` axes of ``j``.
+        half_i: ``(..., 2)`` half length and half width of ``i`` [m].
+        half_j: ``(..., 2)`` the same of ``j`` [m].
+
+    Returns:
+        ``(...)`` bool, the boxes overlap (touching counts as disjoint).
+    """
+    axes = torch.cat(torch.broadcast_tensors(f_i, f_j), -2)  # (..., 4, 2)
+    dist = (axes * d[..., None, :]).sum(-1).abs()  # (..., 4)
+    # radius of each box along each axis: sum over its own axes of half-size * |cos|
+    r_i = (axes[..., :, None, :] * f_i[..., None, :, :]).sum(-1).abs() * half_i[..., None, :]
+    r_j = (axes[..., :, None, :] * f_j[..., None, :, :]).sum(-1).abs() * half_j[..., None, :]
+    return ~(dist >= r_i.sum(-1) + r_j.sum(-1)).any(-1)
+
+
+def collisions(
+    xy: torch.Tensor,
+    heading: torch.Tensor,
+    length: torch.Tensor,
+    width: torch.Tensor,
+    valid: torch.Tensor,
+    broad_phase: bool = True,
+) -> torch.Tensor:
+    """Which agents overlap another valid agent at some frame (oriented boxes).
+
+    Separating-axis test of the two rectangles at every frame: the boxes are disjoint iff
+    their projections on one of the four box axes are disjoint (touching counts as
+    disjoint). With ``broad_phase`` only pairs whose circumscribed circles meet are
+    tested (boxes farther apart cannot overlap; the answer is the same, and a batch of
+    scenes has few such pairs).
+
+    Args:
+        xy: ``(..., N, Tf, 2)`` box centres [m].
+        heading: ``(..., N, Tf)`` [rad].
+        length: ``(..., N)`` box lengths [m] (along the heading).
+        width: ``(..., N)`` box widths [m].
+        valid: ``(..., N)`` bool per agent, or ``(..., N, Tf)`` per frame.
+        broad_phase: skip pairs whose circumscribed circles are apart (``False``: test
+            every pair, the reference).
+
+    Returns:
+        ``(..., N)`` bool, the agent is valid and overlaps another valid agent at some
+        frame where both are valid.
+    """
+    n, tf = xy.shape[-3], xy.shape[-2]
+    lead = heading.shape[:-2]
+    if valid.dim() == heading.dim() - 1:
+        valid = valid[..., None]
+    valid = valid.expand(heading.shape).reshape(-1, n, tf)  # (L, N, Tf)
+    xy, heading = xy.reshape(-1, n, tf, 2), heading.reshape(-1, n, tf)
+    half = torch.stack([length, width], -1).expand(*lead, n, 2).reshape(-1, n, 2) / 2
+    off_diag = ~torch.eye(n, dtype=torch.bool, device=xy.device)
+    hit = torch.zeros(valid.shape[0], n, dtype=torch.bool, device=xy.device)
+    reach = half.norm(dim=-1)  # (L, N) circumscribed radius
+    for t in range(tf):
+        p, v = xy[:, :, t], valid[:, :, t]
+        frame = _box_frames(heading[:, :, t])  # (L, N, 2, 2)
+        pair = v[:, :, None] & v[:, None, :] & off_diag  # (L, N, N)
+        d = p[:, None, :, :] - p[:, :, None, :]  # (L, N, N, 2): p_j - p_i
+        if not broad_phase:
+            overlap = _sat_overlap(
+                d, frame[:, :, None], frame[:, None], half[:, :, None], half[:, None]
+            )
+            hit |= (overlap & pair).any(-1)
+            continue
+        pair &= d.norm(dim=-1) < reach[:, :, None] + reach[:, None, :] + 1e-3
+        li, i, j = torch.nonzero(pair, as_tuple=True)
+        if li.numel() == 0:
+            continue
+        overlap = _sat_overlap(d[li, i, j], frame[li, i], frame[li, j], half[li, i], half[li, j])
+        hit[li[overlap], i[overlap]] = True
+    return hit.view(*lead, n)
+
+
+def pair_frame_collisions(
+    xy: torch.Tensor,
+    heading: torch.Tensor,
+    length: torch.Tensor,
+    width: torch.Tensor,
+    valid: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Overlapping (pair, frame) counts, the CTT reference implementation's collision count.
+
+    Args:
+        xy: ``(..., N, Tf, 2)`` box centres [m].
+        heading: ``(..., N, Tf)`` [rad].
+        length: ``(..., N)`` [m].
+        width: ``(..., N)`` [m].
+        valid: ``(..., N)`` bool per agent.
+
+    Returns:
+        ``(hits, pairs)`` of shape ``(...)``: pairs ``i < j`` of valid agents whose
+        oriented boxes overlap, summed over the frames, and pairs × frames (float64).
+    """
+    n, tf = xy.shape[-3], xy.shape[-2]
+    lead = heading.shape[:-2]
+    xy, heading = xy.reshape(-1, n, tf, 2), heading.reshape(-1, n, tf)
+    v = valid.expand(*lead, n).reshape(-1, n)
+    half = torch.stack([length, width], -1).expand(*lead, n, 2).reshape(-1, n, 2) / 2
+    tri = torch.ones(n, n, dtype=torch.bool, device=xy.device).triu(1)
+    pair = v[:, :, None] & v[:, None, :] & tri  # (L, N, N)
+    hits = torch.zeros(pair.shape[0], dtype=torch.float64, device=xy.device)
+    reach = half.norm(dim=-1)
+    for t in range(tf):
+        p = xy[:, :, t]
+        d = p[:, None, :, :] - p[:, :, None, :]
+        near = pair & (d.norm(dim=-1) < reach[:, :, None] + reach[:, None, :] + 1e-3)
+        li, i, j = torch.nonzero(near, as_tuple=True)
+        if li.numel() == 0:
+            continue
+        frame = _box_frames(heading[:, :, t])
+        overlap = _sat_overlap(d[li, i, j], frame[li, i], frame[li, j], half[li, i], half[li, j])
+        hits.index_add_(0, li[overlap], torch.ones_like(li[overlap], dtype=torch.float64))
+    pairs = pair.flatten(1).sum(-1).to(torch.float64) * tf
+    return hits.view(lead), pairs.view(lead)

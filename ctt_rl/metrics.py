@@ -1,9 +1,6 @@
 """Evaluation metrics of the CTT paper, accumulated batch by batch.
 
-* :func:`relabel` labels the scene modes of predicted trajectories (the decoded futures
-  replace the scene's future frames), for consistency metrics;
 * :func:`constant_velocity` is the constant-velocity baseline as a :class:`Prediction`;
-* :func:`collisions` is a batched oriented-box (separating-axis) collision check;
 * :class:`MetricAccumulator` accumulates every metric over batches (definitions in its
   docstring).
 
@@ -13,21 +10,19 @@ scene's frames after the current one).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import torch
 
+from ctt_rl.geometry import collisions, pair_frame_collisions
 from ctt_rl.model.types import Prediction
-from ctt_rl.modes import DEFAULT_THRESHOLDS, ModeThresholds, SceneModes, label_scene_modes
+from ctt_rl.modes import DEFAULT_THRESHOLDS, ModeThresholds, SceneModes, label_scene_modes, relabel
 from ctt_rl.scene import SceneBatch
 
 __all__ = [
     "METRIC_KEYS",
     "MetricAccumulator",
-    "collisions",
     "constant_velocity",
-    "relabel",
 ]
 
 METRIC_KEYS: tuple[str, ...] = (
@@ -58,80 +53,6 @@ METRIC_KEYS: tuple[str, ...] = (
     "scenes",
 )
 """The keys of :meth:`MetricAccumulator.compute`, in order."""
-
-
-# ---------------------------------------------------------------------------- relabel
-def relabel(
-    batch: SceneBatch,
-    xy: torch.Tensor,
-    heading: torch.Tensor,
-    speed: torch.Tensor,
-    th: ModeThresholds = DEFAULT_THRESHOLDS,
-    history: bool = True,
-) -> SceneModes:
-    """Scene-mode labels of predicted futures.
-
-    Every agent valid at the current frame gets the predicted future (valid at every
-    future frame); agents not valid now get no future (positions zeroed, invalid), so
-    their ``final_valid`` is false and their pairs are invalid. The history is the
-    scene's. With ``K`` modes, ``K`` is folded into the batch (each scene repeated ``K``
-    times) and unfolded again in the result.
-
-    Args:
-        batch: the scenes, ``B`` of them with ``Tf = batch.num_fut >= 1``.
-        xy: ``(B, N, Tf, 2)`` or ``(B, K, N, Tf, 2)`` predicted positions [m].
-        heading: ``(B, [K,] N, Tf)`` [rad].
-        speed: ``(B, [K,] N, Tf)`` [m/s].
-        th: label thresholds.
-        history: label every history frame (``a2l_hist*`` of ``Th`` frames, as
-            :func:`~ctt_rl.modes.label_scene_modes`); ``False`` keeps only the current
-            frame as history (``a2l_hist*`` then have one frame; the final-lane, current
-            lane and a2a labels are the same), which is cheaper.
-
-    Returns:
-        :class:`~ctt_rl.modes.SceneModes` with leading ``(B,)`` or ``(B, K)``;
-        differentiable in the predicted trajectories through the margins.
-
-    Raises:
-        ValueError: if the trajectories do not match the batch's ``B``, ``N``, ``Tf``.
-    """
-    b, n, c, tf = batch.batch_size, batch.num_agents, batch.current, batch.num_fut
-    folded = xy.dim() == 5
-    k = xy.shape[1] if folded else 1
-    want = (b, k, n, tf, 2) if folded else (b, n, tf, 2)
-    if tuple(xy.shape) != want:
-        raise ValueError(f"xy has shape {tuple(xy.shape)}, expected {want}")
-    if heading.shape != xy.shape[:-1] or speed.shape != xy.shape[:-1]:
-        raise ValueError("heading and speed must have the shape of xy without its last dim")
-    if folded:
-        xy, heading, speed = (x.flatten(0, 1) for x in (xy, heading, speed))
-        scenes = batch.map_tensors(lambda t: t.repeat_interleave(k, 0))
-    else:
-        scenes = batch
-    start = 0 if history else c
-    now = scenes.agent_valid[:, :, c]  # (BK, N)
-    fut_valid = now[:, :, None].expand(-1, -1, tf)
-    xy, heading, speed = (x.to(torch.float32) for x in (xy, heading, speed))
-    xy = torch.where(fut_valid[..., None], xy, torch.zeros_like(xy))
-    heading = torch.where(fut_valid, heading, torch.zeros_like(heading))
-    speed = torch.where(fut_valid, speed, torch.zeros_like(speed))
-    hist = slice(start, c + 1)
-    scenes = scenes.replace(
-        agent_xy=torch.cat([scenes.agent_xy[:, :, hist], xy], 2),
-        agent_heading=torch.cat([scenes.agent_heading[:, :, hist], heading], 2),
-        agent_speed=torch.cat([scenes.agent_speed[:, :, hist], speed], 2),
-        agent_valid=torch.cat([scenes.agent_valid[:, :, hist], fut_valid], 2),
-        num_hist=c + 1 - start,
-    )
-    modes = label_scene_modes(scenes, th)
-    if not folded:
-        return modes
-    return SceneModes(
-        **{
-            f.name: getattr(modes, f.name).unflatten(0, (b, k))
-            for f in dataclasses.fields(SceneModes)
-        }
-    )
 
 
 # ---------------------------------------------------------------------------- baseline
@@ -175,142 +96,6 @@ def constant_velocity(batch: SceneBatch, th: ModeThresholds = DEFAULT_THRESHOLDS
         a2l_marginal=torch.nn.functional.one_hot(modes.final_lane[:, 0], m + 1).float(),
         a2a_marginal=torch.nn.functional.one_hot(modes.a2a[:, 0], 3).float(),
     )
-
-
-# ---------------------------------------------------------------------------- collisions
-def _box_frames(heading: torch.Tensor) -> torch.Tensor:
-    """``(..., 2, 2)`` rows: each box's forward and left unit axes."""
-    cos, sin = torch.cos(heading), torch.sin(heading)
-    return torch.stack([torch.stack([cos, sin], -1), torch.stack([-sin, cos], -1)], -2)
-
-
-def _sat_overlap(
-    d: torch.Tensor,
-    f_i: torch.Tensor,
-    f_j: torch.Tensor,
-    half_i: torch.Tensor,
-    half_j: torch.Tensor,
-) -> torch.Tensor:
-    """Separating-axis overlap of box pairs (all broadcastable on the leading dims).
-
-    Args:
-        d: ``(..., 2)`` centre of ``j`` minus centre of ``i`` [m].
-        f_i: ``(..., 2, 2)`` axes of ``i`` (:func:`_box_frames`).
-        f_j: ``(..., 2, 2)`` axes of ``j``.
-        half_i: ``(..., 2)`` half length and half width of ``i`` [m].
-        half_j: ``(..., 2)`` the same of ``j`` [m].
-
-    Returns:
-        ``(...)`` bool, the boxes overlap (touching counts as disjoint).
-    """
-    axes = torch.cat(torch.broadcast_tensors(f_i, f_j), -2)  # (..., 4, 2)
-    dist = (axes * d[..., None, :]).sum(-1).abs()  # (..., 4)
-    # radius of each box along each axis: sum over its own axes of half-size * |cos|
-    r_i = (axes[..., :, None, :] * f_i[..., None, :, :]).sum(-1).abs() * half_i[..., None, :]
-    r_j = (axes[..., :, None, :] * f_j[..., None, :, :]).sum(-1).abs() * half_j[..., None, :]
-    return ~(dist >= r_i.sum(-1) + r_j.sum(-1)).any(-1)
-
-
-def collisions(
-    xy: torch.Tensor,
-    heading: torch.Tensor,
-    length: torch.Tensor,
-    width: torch.Tensor,
-    valid: torch.Tensor,
-    broad_phase: bool = True,
-) -> torch.Tensor:
-    """Which agents overlap another valid agent at some frame (oriented boxes).
-
-    Separating-axis test of the two rectangles at every frame: the boxes are disjoint iff
-    their projections on one of the four box axes are disjoint (touching counts as
-    disjoint). With ``broad_phase`` only pairs whose circumscribed circles meet are
-    tested (boxes farther apart cannot overlap; the answer is the same, and a batch of
-    scenes has few such pairs).
-
-    Args:
-        xy: ``(..., N, Tf, 2)`` box centres [m].
-        heading: ``(..., N, Tf)`` [rad].
-        length: ``(..., N)`` box lengths [m] (along the heading).
-        width: ``(..., N)`` box widths [m].
-        valid: ``(..., N)`` bool per agent, or ``(..., N, Tf)`` per frame.
-        broad_phase: skip pairs whose circumscribed circles are apart (``False``: test
-            every pair, the reference).
-
-    Returns:
-        ``(..., N)`` bool, the agent is valid and overlaps another valid agent at some
-        frame where both are valid.
-    """
-    n, tf = xy.shape[-3], xy.shape[-2]
-    lead = heading.shape[:-2]
-    if valid.dim() == heading.dim() - 1:
-        valid = valid[..., None]
-    valid = valid.expand(heading.shape).reshape(-1, n, tf)  # (L, N, Tf)
-    xy, heading = xy.reshape(-1, n, tf, 2), heading.reshape(-1, n, tf)
-    half = torch.stack([length, width], -1).expand(*lead, n, 2).reshape(-1, n, 2) / 2
-    off_diag = ~torch.eye(n, dtype=torch.bool, device=xy.device)
-    hit = torch.zeros(valid.shape[0], n, dtype=torch.bool, device=xy.device)
-    reach = half.norm(dim=-1)  # (L, N) circumscribed radius
-    for t in range(tf):
-        p, v = xy[:, :, t], valid[:, :, t]
-        frame = _box_frames(heading[:, :, t])  # (L, N, 2, 2)
-        pair = v[:, :, None] & v[:, None, :] & off_diag  # (L, N, N)
-        d = p[:, None, :, :] - p[:, :, None, :]  # (L, N, N, 2): p_j - p_i
-        if not broad_phase:
-            overlap = _sat_overlap(
-                d, frame[:, :, None], frame[:, None], half[:, :, None], half[:, None]
-            )
-            hit |= (overlap & pair).any(-1)
-            continue
-        pair &= d.norm(dim=-1) < reach[:, :, None] + reach[:, None, :] + 1e-3
-        li, i, j = torch.nonzero(pair, as_tuple=True)
-        if li.numel() == 0:
-            continue
-        overlap = _sat_overlap(d[li, i, j], frame[li, i], frame[li, j], half[li, i], half[li, j])
-        hit[li[overlap], i[overlap]] = True
-    return hit.view(*lead, n)
-
-
-def pair_frame_collisions(
-    xy: torch.Tensor,
-    heading: torch.Tensor,
-    length: torch.Tensor,
-    width: torch.Tensor,
-    valid: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Overlapping (pair, frame) counts, the CTT reference implementation's collision count.
-
-    Args:
-        xy: ``(..., N, Tf, 2)`` box centres [m].
-        heading: ``(..., N, Tf)`` [rad].
-        length: ``(..., N)`` [m].
-        width: ``(..., N)`` [m].
-        valid: ``(..., N)`` bool per agent.
-
-    Returns:
-        ``(hits, pairs)`` of shape ``(...)``: pairs ``i < j`` of valid agents whose
-        oriented boxes overlap, summed over the frames, and pairs × frames (float64).
-    """
-    n, tf = xy.shape[-3], xy.shape[-2]
-    lead = heading.shape[:-2]
-    xy, heading = xy.reshape(-1, n, tf, 2), heading.reshape(-1, n, tf)
-    v = valid.expand(*lead, n).reshape(-1, n)
-    half = torch.stack([length, width], -1).expand(*lead, n, 2).reshape(-1, n, 2) / 2
-    tri = torch.ones(n, n, dtype=torch.bool, device=xy.device).triu(1)
-    pair = v[:, :, None] & v[:, None, :] & tri  # (L, N, N)
-    hits = torch.zeros(pair.shape[0], dtype=torch.float64, device=xy.device)
-    reach = half.norm(dim=-1)
-    for t in range(tf):
-        p = xy[:, :, t]
-        d = p[:, None, :, :] - p[:, :, None, :]
-        near = pair & (d.norm(dim=-1) < reach[:, :, None] + reach[:, None, :] + 1e-3)
-        li, i, j = torch.nonzero(near, as_tuple=True)
-        if li.numel() == 0:
-            continue
-        frame = _box_frames(heading[:, :, t])
-        overlap = _sat_overlap(d[li, i, j], frame[li, i], frame[li, j], half[li, i], half[li, j])
-        hits.index_add_(0, li[overlap], torch.ones_like(li[overlap], dtype=torch.float64))
-    pairs = pair.flatten(1).sum(-1).to(torch.float64) * tf
-    return hits.view(lead), pairs.view(lead)
 
 
 # ---------------------------------------------------------------------------- accumulator

@@ -22,6 +22,7 @@ trajectory. Thresholds live in :class:`ModeThresholds`.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass
@@ -29,7 +30,7 @@ from dataclasses import dataclass
 import torch
 
 from ctt_rl.geometry import PolylineProjection, project_to_polyline, wrap_angle
-from ctt_rl.scene import Scene
+from ctt_rl.scene import Scene, SceneBatch
 
 __all__ = [
     "A2L",
@@ -42,6 +43,7 @@ __all__ = [
     "label_scene_modes",
     "null_lane",
     "lane_continuation",
+    "relabel",
 ]
 
 
@@ -345,4 +347,77 @@ def label_scene_modes(scene: Scene, th: ModeThresholds = DEFAULT_THRESHOLDS) -> 
         a2a_margins=margins,
         a2a_theta=theta,
         a2a_valid=pair_valid,
+    )
+
+
+def relabel(
+    batch: SceneBatch,
+    xy: torch.Tensor,
+    heading: torch.Tensor,
+    speed: torch.Tensor,
+    th: ModeThresholds = DEFAULT_THRESHOLDS,
+    history: bool = True,
+) -> SceneModes:
+    """Scene-mode labels of predicted futures.
+
+    Every agent valid at the current frame gets the predicted future (valid at every
+    future frame); agents not valid now get no future (positions zeroed, invalid), so
+    their ``final_valid`` is false and their pairs are invalid. The history is the
+    scene's. With ``K`` modes, ``K`` is folded into the batch (each scene repeated ``K``
+    times) and unfolded again in the result.
+
+    Args:
+        batch: the scenes, ``B`` of them with ``Tf = batch.num_fut >= 1``.
+        xy: ``(B, N, Tf, 2)`` or ``(B, K, N, Tf, 2)`` predicted positions [m].
+        heading: ``(B, [K,] N, Tf)`` [rad].
+        speed: ``(B, [K,] N, Tf)`` [m/s].
+        th: label thresholds.
+        history: label every history frame (``a2l_hist*`` of ``Th`` frames, as
+            :func:`~ctt_rl.modes.label_scene_modes`); ``False`` keeps only the current
+            frame as history (``a2l_hist*`` then have one frame; the final-lane, current
+            lane and a2a labels are the same), which is cheaper.
+
+    Returns:
+        :class:`~ctt_rl.modes.SceneModes` with leading ``(B,)`` or ``(B, K)``;
+        differentiable in the predicted trajectories through the margins.
+
+    Raises:
+        ValueError: if the trajectories do not match the batch's ``B``, ``N``, ``Tf``.
+    """
+    b, n, c, tf = batch.batch_size, batch.num_agents, batch.current, batch.num_fut
+    folded = xy.dim() == 5
+    k = xy.shape[1] if folded else 1
+    want = (b, k, n, tf, 2) if folded else (b, n, tf, 2)
+    if tuple(xy.shape) != want:
+        raise ValueError(f"xy has shape {tuple(xy.shape)}, expected {want}")
+    if heading.shape != xy.shape[:-1] or speed.shape != xy.shape[:-1]:
+        raise ValueError("heading and speed must have the shape of xy without its last dim")
+    if folded:
+        xy, heading, speed = (x.flatten(0, 1) for x in (xy, heading, speed))
+        scenes = batch.map_tensors(lambda t: t.repeat_interleave(k, 0))
+    else:
+        scenes = batch
+    start = 0 if history else c
+    now = scenes.agent_valid[:, :, c]  # (BK, N)
+    fut_valid = now[:, :, None].expand(-1, -1, tf)
+    xy, heading, speed = (x.to(torch.float32) for x in (xy, heading, speed))
+    xy = torch.where(fut_valid[..., None], xy, torch.zeros_like(xy))
+    heading = torch.where(fut_valid, heading, torch.zeros_like(heading))
+    speed = torch.where(fut_valid, speed, torch.zeros_like(speed))
+    hist = slice(start, c + 1)
+    scenes = scenes.replace(
+        agent_xy=torch.cat([scenes.agent_xy[:, :, hist], xy], 2),
+        agent_heading=torch.cat([scenes.agent_heading[:, :, hist], heading], 2),
+        agent_speed=torch.cat([scenes.agent_speed[:, :, hist], speed], 2),
+        agent_valid=torch.cat([scenes.agent_valid[:, :, hist], fut_valid], 2),
+        num_hist=c + 1 - start,
+    )
+    modes = label_scene_modes(scenes, th)
+    if not folded:
+        return modes
+    return SceneModes(
+        **{
+            f.name: getattr(modes, f.name).unflatten(0, (b, k))
+            for f in dataclasses.fields(SceneModes)
+        }
     )

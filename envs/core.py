@@ -67,9 +67,8 @@ from ctt_rl.envs.sim import (
     ttc,
 )
 from ctt_rl.geometry import project_to_polyline, rotate, wrap_angle
-from ctt_rl.metrics import relabel
 from ctt_rl.model.dynamics import yaw_rate_limit
-from ctt_rl.modes import Homotopy
+from ctt_rl.modes import Homotopy, relabel
 from ctt_rl.scene import AgentType, LaneRelation, SceneBatch
 
 __all__ = [

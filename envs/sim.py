@@ -12,7 +12,7 @@ Event semantics of :func:`step`:
 
 * agents that are not ``valid`` never move, never collide and are never off road;
 * ``crashed`` is **sticky**: an agent whose oriented box overlaps another valid agent's
-  box (separating-axis test, :func:`ctt_rl.metrics.collisions`) becomes crashed and
+  box (separating-axis test, :func:`ctt_rl.geometry.collisions`) becomes crashed and
   stays crashed; a crashed agent stops (speed and accel become 0) and stays put, but is
   still an obstacle for the others;
 * ``off_road`` is **per step** (not sticky): it is recomputed from the current position
@@ -38,8 +38,7 @@ from typing import Any, NamedTuple, TypeVar
 
 import torch
 
-from ctt_rl.geometry import PolylineProjection, project_to_polyline, rotate
-from ctt_rl.metrics import collisions
+from ctt_rl.geometry import PolylineProjection, collisions, project_to_polyline, rotate
 from ctt_rl.model.dynamics import DEFAULT_BOUNDS, DynamicsBounds, rollout
 from ctt_rl.scene import Scene, SceneBatch, collate
 

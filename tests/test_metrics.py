@@ -4,9 +4,10 @@ import pytest
 import torch
 from helpers import LANE_Y, NUM_FUT, NUM_HIST, make_scene, track
 
-from ctt_rl.metrics import METRIC_KEYS, MetricAccumulator, collisions, constant_velocity, relabel
+from ctt_rl.geometry import collisions
+from ctt_rl.metrics import METRIC_KEYS, MetricAccumulator, constant_velocity
 from ctt_rl.model.types import Prediction
-from ctt_rl.modes import label_scene_modes
+from ctt_rl.modes import label_scene_modes, relabel
 from ctt_rl.scene import SceneBatch, collate
 
 RIGHT, MIDDLE, LEFT = 0, 1, 2

@@ -27,9 +27,9 @@ from collections.abc import Callable, Sequence
 import torch
 
 from ctt_rl.argtypes import positive_int
-from ctt_rl.metrics import relabel
 from ctt_rl.model.ctt import CTT
 from ctt_rl.model.types import Prediction
+from ctt_rl.modes import relabel
 from ctt_rl.scene import SceneBatch
 from ctt_rl.train.eval_ctt import evaluate_predictor
 

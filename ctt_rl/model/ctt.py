@@ -1194,7 +1194,7 @@ class CTT(nn.Module):
         lat = self.latent[None, :k].expand(b, -1, -1)
         dec = self.decode(batch, enc, None, None, latent=lat, autoregressive=autoregressive)
         logits = self.latent_head(masked_mean(enc.x_a[:, :, -1], enc.valid_now, 1))[:, :k]
-        from ctt_rl.metrics import relabel
+        from ctt_rl.modes import relabel
 
         modes = relabel(batch, dec["xy"], dec["heading"], dec["speed"])
         m = batch.num_lanes

@@ -17,10 +17,11 @@ from helpers import tiny_ctt_config, tiny_merge_dataset
 import ctt_rl.pretrained
 from ctt_rl.cli import main
 from ctt_rl.data.dataset import SceneDataset
-from ctt_rl.metrics import METRIC_KEYS, relabel
+from ctt_rl.metrics import METRIC_KEYS
 from ctt_rl.model.checkpoint import load_model
 from ctt_rl.model.config import CTTConfig
 from ctt_rl.model.ctt import CTT
+from ctt_rl.modes import relabel
 from ctt_rl.pretrained import load_pretrained
 from ctt_rl.train.eval_ctt import eval_report, evaluate, predict_latency
 from ctt_rl.train.train_ctt import TrainConfig, train
