@@ -46,6 +46,7 @@ from ctt_rl.envs.idm import (
     guard_accel,
     idm_accel,
 )
+from ctt_rl.envs.lanes import lane_projection, onto_road, point_along_polyline
 from ctt_rl.envs.memory import trim_heap
 from ctt_rl.envs.scenarios import (
     SCENARIO_REVISIONS,
@@ -54,18 +55,9 @@ from ctt_rl.envs.scenarios import (
     Start,
     sample_start,
 )
-from ctt_rl.envs.sim import (
-    Scripted,
-    SimConfig,
-    SimState,
-    lane_candidates,
-    lane_projection,
-    onto_road,
-    point_along_polyline,
-    step,
-    track_trajectory,
-    ttc,
-)
+from ctt_rl.envs.sim import Scripted, step
+from ctt_rl.envs.state import SimConfig, SimState, lane_candidates
+from ctt_rl.envs.tracking import track_trajectory, ttc
 from ctt_rl.geometry import project_to_polyline, rotate, wrap_angle
 from ctt_rl.model.dynamics import yaw_rate_limit
 from ctt_rl.modes import Homotopy, relabel
@@ -216,7 +208,7 @@ class EnvConfig:
             not realise the mode).
         plan_on_road: in ``mode`` (and for ``plan_prior``), pull the controlled agents'
             decoded waypoints that cut a curve or junction off the road back inside their
-            nearest lane (:func:`~ctt_rl.envs.sim.onto_road`, to 0.5 m inside its edge)
+            nearest lane (:func:`~ctt_rl.envs.lanes.onto_road`, to 0.5 m inside its edge)
             before they are executed; the CTT decoder cuts the roundabout's entries by up to ~3.5 m,
             and without this 62 % of CTT-greedy roundabout episodes ended off road.
             Traffic plans are left as decoded.

@@ -21,13 +21,9 @@ from typing import NamedTuple
 
 import torch
 
-from ctt_rl.envs.sim import (
-    SimState,
-    lane_candidates,
-    pairwise_frame,
-    point_along_polyline,
-    pure_pursuit_yaw_rate,
-)
+from ctt_rl.envs.lanes import point_along_polyline
+from ctt_rl.envs.state import SimState, lane_candidates
+from ctt_rl.envs.tracking import pairwise_frame, pure_pursuit_yaw_rate
 from ctt_rl.geometry import wrap_angle
 from ctt_rl.scene import LaneRelation
 
@@ -234,7 +230,7 @@ class IDMPolicy:
     """IDM longitudinal control plus pure-pursuit lane keeping.
 
     Lane keeping: every agent is projected onto its nearest lanes
-    (:func:`~ctt_rl.envs.sim.near_lane_projection`); among the lanes whose
+    (:func:`~ctt_rl.envs.lanes.near_lane_projection`); among the lanes whose
     heading at the projection is within ``max_lane_angle`` of the agent's heading the
     nearest is followed: the yaw rate is ``lane_keep_gain`` times the pure-pursuit yaw
     rate to the point ``lookahead`` metres further along that lane, continuing onto its

@@ -324,7 +324,7 @@ def test_executed_mode_plans_stay_on_the_road() -> None:
     """With ``plan_on_road`` (the default) the ego's executed plan is a fixed point of
     ``onto_road``: no waypoint off the road beside a lane (the roundabout's entries are
     where the decoder cuts corners)."""
-    from ctt_rl.envs.sim import onto_road
+    from ctt_rl.envs.lanes import onto_road
 
     worst = {}
     for on_road in (True, False):

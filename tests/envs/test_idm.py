@@ -14,7 +14,8 @@ from ctt_rl.envs.idm import (  # noqa: E402
     idm_accel,
     idm_equilibrium_gap,
 )
-from ctt_rl.envs.sim import SimState, step  # noqa: E402
+from ctt_rl.envs.sim import step  # noqa: E402
+from ctt_rl.envs.state import SimState  # noqa: E402
 from ctt_rl.scene import LaneRelation  # noqa: E402
 
 DT = 0.1

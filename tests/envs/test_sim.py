@@ -7,21 +7,16 @@ torch.set_num_threads(1)
 
 from helpers import NUM_HIST, make_scene, straight_lanes, track  # noqa: E402
 
-from ctt_rl.envs.sim import (  # noqa: E402
+from ctt_rl.envs.lanes import near_lane_projection, onto_road, point_along_polyline  # noqa: E402
+from ctt_rl.envs.sim import Scripted, step, step_unicycle  # noqa: E402
+from ctt_rl.envs.state import (  # noqa: E402
     DEFAULT_SIM_CONFIG,
-    Scripted,
     SimConfig,
     SimState,
     SimStateValidationError,
     lane_candidates,
-    near_lane_projection,
-    onto_road,
-    point_along_polyline,
-    step,
-    step_unicycle,
-    track_trajectory,
-    ttc,
 )
+from ctt_rl.envs.tracking import track_trajectory, ttc  # noqa: E402
 from ctt_rl.model.dynamics import DEFAULT_BOUNDS, rollout, yaw_rate_limit  # noqa: E402
 from ctt_rl.scene import collate  # noqa: E402
 
