@@ -13,7 +13,7 @@ into:
 * ``ctt_speed``: the fitted action's lane path with the plan's speeds.
 
 It also reports the fit's mean distance over the decisions (median, 90th percentile and
-the share above 2 m). ``python -m ctt_rl.train.diagnose_plan_prior --scenario
+the share above 2 m). ``python experiments/diagnose_plan_prior.py --scenario
 intersection --variants fitted exact``.
 """
 

@@ -9,7 +9,7 @@ import torch
 from ctt_rl.agents.baselines import baseline
 from ctt_rl.agents.evaluate import evaluate
 from ctt_rl.envs.core import EnvConfig
-from ctt_rl.train.diagnose_plan_prior import diagnose
+from experiments.diagnose_plan_prior import diagnose
 
 torch.set_num_threads(1)
 SMALL = {"num_agents": 8, "num_modes": 2, "episode_sec": 3.0}

@@ -4,7 +4,7 @@ Each variant keeps the weights and changes only how the ``K`` candidate scene mo
 ranked or decoded; every metric of :data:`~ctt_rl.metrics.METRIC_KEYS` is measured on the
 given held-out windows, one JSON line per variant::
 
-    python -m ctt_rl.train.diagnose_ranking --data data/val/{highway,merge,roundabout,intersection}
+    python experiments/diagnose_ranking.py --data data/val/{highway,merge,roundabout,intersection}
 
 Variants (:data:`VARIANTS`):
 
@@ -87,7 +87,7 @@ def predictor(model: CTT, variant: str, k: int) -> Callable[[SceneBatch], Predic
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Print one JSON line per variant: its metrics and its wall time."""
-    p = argparse.ArgumentParser(prog="python -m ctt_rl.train.diagnose_ranking")
+    p = argparse.ArgumentParser(prog="python experiments/diagnose_ranking.py")
     p.add_argument("--data", nargs="+", required=True, help="held-out dataset directories")
     p.add_argument("--ckpt", default=None, help="CTT checkpoint (default: the shipped one)")
     p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))

@@ -2,7 +2,7 @@
 
 One-shot and autoregressive decoding are timed side by side in the same process::
 
-    python -m ctt_rl.train.latency_ctt --ckpt runs/ctt/ckpt_last.pt --data data/val/highway
+    python experiments/latency_ctt.py --ckpt runs/ctt/ckpt_last.pt --data data/val/highway
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from ctt_rl.train.eval_ctt import predict_latency
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Print one JSON object: latency per batch size, one-shot vs autoregressive."""
-    p = argparse.ArgumentParser(prog="python -m ctt_rl.train.latency_ctt")
+    p = argparse.ArgumentParser(prog="python experiments/latency_ctt.py")
     p.add_argument("--ckpt", required=True)
     p.add_argument("--data", required=True, help="a dataset directory (windows are reused if < 64)")
     p.add_argument("--modes", type=int, default=None, help="K (default: the model's)")

@@ -1,0 +1,37 @@
+"""Fixtures shared by several test modules: a tiny merge dataset and tiny checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+from helpers import tiny_ctt_config, tiny_merge_dataset
+
+from ctt_rl.model.config import CTTConfig
+from ctt_rl.train.train_ctt import TrainConfig, train
+
+TINY = tiny_ctt_config()
+
+
+@pytest.fixture(scope="session")
+def data(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("eval_data") / "merge"
+    return tiny_merge_dataset(out)
+
+
+def _train(data: Path, out: Path, model: CTTConfig) -> Path:
+    cfg = TrainConfig(
+        data=(str(data),), out=str(out), steps=2, batch_size=2, warmup=1, num_threads=1, model=model
+    )
+    train(cfg, progress=False)
+    return out / "ckpt_last.pt"
+
+
+@pytest.fixture(scope="session")
+def ckpts(data, tmp_path_factory) -> tuple[Path, Path]:
+    """(CTT checkpoint, no-mode baseline checkpoint), 2 training steps each."""
+    root = tmp_path_factory.mktemp("eval_ckpts")
+    ctt = _train(data, root / "ctt", TINY)
+    nomode = _train(data, root / "nomode", dataclasses.replace(TINY, mode_supervision=False))
+    return ctt, nomode
