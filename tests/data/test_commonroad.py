@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -44,8 +45,12 @@ def _segments(rec: Recording, lanelet_id: int) -> np.ndarray:
     return idx[np.argsort(rec.lane_map.lane_id[idx])]
 
 
-def test_all_sixteen_files_present() -> None:
-    assert len(FILES) == 16
+def test_every_file_the_data_readme_counts_is_present() -> None:
+    # the data set grows over time; its README states how many scenarios it holds
+    readme = (DATA / "README.md").read_text()
+    stated = re.search(r"(\d+) CommonRoad XML scenarios", readme)
+    assert stated is not None
+    assert len(FILES) == int(stated.group(1)) >= 16
 
 
 @pytest.mark.parametrize("path", FILES, ids=[f.stem for f in FILES])
