@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from ctt_rl.cli import main
 from ctt_rl.data.highway import SCENARIOS
+from ctt_rl.train.cli import main
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "commonroad"
 US101 = DATA / "USA_US101-1_1_T-1.xml"

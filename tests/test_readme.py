@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from ctt_rl.cli import build_parser
+from ctt_rl.train.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"

@@ -66,6 +66,7 @@ from ctt_rl.agents.prior import PRIOR_ENV
 from ctt_rl.argtypes import positive_int
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.core import TRAFFIC_POLICIES, EnvConfig, revision_record, revision_tag
+from ctt_rl.jsonio import strict_json
 
 __all__ = ["PLANNERS", "PRIOR_PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
 
@@ -1036,8 +1037,6 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.ship:
         ship_policies(cfg, "ctt-rl " + " ".join(sys.argv[1:]))
     if args.json:
-        from ctt_rl.cli import strict_json
-
         print(strict_json({"rows": res["rows"]}))
     else:
         print(res["table"])

@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 
 from ctt_rl.argtypes import nonnegative_int, positive_int
 from ctt_rl.data.dataset import DatasetError, SceneDataset
+from ctt_rl.jsonio import jsonable, strict_json
 from ctt_rl.metrics import METRIC_KEYS, MetricAccumulator, constant_velocity
 from ctt_rl.model.ctt import CTT, RANKINGS
 from ctt_rl.model.types import Prediction
@@ -395,7 +396,6 @@ def run_from_args(args: argparse.Namespace) -> int:
         latency=args.latency,
         ranking=args.ranking,
     )
-    from ctt_rl.cli import jsonable, strict_json
 
     report = jsonable(report)
     if args.json:

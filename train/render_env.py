@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ctt_rl.argtypes import positive_int
+from ctt_rl.jsonio import strict_json
 
 __all__ = ["make_policy", "policy_info", "render_episode", "main"]
 
@@ -294,7 +295,6 @@ def run_from_args(args: argparse.Namespace) -> int:
         traffic=args.traffic,
         **({"plan_prior": True} if args.plan_prior else {}),
     )
-    from ctt_rl.cli import strict_json
 
     print(strict_json(res))  # NaN / inf: null
     return 0

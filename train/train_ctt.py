@@ -64,8 +64,8 @@ from ctt_rl.argtypes import (
     positive_float,
     positive_int,
 )
-from ctt_rl.cli import jsonable
 from ctt_rl.data.dataset import DatasetError, SceneDataset, atomic_write_bytes
+from ctt_rl.jsonio import jsonable, strict_json
 from ctt_rl.metrics import MetricAccumulator
 from ctt_rl.model.checkpoint import (
     CheckpointError,
@@ -856,7 +856,6 @@ def _steps_from_args(args: argparse.Namespace) -> int:
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Train as parsed options say; print one JSON summary line (rank 0)."""
-    from ctt_rl.cli import strict_json
 
     cfg = config_from_args(args)
     res = train(cfg, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after)

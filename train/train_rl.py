@@ -42,6 +42,7 @@ from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.core import ACTION_TYPES, TRAFFIC_POLICIES, EnvConfig, revision_record
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
+from ctt_rl.jsonio import strict_json
 
 __all__ = ["SETTINGS", "checkpoint_info", "main", "train_rl"]
 
@@ -582,7 +583,6 @@ def run_from_args(args: argparse.Namespace) -> int:
         algo_kwargs=algo_kwargs,
         prior_logits=args.prior_logits,
     )
-    from ctt_rl.cli import strict_json
 
     print(strict_json(res))  # NaN / inf: null
     return 0

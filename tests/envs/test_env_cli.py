@@ -9,9 +9,9 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ctt_rl.cli import main
 from ctt_rl.envs.memory import heap_trimming
 from ctt_rl.train.bench_env import CROP_SETTINGS, crop_speedup, ctt_call_flops, our_rate, soak
+from ctt_rl.train.cli import main
 
 torch.set_num_threads(1)
 

@@ -14,12 +14,12 @@ import torch
 from helpers import tiny_ctt_config
 
 import ctt_rl.pretrained
-from ctt_rl.cli import main
 from ctt_rl.data.dataset import SceneDataset
 from ctt_rl.metrics import METRIC_KEYS
 from ctt_rl.model.checkpoint import load_model
 from ctt_rl.model.ctt import CTT
 from ctt_rl.pretrained import load_pretrained
+from ctt_rl.train.cli import main
 from ctt_rl.train.eval_ctt import eval_report, evaluate, predict_latency
 
 torch.set_num_threads(1)

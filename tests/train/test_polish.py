@@ -17,11 +17,12 @@ import pytest
 import torch
 from helpers import tiny_ctt_config, tiny_merge_dataset
 
-from ctt_rl.cli import build_parser, main, strict_json
 from ctt_rl.data.dataset import write_manifest
+from ctt_rl.jsonio import strict_json
 from ctt_rl.model.checkpoint import load_checkpoint, save_checkpoint
 from ctt_rl.model.ctt import CTT
 from ctt_rl.pretrained import load_pretrained
+from ctt_rl.train.cli import build_parser, main
 from ctt_rl.train.train_ctt import load_windows
 
 torch.set_num_threads(1)

@@ -278,7 +278,7 @@ def test_init_warm_starts_from_weights_only(data, run, tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------------------- CLI
 def test_cli_train_ctt(data, tmp_path: Path) -> None:
-    from ctt_rl.cli import main
+    from ctt_rl.train.cli import main
 
     out = tmp_path / "cli"
     argv = ["train-ctt", "--data", str(data), "--out", str(out), "--steps", "2"]

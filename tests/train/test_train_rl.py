@@ -9,7 +9,7 @@ import pytest
 import torch
 from helpers import TINY_RL_ENV, tiny_rl_options
 
-from ctt_rl.cli import main
+from ctt_rl.train.cli import main
 from ctt_rl.train.train_rl import train_rl
 
 torch.set_num_threads(1)

@@ -15,47 +15,20 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
-import math
 import os
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
 from ctt_rl.argtypes import nonnegative_float, positive_float, positive_int
+from ctt_rl.jsonio import strict_json
 
-__all__ = ["main", "build_parser", "jsonable", "strict_json"]
+__all__ = ["main", "build_parser"]
 
 EXIT_BROKEN_PIPE = 128 + 13
 """Exit status when stdout's reader went away (``ctt-rl modes DIR | head``): what a shell
 reports for a program killed by ``SIGPIPE``."""
-
-
-def jsonable(x: Any) -> Any:
-    """``x`` with every NaN / infinite float (in nested dicts, lists, tuples) as ``None``.
-
-    JSON has no NaN or infinity (``json.dumps`` writes them as ``NaN`` / ``Infinity``,
-    which strict parsers reject).
-    """
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    return x
-
-
-def strict_json(obj: Any) -> str:
-    """``obj`` as one line of strict JSON (what every ``--json`` / JSON summary prints).
-
-    NaN and infinities become ``null``; other values JSON cannot hold (NumPy or torch
-    scalars) are converted with ``float``.
-    """
-    plain = json.loads(json.dumps(obj, default=float))  # NumPy / torch scalars: numbers
-    return json.dumps(jsonable(plain), allow_nan=False)
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
