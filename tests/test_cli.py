@@ -197,7 +197,7 @@ def test_demo_writes_a_report_plot_and_gif(tmp_path: Path, capsys) -> None:
     assert main(["demo", "--out", str(out), "--episodes", "1", "--gif-decisions", "2"]) == 0
     text = capsys.readouterr().out
     assert "| ctt_greedy |" in text and "| idm |" in text
-    from ctt_rl.pretrained import shipped_policies
+    from ctt_rl.agents.shipped import shipped_policies
 
     for meta in shipped_policies().values():  # the shipped merge policies join the table
         if meta["scenario"] == "merge":

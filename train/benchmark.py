@@ -34,7 +34,7 @@ readers can place our numbers.
 
 ``--quick`` is a reduced run (one seed, a small budget, few episodes, two scenarios)
 that finishes in minutes on 2 cores; it evaluates the package's shipped policies
-(:func:`ctt_rl.pretrained.shipped_policies`) where they exist and trains tiny runs for
+(:func:`ctt_rl.agents.shipped.shipped_policies`) where they exist and trains tiny runs for
 the other RL planners. ``--ship`` copies the finished ``mode_ppo`` / ``trajectory_ppo``
 runs into the package with their budget, wall time and held-out result.
 """
@@ -65,7 +65,7 @@ from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
 from ctt_rl.agents.prior import PRIOR_ENV
 from ctt_rl.argtypes import positive_int
 from ctt_rl.data.dataset import atomic_write_bytes
-from ctt_rl.envs.core import TRAFFIC_POLICIES, EnvConfig, revision_record, revision_tag
+from ctt_rl.envs.config import TRAFFIC_POLICIES, EnvConfig, revision_record, revision_tag
 from ctt_rl.jsonio import strict_json
 
 __all__ = ["PLANNERS", "PRIOR_PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
@@ -402,7 +402,7 @@ def _shipped_run(
     """Evaluate a shipped policy (cached under the hash of its file)."""
     import hashlib
 
-    from ctt_rl.pretrained import load_policy
+    from ctt_rl.agents.shipped import load_policy
 
     digest = hashlib.sha256(Path(meta["file"]).read_bytes()).hexdigest()[:12]
     path = Path(cfg.out) / "runs" / scenario / planner / f"shipped_{digest}"
@@ -566,7 +566,7 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
         _check_settings(cfg)
     shipped: dict[str, dict[str, Any]] = {}
     if cfg.use_shipped:
-        from ctt_rl.pretrained import shipped_policies
+        from ctt_rl.agents.shipped import shipped_policies
 
         shipped = shipped_policies(cfg.policies_dir)
     # (scenario, planner) -> its runs, each (lock key, build function)
@@ -774,17 +774,17 @@ def ship_policies(
     :func:`_slim_copy`) and merges their entries (algorithm, the env fields the policy
     needs (``env``, e.g. ``plan_prior``), budget,
     wall time, decisions to 80 / 90 %, the held-out result, ``command``) into
-    ``dest/policies.json``, the index :func:`ctt_rl.pretrained.shipped_policies` reads.
+    ``dest/policies.json``, the index :func:`ctt_rl.agents.shipped.shipped_policies` reads.
 
     Args:
         cfg: the benchmark whose runs to ship.
         command: the command that trained them (recorded in the index).
-        dest: the policies directory; default :data:`ctt_rl.pretrained.POLICIES_DIR`.
+        dest: the policies directory; default :data:`ctt_rl.agents.shipped.POLICIES_DIR`.
 
     Raises:
         FileNotFoundError: a run that has not finished its budget and final evaluation.
     """
-    from ctt_rl.pretrained import POLICIES_DIR
+    from ctt_rl.agents.shipped import POLICIES_DIR
 
     dest = Path(dest) if dest is not None else POLICIES_DIR
     dest.mkdir(parents=True, exist_ok=True)

@@ -2,8 +2,8 @@
 
 Evaluates the rule planners (CTT-greedy and random scene modes, constant speed, an IDM
 ego) and the shipped RL policies of merge (mode- and trajectory-level PPO,
-:func:`ctt_rl.pretrained.shipped_policies`) on the same held-out merge episodes with CTT traffic,
-then writes to ``--out``:
+:func:`ctt_rl.agents.shipped.shipped_policies`) on the same held-out merge episodes with
+CTT traffic, then writes to ``--out``:
 
 * ``report.md``: the table (success, collision, off-road, progress, speed, jerk, mode
   consistency) and the ego's first scene mode in episode 0 in plain English;
@@ -54,7 +54,8 @@ def _first_decision(seed: int, planner: Any) -> str:
     """The ego's scene mode chosen by ``planner`` at episode 0's first decision, as text."""
     import torch
 
-    from ctt_rl.envs.core import DrivingCore, EnvConfig
+    from ctt_rl.envs.config import EnvConfig
+    from ctt_rl.envs.core import DrivingCore
     from ctt_rl.envs.gym_env import shared_model
     from ctt_rl.language import describe_scene_mode
 
@@ -104,8 +105,8 @@ def run_demo(
 
     from ctt_rl.agents.baselines import BASELINES
     from ctt_rl.agents.evaluate import evaluate, sb3_policy
-    from ctt_rl.envs.core import EnvConfig
-    from ctt_rl.pretrained import load_policy, shipped_policies
+    from ctt_rl.agents.shipped import load_policy, shipped_policies
+    from ctt_rl.envs.config import EnvConfig
     from ctt_rl.train.render_env import render_episode
 
     out = Path(out)

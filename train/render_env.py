@@ -37,11 +37,11 @@ def policy_info(policy: str | os.PathLike) -> dict[str, Any]:
     """What an SB3 ``.zip`` policy was trained as (``algo``, ``action_type``, ...).
 
     The keys known of ``algo``, ``action_type`` and ``plan_prior``: from the shipped
-    policies' index (:func:`ctt_rl.pretrained.shipped_policies`) for a shipped zip,
+    policies' index (:func:`ctt_rl.agents.shipped.shipped_policies`) for a shipped zip,
     from the ``run.json`` beside a ``ctt-rl train-rl`` checkpoint, and for what those
     leave open from the zip itself (:func:`~ctt_rl.train.train_rl.checkpoint_info`).
     """
-    from ctt_rl.pretrained import shipped_policies
+    from ctt_rl.agents.shipped import shipped_policies
     from ctt_rl.train.train_rl import MODEL, checkpoint_info
 
     path = Path(policy).resolve()
@@ -246,7 +246,7 @@ def render_episode(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl render``."""
     from ctt_rl.agents.baselines import BASELINES
-    from ctt_rl.envs.core import ACTION_TYPES, TRAFFIC_POLICIES
+    from ctt_rl.envs.config import ACTION_TYPES, TRAFFIC_POLICIES
     from ctt_rl.envs.registration import ENV_IDS
 
     p.add_argument("--env", required=True, choices=sorted(ENV_IDS), help="environment id")

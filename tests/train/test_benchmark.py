@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from ctt_rl.envs.core import ENV_REVISIONS
+from ctt_rl.envs.config import ENV_REVISIONS
 from ctt_rl.train.benchmark import BenchmarkConfig, run_benchmark
 
 torch.set_num_threads(1)
@@ -91,7 +91,7 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
 
 
 def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Path) -> None:
-    from ctt_rl.pretrained import load_policy, shipped_policies
+    from ctt_rl.agents.shipped import load_policy, shipped_policies
     from ctt_rl.train.benchmark import ship_policies
 
     cfg = tiny(

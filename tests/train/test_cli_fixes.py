@@ -13,10 +13,10 @@ import pytest
 import torch
 from helpers import TINY_RL_ENV, tiny_rl_options
 
+from ctt_rl.agents.shipped import POLICIES_DIR
 from ctt_rl.data.dataset import DatasetError, read_manifest, write_manifest
 from ctt_rl.data.highway import TrafficConfig
 from ctt_rl.data.windows import WindowConfig
-from ctt_rl.pretrained import POLICIES_DIR
 from ctt_rl.train.cli import build_parser, main
 from ctt_rl.train.generate import GenerateConfig, import_commonroad
 from ctt_rl.train.render_env import policy_info
