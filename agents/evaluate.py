@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from ctt_rl.envs.core import DrivingCore, EnvConfig
+from ctt_rl.envs.config import EnvConfig
+from ctt_rl.envs.core import DrivingCore
 
 __all__ = ["EVAL_KEYS", "evaluate", "sb3_policy"]
 

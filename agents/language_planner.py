@@ -15,7 +15,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ctt_rl.envs.core import HOMOTOPY_OPTIONS, DrivingCore
+from ctt_rl.envs.config import HOMOTOPY_OPTIONS
+from ctt_rl.envs.core import DrivingCore
 from ctt_rl.language import ModeConstraints, parse_scene_mode
 from ctt_rl.modes import label_scene_modes
 

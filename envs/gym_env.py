@@ -24,7 +24,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ctt_rl.envs.core import META_ACTIONS, REWARD_TERMS, DrivingCore, EnvConfig
+from ctt_rl.envs.config import META_ACTIONS, REWARD_TERMS, EnvConfig
+from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.scenarios import Start
 

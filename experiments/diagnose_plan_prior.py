@@ -29,7 +29,8 @@ import torch
 
 from ctt_rl.agents.baselines import baseline
 from ctt_rl.agents.evaluate import evaluate
-from ctt_rl.envs.core import DrivingCore, EnvConfig
+from ctt_rl.envs.config import EnvConfig
+from ctt_rl.envs.core import DrivingCore
 
 __all__ = ["VARIANTS", "diagnose", "main"]
 

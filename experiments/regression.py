@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ctt_rl.envs.core import DrivingCore, EnvConfig
+from ctt_rl.envs.config import EnvConfig
+from ctt_rl.envs.core import DrivingCore
 from ctt_rl.pretrained import load_pretrained
 
 ENV_CASES: list[tuple[str, dict[str, Any], int, int]] = [

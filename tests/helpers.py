@@ -171,7 +171,7 @@ def straight_road_start(
     """
     import numpy as np
 
-    from ctt_rl.envs.core import NUM_HIST
+    from ctt_rl.envs.config import NUM_HIST
     from ctt_rl.envs.scenarios import Start
 
     nseg = int(length // segment)

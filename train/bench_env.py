@@ -57,7 +57,8 @@ HIGHWAY_ENV_IDS = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection
 def _core(
     scenario: str, traffic: str, b: int, action_type: str = "trajectory", **overrides: Any
 ) -> Any:
-    from ctt_rl.envs.core import DrivingCore, EnvConfig
+    from ctt_rl.envs.config import EnvConfig
+    from ctt_rl.envs.core import DrivingCore
     from ctt_rl.envs.gym_env import shared_model
 
     fields = {"num_agents": 16, "num_modes": 3, **overrides}
@@ -325,7 +326,7 @@ def soak(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl bench``."""
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    from ctt_rl.envs.core import SCENARIO_SPECS
+    from ctt_rl.envs.scenarios import SCENARIO_SPECS
 
     p.add_argument(
         "--seconds",

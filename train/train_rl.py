@@ -39,7 +39,7 @@ from ctt_rl.agents.evaluate import evaluate, sb3_policy
 from ctt_rl.agents.factory import ALGOS, algo_class, make_model
 from ctt_rl.argtypes import nonnegative_int, positive_int
 from ctt_rl.data.dataset import atomic_write_bytes
-from ctt_rl.envs.core import ACTION_TYPES, TRAFFIC_POLICIES, EnvConfig, revision_record
+from ctt_rl.envs.config import ACTION_TYPES, TRAFFIC_POLICIES, EnvConfig, revision_record
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
 from ctt_rl.jsonio import strict_json

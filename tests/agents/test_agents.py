@@ -9,7 +9,8 @@ import torch
 from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES, baseline
 from ctt_rl.agents.extractor import SceneEncoder
 from ctt_rl.agents.factory import make_model
-from ctt_rl.envs.core import DrivingCore, EnvConfig
+from ctt_rl.envs.config import EnvConfig
+from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.gym_env import observation_space, shared_model
 from ctt_rl.envs.sb3 import CTTVecEnv
 

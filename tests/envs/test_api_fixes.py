@@ -17,7 +17,7 @@ from helpers import straight_road_start
 
 import ctt_rl  # noqa: F401  (registers the ids)
 from ctt_rl.envs import parallel_env
-from ctt_rl.envs.core import InvalidActionError
+from ctt_rl.envs.config import InvalidActionError
 from ctt_rl.envs.gym_env import ModeActionSpace, ModeVectorActionSpace
 
 torch.set_num_threads(1)
@@ -235,7 +235,7 @@ def test_a_scenario_contradicting_the_id_is_an_error() -> None:
 
 
 def test_vector_reset_info_holds_the_metrics_and_step_info_keys_are_stable() -> None:
-    from ctt_rl.envs.core import REWARD_TERMS
+    from ctt_rl.envs.config import REWARD_TERMS
 
     env = _vec(scenario="Highway", action_type="meta", episode_sec=2.0)
     _, info = env.reset(seed=0)

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from ctt_rl.envs.core import DrivingCore, EnvConfig
+from ctt_rl.envs.config import EnvConfig
+from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.gym_env import shared_model
 
 
@@ -265,7 +266,7 @@ def test_idm_params_may_be_a_dict_like_the_other_parameter_groups() -> None:
 def test_a_rejected_step_changes_nothing(action_type: str, bad: np.ndarray, match: str) -> None:
     # every action check runs before the step touches the state or draws from the
     # generator (CTT traffic re-plans first): the retried step is the one never rejected
-    from ctt_rl.envs.core import InvalidActionError
+    from ctt_rl.envs.config import InvalidActionError
 
     cfg = EnvConfig(
         scenario="merge", action_type=action_type, traffic="ctt", num_agents=6, num_modes=2

@@ -16,7 +16,8 @@ from helpers import straight_road_start
 
 import ctt_rl  # noqa: F401  (registers the ids)
 from ctt_rl.envs import ENV_IDS, parallel_env
-from ctt_rl.envs.core import ACTION_TYPES, REWARD_TERMS, DrivingCore, EnvConfig, InvalidActionError
+from ctt_rl.envs.config import ACTION_TYPES, REWARD_TERMS, EnvConfig, InvalidActionError
+from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.gym_env import shared_model
 
 torch.set_num_threads(1)

@@ -32,11 +32,12 @@ def test_trims_on_glibc_unless_switched_off() -> None:
 CTT_STEP = """
 import numpy as np
 from ctt_rl.envs import core
+from ctt_rl.envs.config import EnvConfig
 
 calls = []
 core.trim_heap = lambda: calls.append(1)
 for traffic in ("idm", "ctt"):
-    cfg = core.EnvConfig(
+    cfg = EnvConfig(
         scenario="merge", traffic=traffic, action_type="trajectory", num_agents=6
     )
     c = core.DrivingCore(cfg)

@@ -8,7 +8,7 @@ import torch
 
 from ctt_rl.agents.baselines import baseline
 from ctt_rl.agents.evaluate import evaluate
-from ctt_rl.envs.core import EnvConfig
+from ctt_rl.envs.config import EnvConfig
 from experiments.diagnose_plan_prior import diagnose
 
 torch.set_num_threads(1)

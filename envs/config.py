@@ -1,0 +1,332 @@
+"""Settings of the driving environments: :class:`EnvConfig`, reward weights, revisions.
+
+The names every room of the environment shares: the action types, traffic policies and
+reward terms, the revision of every action type's episodes (:data:`ENV_REVISIONS`, kept
+by run records through :func:`revision_record`), and :class:`InvalidActionError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ctt_rl.envs.idm import GUARD_PARAMS, IDMParams
+from ctt_rl.envs.scenarios import SCENARIO_REVISIONS, SCENARIO_SPECS, ScenarioSpec
+from ctt_rl.modes import Homotopy
+
+__all__ = [
+    "ACTION_TYPES",
+    "ENV_REVISIONS",
+    "FOLLOW_GUARDS",
+    "HOMOTOPY_OPTIONS",
+    "META_ACTIONS",
+    "META_SPEED_STEP",
+    "NUM_HIST",
+    "REWARD_TERMS",
+    "TRAFFIC_POLICIES",
+    "EnvConfig",
+    "InvalidActionError",
+    "RewardWeights",
+    "revision_record",
+    "revision_tag",
+]
+
+ENV_REVISIONS: dict[str, int] = {"mode": 2, "trajectory": 1, "control": 2, "meta": 1}
+"""Revision of the transition, rewards and metrics per action type. Bump an action
+type's revision with every change that can alter its episodes; training runs record it
+and cached benchmark runs and evaluations are keyed by it. Revision 2 of ``mode``:
+decoded ego plans are pulled back onto the road (:attr:`EnvConfig.plan_on_road`).
+Revision 2 of ``control``: CTT-driven cars track their plan from the pose it was made at
+(:attr:`DrivingCore.plan_origin_xy`), as under the other action types; before, every
+``control`` step restarted the tracked path at the car's current pose, so between
+re-plans it ran back to plan points already passed and the plan's speed changes (a
+braking plan) were not followed."""
+
+
+def revision_record(scenario: str, action_type: str) -> dict[str, int]:
+    """Today's revisions of ``scenario`` × ``action_type``, as run and policy records keep them.
+
+    ``{"env_revision": ENV_REVISIONS[action_type], "scenario_revision":
+    SCENARIO_REVISIONS[scenario]}``: ``train-rl``'s ``run.json`` and the shipped-policy
+    index store these keys, and a record without one is at revision 1.
+    """
+    return {
+        "env_revision": ENV_REVISIONS[action_type],
+        "scenario_revision": SCENARIO_REVISIONS[scenario],
+    }
+
+
+def revision_tag(scenario: str, action_type: str) -> str:
+    """Name tag of the environment revision episodes of ``scenario`` × ``action_type`` run on.
+
+    ``rA`` with ``A`` the action type's :data:`ENV_REVISIONS` entry, followed by ``_sS``
+    where the scenario's starts are at a revision ``S > 1``
+    (:data:`~ctt_rl.envs.scenarios.SCENARIO_REVISIONS`), so names from before scenario
+    revisions existed stay valid for unchanged scenarios.
+    """
+    tag = f"r{ENV_REVISIONS[action_type]}"
+    rev = SCENARIO_REVISIONS[scenario]
+    return tag if rev == 1 else f"{tag}_s{rev}"
+
+
+ACTION_TYPES: tuple[str, ...] = ("mode", "trajectory", "control", "meta")
+FOLLOW_GUARDS: tuple[str, ...] = ("off", "traffic", "all")
+TRAFFIC_POLICIES: tuple[str, ...] = ("ctt", "idm", "replay")
+META_ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+"""highway-env's ``DiscreteMetaAction`` order."""
+HOMOTOPY_OPTIONS: tuple[Homotopy, ...] = (Homotopy.S, Homotopy.CW, Homotopy.CCW)
+REWARD_TERMS: tuple[str, ...] = (
+    "progress",
+    "speed",
+    "collision",
+    "off_road",
+    "comfort",
+    "lane_change",
+    "success",
+)
+
+
+class InvalidActionError(ValueError):
+    """An action outside the action space, or a mode action masked as infeasible."""
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the named reward terms (reward = sum of weight × term).
+
+    Terms (per decision, summed over its simulation steps; every term but the events
+    is scaled by time, so a second of driving earns the same under every action type,
+    and a ``control`` decision of one ``dt`` step earns ``dt / decision_sec`` of a
+    ``decision_sec`` one):
+        progress: route progress / (``ref_speed`` × ``decision_sec``), ≈ 1 per
+            ``decision_sec`` at the reference speed.
+        speed: ``clip(v / ref_speed, 0, 1)`` × ``dt / decision_sec`` per step (its mean
+            over a ``decision_sec`` period).
+        collision: 1 at the step the agent collides.
+        off_road: 1 at the step the agent leaves the road.
+        comfort: ``|jerk|`` / 10 m/s³ × ``dt / decision_sec`` per step.
+        lane_change: 1 per change to a LEFT / RIGHT neighbour lane.
+        success: 1 when the scenario's goal is reached.
+    """
+
+    progress: float = 1.0
+    speed: float = 0.2
+    collision: float = -10.0
+    off_road: float = -10.0
+    comfort: float = -0.1
+    lane_change: float = -0.05
+    success: float = 5.0
+
+    def as_dict(self) -> dict[str, float]:
+        """``{term: weight}`` in :data:`REWARD_TERMS` order."""
+        return {k: float(getattr(self, k)) for k in REWARD_TERMS}
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Settings of a driving environment (the keyword arguments of ``gym.make``).
+
+    Attributes:
+        scenario: ``highway``, ``merge``, ``roundabout``, ``intersection`` or ``ngsim``.
+        action_type: one of :data:`ACTION_TYPES`.
+        traffic: one of :data:`TRAFFIC_POLICIES`.
+        num_agents: agents simulated per scene (ego included, padded).
+        num_controlled: agents chosen by the policy (1 for Gymnasium).
+        dt: simulation step [s] (the CTT's frame step).
+        decision_sec: decision period of ``mode`` / ``trajectory`` / ``meta`` [s].
+        replan_sec: CTT re-plan period for the non-``mode`` action types [s].
+        num_modes: scene modes the CTT proposes per prediction (``K``).
+        lane_options: final-lane choices per controlled agent in ``mode``.
+        relevant_radius: the most relevant agent is the nearest within this [m].
+        mode_temperature: traffic scene modes are drawn with probability
+            ``softmax(log p / T)``; ``0`` takes the most likely one.
+        max_lanes: lane segments given to the CTT per scene.
+        sim_lanes: lane segments the simulator works with per scene: the ones nearest to
+            the agents now and where they will be in 1-2 s at their current velocity,
+            re-chosen every ``replan_sec`` (off-road, lane keeping and observations use
+            them; a 3 km highway has 240 segments, and projecting every car onto all of
+            them every step dominated the step time).
+        obs_agents: agents in the observation (nearest first).
+        obs_lanes: lanes in the observation (nearest first).
+        obs_lane_points: points per observed lane.
+        obs_range: position normaliser and agent cut-off of the observation [m].
+        consistency_tol: a mode decision counts as consistent when the decoded plan
+            has the chosen factors and the executed path stays within this of it [m].
+        mode_mask: which mode actions are feasible. ``"decoded"``: those with at least
+            one of their ``num_modes`` conditioned CTT decodes carrying the chosen
+            factors (every action is decoded at the decision, one batched prediction of
+            ``B × k × A`` scenes; the executed decode is drawn among those; with
+            ``k = 1`` it is then executed as is).
+            ``"prior"``: those whose final lane has marginal probability >= 1e-3 and,
+            for CW / CCW, that have a relevant agent (cheaper; the decoder may then
+            not realise the mode).
+        plan_on_road: in ``mode`` (and for ``plan_prior``), pull the controlled agents'
+            decoded waypoints that cut a curve or junction off the road back inside their
+            nearest lane (:func:`~ctt_rl.envs.lanes.onto_road`, to 0.5 m inside its edge)
+            before they are executed (docs/PERFORMANCE.md, "Measurements behind the
+            environment's defaults"). Traffic plans are left as decoded.
+        follow_guard: cap the acceleration of agents that track a plan by IDM's
+            interaction term behind their leader (:func:`~ctt_rl.envs.idm.guard_accel`,
+            ``guard_params``), so a plan that drives into the car ahead brakes instead.
+            ``"off"``; ``"traffic"``: CTT-driven traffic (the CTT re-plans once a second
+            and its plans do not slow in time behind a car that brakes hard); ``"all"``:
+            the controlled agents under ``mode`` / ``trajectory`` / ``meta`` actions too
+            (an automatic brake under the planner: collisions then measure the planner
+            and the guard together). IDM and replay traffic and ``control`` actions are
+            never guarded. Off by default.
+        guard_params: IDM parameters of the follow guard.
+        plan_prior: ``trajectory`` actions with ``ctt`` traffic only: the CTT re-plans at
+            the observation (the same state as at the start of the next decision) and
+            the observation gains ``plan_prior`` ``(2,)``, the agent's trajectory in the
+            CTT's most likely scene mode expressed as a ``trajectory`` action (what
+            ``ctt_plan`` plays and a policy can learn on top of, the trajectory-level
+            counterpart of ``mode_prior``). Needs ``replan_sec == decision_sec``. Off
+            by default: it moves the traffic's re-plan (and its random draw) from the
+            start of a decision to the observation before it, so with several scenes
+            per batch episodes can differ from ``plan_prior=False`` ones seed for seed.
+        crop_agents: run the CTT on the agent slots in use only: every CTT input is
+            cropped to the highest slot valid in its history window (the controlled
+            agents at least), and the plans of the slots above it stay as they were.
+            A batch is cropped to its fullest scene (speed-ups: docs/PERFORMANCE.md).
+            The CTT masks padded agents, so its outputs are the
+            same up to float rounding (shorter reductions over the agents), but
+            seeded episodes drift apart from those with ``False`` after a while: off
+            by default, so episodes stay those of today's revisions
+            (:data:`ENV_REVISIONS`).
+        infeasible: a masked mode action ``"raise"`` s :class:`InvalidActionError`, or is
+            ``"replace"`` d by the feasible mode with the highest prior (counted in the
+            ``replaced_actions`` metric; for generic tools that sample unmasked actions).
+        episode_sec: time limit [s] (``None``: the scenario's).
+        checkpoint: CTT checkpoint (``None``: the shipped one).
+        idm_params: IDM parameters of ``traffic="idm"`` (desired speed per agent: its
+            start speed, at least 5 m/s).
+        reward: reward weights.
+        validate: validate the simulator state every step (debugging; slower).
+    """
+
+    scenario: str = "highway"
+    action_type: str = "mode"
+    traffic: str = "ctt"
+    num_agents: int = 12
+    num_controlled: int = 1
+    dt: float = 0.2
+    decision_sec: float = 1.0
+    replan_sec: float = 1.0
+    num_modes: int = 3
+    lane_options: int = 3
+    relevant_radius: float = 40.0
+    mode_temperature: float = 1.0
+    max_lanes: int = 32
+    sim_lanes: int = 48
+    obs_agents: int = 8
+    obs_lanes: int = 6
+    obs_lane_points: int = 8
+    obs_range: float = 50.0
+    consistency_tol: float = 1.5
+    mode_mask: str = "decoded"
+    plan_on_road: bool = True
+    follow_guard: str = "off"
+    plan_prior: bool = False
+    crop_agents: bool = False
+    guard_params: IDMParams = GUARD_PARAMS
+    infeasible: str = "raise"
+    episode_sec: float | None = None
+    checkpoint: str | None = None
+    idm_params: IDMParams = field(default_factory=IDMParams)
+    reward: RewardWeights = field(default_factory=RewardWeights)
+    validate: bool = False
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIO_SPECS:
+            raise ValueError(
+                f"unknown scenario {self.scenario!r}; valid: {', '.join(SCENARIO_SPECS)}"
+            )
+        if self.action_type not in ACTION_TYPES:
+            raise ValueError(
+                f"unknown action_type {self.action_type!r}; valid: {', '.join(ACTION_TYPES)}"
+            )
+        if self.traffic not in TRAFFIC_POLICIES:
+            raise ValueError(
+                f"unknown traffic {self.traffic!r}; valid: {', '.join(TRAFFIC_POLICIES)}"
+            )
+        if not 1 <= self.num_controlled <= self.num_agents:
+            raise ValueError("need 1 <= num_controlled <= num_agents")
+        for name in ("dt", "decision_sec", "replan_sec", "obs_range", "consistency_tol"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"EnvConfig.{name} must be positive")
+        for name in (
+            "num_modes",
+            "lane_options",
+            "obs_agents",
+            "obs_lanes",
+            "max_lanes",
+            "sim_lanes",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"EnvConfig.{name} must be >= 1")
+        if self.episode_sec is not None and not self.episode_sec > 0:
+            raise ValueError(f"EnvConfig.episode_sec must be positive, got {self.episode_sec}")
+        if self.infeasible not in ("raise", "replace"):
+            raise ValueError(f"infeasible {self.infeasible!r}: choose 'raise' or 'replace'")
+        if self.follow_guard not in FOLLOW_GUARDS:
+            raise ValueError(
+                f"follow_guard {self.follow_guard!r}: choose one of {', '.join(FOLLOW_GUARDS)}"
+            )
+        if self.plan_prior:
+            if self.action_type != "trajectory" or self.traffic != "ctt":
+                raise ValueError(
+                    "plan_prior needs action_type='trajectory' and traffic='ctt', got "
+                    f"{self.action_type!r} and {self.traffic!r}"
+                )
+            if round(self.replan_sec / self.dt) != max(1, round(self.decision_sec / self.dt)):
+                raise ValueError(
+                    "plan_prior re-plans once per decision: it needs replan_sec == "
+                    f"decision_sec, got {self.replan_sec} and {self.decision_sec}"
+                )
+        if self.mode_mask not in ("decoded", "prior"):
+            raise ValueError(f"mode_mask {self.mode_mask!r}: choose 'decoded' or 'prior'")
+        if self.obs_lane_points < 2 or self.mode_temperature < 0:
+            raise ValueError("obs_lane_points >= 2 and mode_temperature >= 0")
+        if isinstance(self.reward, dict):
+            object.__setattr__(self, "reward", RewardWeights(**self.reward))
+        for name in ("idm_params", "guard_params"):
+            if isinstance(getattr(self, name), dict):
+                object.__setattr__(self, name, IDMParams(**getattr(self, name)))
+
+    @property
+    def spec(self) -> ScenarioSpec:
+        """The scenario's :class:`~ctt_rl.envs.scenarios.ScenarioSpec`."""
+        return SCENARIO_SPECS[self.scenario]
+
+    @property
+    def decision_steps(self) -> int:
+        """Simulation steps per decision (1 for ``control``)."""
+        if self.action_type == "control":
+            return 1
+        return max(1, round(self.decision_sec / self.dt))
+
+    @property
+    def replan_steps(self) -> int:
+        """Simulation steps between CTT re-plans."""
+        return max(1, round(self.replan_sec / self.dt))
+
+    @property
+    def max_steps(self) -> int:
+        """Simulation steps of the time limit."""
+        sec = self.spec.episode_sec if self.episode_sec is None else self.episode_sec
+        return max(1, round(sec / self.dt))
+
+    @property
+    def num_mode_actions(self) -> int:
+        """Size of the ``mode`` action space."""
+        return self.lane_options * len(HOMOTOPY_OPTIONS)
+
+    @property
+    def needs_model(self) -> bool:
+        """Whether the environment runs the CTT (``ctt`` traffic or ``mode`` actions)."""
+        return self.traffic == "ctt" or self.action_type == "mode"
+
+
+NUM_HIST = 6
+"""Frames of history the CTT sees (1 s at 0.2 s), the current one included."""
+META_SPEED_STEP = 5.0
+"""Target-speed step of the ``FASTER`` / ``SLOWER`` meta actions [m/s]."""
