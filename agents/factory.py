@@ -11,6 +11,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from ctt_rl.agents.extractor import SceneEncoder
+from ctt_rl.agents.prior import MaskablePriorPolicy, PlanPriorPolicy, PriorPolicy
+
 __all__ = ["ALGOS", "algo_class", "make_model"]
 
 ALGOS: dict[str, tuple[str, ...]] = {
@@ -70,8 +73,6 @@ def make_model(
             ``prior_logits`` outside PPO / MaskablePPO on ``mode`` and PPO on
             ``trajectory``.
     """
-    from ctt_rl.agents.extractor import SceneEncoder
-
     if action_type not in ALGOS.get(algo, ()):
         raise ValueError(
             f"{algo} cannot act in action_type={action_type!r}; it supports "
@@ -87,8 +88,6 @@ def make_model(
                 "prior_logits needs mode actions with PPO or MaskablePPO, or trajectory "
                 f"actions with PPO; got {algo} on action_type={action_type!r}"
             )
-        from ctt_rl.agents.prior import MaskablePriorPolicy, PlanPriorPolicy, PriorPolicy
-
         if action_type == "trajectory":
             policy = PlanPriorPolicy
         else:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 
 from ctt_rl.geometry import PolylineProjection, project_to_polyline, wrap_angle
-from ctt_rl.scene import Scene, SceneBatch
+from ctt_rl.scene import LaneRelation, Scene, SceneBatch
 
 __all__ = [
     "A2L",
@@ -240,8 +240,6 @@ def lane_continuation(lane_relation: torch.Tensor, steps: int | None = None) -> 
         ``(..., M, M)`` bool, ``[i, j]`` is true iff ``j`` is ``i`` or one of its
         continuations: an agent moving from ``i`` to ``j`` did not change lanes.
     """
-    from ctt_rl.scene import LaneRelation
-
     m = lane_relation.shape[-1]
     nxt = (lane_relation == LaneRelation.NEXT).to(torch.float32)
     reach = torch.eye(m, dtype=torch.float32, device=lane_relation.device).expand_as(nxt)
