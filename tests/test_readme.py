@@ -54,11 +54,25 @@ def test_readme_command_parses(line: str) -> None:
     assert args.command == argv[0]
 
 
-@pytest.mark.parametrize("index", range(len(blocks("python"))))
-def test_readme_python_block_runs(index: int) -> None:
-    code = blocks("python")[index]
+PYTHON_BLOCKS = [(path, i) for path in (README, *DOCS) for i in range(len(blocks("python", path)))]
+
+
+@pytest.mark.parametrize(
+    ("path", "index"), PYTHON_BLOCKS, ids=[f"{p.name}-{i}" for p, i in PYTHON_BLOCKS]
+)
+def test_python_block_runs(path: Path, index: int) -> None:
+    code = blocks("python", path)[index]
     namespace: dict = {"__name__": "readme"}
-    exec(compile(code, f"README.md python block {index}", "exec"), namespace)
+    exec(compile(code, f"{path.name} python block {index}", "exec"), namespace)
     env = namespace.get("env")
     if env is not None:
         env.close()
+
+
+@pytest.mark.parametrize("path", [README, *DOCS], ids=lambda p: p.name)
+def test_relative_links_resolve(path: Path) -> None:
+    links = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", path.read_text())
+    local = [x for x in links if "://" not in x]
+    assert local or path != README
+    missing = [x for x in local if not (path.parent / x).exists()]
+    assert not missing, f"{path.name} links to missing files: {missing}"
