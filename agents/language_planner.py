@@ -1,7 +1,7 @@
 """A planner that follows a plain-text instruction (the paper's LLM loop, no remote model).
 
 ``LanguagePlanner("Ego does not pass agent 1")`` parses the instruction with
-:func:`ctt_rl.language.parse_scene_mode` into factor constraints, asks the CTT for the
+:func:`ctt_rl.language_parser.parse_scene_mode` into factor constraints, asks the CTT for the
 ``K`` most likely scene modes that honour them (``condition=``), takes the most likely
 one, and returns the feasible ``mode`` action closest to it: the lane option equal to
 that mode's ego final lane and the homotopy slot equal to its ego-vs-relevant-car
@@ -17,7 +17,8 @@ import torch
 
 from ctt_rl.envs.config import HOMOTOPY_OPTIONS
 from ctt_rl.envs.core import DrivingCore
-from ctt_rl.language import ModeConstraints, parse_scene_mode
+from ctt_rl.language import ModeConstraints
+from ctt_rl.language_parser import parse_scene_mode
 from ctt_rl.modes import label_scene_modes
 
 __all__ = ["LanguagePlanner"]

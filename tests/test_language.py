@@ -7,8 +7,8 @@ from ctt_rl.language import (
     constraints_from_factors,
     describe_constraints,
     describe_scene_mode,
-    parse_scene_mode,
 )
+from ctt_rl.language_parser import parse_scene_mode
 from ctt_rl.modes import Homotopy
 from ctt_rl.scene import LaneRelation as R
 

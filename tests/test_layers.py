@@ -50,6 +50,7 @@ def layer(module: str) -> int:
         "geometry": "geometry",
         "modes": "modes",
         "language": "data",
+        "language_parser": "data",
         "data": "data",
         "model": "model",
         "metrics": "model",
