@@ -38,7 +38,11 @@ import torch
 from tqdm.auto import tqdm
 
 from ctt_rl.argtypes import nonnegative_int, positive_float, positive_int
+from ctt_rl.envs.config import EnvConfig
+from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.memory import heap_trimming
+from ctt_rl.envs.models import shared_model
+from ctt_rl.envs.scenarios import SCENARIO_SPECS
 
 __all__ = [
     "CROP_SETTINGS",
@@ -57,10 +61,6 @@ HIGHWAY_ENV_IDS = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection
 def _core(
     scenario: str, traffic: str, b: int, action_type: str = "trajectory", **overrides: Any
 ) -> Any:
-    from ctt_rl.envs.config import EnvConfig
-    from ctt_rl.envs.core import DrivingCore
-    from ctt_rl.envs.gym_env import shared_model
-
     fields = {"num_agents": 16, "num_modes": 3, **overrides}
     cfg = EnvConfig(scenario=scenario, action_type=action_type, traffic=traffic, **fields)
     model = shared_model(None) if traffic == "ctt" or action_type == "mode" else None
@@ -326,7 +326,6 @@ def soak(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl bench``."""
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    from ctt_rl.envs.scenarios import SCENARIO_SPECS
 
     p.add_argument(
         "--seconds",

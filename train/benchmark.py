@@ -44,7 +44,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import dataclasses
 import fcntl
+import hashlib
 import io
 import json
 import os
@@ -52,6 +54,7 @@ import sys
 import tempfile
 import time
 import warnings
+import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -59,14 +62,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES
 from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
+from ctt_rl.agents.factory import algo_class
 from ctt_rl.agents.prior import PRIOR_ENV
+from ctt_rl.agents.shipped import POLICIES_DIR, load_policy, shipped_policies
 from ctt_rl.argtypes import positive_int
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.config import TRAFFIC_POLICIES, EnvConfig, revision_record, revision_tag
 from ctt_rl.jsonio import strict_json
+from ctt_rl.train.render_env import render_episode
+from ctt_rl.train.train_rl import MODEL, ppo_kwargs, train_rl
 
 __all__ = ["PLANNERS", "PRIOR_PLANNERS", "BenchmarkConfig", "run_benchmark", "main"]
 
@@ -234,8 +242,6 @@ def parse_env_fields(items: Sequence[str]) -> dict[str, Any]:
     Raises:
         ValueError: a malformed item or a key that is not an ``EnvConfig`` field.
     """
-    import dataclasses
-
     names = {f.name for f in dataclasses.fields(EnvConfig)}
     fixed = {"scenario", "action_type", "traffic"}
     out: dict[str, Any] = {}
@@ -266,15 +272,6 @@ def _reach(curve: list[dict], level: float) -> float | None:
         if row["success_rate"] >= level:
             return float(row["decisions"])
     return None
-
-
-def ppo_kwargs(algo: str, n_steps: int | None, num_envs: int) -> dict[str, Any]:
-    """Rollout settings for a PPO-family ``algo`` (empty for the others or ``None``)."""
-    if n_steps is None or "PPO" not in algo:
-        return {}
-    if n_steps < 1:
-        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
-    return {"n_steps": n_steps, "batch_size": min(64, n_steps * num_envs)}
 
 
 def _check_training(run: Path, info: dict[str, Any], cfg: BenchmarkConfig, algo: str) -> None:
@@ -327,8 +324,6 @@ def _held_out(
 def _rl_run(
     cfg: BenchmarkConfig, scenario: str, planner: str, seed: int, progress: bool = False
 ) -> dict[str, Any]:
-    from ctt_rl.train.train_rl import MODEL, train_rl
-
     _, action_type, algo = PLANNERS[planner]
     run = Path(cfg.out) / "runs" / scenario / planner / f"seed{seed}"
     meta = run / "run.json"
@@ -380,8 +375,6 @@ def _rl_run(
     curve = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines() if x]
 
     def final_eval() -> dict:
-        from ctt_rl.agents.factory import algo_class
-
         model = algo_class(algo).load(str(run / MODEL), device="cpu")
         label = f"{scenario} {planner} seed {seed}"
         return _held_out(cfg, scenario, planner, action_type, sb3_policy(model), progress, label)
@@ -400,10 +393,6 @@ def _shipped_run(
     cfg: BenchmarkConfig, scenario: str, planner: str, meta: dict[str, Any], progress: bool = False
 ) -> dict[str, Any]:
     """Evaluate a shipped policy (cached under the hash of its file)."""
-    import hashlib
-
-    from ctt_rl.agents.shipped import load_policy
-
     digest = hashlib.sha256(Path(meta["file"]).read_bytes()).hexdigest()[:12]
     path = Path(cfg.out) / "runs" / scenario / planner / f"shipped_{digest}"
 
@@ -566,8 +555,6 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
         _check_settings(cfg)
     shipped: dict[str, dict[str, Any]] = {}
     if cfg.use_shipped:
-        from ctt_rl.agents.shipped import shipped_policies
-
         shipped = shipped_policies(cfg.policies_dir)
     # (scenario, planner) -> its runs, each (lock key, build function)
     units: dict[tuple[str, str], list[tuple[str, Any]]] = {}
@@ -704,8 +691,6 @@ def _curves(cfg: BenchmarkConfig) -> list[str]:
 
 
 def _gifs(cfg: BenchmarkConfig, models: dict[tuple[str, str], str]) -> list[str]:
-    from ctt_rl.train.render_env import render_episode
-
     paths = []
     gif_dir = Path(cfg.out) / "gifs"
     for scenario in cfg.scenarios:
@@ -743,11 +728,6 @@ def _slim_copy(src: Path, dst: Path) -> None:
     part in acting; an empty optimizer state still loads (and resumes: Adam restarts its
     moments), so SB3's ``load`` reads the slim file unchanged.
     """
-    import io
-    import zipfile
-
-    import torch
-
     fd, name = tempfile.mkstemp(dir=dst.parent, suffix=".tmp")
     os.close(fd)
     tmp = Path(name)
@@ -784,8 +764,6 @@ def ship_policies(
     Raises:
         FileNotFoundError: a run that has not finished its budget and final evaluation.
     """
-    from ctt_rl.agents.shipped import POLICIES_DIR
-
     dest = Path(dest) if dest is not None else POLICIES_DIR
     dest.mkdir(parents=True, exist_ok=True)
     with open(dest / ".ship.lock", "w") as lock:  # processes finishing together ship in turn

@@ -30,8 +30,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from ctt_rl.agents.baselines import BASELINES, ctt_greedy
+from ctt_rl.agents.evaluate import evaluate, sb3_policy
+from ctt_rl.agents.language_planner import LanguagePlanner
+from ctt_rl.agents.shipped import load_policy, shipped_policies
 from ctt_rl.argtypes import positive_int
+from ctt_rl.envs.config import EnvConfig
+from ctt_rl.envs.core import DrivingCore
+from ctt_rl.envs.models import shared_model
+from ctt_rl.language import describe_scene_mode
+from ctt_rl.train.render_env import render_episode
 
 __all__ = ["add_arguments", "episode_rng", "gif_starts_episode_0", "run_demo", "run_from_args"]
 
@@ -52,13 +62,6 @@ def gif_starts_episode_0(seed: int) -> bool:
 
 def _first_decision(seed: int, planner: Any) -> str:
     """The ego's scene mode chosen by ``planner`` at episode 0's first decision, as text."""
-    import torch
-
-    from ctt_rl.envs.config import EnvConfig
-    from ctt_rl.envs.core import DrivingCore
-    from ctt_rl.envs.gym_env import shared_model
-    from ctt_rl.language import describe_scene_mode
-
     core = DrivingCore(EnvConfig(scenario="merge", action_type="mode"), 1, model=shared_model(None))
     core.reset([episode_rng(seed, 0)])
     a = planner(core, np.random.default_rng(0))
@@ -80,8 +83,6 @@ def _first_decision(seed: int, planner: Any) -> str:
 
 
 def _describe_first_mode(seed: int) -> str:
-    from ctt_rl.agents.baselines import ctt_greedy
-
     return _first_decision(seed, ctt_greedy)
 
 
@@ -89,8 +90,6 @@ INSTRUCTION = "Ego does not pass agent 1"
 
 
 def _follow_instruction(seed: int) -> tuple[str, str]:
-    from ctt_rl.agents.language_planner import LanguagePlanner
-
     return INSTRUCTION, _first_decision(seed, LanguagePlanner(INSTRUCTION))
 
 
@@ -102,12 +101,6 @@ def run_demo(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from ctt_rl.agents.baselines import BASELINES
-    from ctt_rl.agents.evaluate import evaluate, sb3_policy
-    from ctt_rl.agents.shipped import load_policy, shipped_policies
-    from ctt_rl.envs.config import EnvConfig
-    from ctt_rl.train.render_env import render_episode
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -27,10 +27,12 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
+from ctt_rl import pretrained
 from ctt_rl.argtypes import nonnegative_int, positive_int
 from ctt_rl.data.dataset import DatasetError, SceneDataset
 from ctt_rl.jsonio import jsonable, strict_json
 from ctt_rl.metrics import METRIC_KEYS, MetricAccumulator, constant_velocity
+from ctt_rl.model.checkpoint import CheckpointError
 from ctt_rl.model.ctt import CTT, RANKINGS
 from ctt_rl.model.types import Prediction
 from ctt_rl.scene import SceneBatch
@@ -180,8 +182,6 @@ def evaluate(
 
 
 def _load(ckpt: str | os.PathLike | CTT | None) -> tuple[CTT, str]:
-    from ctt_rl import pretrained
-
     if isinstance(ckpt, CTT):
         return ckpt, "<model>"
     if ckpt is None:
@@ -245,8 +245,6 @@ def eval_report(
         CheckpointError: a bad checkpoint, or a baseline that is not a no-mode model.
         DatasetError: a bad dataset, or no windows to evaluate.
     """
-    from ctt_rl.model.checkpoint import CheckpointError
-
     model, name = _load(ckpt)
     baseline, base_name = (None, None) if baseline_ckpt is None else _load(baseline_ckpt)
     if baseline is not None and baseline.cfg.mode_supervision:

@@ -21,8 +21,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 
+from ctt_rl.data.commonroad import load_commonroad
 from ctt_rl.data.dataset import DatasetError, read_manifest, read_shard, write_manifest, write_shard
 from ctt_rl.data.highway import SCENARIOS, TrafficConfig, check_scenario, simulate_episode
 from ctt_rl.data.windows import WindowConfig, cut_windows
@@ -87,8 +89,6 @@ def _pad(batch: SceneBatch, window: WindowConfig) -> SceneBatch:
 
 def _init_worker() -> None:
     """One intra-op thread per worker process: the pool already fills the cores."""
-    import torch
-
     torch.set_num_threads(1)
 
 
@@ -303,8 +303,6 @@ def import_commonroad(
         DatasetError: if a file yields no window at all, or ``out`` holds a dataset
             imported from other files or with other settings.
     """
-    from ctt_rl.data.commonroad import load_commonroad
-
     window = window or WindowConfig(min_fut_sec=0.4)
     out = Path(out)
     files = [str(f) for f in files]

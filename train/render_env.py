@@ -25,8 +25,14 @@ from typing import Any
 
 import numpy as np
 
+from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES
+from ctt_rl.agents.shipped import shipped_policies
 from ctt_rl.argtypes import positive_int
+from ctt_rl.envs.config import ACTION_TYPES, TRAFFIC_POLICIES
+from ctt_rl.envs.registration import ENV_IDS
+from ctt_rl.envs.render import write_gif
 from ctt_rl.jsonio import strict_json
+from ctt_rl.train.train_rl import MODEL, checkpoint_info
 
 __all__ = ["make_policy", "policy_info", "render_episode", "main"]
 
@@ -41,9 +47,6 @@ def policy_info(policy: str | os.PathLike) -> dict[str, Any]:
     from the ``run.json`` beside a ``ctt-rl train-rl`` checkpoint, and for what those
     leave open from the zip itself (:func:`~ctt_rl.train.train_rl.checkpoint_info`).
     """
-    from ctt_rl.agents.shipped import shipped_policies
-    from ctt_rl.train.train_rl import MODEL, checkpoint_info
-
     path = Path(policy).resolve()
     info: dict[str, Any] = {}
     try:
@@ -123,7 +126,6 @@ def make_policy(env: Any, policy: str, algo: str | None = None, seed: int = 0) -
             return np.zeros(2, dtype=np.float32)
 
         return act
-    from ctt_rl.agents.baselines import BASELINES
 
     if policy in BASELINES:
         fn, needs = BASELINES[policy]
@@ -202,10 +204,6 @@ def render_episode(
     """
     import gymnasium as gym
 
-    import ctt_rl  # noqa: F401  (registers the ids)
-    from ctt_rl.agents.baselines import BASELINE_ENV
-    from ctt_rl.envs.render import write_gif
-
     if Path(out).suffix.lower() != ".gif" or Path(out).is_dir():
         raise ValueError(f"--out {out}: give a .gif file path")  # before the episode plays
     if max_decisions is not None and max_decisions < 1:
@@ -245,10 +243,6 @@ def render_episode(
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl render``."""
-    from ctt_rl.agents.baselines import BASELINES
-    from ctt_rl.envs.config import ACTION_TYPES, TRAFFIC_POLICIES
-    from ctt_rl.envs.registration import ENV_IDS
-
     p.add_argument("--env", required=True, choices=sorted(ENV_IDS), help="environment id")
     p.add_argument(
         "--policy",

@@ -856,7 +856,6 @@ def _steps_from_args(args: argparse.Namespace) -> int:
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Train as parsed options say; print one JSON summary line (rank 0)."""
-
     cfg = config_from_args(args)
     res = train(cfg, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after)
     if int(os.environ.get("RANK", "0")) == 0:

@@ -37,6 +37,7 @@ from tqdm.auto import tqdm
 
 from ctt_rl.agents.evaluate import evaluate, sb3_policy
 from ctt_rl.agents.factory import ALGOS, algo_class, make_model
+from ctt_rl.agents.prior import PRIOR_ENV, is_prior_policy
 from ctt_rl.argtypes import nonnegative_int, positive_int
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.config import ACTION_TYPES, TRAFFIC_POLICIES, EnvConfig, revision_record
@@ -44,7 +45,7 @@ from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
 from ctt_rl.jsonio import strict_json
 
-__all__ = ["SETTINGS", "checkpoint_info", "main", "train_rl"]
+__all__ = ["SETTINGS", "checkpoint_info", "main", "ppo_kwargs", "train_rl"]
 
 MODEL = "model.zip"
 BUFFER = "replay_buffer.pkl"
@@ -412,8 +413,6 @@ def train_rl(
         # an unmasked policy draws masked modes: the env plays a feasible one instead
         kw.setdefault("infeasible", "replace")
     if prior_logits:
-        from ctt_rl.agents.prior import PRIOR_ENV
-
         for key, value in PRIOR_ENV.get(action_type, {}).items():
             if kw.setdefault(key, value) != value:
                 raise ValueError(f"prior_logits on {action_type} actions needs {key}={value}")
@@ -442,7 +441,6 @@ def train_rl(
             torch.set_rng_state(state["torch"])
             np.random.set_state(state["numpy"])
             random.setstate(state["random"])
-        from ctt_rl.agents.prior import is_prior_policy
 
         if is_prior_policy(model.policy) != prior_logits:
             raise ValueError(
@@ -510,6 +508,15 @@ def train_rl(
     return {**meta, "eval": last}
 
 
+def ppo_kwargs(algo: str, n_steps: int | None, num_envs: int) -> dict[str, Any]:
+    """Rollout settings for a PPO-family ``algo`` (empty for the others or ``None``)."""
+    if n_steps is None or "PPO" not in algo:
+        return {}
+    if n_steps < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    return {"n_steps": n_steps, "batch_size": min(64, n_steps * num_envs)}
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``ctt-rl train-rl``."""
     p.add_argument("--env", required=True, choices=sorted(ENV_IDS), help="environment id")
@@ -563,8 +570,6 @@ def run_from_args(args: argparse.Namespace) -> int:
     """Train as parsed and print one JSON summary."""
     if args.threads:
         torch.set_num_threads(args.threads)
-    from ctt_rl.train.benchmark import ppo_kwargs
-
     algo_kwargs = ppo_kwargs(args.algo, args.n_steps, args.num_envs)
     res = train_rl(
         args.env,
@@ -583,7 +588,6 @@ def run_from_args(args: argparse.Namespace) -> int:
         algo_kwargs=algo_kwargs,
         prior_logits=args.prior_logits,
     )
-
     print(strict_json(res))  # NaN / inf: null
     return 0
 
