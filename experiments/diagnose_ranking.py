@@ -27,7 +27,7 @@ from collections.abc import Callable, Sequence
 import torch
 
 from ctt_rl.argtypes import positive_int
-from ctt_rl.model.ctt import CTT
+from ctt_rl.model.ctt import CTT, build_model
 from ctt_rl.model.types import Prediction
 from ctt_rl.modes import relabel
 from ctt_rl.scene import SceneBatch
@@ -69,7 +69,7 @@ def predictor(model: CTT, variant: str, k: int) -> Callable[[SceneBatch], Predic
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; valid: {', '.join(VARIANTS)}")
     if variant == "refine5_scorer":
-        m = CTT(
+        m = build_model(
             dataclasses.replace(model.cfg, refine_rounds=5),
             model.lane_points,
             model.num_hist,

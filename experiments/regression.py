@@ -189,7 +189,7 @@ def run_model(model: Any) -> dict[str, Any]:
     from helpers import make_scene, track
 
     from ctt_rl.model.config import CTTConfig
-    from ctt_rl.model.ctt import CTT
+    from ctt_rl.model.ctt import build_model
     from ctt_rl.scene import collate
 
     rec: dict[str, Any] = {}
@@ -243,7 +243,7 @@ def run_model(model: Any) -> dict[str, Any]:
         ),
     ):
         torch.manual_seed(1)
-        m = CTT(cfg, b2.lane_xysc.shape[-2], b2.num_hist, b2.num_fut, b2.dt)
+        m = build_model(cfg, b2.lane_xysc.shape[-2], b2.num_hist, b2.num_fut, b2.dt)
         m.train()
         torch.manual_seed(2)
         total, terms = m.loss(b2)

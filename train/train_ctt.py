@@ -78,7 +78,7 @@ from ctt_rl.model.checkpoint import (
     restore_rng_state,
 )
 from ctt_rl.model.config import CTTConfig
-from ctt_rl.model.ctt import CTT
+from ctt_rl.model.ctt import CTT, build_model
 from ctt_rl.scene import SceneBatch, collate
 
 __all__ = [
@@ -534,7 +534,7 @@ def _train(
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
-    model = CTT(
+    model = build_model(
         cfg.model,
         lane_points=data.lane_xysc.shape[-2],
         num_hist=data.num_hist,

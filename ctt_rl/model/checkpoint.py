@@ -35,8 +35,9 @@ from torch import nn
 
 import ctt_rl
 from ctt_rl.data.dataset import atomic_write_bytes
+from ctt_rl.model.base import SceneModel
 from ctt_rl.model.config import CTTConfig
-from ctt_rl.model.ctt import CTT
+from ctt_rl.model.ctt import build_model
 
 __all__ = [
     "FORMAT",
@@ -63,11 +64,11 @@ class CheckpointError(ValueError):
     """A checkpoint is missing, corrupt, or does not match the network it is loaded into."""
 
 
-def _unwrap(model: nn.Module) -> CTT:
-    """The :class:`CTT` inside a (DistributedDataParallel / loss) wrapper."""
-    while not isinstance(model, CTT) and hasattr(model, "module"):
+def _unwrap(model: nn.Module) -> SceneModel:
+    """The CTT (or no-mode baseline) inside a (DistributedDataParallel / loss) wrapper."""
+    while not isinstance(model, SceneModel) and hasattr(model, "module"):
         model = model.module
-    if not isinstance(model, CTT):
+    if not isinstance(model, SceneModel):
         raise TypeError(f"expected a CTT model, got {type(model).__name__}")
     return model
 
@@ -181,7 +182,7 @@ def save_checkpoint(
 
     Args:
         path: the file.
-        model: a :class:`CTT` (or a wrapper of one, e.g. DistributedDataParallel).
+        model: a CTT or no-mode baseline (or a wrapper of one, e.g. DistributedDataParallel).
         optimizer: its state is stored when given.
         scheduler: an LR scheduler; its state is stored when given.
         step: optimisation steps done.
@@ -268,7 +269,7 @@ def check_compatible(model: nn.Module, payload: dict, path: str | os.PathLike = 
         )
 
 
-def load_weights(model: CTT, payload: dict, path: str | os.PathLike) -> None:
+def load_weights(model: SceneModel, payload: dict, path: str | os.PathLike) -> None:
     """``model.load_state_dict(payload["model"])``, strictly.
 
     Raises:
@@ -321,7 +322,7 @@ def load_into(model: nn.Module, path: str | os.PathLike, map_location: Any = "cp
     return payload
 
 
-def load_model(path: str | os.PathLike, map_location: Any = "cpu") -> CTT:
+def load_model(path: str | os.PathLike, map_location: Any = "cpu") -> SceneModel:
     """Build the network a checkpoint describes and load its weights (in eval mode).
 
     Raises:
@@ -331,7 +332,9 @@ def load_model(path: str | os.PathLike, map_location: Any = "cpu") -> CTT:
     try:
         cfg = CTTConfig.from_dict(payload["config"])
         s = payload["settings"]
-        model = CTT(cfg, int(s["lane_points"]), int(s["num_hist"]), int(s["num_fut"]), s["dt"])
+        model = build_model(
+            cfg, int(s["lane_points"]), int(s["num_hist"]), int(s["num_fut"]), s["dt"]
+        )
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: checkpoint config cannot build a CTT ({e})") from e
     load_weights(model, payload, path)

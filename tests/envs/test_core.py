@@ -208,12 +208,12 @@ def test_no_mode_baseline_drives_the_traffic(plan_prior: bool) -> None:
     # a checkpoint trained without mode supervision has no factors to propose: the
     # traffic decodes its K latent codes and draws among them
     from ctt_rl.model.config import CTTConfig
-    from ctt_rl.model.ctt import CTT
+    from ctt_rl.model.ctt import build_model
 
     ref = shared_model(None)
     torch.manual_seed(0)
     cfg = CTTConfig(d_model=16, d_edge=8, heads=2, enc_blocks=1, mode_supervision=False)
-    baseline = CTT(cfg, ref.lane_points, ref.num_hist, ref.num_fut, ref.dt).eval()
+    baseline = build_model(cfg, ref.lane_points, ref.num_hist, ref.num_fut, ref.dt).eval()
     env_cfg = EnvConfig(
         scenario="merge",
         action_type="trajectory",

@@ -17,7 +17,7 @@ import ctt_rl.pretrained
 from ctt_rl.data.dataset import SceneDataset
 from ctt_rl.metrics import METRIC_KEYS
 from ctt_rl.model.checkpoint import load_model
-from ctt_rl.model.ctt import CTT
+from ctt_rl.model.ctt import build_model
 from ctt_rl.pretrained import load_pretrained
 from ctt_rl.train.cli import main
 from ctt_rl.train.eval_ctt import eval_report, evaluate, predict_latency
@@ -144,13 +144,13 @@ def test_evaluate_covers_every_window(data, ckpts) -> None:
 def test_evaluate_pads_shorter_windows(data) -> None:
     """A model predicting further than the data (e.g. short recordings) scores what exists."""
     torch.manual_seed(0)
-    model = CTT(TINY, lane_points=20, num_hist=6, num_fut=25, dt=0.2)
+    model = build_model(TINY, lane_points=20, num_hist=6, num_fut=25, dt=0.2)
     res = evaluate(model, [data], num_modes=2, progress=False)
     assert res["scenes"] == 6.0 and math.isfinite(res["ml_ade"])
 
 
 def test_evaluate_names_an_incompatible_dataset(data) -> None:
-    model = CTT(TINY, lane_points=20, num_hist=6, num_fut=10, dt=0.2)
+    model = build_model(TINY, lane_points=20, num_hist=6, num_fut=10, dt=0.2)
     with pytest.raises(ValueError, match="merge") as e:
         evaluate(model, [data], progress=False)
     assert "future" in str(e.value)
