@@ -9,7 +9,8 @@ import pytest
 from helpers import tiny_ctt_config, tiny_merge_dataset
 
 from ctt_rl.model.config import CTTConfig
-from ctt_rl.train.train_ctt import TrainConfig, train
+from ctt_rl.train.train_ctt import train
+from ctt_rl.train.train_ctt_config import TrainConfig
 
 TINY = tiny_ctt_config()
 

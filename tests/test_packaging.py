@@ -58,7 +58,7 @@ def test_every_shipped_policy_loads_and_acts_in_its_environment():
     import numpy as np
 
     import ctt_rl
-    from ctt_rl.train.benchmark import SCENARIO_IDS, SHIP
+    from ctt_rl.train.benchmark_config import SCENARIO_IDS, SHIP
 
     shipped = ctt_rl.shipped_policies()
     assert set(shipped) == {f"{s}/{p}" for s in SCENARIO_IDS for p in SHIP}

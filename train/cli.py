@@ -228,7 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(fn=_delegate("demo"))
 
     from ctt_rl.train.eval_ctt import add_eval_arguments
-    from ctt_rl.train.train_ctt import add_train_arguments
+    from ctt_rl.train.train_ctt_config import add_train_arguments
 
     t = sub.add_parser("train-ctt", help="train the CTT (resumable; torchrun for processes)")
     add_train_arguments(t)
@@ -253,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_rl_arguments(rl)
     rl.set_defaults(fn=_delegate("train_rl"))
 
-    from ctt_rl.train.benchmark import add_arguments as add_benchmark_arguments
+    from ctt_rl.train.benchmark_options import add_arguments as add_benchmark_arguments
 
     bm = sub.add_parser("benchmark", help="mode- vs trajectory-level planners (cached runs)")
     add_benchmark_arguments(bm)

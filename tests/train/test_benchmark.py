@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from ctt_rl.envs.config import ENV_REVISIONS
-from ctt_rl.train.benchmark import BenchmarkConfig, run_benchmark
+from ctt_rl.train.benchmark import run_benchmark
+from ctt_rl.train.benchmark_config import BenchmarkConfig
 
 torch.set_num_threads(1)
 
@@ -92,7 +93,7 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
 
 def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Path) -> None:
     from ctt_rl.agents.shipped import load_policy, shipped_policies
-    from ctt_rl.train.benchmark import ship_policies
+    from ctt_rl.train.benchmark_outputs import ship_policies
 
     cfg = tiny(
         tmp_path / "bm", scenarios=("merge",), planners=("trajectory_ppo",), n_steps=8, gifs=False
@@ -170,7 +171,7 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
 def test_quick_flag_evaluates_shipped_policies_at_reduced_sizes() -> None:
     import argparse
 
-    from ctt_rl.train.benchmark import QUICK, add_arguments, config_from_args
+    from ctt_rl.train.benchmark_options import QUICK, add_arguments, config_from_args
 
     p = argparse.ArgumentParser()
     add_arguments(p)
@@ -191,7 +192,7 @@ def test_quick_flag_evaluates_shipped_policies_at_reduced_sizes() -> None:
 def test_env_fields_from_the_command_line_and_one_setting_per_out_dir(tmp_path: Path) -> None:
     import argparse
 
-    from ctt_rl.train.benchmark import add_arguments, config_from_args, parse_env_fields
+    from ctt_rl.train.benchmark_options import add_arguments, config_from_args, parse_env_fields
 
     p = argparse.ArgumentParser()
     add_arguments(p)
@@ -294,24 +295,25 @@ def test_settings_from_before_num_envs_was_recorded_take_the_invocations(tmp_pat
 
 
 def test_processes_on_one_out_dir_share_the_runs_and_wait_for_each_other(tmp_path: Path) -> None:
-    from ctt_rl.train.benchmark import _eval_file, _rule_run, _run_lock
+    from ctt_rl.train.benchmark import _rule_run
+    from ctt_rl.train.benchmark_config import eval_file, run_lock
 
     cfg = tiny(tmp_path / "bm", scenarios=("highway",), planners=("idm", "constant_speed"))
     cfg = dataclasses.replace(cfg, gifs=False)
     out = Path(cfg.out) / "runs/highway"
     got: list[dict] = []
     # "another process" holds constant_speed's run: the benchmark does idm first, then waits
-    with _run_lock(cfg, "highway_constant_speed", wait=False):
+    with run_lock(cfg, "highway_constant_speed", wait=False):
         worker = threading.Thread(target=lambda: got.append(run_benchmark(cfg, progress=False)))
         worker.start()
         mine = _rule_run(cfg, "highway", "constant_speed")
-        idm_eval = out / "idm" / _eval_file(cfg, "highway", "control")
+        idm_eval = out / "idm" / eval_file(cfg, "highway", "control")
         for _ in range(600):
             if idm_eval.is_file():
                 break
             time.sleep(0.5)
         assert idm_eval.is_file() and worker.is_alive()  # the free run done, waiting on ours
-    cached = out / "constant_speed" / _eval_file(cfg, "highway", "trajectory")
+    cached = out / "constant_speed" / eval_file(cfg, "highway", "trajectory")
     stamp = cached.stat().st_mtime
     worker.join(timeout=600)
     assert got, "the benchmark thread failed (its traceback is above)"
@@ -340,7 +342,8 @@ def test_unknown_planner_scenario_or_traffic_is_a_usage_error_naming_the_valid_o
 def test_json_flag_prints_only_the_rows_on_stdout_and_progress_on_stderr(
     tmp_path: Path, capsys
 ) -> None:
-    from ctt_rl.train.benchmark import ROW_KEYS, main
+    from ctt_rl.train.benchmark import main
+    from ctt_rl.train.benchmark_config import ROW_KEYS
 
     argv = ["--out", str(tmp_path / "bm"), "--scenarios", "highway"]
     argv += ["--planners", "idm", "meta_dqn", "--seeds", "1", "--budget", "16"]
@@ -364,7 +367,7 @@ def test_a_run_locked_by_another_process_is_busy_until_that_process_ends(tmp_pat
     import subprocess
     import sys
 
-    from ctt_rl.train.benchmark import _Busy, _run_lock
+    from ctt_rl.train.benchmark_config import RunBusy, run_lock
 
     cfg = tiny(tmp_path / "bm", scenarios=("highway",), planners=("idm",))
     path = Path(cfg.out) / "locks" / "highway_idm.lock"
@@ -377,11 +380,11 @@ def test_a_run_locked_by_another_process_is_busy_until_that_process_ends(tmp_pat
     )  # fmt: skip
     try:
         assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
-        with pytest.raises(_Busy):
-            with _run_lock(cfg, "highway_idm", wait=False):
+        with pytest.raises(RunBusy):
+            with run_lock(cfg, "highway_idm", wait=False):
                 pass
     finally:
         holder.kill()
         holder.wait()
-    with _run_lock(cfg, "highway_idm", wait=False):  # a killed holder leaves no stale lock
+    with run_lock(cfg, "highway_idm", wait=False):  # a killed holder leaves no stale lock
         pass

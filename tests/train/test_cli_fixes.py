@@ -20,7 +20,7 @@ from ctt_rl.data.windows import WindowConfig
 from ctt_rl.train.cli import build_parser, main
 from ctt_rl.train.generate import GenerateConfig, import_commonroad
 from ctt_rl.train.render_env import policy_info
-from ctt_rl.train.train_ctt import config_from_args
+from ctt_rl.train.train_ctt_config import config_from_args
 from ctt_rl.train.train_rl import PROGRESS, checkpoint_info, train_rl
 
 torch.set_num_threads(1)
