@@ -67,7 +67,7 @@ from ctt_rl.model.checkpoint import (
     load_weights,
     restore_rng_state,
 )
-from ctt_rl.model.ctt import CTT
+from ctt_rl.model.ctt import CTT, build_model
 from ctt_rl.scene import SceneBatch, collate
 from ctt_rl.train.train_ctt_config import (
     LAST,
@@ -299,7 +299,7 @@ def _train(
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
-    model = CTT(
+    model = build_model(
         cfg.model,
         lane_points=data.lane_xysc.shape[-2],
         num_hist=data.num_hist,

@@ -20,7 +20,7 @@ from helpers import tiny_ctt_config, tiny_merge_dataset
 from ctt_rl.data.dataset import write_manifest
 from ctt_rl.jsonio import strict_json
 from ctt_rl.model.checkpoint import load_checkpoint, save_checkpoint
-from ctt_rl.model.ctt import CTT
+from ctt_rl.model.ctt import build_model
 from ctt_rl.pretrained import load_pretrained
 from ctt_rl.train.cli import build_parser, main
 from ctt_rl.train.train_ctt import load_windows
@@ -58,7 +58,9 @@ def nomode_ckpt(data, tmp_path_factory) -> Path:
     """An untrained no-mode baseline (4 latent codes) for the tiny dataset."""
     b = load_windows([data])
     torch.manual_seed(0)
-    model = CTT(dataclasses.replace(TINY, mode_supervision=False), 20, b.num_hist, b.num_fut, b.dt)
+    model = build_model(
+        dataclasses.replace(TINY, mode_supervision=False), 20, b.num_hist, b.num_fut, b.dt
+    )
     path = tmp_path_factory.mktemp("polish_ckpt") / "nomode.pt"
     save_checkpoint(path, model, step=0, epoch_state={}, rng_state={}, meta={})
     return path

@@ -26,7 +26,7 @@ from ctt_rl.model.checkpoint import (
     load_model,
     save_checkpoint,
 )
-from ctt_rl.model.ctt import CTT
+from ctt_rl.model.ctt import CTT, build_model
 from ctt_rl.train.train_ctt import load_windows, train
 from ctt_rl.train.train_ctt_config import TrainConfig, lr_factor
 
@@ -66,7 +66,7 @@ def config(data: Path, out: Path, **kw) -> TrainConfig:
 def tiny_model(data: Path, **kw) -> CTT:
     b = load_windows([data])
     settings = {"lane_points": 20, "num_hist": b.num_hist, "num_fut": b.num_fut, "dt": b.dt}
-    return CTT(TINY, **{**settings, **kw})
+    return build_model(TINY, **{**settings, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +133,7 @@ def test_every_parameter_gets_a_gradient(data) -> None:
     """DistributedDataParallel runs without find_unused_parameters: nothing may be unused."""
     batch = load_windows([data])[torch.arange(3)]
     for ms in (True, False):
-        model = CTT(
+        model = build_model(
             dataclasses.replace(TINY, mode_supervision=ms),
             20,
             batch.num_hist,
@@ -179,14 +179,14 @@ def test_checkpoint_round_trip(data, tmp_path: Path) -> None:
 def test_checkpoint_mismatch_names_file_and_keys(data, tmp_path: Path) -> None:
     path = tmp_path / "c.pt"
     save_checkpoint(path, tiny_model(data), step=0, epoch_state={}, rng_state={}, meta={})
-    wider = CTT(dataclasses.replace(TINY, d_model=32), 20, 6, 20, 0.2)
+    wider = build_model(dataclasses.replace(TINY, d_model=32), 20, 6, 20, 0.2)
     with pytest.raises(CheckpointError, match="d_model") as e:
         load_into(wider, path)
     assert str(path) in str(e.value) and "d_edge" not in str(e.value)
     shorter = tiny_model(data, num_fut=10)
     with pytest.raises(CheckpointError, match="num_fut"):
         load_into(shorter, path)
-    nomode = CTT(dataclasses.replace(TINY, mode_supervision=False), 20, 6, 20, 0.2)
+    nomode = build_model(dataclasses.replace(TINY, mode_supervision=False), 20, 6, 20, 0.2)
     with pytest.raises(CheckpointError, match="mode_supervision"):
         load_into(nomode, path)
 
