@@ -37,7 +37,7 @@ def ctt_greedy(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
     dec = core.decision
     if dec is None:
         raise ValueError("ctt_greedy needs action_type='mode'")
-    prior = torch.where(dec["mask"], dec["prior"], -1.0)
+    prior = torch.where(dec.mask, dec.prior, -1.0)
     return prior.argmax(-1).numpy()
 
 
@@ -52,7 +52,8 @@ def ctt_plan(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
     """The CTT's most likely plan for the controlled agents, as trajectory actions."""
     if not core.cfg.plan_prior:
         raise ValueError("ctt_plan needs action_type='trajectory' with plan_prior=True")
-    return core.plan_prior.numpy().astype(np.float32)
+    assert core.episode is not None
+    return core.episode.plan_prior.numpy().astype(np.float32)
 
 
 def constant_speed(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:

@@ -54,14 +54,15 @@ def evaluate(
     seed: int = 10_000,
     num_envs: int = 8,
     model: Any = None,
-    core_cls: type[DrivingCore] = DrivingCore,
+    ego_plan: Callable[[DrivingCore], Any] | None = None,
     progress: bool | str = False,
 ) -> dict[str, float]:
     """Mean metrics over ``episodes`` held-out episodes (module doc).
 
-    ``core_cls`` is the batched core to run (a :class:`DrivingCore` subclass, for
-    diagnostics that change how the ego executes its action). ``progress``: a progress
-    bar of the finished episodes on stderr (a string: its label).
+    ``ego_plan(core)``, called after ``policy`` at every decision, gives the plan the
+    ego executes instead of its action's lane path (:meth:`DrivingCore.step`'s
+    ``ego_plan``; ``None`` keeps the lane path), for diagnostics. ``progress``: a
+    progress bar of the finished episodes on stderr (a string: its label).
 
     Returns:
         :data:`EVAL_KEYS` plus ``episodes`` and ``eval_decisions``: rates in ``[0, 1]``,
@@ -70,11 +71,8 @@ def evaluate(
     """
     if cfg.num_controlled != 1:
         raise ValueError("evaluate() scores single-ego environments")
-    from ctt_rl.envs.gym_env import shared_model
-
     b = min(num_envs, episodes)
-    needs = cfg.traffic == "ctt" or cfg.action_type == "mode"
-    core = core_cls(cfg, b, model=model or (shared_model(cfg.checkpoint) if needs else None))
+    core = DrivingCore(cfg, b, model=model)  # default: envs.models.shared_model
     rng = np.random.default_rng(seed)
 
     def start(i: int) -> np.random.Generator:
@@ -94,7 +92,9 @@ def evaluate(
     )
     while (episode >= 0).any():
         active = episode >= 0
-        _, _, term, trunc, info = core.step(policy(core, rng))
+        actions = policy(core, rng)
+        plan = ego_plan(core) if ego_plan is not None else None
+        _, _, term, trunc, info = core.step(actions, ego_plan=plan)
         decisions += int(active.sum())
         done = np.flatnonzero((term[:, 0] | trunc) & active)
         for i in done:

@@ -46,7 +46,7 @@ class LanguagePlanner:
         dec = core.decision
         if dec is None:
             raise ValueError("LanguagePlanner needs action_type='mode'")
-        s = dec["batch"][scene]
+        s = dec.batch[scene]
         start = label_scene_modes(s).current_lane
         # agent ids are the env's slots; a cropped CTT input (crop_agents) holds only the
         # first ones, and the slots above hold no agent (no start lane: M)
@@ -66,7 +66,7 @@ class LanguagePlanner:
         dec = core.decision
         if dec is None:
             raise ValueError("LanguagePlanner needs action_type='mode'")
-        batch = dec["batch"]
+        batch = dec.batch
         b, n, m = batch.batch_size, _num_slots(core), batch.num_lanes
         parts = [self.constraints(core, i).to_factors(n, m) for i in range(b)]
         final = torch.stack([p[0] for p in parts])
@@ -87,21 +87,21 @@ class LanguagePlanner:
         final, a2a = final[:, :nb], a2a[:, :nb, :nb]
         assert core.model is not None
         pred = core.model.predict(
-            batch, num_modes=core.cfg.num_modes, condition=(final, a2a), encoded=dec["enc"]
+            batch, num_modes=core.cfg.num_modes, condition=(final, a2a), encoded=dec.enc
         )
         rows = torch.arange(b)
         ml = pred.ml_index
         ego_lane = pred.final_lane[rows, ml, 0]  # (B,)
-        rel = dec["relevant"][:, 0]
+        rel = dec.relevant[:, 0]
         ego_h = pred.a2a[rows, ml, 0, rel.clamp_min(0)]
         na = core.cfg.num_mode_actions
         a = torch.arange(na)
-        lane_of = dec["lane_idx"][:, 0].gather(1, (a // len(HOMOTOPY_OPTIONS)).expand(b, -1))
+        lane_of = dec.lane_idx[:, 0].gather(1, (a // len(HOMOTOPY_OPTIONS)).expand(b, -1))
         hom_of = torch.tensor([int(h) for h in HOMOTOPY_OPTIONS])[a % len(HOMOTOPY_OPTIONS)]
         score = 2.0 * (lane_of == ego_lane[:, None]).float()
         score += ((hom_of[None] == ego_h[:, None]) & (rel[:, None] >= 0)).float()
-        score += dec["prior"][:, 0]  # in [0, 1]: breaks ties by the CTT prior
-        score = torch.where(dec["mask"][:, 0], score, -1.0)
+        score += dec.prior[:, 0]  # in [0, 1]: breaks ties by the CTT prior
+        score = torch.where(dec.mask[:, 0], score, -1.0)
         choice = score.argmax(-1)
         self.last = {"final_lane": final, "a2a": a2a, "ego_lane": ego_lane, "ego_h": ego_h}
         return choice.numpy()[:, None]

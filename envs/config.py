@@ -7,7 +7,11 @@ by run records through :func:`revision_record`), and :class:`InvalidActionError`
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
 
 from ctt_rl.envs.idm import GUARD_PARAMS, IDMParams
 from ctt_rl.envs.scenarios import SCENARIO_REVISIONS, SCENARIO_SPECS, ScenarioSpec
@@ -26,6 +30,7 @@ __all__ = [
     "EnvConfig",
     "InvalidActionError",
     "RewardWeights",
+    "check_actions",
     "revision_record",
     "revision_tag",
 ]
@@ -330,3 +335,38 @@ NUM_HIST = 6
 """Frames of history the CTT sees (1 s at 0.2 s), the current one included."""
 META_SPEED_STEP = 5.0
 """Target-speed step of the ``FASTER`` / ``SLOWER`` meta actions [m/s]."""
+
+
+def check_actions(cfg: EnvConfig, num_envs: int, actions: Any) -> np.ndarray:
+    """``actions`` of ``num_envs`` scenes, checked against the action space.
+
+    Returns ``(B, k)`` ints (``mode``, ``meta``) or ``(B, k, 2)``; the mode mask is not
+    checked here.
+
+    Raises:
+        InvalidActionError: on the wrong number of values, non-numbers, non-finite
+            values, or discrete actions that are not integers in the space.
+    """
+    b, k = num_envs, cfg.num_controlled
+    kind = cfg.action_type
+    discrete = kind in ("mode", "meta")
+    want = (b, k) if discrete else (b, k, 2)
+    a = np.asarray(actions)
+    if a.size != math.prod(want):
+        raise InvalidActionError(
+            f"{kind} actions: expected {math.prod(want)} values {want}, got shape {a.shape}"
+        )
+    try:
+        f = a.astype(np.float64)
+    except (TypeError, ValueError):
+        raise InvalidActionError(f"{kind} actions must be numbers, got {a.dtype}") from None
+    if not np.isfinite(f).all():
+        raise InvalidActionError(f"{kind} actions must be finite")
+    if not discrete:
+        return a.reshape(want)
+    n = cfg.num_mode_actions if kind == "mode" else len(META_ACTIONS)
+    if (f != np.round(f)).any() or ((f < 0) | (f >= n)).any():
+        raise InvalidActionError(
+            f"{kind} actions must be integers in [0, {n}); got {a.reshape(want).tolist()}"
+        )
+    return f.astype(np.int64).reshape(want)

@@ -26,6 +26,7 @@ from gymnasium import spaces
 
 from ctt_rl.envs.config import META_ACTIONS, REWARD_TERMS, EnvConfig
 from ctt_rl.envs.core import DrivingCore
+from ctt_rl.envs.observe import AGENT_OBS, EGO_OBS, LANE_OBS
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.scenarios import Start
 
@@ -38,7 +39,6 @@ __all__ = [
     "make_config",
     "observation_space",
     "render_fps",
-    "shared_model",
 ]
 
 _FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
@@ -86,25 +86,12 @@ def _check_render_mode(render_mode: str | None, modes: Sequence[str], name: str)
         raise ValueError(f"{name}: render_mode {render_mode!r}: choose None or {list(modes)}")
 
 
-@functools.lru_cache(maxsize=4)
-def shared_model(checkpoint: str | None) -> Any:
-    """The CTT of a checkpoint (``None``: shipped), loaded once per process."""
-    from ctt_rl.pretrained import load_pretrained
-
-    model = load_pretrained(checkpoint)
-    model.eval()
-    return model
-
-
 def _core(cfg: EnvConfig, num_envs: int) -> DrivingCore:
-    needs = cfg.traffic == "ctt" or cfg.action_type == "mode"
-    return DrivingCore(cfg, num_envs, model=shared_model(cfg.checkpoint) if needs else None)
+    return DrivingCore(cfg, num_envs)  # the CTT, if needed, from envs.models.shared_model
 
 
 def observation_space(cfg: EnvConfig) -> spaces.Dict:
     """The Dict observation of one controlled agent (:meth:`DrivingCore.observe`)."""
-    from ctt_rl.envs.core import AGENT_OBS, EGO_OBS, LANE_OBS
-
     box = functools.partial(spaces.Box, low=-10.0, high=10.0, dtype=np.float32)
     d = {
         "ego": box(shape=(EGO_OBS,)),

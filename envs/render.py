@@ -37,8 +37,8 @@ def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0)
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Polygon
 
-    st = core.state
-    if st is None:
+    st, ep, lane_map = core.state, core.episode, core.lanes
+    if st is None or ep is None or lane_map is None:
         raise RuntimeError("reset the environment before rendering")
     i = index
     xy = st.xy[i].numpy()
@@ -56,10 +56,10 @@ def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0)
     ax.set_facecolor("#f4f4f0")
     ax.set_xticks([])
     ax.set_yticks([])
-    lanes = core.map_xysc[i, ..., :2].numpy()  # the whole map, not the simulator's window
-    lane_ok = core.map_valid[i].numpy()
+    lanes = lane_map.xysc[i, ..., :2].numpy()  # the whole map, not the simulator's window
+    lane_ok = lane_map.valid[i].numpy()
     pt_per_m = size / (2 * view) * 72 / 100  # line widths are in points
-    lane_w = core.map_width[i].numpy()
+    lane_w = lane_map.width[i].numpy()
     for m in np.flatnonzero(lane_ok):
         lw = float(lane_w[m]) * pt_per_m
         ax.plot(lanes[m, :, 0], lanes[m, :, 1], color="#b0b0b0", lw=lw, solid_capstyle="butt")
@@ -70,7 +70,7 @@ def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0)
         for m in dec["target_lane"][i]:
             if 0 <= m < lanes.shape[0]:
                 ax.plot(lanes[m, :, 0], lanes[m, :, 1], color="#3cb44b", lw=0.5 * lw, alpha=0.6)
-    plan = core.plan_xy[i].numpy()
+    plan = ep.plan_xy[i].numpy()
     for a in np.flatnonzero(valid):
         ax.plot(plan[a, :, 0], plan[a, :, 1], color="#e6194b" if a < k else "#4363d8", lw=0.8)
     for a in np.flatnonzero(valid):
@@ -85,7 +85,7 @@ def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0)
         if j >= 0 and valid[j]:
             ax.add_patch(Circle(xy[j], 4.0, fill=False, ec="#f58231", lw=1.5))
             ax.text(xy[j, 0], xy[j, 1] + 5, _HOMOTOPY[h], color="#f58231", ha="center")
-    t = float(core.ep_t[i]) * core.cfg.dt
+    t = float(ep.ep_t[i]) * core.cfg.dt
     ax.text(
         0.01,
         0.99,

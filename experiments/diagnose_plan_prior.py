@@ -1,8 +1,8 @@
 """How much of the CTT's own plan the ``trajectory`` action space can express.
 
-``plan_prior`` (:class:`~ctt_rl.envs.core.EnvConfig`) fits the ego's plan in the CTT's
+``plan_prior`` (:class:`~ctt_rl.envs.config.EnvConfig`) fits the ego's plan in the CTT's
 most likely scene mode into a trajectory action (``[target speed, lateral target]``,
-:meth:`~ctt_rl.envs.core.DrivingCore.plan_action`), and ``ctt_plan`` plays that action.
+:func:`~ctt_rl.envs.lane_plans.plan_action`), and ``ctt_plan`` plays that action.
 This diagnostic runs ``ctt_plan`` on held-out episodes and changes what the ego then
 executes, to separate the traffic model's plan from the action space it is squeezed
 into:
@@ -12,7 +12,10 @@ into:
 * ``ctt_path``: the plan's positions with the fitted action's speed profile;
 * ``ctt_speed``: the fitted action's lane path with the plan's speeds.
 
-It also reports the fit's mean distance over the decisions (median, 90th percentile and
+The ego's plan is swapped through the public ``ego_plan`` argument of
+:meth:`~ctt_rl.envs.core.DrivingCore.step` (via :func:`evaluate`), the fit errors are read
+from :attr:`~ctt_rl.envs.core.DrivingCore.plan_fit_error`. It also reports the fit's mean
+distance over the decisions (median, 90th percentile and
 the share above 2 m). ``python experiments/diagnose_plan_prior.py --scenario
 intersection --variants fitted exact``.
 """
@@ -21,13 +24,13 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from ctt_rl.agents.baselines import baseline
+from ctt_rl.agents.baselines import Baseline, baseline
 from ctt_rl.agents.evaluate import evaluate
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
@@ -37,25 +40,34 @@ __all__ = ["VARIANTS", "diagnose", "main"]
 VARIANTS = ("fitted", "exact", "ctt_path", "ctt_speed")
 
 
-def _core_class(variant: str, fit_errors: list[float]) -> type[DrivingCore]:
-    """A core whose ego executes ``variant`` of the CTT's plan and records fit errors."""
+def _ego_plan(variant: str) -> Callable[[DrivingCore], Any] | None:
+    """The ``ego_plan`` hook of :func:`evaluate` that executes ``variant`` of the CTT's plan.
 
-    class Core(DrivingCore):
-        def _prepare_plan_prior(self) -> torch.Tensor:
-            due = super()._prepare_plan_prior()
-            if bool(due.any()):
-                fit_errors.extend(self.plan_fit_error[due].flatten().tolist())
-            return due
+    The parts of the CTT's most likely plan the variant takes (positions, speeds) replace
+    those of the fitted action's lane path (:meth:`DrivingCore.step`'s ``ego_plan``).
+    """
+    if variant == "fitted":
+        return None
 
-        def _ego_plan(self, actions: np.ndarray | None) -> None:
-            super()._ego_plan(actions)  # validates the action and builds its lane path
-            k = self.k
-            if variant in ("exact", "ctt_path"):
-                self.plan_xy[:, :k] = self.ml_plan_xy
-            if variant in ("exact", "ctt_speed"):
-                self.plan_speed[:, :k] = self.ml_plan_speed
+    def plan(core: DrivingCore) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        ep = core.episode
+        assert ep is not None
+        xy = ep.ml_plan_xy if variant in ("exact", "ctt_path") else None
+        speed = ep.ml_plan_speed if variant in ("exact", "ctt_speed") else None
+        return xy, speed
 
-    return Core
+    return plan
+
+
+def _recording(policy: Baseline, fit_errors: list[float]) -> Baseline:
+    """``policy``, recording the plan prior's fit error of every scene fitted for it."""
+
+    def act(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
+        err = core.plan_fit_error  # NaN where the latest observation fitted no plan
+        fit_errors.extend(err[~torch.isnan(err)].tolist())
+        return policy(core, rng)
+
+    return act
 
 
 def diagnose(
@@ -78,11 +90,11 @@ def diagnose(
     cfg = EnvConfig(scenario=scenario, action_type="trajectory", plan_prior=True, **env)
     errors: list[float] = []
     res = evaluate(
-        baseline("ctt_plan")[0],
+        _recording(baseline("ctt_plan")[0], errors),
         cfg,
         episodes=episodes,
         num_envs=num_envs,
-        core_cls=_core_class(variant, errors),
+        ego_plan=_ego_plan(variant),
     )
     e = np.asarray(errors)
     fit = {

@@ -11,7 +11,8 @@ from ctt_rl.agents.extractor import SceneEncoder
 from ctt_rl.agents.factory import make_model
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
-from ctt_rl.envs.gym_env import observation_space, shared_model
+from ctt_rl.envs.gym_env import observation_space
+from ctt_rl.envs.models import shared_model
 from ctt_rl.envs.sb3 import CTTVecEnv
 
 torch.set_num_threads(1)
@@ -110,7 +111,7 @@ def test_language_planner_with_cropped_ctt_input() -> None:
         cfg = EnvConfig(scenario="merge", action_type="mode", crop_agents=crop, **FAST)
         core = DrivingCore(cfg, 2, model=shared_model(None))
         core.reset([np.random.default_rng(i) for i in range(2)])
-        n_used = core.decision["batch"].num_agents
+        n_used = core.decision.batch.num_agents
         assert n_used < core.state.num_agents if crop else n_used == core.state.num_agents
         choices[crop] = LanguagePlanner("Ego does not pass agent 1")(core, np.random.default_rng(0))
         empty = core.state.num_agents - 1  # the last slot: no car in either scene

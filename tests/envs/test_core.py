@@ -11,7 +11,11 @@ import torch
 
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
-from ctt_rl.envs.gym_env import shared_model
+from ctt_rl.envs.lane_plans import action_plan
+from ctt_rl.envs.mode_actions import sample_mode
+from ctt_rl.envs.models import shared_model
+from ctt_rl.envs.scene_input import crop_to_used
+from ctt_rl.envs.traffic import replan_traffic, set_plan
 
 
 def _control_core(b: int = 3) -> DrivingCore:
@@ -34,15 +38,15 @@ def test_traffic_replan_of_out_of_step_scenes_runs_only_those_and_matches_the_wh
     core.step(_hold(core))  # every scene re-planned at its first step
     core.step(_hold(core))
     core.reset([np.random.default_rng(7)], [1])  # scene 1 is due now, 0 and 2 are not
-    assert (core.since_replan < core.cfg.replan_steps).tolist() == [True, False, True]
+    assert (core.episode.since_replan < core.cfg.replan_steps).tolist() == [True, False, True]
 
     # the plans a re-plan of the whole batch sets: the same CTT call, the same draws
     pred = core.model.predict(core.scene_batch(), num_modes=core.cfg.num_modes)
-    gen_state = core._gen.get_state()
-    choice = core._sample_mode(pred.log_prob)
-    core._gen.set_state(gen_state)
+    gen = torch.Generator()
+    gen.set_state(core._gen.get_state())  # the draws the step will make
+    choice = sample_mode(pred.log_prob, core.cfg.mode_temperature, gen)
     whole = pred.xy[torch.arange(3), choice]
-    before = core.plan_xy.clone()
+    before = core.episode.plan_xy.clone()
 
     sizes: list[int] = []
     propose = core.model.propose
@@ -54,8 +58,10 @@ def test_traffic_replan_of_out_of_step_scenes_runs_only_those_and_matches_the_wh
     monkeypatch.setattr(core.model, "propose", spy)
     core.step(_hold(core))
     assert sizes == [1]  # only the due scene went through the CTT
-    assert torch.equal(core.plan_xy[1], whole[1])
-    assert torch.equal(core.plan_xy[[0, 2]], before[[0, 2]])
+    # a batch of one scene against the batch of three: the same scene, but the matmul
+    # kernels (and so float rounding) depend on the batch shape on some CPUs
+    torch.testing.assert_close(core.episode.plan_xy[1], whole[1], atol=1e-4, rtol=1e-5)
+    assert torch.equal(core.episode.plan_xy[[0, 2]], before[[0, 2]])  # literally untouched
 
 
 def test_ctt_car_follows_a_braking_plan_between_control_steps() -> None:
@@ -70,10 +76,10 @@ def test_ctt_car_follows_a_braking_plan_between_control_steps() -> None:
     tau = tau.clamp(max=v0 / a)  # stopped, not reversing
     heading = st.heading[0, j]
     direction = torch.stack([heading.cos(), heading.sin()])
-    xy, sp = core.plan_xy.clone(), core.plan_speed.clone()
+    xy, sp = core.episode.plan_xy.clone(), core.episode.plan_speed.clone()
     xy[0, j] = st.xy[0, j] + (v0 * tau - 0.5 * a * tau**2)[:, None] * direction
     sp[0, j] = v0 - a * tau
-    core._set_plan(xy, sp, torch.tensor([True]))  # as a re-plan now would set it
+    core.episode = set_plan(core.episode, st, xy, sp, torch.tensor([True]))  # a re-plan now
     speeds = []
     for _ in range(core.cfg.replan_steps - 1):  # the steps before the next re-plan
         core.step(_hold(core))
@@ -95,9 +101,9 @@ def test_mode_metrics_start_afresh_with_each_episode_and_observations_are_copies
     m = core.metrics()
     assert m["chosen_mode"][1, 0] == -1 and not m["mode_consistent"][1, 0]
     assert m["chosen_mode"][0, 0] == a[0, 0]  # the other scene keeps its episode's
-    prior = core.decision["prior"].clone()
+    prior = core.decision.prior.clone()
     obs["mode_prior"][:] = 0
-    assert torch.equal(core.decision["prior"], prior)
+    assert torch.equal(core.decision.prior, prior)
 
 
 def test_replay_traffic_lasts_a_time_limit_longer_than_the_scenarios() -> None:
@@ -128,26 +134,15 @@ def test_a_finished_controlled_agent_keeps_its_traffic_plan(
     )
     core = DrivingCore(cfg, 1, model=shared_model(None))
     core.reset([np.random.default_rng(0)])
-    core.done[0, 0] = True
-    traffic_plans = []
-    set_plan = core._set_plan
-
-    def spy(xy, speed, which):
-        traffic_plans.append(xy.clone())
-        return set_plan(xy, speed, which)
-
-    monkeypatch.setattr(core, "_set_plan", spy)
-    ego_plan = core._ego_plan
-
-    def record(actions):
-        ego_plan(actions)
-        traffic_plans.append(core.plan_xy.clone())
-
-    monkeypatch.setattr(core, "_ego_plan", record)
-    core.step(np.full((1, 2, 2), -1.0, np.float32))  # both asked to stop in their lane
-    replanned, after = traffic_plans
-    assert torch.equal(after[0, 0], replanned[0, 0])
-    assert not torch.allclose(after[0, 1], replanned[0, 1])
+    done = core.episode.done.clone()
+    done[0, 0] = True
+    core.episode = core.episode.replace(done=done)
+    actions = np.full((1, 2, 2), -1.0, np.float32)  # both asked to stop in their lane
+    paths, _, _ = action_plan(core.state, core.episode, actions, core.cfg, core.num_fut)
+    core.step(actions)
+    plan = core.episode.plan_xy[0]
+    assert torch.equal(plan[1], paths[0, 1])  # the live agent executes its action
+    assert not torch.allclose(plan[0], paths[0, 0], atol=0.5)  # the done one its re-plan
 
 
 @pytest.mark.parametrize(
@@ -184,14 +179,14 @@ def test_crop_agents_runs_the_ctt_on_the_used_slots_and_matches_the_full_batch(
 
     full, xs_full, m_full = run(False)
     crop, xs_crop, m_crop = run(True)
-    n_used = crop._ctt_batch().num_agents
-    assert k <= n_used < full._ctt_batch().num_agents == 16
+    n_used = crop_to_used(crop.scene_batch(), k).num_agents
+    assert k <= n_used < full.scene_batch().num_agents == 16
     for a, b in zip(xs_full, xs_crop, strict=True):
         assert torch.allclose(a, b, atol=1e-3), (a - b).abs().max()
     for a, b in zip(m_full, m_crop, strict=True):
         assert np.array_equal(a, b)
     # the slots the CTT does not see keep their plans
-    before = crop.plan_xy.clone()
+    before = crop.episode.plan_xy.clone()
     if action_type == "mode":
         m = crop.action_masks()
         a = np.array([[np.flatnonzero(m[i, j])[0] for j in range(k)] for i in range(2)])
@@ -199,8 +194,8 @@ def test_crop_agents_runs_the_ctt_on_the_used_slots_and_matches_the_full_batch(
         a = np.zeros((2, k, 2), np.float32)
     for _ in range(crop.cfg.replan_steps if action_type == "control" else 1):  # a re-plan
         crop.step(a)
-    assert not torch.equal(crop.plan_xy[:, :n_used], before[:, :n_used])
-    assert torch.equal(crop.plan_xy[:, n_used:], before[:, n_used:])
+    assert not torch.equal(crop.episode.plan_xy[:, :n_used], before[:, :n_used])
+    assert torch.equal(crop.episode.plan_xy[:, n_used:], before[:, n_used:])
 
 
 @pytest.mark.parametrize("plan_prior", [False, True])
@@ -226,14 +221,16 @@ def test_no_mode_baseline_drives_the_traffic(plan_prior: bool) -> None:
     batch = core.scene_batch()
     with torch.no_grad():
         pred = baseline.predict(batch, num_modes=env_cfg.num_modes)
-    gen = core._gen.get_state()
-    choice = core._sample_mode(pred.log_prob)
-    core._gen.set_state(gen)
-    core._replan_traffic(torch.ones(2, dtype=torch.bool))
+    gen, again = torch.Generator(), torch.Generator()
+    gen.set_state(core._gen.get_state())
+    again.set_state(core._gen.get_state())
+    choice = sample_mode(pred.log_prob, env_cfg.mode_temperature, gen)
+    out = replan_traffic(baseline, batch, torch.ones(2, dtype=torch.bool), env_cfg, again)
+    assert out is not None
     rows = torch.arange(2)
-    assert torch.equal(core.plan_xy, pred.xy[rows, choice])
+    assert torch.equal(out[0][:, 0], pred.xy[rows, choice])
     if plan_prior:
-        assert torch.equal(core.ml_plan_xy, pred.xy[rows, pred.ml_index, : core.k])
+        assert torch.equal(out[0][:, 1, : core.k], pred.xy[rows, pred.ml_index, : core.k])
     obs, reward, *_ = core.step(np.zeros((2, 1, 2), np.float32))
     assert all(np.isfinite(v).all() for v in obs.values()) and np.isfinite(reward).all()
     # mode actions condition the CTT on scene modes, which this model has not: refused

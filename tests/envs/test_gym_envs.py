@@ -18,7 +18,10 @@ import ctt_rl  # noqa: F401  (registers the ids)
 from ctt_rl.envs import ENV_IDS, parallel_env
 from ctt_rl.envs.config import ACTION_TYPES, REWARD_TERMS, EnvConfig, InvalidActionError
 from ctt_rl.envs.core import DrivingCore
-from ctt_rl.envs.gym_env import shared_model
+from ctt_rl.envs.lane_plans import lane_path
+from ctt_rl.envs.lane_window import aligned_lane
+from ctt_rl.envs.mode_actions import decode_every_action
+from ctt_rl.envs.models import shared_model
 
 torch.set_num_threads(1)
 
@@ -298,7 +301,7 @@ def test_decoding_only_feasible_actions_changes_nothing_for_them() -> None:
         model=shared_model(None),
     )
     core.reset([np.random.default_rng(s) for s in range(3)])
-    prior = torch.where(core.decision["mask"], core.decision["prior"], -1.0)
+    prior = torch.where(core.decision.mask, core.decision.prior, -1.0)
     core.step(prior.argmax(-1).numpy())  # a decision further in: relevant agents nearby
     dec = core.decision
     k, na = core.k, core.cfg.num_mode_actions
@@ -307,9 +310,10 @@ def test_decoding_only_feasible_actions_changes_nothing_for_them() -> None:
     some[2] = False  # a scene with no allowed action decodes all of its actions
     out = {}
     for name, mask in (("all", torch.ones_like(some)), ("some", some)):
-        core._gen.manual_seed(7)
-        realised = core._decode_every_action(dec["batch"], dec["enc"], mask)
-        out[name] = (realised, dec["plans"][0].clone())
+        gen = torch.Generator().manual_seed(7)
+        args = (dec.batch, dec.enc, mask, dec.lane_idx, dec.relevant, core.cfg, gen)
+        realised, plans = decode_every_action(core.model, *args)
+        out[name] = (realised, plans[0])
     (r_all, p_all), (r_some, p_some) = out["all"], out["some"]
     todo = some.clone()
     todo[2] = True
@@ -337,9 +341,9 @@ def test_executed_mode_plans_stay_on_the_road() -> None:
         core.reset([np.random.default_rng(s) for s in range(4)])
         worst[on_road] = 0.0
         for _ in range(3):
-            prior = torch.where(core.decision["mask"], core.decision["prior"], -1.0)
+            prior = torch.where(core.decision.mask, core.decision.prior, -1.0)
             core.step(prior.argmax(-1).numpy())
-            st, plan = core.state, core.plan_xy[:, 0]
+            st, plan = core.state, core.episode.plan_xy[:, 0]
             again = onto_road(plan, st.lane_xy, st.lane_width, st.lane_valid)
             worst[on_road] = max(worst[on_road], float((again - plan).norm(dim=-1).max()))
     assert worst[True] < 1e-4
@@ -407,13 +411,13 @@ def test_plan_action_recovers_the_action_of_an_expressible_path() -> None:
     core = _plan_prior_core()
     st = core.state
     rows = torch.arange(2)[:, None]
-    lane, _ = core._aligned_lane(st)
+    lane, _ = aligned_lane(st, core.k)
     width = st.lane_width[rows, lane]
     top = 1.2 * core.spec.ref_speed
     # a target speed the 2 m/s² ramp reaches within the decision period, lateral on the grid
     v_target = st.speed[:, :1] + torch.tensor([[1.5], [-1.0]])
     lateral = torch.tensor([[0.3], [-0.2]])
-    xy, sp = core._lane_path(st, lane, lateral * width, v_target)
+    xy, sp = lane_path(st, lane, lateral * width, v_target, num_fut=core.num_fut, dt=core.cfg.dt)
     act = core.plan_action(xy, sp)
     torch.testing.assert_close(act[..., 0], 2 * v_target / top - 1, atol=1e-5, rtol=0)
     torch.testing.assert_close(act[..., 1], lateral, atol=1e-6, rtol=0)
@@ -425,7 +429,7 @@ def test_plan_prior_observation_is_the_ctt_plan_and_driving_it_repeats() -> None
     prior = obs["plan_prior"]
     assert prior.shape == (2, 1, 2) and np.all(np.abs(prior) <= 1)
     # the prior is the action of the ego's plan in the CTT's most likely scene mode
-    ml = core.plan_action(core.ml_plan_xy, core.ml_plan_speed).numpy()
+    ml = core.plan_action(core.episode.ml_plan_xy, core.episode.ml_plan_speed).numpy()
     np.testing.assert_array_equal(prior, ml)
     runs = []
     for _ in range(2):

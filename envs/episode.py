@@ -1,0 +1,290 @@
+"""Per-scene episode buffers of the driving core, as one frozen state (DESIGN §4).
+
+:class:`EpisodeState` holds what an episode carries besides the simulator state
+(:class:`~ctt_rl.envs.state.SimState`): the CTT's history window, the logged future, the
+plans every agent tracks, the progress of the episode and its metrics. Like ``SimState``
+it is validated on construction and changed only by building a new one
+(:meth:`EpisodeState.replace`, :meth:`EpisodeState.where`); the rooms of the environment
+take it and return a new one.
+
+Shapes: ``B`` scenes, ``N`` agents, ``k`` controlled agents (the first ``k``), ``H``
+history frames (:data:`~ctt_rl.envs.config.NUM_HIST`), ``Tf`` plan points (one per
+``dt``), ``F`` logged future frames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from ctt_rl.envs.config import NUM_HIST
+from ctt_rl.envs.scenarios import Start
+from ctt_rl.envs.state import SimState
+
+__all__ = ["EpisodeState", "push_history", "start_episodes"]
+
+_BOOL = frozenset(
+    {
+        "hist_valid",
+        "fut_valid",
+        "done",
+        "scene_done",
+        "start_off_road",
+        "success",
+        "collided",
+        "left_road",
+        "last_consistent",
+    }
+)
+_INT = frozenset({"ep_t", "since_replan", "window_age", "cur_lane", "meta_lane", "last_mode"})
+
+
+@dataclass(frozen=True)
+class EpisodeState:
+    """Episode buffers of ``B`` scenes (module doc for the shapes).
+
+    Attributes:
+        hist_xy: ``(B, N, H, 2)`` positions of the history window [m] (oldest first).
+        hist_heading: ``(B, N, H)`` [rad].
+        hist_speed: ``(B, N, H)`` [m/s].
+        hist_valid: ``(B, N, H)`` bool.
+        fut_xy: ``(B, N, F, 2)`` the logged future (replay traffic, NGSIM) [m].
+        fut_heading: ``(B, N, F)`` [rad].
+        fut_speed: ``(B, N, F)`` [m/s].
+        fut_valid: ``(B, N, F)`` bool.
+        plan_xy: ``(B, N, Tf, 2)`` the plan every agent tracks [m].
+        plan_speed: ``(B, N, Tf)`` its speeds [m/s].
+        plan_origin_xy: ``(B, N, 2)`` the pose each plan was made at, the first point
+            of the tracked path [m].
+        plan_origin_speed: ``(B, N)`` [m/s].
+        ml_plan_xy: ``(B, k, Tf, 2)`` the controlled agents' plans in the CTT's most
+            likely mode at the last traffic re-plan (``plan_prior``) [m].
+        ml_plan_speed: ``(B, k, Tf)`` [m/s].
+        plan_prior: ``(B, k, 2)`` ``ml_plan_*`` as a ``trajectory`` action.
+        plan_fit_error: ``(B, k)`` mean distance of the plan prior's lane path to the
+            plan it was fitted to [m] (NaN before a fit).
+        ep_t: ``(B,)`` int64 simulation steps into the episode.
+        done: ``(B, k)`` bool, the agent's episode ended (collision, off road, success).
+        scene_done: ``(B,)`` bool, the scene's episode ended (every agent, or time out).
+        goal: ``(B,)`` route progress to reach [m].
+        since_replan: ``(B,)`` int64 steps since the scene's last plan.
+        window_age: ``(B,)`` int64 steps since the lane window was chosen.
+        start_off_road: ``(B, k)`` bool, the agent started off the road.
+        success, collided, left_road: ``(B, k)`` bool episode outcomes so far.
+        jerk_sum: ``(B, k)`` summed ``|jerk|`` [m/s³].
+        min_ttc: ``(B, k)`` smallest time to collision [s] (``inf``: never closing in).
+        decisions: ``(B, k)`` decisions taken.
+        consistent: ``(B, k)`` consistent ``mode`` decisions.
+        prev_accel: ``(B, k)`` acceleration of the previous step [m/s²].
+        cur_lane: ``(B, k)`` int64 the agent's lane (window index), for lane changes.
+        meta_lane: ``(B, k)`` int64 the ``meta`` target lane (window index).
+        meta_speed: ``(B, k)`` the ``meta`` target speed [m/s].
+        lane_changes: ``(B, k)`` lane changes so far.
+        replaced: ``(B, k)`` masked mode actions replaced (``infeasible="replace"``).
+        idm_speed: ``(B, N)`` IDM desired speeds [m/s].
+        last_consistent: ``(B, k)`` bool, the agent's last mode decision was consistent.
+        last_mode: ``(B, k)`` int64 the agent's last mode action (-1 before one).
+    """
+
+    hist_xy: torch.Tensor
+    hist_heading: torch.Tensor
+    hist_speed: torch.Tensor
+    hist_valid: torch.Tensor
+    fut_xy: torch.Tensor
+    fut_heading: torch.Tensor
+    fut_speed: torch.Tensor
+    fut_valid: torch.Tensor
+    plan_xy: torch.Tensor
+    plan_speed: torch.Tensor
+    plan_origin_xy: torch.Tensor
+    plan_origin_speed: torch.Tensor
+    ml_plan_xy: torch.Tensor
+    ml_plan_speed: torch.Tensor
+    plan_prior: torch.Tensor
+    plan_fit_error: torch.Tensor
+    ep_t: torch.Tensor
+    done: torch.Tensor
+    scene_done: torch.Tensor
+    goal: torch.Tensor
+    since_replan: torch.Tensor
+    window_age: torch.Tensor
+    start_off_road: torch.Tensor
+    success: torch.Tensor
+    collided: torch.Tensor
+    left_road: torch.Tensor
+    jerk_sum: torch.Tensor
+    min_ttc: torch.Tensor
+    decisions: torch.Tensor
+    consistent: torch.Tensor
+    prev_accel: torch.Tensor
+    cur_lane: torch.Tensor
+    meta_lane: torch.Tensor
+    meta_speed: torch.Tensor
+    lane_changes: torch.Tensor
+    replaced: torch.Tensor
+    idm_speed: torch.Tensor
+    last_consistent: torch.Tensor
+    last_mode: torch.Tensor
+
+    def __post_init__(self) -> None:
+        b = self.scene_done.shape[0]
+        n = self.idm_speed.shape[1]
+        k = self.done.shape[1]
+        for f in dataclasses.fields(self):
+            t = getattr(self, f.name)
+            if not isinstance(t, torch.Tensor) or t.shape[:1] != (b,):
+                raise ValueError(f"EpisodeState.{f.name} must be a tensor of {b} scenes")
+            want = torch.bool if f.name in _BOOL else torch.int64 if f.name in _INT else None
+            if want is not None and t.dtype != want:
+                raise ValueError(f"EpisodeState.{f.name} must be {want}, got {t.dtype}")
+            if want is None and not t.is_floating_point():
+                raise ValueError(f"EpisodeState.{f.name} must be float, got {t.dtype}")
+            agents = k if f.name in _PER_CONTROLLED else n if f.name in _PER_AGENT else None
+            if agents is not None and (t.dim() < 2 or t.shape[1] != agents):
+                raise ValueError(
+                    f"EpisodeState.{f.name} {tuple(t.shape)}: dim 1 must be {agents} agents"
+                )
+
+    @property
+    def batch_size(self) -> int:
+        """``B``."""
+        return self.scene_done.shape[0]
+
+    def replace(self, **changes: torch.Tensor) -> EpisodeState:
+        """A copy with ``changes`` (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def where(self, mask: torch.Tensor, other: EpisodeState) -> EpisodeState:
+        """This state in scenes ``mask`` (``(B,)`` bool), ``other``'s elsewhere."""
+        out = {}
+        for f in dataclasses.fields(self):
+            a, o = getattr(self, f.name), getattr(other, f.name)
+            out[f.name] = torch.where(mask.view(-1, *([1] * (a.dim() - 1))), a, o)
+        return EpisodeState(**out)
+
+
+_PER_AGENT = frozenset(
+    {
+        "hist_xy",
+        "hist_heading",
+        "hist_speed",
+        "hist_valid",
+        "fut_xy",
+        "fut_heading",
+        "fut_speed",
+        "fut_valid",
+        "plan_xy",
+        "plan_speed",
+        "plan_origin_xy",
+        "plan_origin_speed",
+        "idm_speed",
+    }
+)
+_PER_CONTROLLED = frozenset(
+    f.name
+    for f in dataclasses.fields(EpisodeState)
+    if f.name not in _PER_AGENT
+    and f.name not in ("ep_t", "scene_done", "goal", "since_replan", "window_age")
+)
+
+
+def start_episodes(
+    starts: Sequence[Start],
+    st: SimState,
+    lane: torch.Tensor,
+    *,
+    k: int,
+    num_fut: int,
+    replan_steps: int,
+    which: Sequence[int] | None = None,
+) -> EpisodeState:
+    """The buffers of episodes that start from ``starts`` in state ``st``.
+
+    Args:
+        starts: every scene's start.
+        st: the simulator state at the start.
+        lane: ``(B, k)`` each controlled agent's lane in ``st``
+            (:func:`~ctt_rl.envs.lane_window.aligned_lane`).
+        k: controlled agents per scene.
+        num_fut: ``Tf``, points per plan.
+        replan_steps: steps between re-plans (a fresh episode re-plans at its first step).
+        which: scenes whose history and logged future to fill (default all; the others
+            are left zero, for :meth:`EpisodeState.where`).
+    """
+    b, n = st.valid.shape
+    z = torch.zeros
+    f = starts[0].fut_valid.shape[1]  # the same for every start of a config
+    bufs = {
+        "hist_xy": z(b, n, NUM_HIST, 2),
+        "hist_heading": z(b, n, NUM_HIST),
+        "hist_speed": z(b, n, NUM_HIST),
+        "hist_valid": z(b, n, NUM_HIST, dtype=torch.bool),
+        "fut_xy": z(b, n, f, 2),
+        "fut_heading": z(b, n, f),
+        "fut_speed": z(b, n, f),
+        "fut_valid": z(b, n, f, dtype=torch.bool),
+    }
+    goal = z(b)
+    for i in range(b) if which is None else which:
+        s = starts[i]
+        na = s.num_agents
+        for name, buf in bufs.items():
+            src = getattr(s, name)
+            buf[i, :na, : src.shape[1]] = torch.as_tensor(src)
+        goal[i] = s.goal_m
+    ctl = slice(0, k)
+    return EpisodeState(
+        **bufs,
+        plan_xy=st.xy[:, :, None].expand(b, n, num_fut, 2).clone(),
+        plan_speed=st.speed[:, :, None].expand(b, n, num_fut).clone(),
+        plan_origin_xy=st.xy.clone(),
+        plan_origin_speed=st.speed.clone(),
+        ml_plan_xy=z(b, k, num_fut, 2),
+        ml_plan_speed=z(b, k, num_fut),
+        plan_prior=z(b, k, 2),
+        plan_fit_error=torch.full((b, k), math.nan),
+        ep_t=z(b, dtype=torch.int64),
+        done=z(b, k, dtype=torch.bool),
+        scene_done=z(b, dtype=torch.bool),
+        goal=goal,
+        since_replan=torch.full((b,), replan_steps, dtype=torch.int64),
+        window_age=z(b, dtype=torch.int64),
+        start_off_road=st.off_road[:, ctl].clone(),
+        success=z(b, k, dtype=torch.bool),
+        collided=z(b, k, dtype=torch.bool),
+        left_road=z(b, k, dtype=torch.bool),
+        jerk_sum=z(b, k),
+        min_ttc=torch.full((b, k), math.inf),
+        decisions=z(b, k),
+        consistent=z(b, k),
+        prev_accel=st.accel[:, ctl].clone(),
+        cur_lane=lane.clone(),
+        meta_lane=lane.clone(),
+        meta_speed=st.speed[:, ctl].clone(),
+        lane_changes=z(b, k),
+        replaced=z(b, k),
+        idm_speed=st.speed.clamp_min(5.0),
+        last_consistent=z(b, k, dtype=torch.bool),
+        last_mode=torch.full((b, k), -1, dtype=torch.int64),
+    )
+
+
+def push_history(ep: EpisodeState, st: SimState, live: torch.Tensor) -> EpisodeState:
+    """``ep`` with the poses of ``st`` appended to the history of the scenes ``live``."""
+    w = live[:, None, None]
+    out = {}
+    for name, now in (
+        ("hist_xy", st.xy),
+        ("hist_heading", st.heading),
+        ("hist_speed", st.speed),
+        ("hist_valid", st.valid),
+    ):
+        h = getattr(ep, name)
+        rolled = torch.cat([h[:, :, 1:], now[:, :, None]], 2)
+        ww = w[..., None] if h.dim() == 4 else w
+        out[name] = torch.where(ww, rolled, h)
+    return ep.replace(**out)

@@ -1,0 +1,124 @@
+"""Per-step reward terms and episode metrics of the controlled agents.
+
+Terms and their scaling: :class:`~ctt_rl.envs.config.RewardWeights`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ctt_rl.envs.config import REWARD_TERMS, EnvConfig
+from ctt_rl.envs.episode import EpisodeState
+from ctt_rl.envs.lane_window import aligned_lane
+from ctt_rl.envs.state import SimState
+from ctt_rl.envs.tracking import ttc
+from ctt_rl.scene import LaneRelation
+
+__all__ = ["account", "metrics"]
+
+
+def account(
+    prev: SimState, st: SimState, ep: EpisodeState, live: torch.Tensor, cfg: EnvConfig
+) -> tuple[EpisodeState, dict[str, torch.Tensor]]:
+    """Reward terms and episode bookkeeping of one simulation step ``prev -> st``.
+
+    Args:
+        prev: the state before the step.
+        st: the state after it.
+        ep: the episode, its ``ep_t`` already advanced.
+        live: ``(B,)`` bool, the scenes stepped.
+        cfg: the settings.
+
+    Returns:
+        ``(ep, terms)``: the episode with its outcomes, metrics and ``done`` flags
+        updated, and ``{term: (B, k)}`` this step's share of every reward term
+        (:data:`~ctt_rl.envs.config.REWARD_TERMS`).
+    """
+    k = ep.done.shape[1]
+    frac = cfg.dt / cfg.decision_sec
+    terms = {t: torch.zeros_like(ep.jerk_sum) for t in REWARD_TERMS}
+    active = live[:, None] & ~ep.done
+    ctl = slice(0, k)
+    dprog = st.progress[:, ctl] - prev.progress[:, ctl]
+    ref = cfg.spec.ref_speed
+    terms["progress"] = torch.where(active, dprog / (ref * cfg.decision_sec), 0.0)
+    speed_term = (st.speed[:, ctl] / ref).clamp(0, 1) * frac
+    terms["speed"] = torch.where(active, speed_term, 0.0)
+    jerk = (st.accel[:, ctl] - ep.prev_accel).abs() / cfg.dt
+    prev_accel = torch.where(active, st.accel[:, ctl], ep.prev_accel)
+    terms["comfort"] = torch.where(active, jerk / 10.0 * frac, 0.0)
+    jerk_sum = ep.jerk_sum + torch.where(active, jerk, 0.0)
+    hit = active & st.crashed[:, ctl] & ~ep.collided
+    away = active & st.off_road[:, ctl] & ~ep.start_off_road & ~ep.left_road
+    collided = ep.collided | hit
+    left_road = ep.left_road | away
+    terms["collision"] = hit.float()
+    terms["off_road"] = away.float()
+    lane, has = aligned_lane(st, k)
+    rows = torch.arange(st.batch_size)[:, None]
+    r = st.lane_relation[rows, ep.cur_lane, lane]
+    changed = active & has & ((r == LaneRelation.LEFT) | (r == LaneRelation.RIGHT))
+    terms["lane_change"] = changed.float()
+    lane_changes = ep.lane_changes + changed.float()
+    cur_lane = torch.where(active & has, lane, ep.cur_lane)
+    min_ttc = torch.where(active, torch.minimum(ep.min_ttc, ttc(st)[:, ctl]), ep.min_ttc)
+    prog = st.progress[:, ctl]
+    t_ok = (ep.ep_t <= cfg.max_steps)[:, None]
+    fails = collided | left_road
+    if cfg.scenario == "ngsim":
+        log_len = ep.fut_valid[:, :1].sum(-1).clamp_min(1)  # ego's logged steps
+        reached = ep.ep_t[:, None] >= torch.minimum(log_len, torch.tensor(cfg.max_steps))
+        goal_ok = prog >= ep.goal[:, None] * (
+            torch.minimum(log_len, torch.tensor(cfg.max_steps)) / log_len
+        )
+        win = active & reached & goal_ok & ~collided & ~left_road
+    else:
+        win = active & t_ok & (prog >= ep.goal[:, None]) & ~collided & ~left_road
+    success = ep.success | win
+    terms["success"] = win.float()
+    done = ep.done | (active & (fails | success))
+    if cfg.scenario == "ngsim":
+        done = done | (active & reached)
+    ep = ep.replace(
+        prev_accel=prev_accel,
+        jerk_sum=jerk_sum,
+        collided=collided,
+        left_road=left_road,
+        lane_changes=lane_changes,
+        cur_lane=cur_lane,
+        min_ttc=min_ttc,
+        success=success,
+        done=done,
+        scene_done=ep.scene_done | done.all(-1),
+    )
+    return ep, terms
+
+
+def metrics(ep: EpisodeState, st: SimState, cfg: EnvConfig) -> dict[str, np.ndarray]:
+    """Episode-so-far metrics of every controlled agent, ``{name: (B, k)}``.
+
+    ``collision``, ``off_road``, ``success`` (bool); ``progress_m`` [m]; ``jerk`` mean
+    ``|jerk|`` [m/s³]; ``min_ttc`` [s] (``inf``: never closing in); ``decisions``;
+    ``lane_changes``; for ``mode`` also ``mode_consistency`` (fraction of consistent mode
+    decisions), ``replaced_actions``, ``mode_consistent`` (the last decision) and
+    ``chosen_mode`` (its action index, -1 before the first).
+    """
+    k = ep.done.shape[1]
+    steps = ep.ep_t[:, None].clamp_min(1).float()
+    out = {
+        "collision": ep.collided.numpy().copy(),
+        "off_road": ep.left_road.numpy().copy(),
+        "success": ep.success.numpy().copy(),
+        "progress_m": st.progress[:, :k].numpy().copy(),
+        "jerk": (ep.jerk_sum / steps).numpy(),
+        "min_ttc": ep.min_ttc.numpy().copy(),
+        "decisions": ep.decisions.numpy().copy(),
+        "lane_changes": ep.lane_changes.numpy().copy(),
+    }
+    if cfg.action_type == "mode":
+        out["mode_consistency"] = (ep.consistent / ep.decisions.clamp_min(1)).numpy()
+        out["replaced_actions"] = ep.replaced.numpy().copy()
+        out["mode_consistent"] = ep.last_consistent.numpy().copy()
+        out["chosen_mode"] = ep.last_mode.numpy().copy()
+    return out

@@ -1,0 +1,282 @@
+"""The traffic: CTT re-plans, and every agent's controls from its plan or policy.
+
+``"ctt"`` traffic re-plans every ``replan_sec`` from the current history (controlled
+agents included, so it reacts to them; under ``mode`` actions the re-plan is the
+decision's conditioned joint decode) and tracks the decoded trajectories; ``"idm"`` is
+IDM + lane keeping; ``"replay"`` replays the log.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+import torch
+
+from ctt_rl.envs.config import EnvConfig
+from ctt_rl.envs.episode import EpisodeState
+from ctt_rl.envs.idm import IDMPolicy, find_leader, guard_accel, idm_accel
+from ctt_rl.envs.lanes import onto_road
+from ctt_rl.envs.mode_actions import ModeChoice, ModeDecision, sample_mode
+from ctt_rl.envs.sim import Scripted
+from ctt_rl.envs.state import SimConfig, SimState
+from ctt_rl.envs.tracking import track_trajectory
+from ctt_rl.model.dynamics import yaw_rate_limit
+from ctt_rl.scene import SceneBatch
+
+__all__ = [
+    "control_actions",
+    "mode_plans",
+    "replan_mode",
+    "replan_traffic",
+    "set_plan",
+    "set_traffic_plans",
+    "traffic_controls",
+]
+
+
+def set_plan(
+    ep: EpisodeState, st: SimState, xy: torch.Tensor, speed: torch.Tensor, which: torch.Tensor
+) -> EpisodeState:
+    """``ep`` with everyone's plan in scenes ``which`` (``(B, N', Tf, 2)``, ``(B, N', Tf)``).
+
+    The agents' poses in ``st`` become the plans' origins, the first point of the path an
+    agent tracks until its scene's next plan, and the scenes' re-plan clock restarts.
+    Plans of a cropped CTT input (``N' < N``, ``crop_agents``) leave the slots above
+    ``N'`` as they were.
+    """
+    n = xy.shape[1]
+    if n < st.num_agents:
+        xy = torch.cat([xy, ep.plan_xy[:, n:]], 1)
+        speed = torch.cat([speed, ep.plan_speed[:, n:]], 1)
+    w = which[:, None, None]
+    return ep.replace(
+        plan_xy=torch.where(w[..., None], xy, ep.plan_xy),
+        plan_speed=torch.where(w, speed, ep.plan_speed),
+        plan_origin_xy=torch.where(w, st.xy, ep.plan_origin_xy),
+        plan_origin_speed=torch.where(which[:, None], st.speed, ep.plan_origin_speed),
+        since_replan=torch.where(which, 0, ep.since_replan),
+    )
+
+
+def set_traffic_plans(
+    ep: EpisodeState,
+    st: SimState,
+    plans: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    which: torch.Tensor,
+) -> EpisodeState:
+    """``ep`` with the plans of a traffic re-plan (:func:`replan_traffic`) in ``which``.
+
+    Everyone gets the drawn mode's plan (:func:`set_plan`); with a second, most likely
+    mode (``plan_prior``) the controlled agents' plans in it become ``ml_plan_*``.
+    """
+    pxy, psp, _ = plans
+    ep = set_plan(ep, st, pxy[:, 0], psp[:, 0], which)
+    if pxy.shape[1] > 1:  # the controlled agents' plans in the most likely mode
+        k, w = ep.done.shape[1], which[:, None, None]
+        ep = ep.replace(
+            ml_plan_xy=torch.where(w[..., None], pxy[:, 1, :k], ep.ml_plan_xy),
+            ml_plan_speed=torch.where(w, psp[:, 1, :k], ep.ml_plan_speed),
+        )
+    return ep
+
+
+@torch.no_grad()
+def replan_mode(
+    model: Any,
+    dec: ModeDecision,
+    condition: tuple[torch.Tensor, torch.Tensor],
+    cfg: EnvConfig,
+    generator: torch.Generator,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The decision's joint decode under ``condition``, one mode drawn per scene.
+
+    Returns:
+        ``(xy (B, N', Tf, 2), heading, speed (B, N', Tf))`` of the drawn modes over the
+        decision's CTT input's ``N'`` agents.
+    """
+    batch, enc = dec.batch, dec.enc
+    prop = model.propose(batch, num_modes=cfg.num_modes, condition=condition, encoded=enc)
+    choice = sample_mode(prop.log_prob, cfg.mode_temperature, generator)
+    out = model.decode(batch, enc, *prop.pick(choice[:, None]))
+    return out["xy"][:, 0], out["heading"][:, 0], out["speed"][:, 0]
+
+
+def mode_plans(
+    model: Any,
+    dec: ModeDecision,
+    choice: ModeChoice,
+    st: SimState,
+    cfg: EnvConfig,
+    generator: torch.Generator,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Everyone's executed plans of a ``mode`` decision ``(B, N', Tf, ...)``.
+
+    The decode of the chosen actions (``dec.plans`` where every action was decoded
+    already, else :func:`replan_mode`), with ``plan_on_road`` the controlled agents'
+    waypoints that leave the road pulled back onto it.
+
+    Returns:
+        ``(xy [m], heading [rad], speed [m/s])``.
+    """
+    k, b = choice.actions.shape[1], st.batch_size
+    if dec.plans is not None:  # k = 1: every action was decoded already
+        rows, a = torch.arange(b), choice.actions.reshape(b)
+        xy, hd, sp = (p[rows, a] for p in dec.plans)
+    else:
+        xy, hd, sp = replan_mode(model, dec, choice.condition, cfg, generator)
+    if cfg.plan_on_road:
+        xy = xy.clone()
+        xy[:, :k] = onto_road(
+            xy[:, :k].flatten(1, 2), st.lane_xy, st.lane_width, st.lane_valid
+        ).view_as(xy[:, :k])
+    return xy, hd, sp
+
+
+@torch.no_grad()
+def replan_traffic(
+    model: Any,
+    batch: SceneBatch,
+    which: torch.Tensor,
+    cfg: EnvConfig,
+    generator: torch.Generator,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """Decode the traffic's plans of the scenes ``which`` (action types but ``mode``).
+
+    Only those scenes go through the CTT. Scenes fall out of step once their first
+    episodes end, so with ``control`` actions (a step of ``dt``, a re-plan every
+    ``replan_sec``) a few scenes of a batch are due at each step, not all of them. The
+    plans are those a re-plan of the whole batch would set: the CTT treats every scene
+    of a batch on its own, and the traffic modes are drawn with one draw per scene of
+    the whole batch, as a whole-batch re-plan draws them.
+
+    Args:
+        model: the CTT.
+        batch: the CTT input of every scene.
+        which: ``(B,)`` bool, scenes to re-plan (live and due).
+        cfg: the settings.
+        generator: draws the traffic modes.
+
+    Returns:
+        ``None`` when no scene is due, else ``(xy (B, M, N', Tf, 2), speed (B, M, N', Tf),
+        which)``: ``M = 2`` with ``plan_prior`` (the drawn mode, then the most likely
+        one), else 1; rows of scenes not re-planned are zero.
+    """
+    if not bool(which.any()):
+        return None
+    idx = torch.nonzero(which).flatten()
+    whole = len(idx) == batch.batch_size
+    sub = batch if whole else batch[idx]
+    if model.cfg.mode_supervision:
+        prop = model.propose(sub, num_modes=cfg.num_modes)
+        sub_logp = prop.log_prob
+
+        def decoded(pick: torch.Tensor) -> dict[str, torch.Tensor]:
+            # only the picked modes: the decoder treats modes one by one, so these
+            # equal the K-mode decode's
+            return model.decode(sub, prop.enc, *prop.pick(pick))
+
+    else:  # the no-mode baseline's codes are modes only once decoded: decode all K
+        pred = model.predict(sub, num_modes=cfg.num_modes)
+        sub_logp = pred.log_prob
+
+        def decoded(pick: torch.Tensor) -> dict[str, torch.Tensor]:
+            rows = torch.arange(pick.shape[0])[:, None]
+            return {"xy": pred.xy[rows, pick], "speed": pred.speed[rows, pick]}
+
+    b = batch.batch_size
+    log_prob = sub_logp
+    if not whole:  # one draw per scene of the whole batch (rows not due: uniform)
+        log_prob = log_prob.new_zeros(b, log_prob.shape[1])
+        log_prob[idx] = sub_logp
+    choice = sample_mode(log_prob, cfg.mode_temperature, generator)[idx]
+    # the drawn mode (and, for the plan prior, the most likely one)
+    ml = sub_logp.argmax(-1)
+    out = decoded(torch.stack([choice, ml], 1) if cfg.plan_prior else choice[:, None])
+
+    def spread(x: torch.Tensor) -> torch.Tensor:  # (len(idx), ...) -> (B, ...)
+        if whole:
+            return x
+        full = x.new_zeros(b, *x.shape[1:])
+        full[idx] = x
+        return full
+
+    return spread(out["xy"]), spread(out["speed"]), which
+
+
+def traffic_controls(
+    st: SimState, ep: EpisodeState, cfg: EnvConfig, idm: IDMPolicy
+) -> tuple[torch.Tensor, torch.Tensor, Scripted | None]:
+    """Controls of every agent from its plan or traffic policy (controlled agents: plan).
+
+    Returns:
+        ``(accel (B, N) [m/s²], yaw rate (B, N) [rad/s], scripted)``; ``scripted``: the
+        logged poses replay traffic is set to, else ``None``.
+    """
+    k = ep.done.shape[1]
+    target = torch.cat([ep.plan_origin_xy[:, :, None], ep.plan_xy], 2)
+    tspeed = torch.cat([ep.plan_origin_speed[..., None], ep.plan_speed], 2)
+    accel, yaw = track_trajectory(st, target, tspeed, cfg.dt)
+    scripted = None
+    others = torch.ones_like(st.valid)
+    others[:, :k] = False
+    # finished controlled agents are driven like traffic
+    others[:, :k] = ep.done
+    lead = None  # IDM's leaders, shared with the follow guard when they agree
+    if cfg.traffic == "idm":
+        params = dataclasses.replace(cfg.idm_params, desired_speed=ep.idm_speed)
+        lead = find_leader(st, params.lateral_margin)
+        ia = idm_accel(st, params, cfg.dt, lead)
+        iy = idm.lane_keep_yaw_rate(st)
+        accel = torch.where(others, ia, accel)
+        yaw = torch.where(others, iy, yaw)
+    elif cfg.traffic == "replay":
+        t = ep.ep_t.clamp_max(max(ep.fut_valid.shape[2] - 1, 0))
+        rows = torch.arange(st.batch_size)
+        if ep.fut_valid.shape[2] == 0:
+            raise RuntimeError("replay traffic needs a logged future")
+        in_log = (ep.ep_t < ep.fut_valid.shape[2])[:, None]
+        scripted = Scripted(
+            mask=others,
+            xy=ep.fut_xy[rows, :, t],
+            heading=ep.fut_heading[rows, :, t],
+            speed=ep.fut_speed[rows, :, t],
+            valid=ep.fut_valid[rows, :, t] & in_log,
+        )
+    if cfg.follow_guard != "off":  # plan trackers only (IDM has its own, replay a script)
+        guarded = others if cfg.traffic == "ctt" else torch.zeros_like(others)
+        if cfg.follow_guard == "all":
+            guarded = guarded | ~others
+        same = cfg.guard_params.lateral_margin == cfg.idm_params.lateral_margin
+        cap = guard_accel(st, cfg.guard_params, cfg.dt, lead if same else None)
+        accel = torch.where(guarded, torch.minimum(accel, cap), accel)
+    return accel, yaw, scripted
+
+
+def control_actions(
+    st: SimState,
+    ep: EpisodeState,
+    actions: np.ndarray,
+    accel: torch.Tensor,
+    yaw: torch.Tensor,
+    dt: float,
+    sim_cfg: SimConfig,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``accel``, ``yaw`` ``(B, N)`` with the live controlled agents' ``control`` actions.
+
+    ``actions`` ``(B, k, 2)`` in ``[-1, 1]²`` scale to the dynamics bounds (acceleration
+    [m/s²], yaw rate [rad/s] at the agent's speed); braking stops the car (no reversing).
+    Finished agents keep the given controls (they are driven like traffic).
+    """
+    b, k = ep.done.shape
+    a = torch.as_tensor(actions, dtype=torch.float32).reshape(b, k, 2).clamp(-1, 1)
+    bd = sim_cfg.bounds
+    lo, hi = bd.accel
+    ca = torch.where(a[..., 0] >= 0, a[..., 0] * hi, -a[..., 0] * lo)
+    # braking stops the car; the action space has no reverse gear
+    ca = torch.maximum(ca, -st.speed[:, :k].clamp_min(0) / dt)
+    cy = a[..., 1] * yaw_rate_limit(st.speed[:, :k], bd)
+    accel[:, :k] = torch.where(ep.done, accel[:, :k], ca)
+    yaw[:, :k] = torch.where(ep.done, yaw[:, :k], cy)
+    return accel, yaw
