@@ -15,7 +15,7 @@ import pytest
 from ctt_rl.data.highway import SCENARIOS
 from ctt_rl.train.cli import main
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "commonroad"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "commonroad"
 US101 = DATA / "USA_US101-1_1_T-1.xml"
 SUBCOMMANDS = ("generate", "import-commonroad", "dataset-stats", "modes", "demo")
 MODES = {"S", "CW", "CCW"}
