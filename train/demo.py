@@ -67,8 +67,8 @@ def _first_decision(seed: int, planner: Any) -> str:
     a = planner(core, np.random.default_rng(0))
     dec = core.decision
     assert dec is not None
-    lane = int(dec["lane_idx"][0, 0, int(a[0, 0]) // 3])
-    rel = int(dec["relevant"][0, 0])
+    lane = int(dec.lane_idx[0, 0, int(a[0, 0]) // 3])
+    rel = int(dec.relevant[0, 0])
     n = core.cfg.num_agents
     final = torch.full((n,), -1, dtype=torch.int64)
     final[0] = lane

@@ -32,8 +32,8 @@ from ctt_rl.argtypes import nonnegative_int, positive_int
 from ctt_rl.data.dataset import DatasetError, SceneDataset
 from ctt_rl.jsonio import jsonable, strict_json
 from ctt_rl.metrics import METRIC_KEYS, MetricAccumulator, constant_velocity
+from ctt_rl.model.base import RANKINGS, SceneModel
 from ctt_rl.model.checkpoint import CheckpointError
-from ctt_rl.model.ctt import CTT, RANKINGS
 from ctt_rl.model.types import Prediction
 from ctt_rl.scene import SceneBatch
 
@@ -134,7 +134,7 @@ def evaluate_predictor(
 
 
 def evaluate(
-    model: CTT,
+    model: SceneModel,
     dataset_dirs: Sequence[str | os.PathLike],
     *,
     num_modes: int | None = None,
@@ -181,15 +181,15 @@ def evaluate(
         model.train(was_training)
 
 
-def _load(ckpt: str | os.PathLike | CTT | None) -> tuple[CTT, str]:
-    if isinstance(ckpt, CTT):
+def _load(ckpt: str | os.PathLike | SceneModel | None) -> tuple[SceneModel, str]:
+    if isinstance(ckpt, SceneModel):
         return ckpt, "<model>"
     if ckpt is None:
         return pretrained.load_pretrained(), str(pretrained.PRETRAINED_PATH)
     return pretrained.load_pretrained(ckpt), str(ckpt)
 
 
-def modes_used(model: CTT, num_modes: int | None) -> int:
+def modes_used(model: SceneModel, num_modes: int | None) -> int:
     """The ``K`` that ``model.predict(..., num_modes=num_modes)`` returns.
 
     The CTT returns ``num_modes`` candidates (``None``: ``cfg.num_modes``); the no-mode
@@ -200,9 +200,9 @@ def modes_used(model: CTT, num_modes: int | None) -> int:
 
 
 def eval_report(
-    ckpt: str | os.PathLike | CTT | None,
+    ckpt: str | os.PathLike | SceneModel | None,
     data_dirs: Sequence[str | os.PathLike],
-    baseline_ckpt: str | os.PathLike | CTT | None = None,
+    baseline_ckpt: str | os.PathLike | SceneModel | None = None,
     *,
     num_modes: int | None = None,
     batch_size: int = DEFAULT_BATCH,
@@ -287,7 +287,7 @@ def eval_report(
 
 @torch.no_grad()
 def predict_latency(
-    model: CTT,
+    model: SceneModel,
     batch: SceneBatch,
     repeats: int = 5,
     *,
