@@ -96,7 +96,7 @@ BASELINES: dict[str, tuple[Baseline, str]] = {
 """name -> (policy, action type it needs)."""
 
 BASELINE_ENV: dict[str, dict[str, object]] = {"ctt_plan": {"plan_prior": True}}
-"""name -> :class:`~ctt_rl.envs.core.EnvConfig` fields a baseline needs besides its action
+"""name -> :class:`~ctt_rl.envs.config.EnvConfig` fields a baseline needs besides its action
 type."""
 
 

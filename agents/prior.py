@@ -58,7 +58,7 @@ PRIOR_FLOOR = 1e-3
 can still raise a mode the CTT finds unlikely."""
 
 PRIOR_ENV: dict[str, dict[str, Any]] = {"trajectory": {"plan_prior": True}}
-"""action type -> :class:`~ctt_rl.envs.core.EnvConfig` fields its prior policy needs."""
+"""action type -> :class:`~ctt_rl.envs.config.EnvConfig` fields its prior policy needs."""
 
 PLAN_PRIOR_STD = 0.3
 """Initial standard deviation of :class:`PlanPriorPolicy`'s actions (action units: 0.3

@@ -56,7 +56,7 @@ def load_policy(scenario: str, planner: str, root: str | os.PathLike | None = No
 
     Warns if the policy was trained on other revisions of the scenario's starts or of
     its action type than the environment's today
-    (:func:`~ctt_rl.envs.core.revision_record`): it still acts, but the results in its
+    (:func:`~ctt_rl.envs.config.revision_record`): it still acts, but the results in its
     index entry were measured on other episodes.
 
     Returns:

@@ -198,7 +198,7 @@ def guard_accel(
 
 
 GUARD_PARAMS = IDMParams(time_headway=0.6, min_gap=1.0, a_max=1.5, b_comf=3.0)
-"""Parameters of the follow guard (``follow_guard`` of :class:`ctt_rl.envs.core.EnvConfig`):
+"""Parameters of the follow guard (``follow_guard`` of :class:`ctt_rl.envs.config.EnvConfig`):
 a short headway, so the guard brakes only when a plan closes in on the car ahead (at
 20 m/s and no closing speed it lets the plan follow at 13 m and more), and IDM's closing
 term makes it brake early for a car that brakes hard."""

@@ -8,7 +8,7 @@ pair chosen by two agents the lower index wins), and one joint decode drives eve
 An agent leaves ``agents`` when it collides, leaves the road or reaches the goal; its
 car is then driven by the traffic policy. All agents are truncated at the time limit.
 Feasible mode actions are in ``infos[agent]["action_mask"]`` (PettingZoo's convention);
-an infeasible one raises :class:`~ctt_rl.envs.core.InvalidActionError`. :meth:`state` is
+an infeasible one raises :class:`~ctt_rl.envs.config.InvalidActionError`. :meth:`state` is
 the global state for centralised critics: every controlled car's observation, flattened
 and concatenated (``state_space``).
 """
@@ -45,7 +45,7 @@ class DrivingParallelEnv(ParallelEnv):
         scenario: scenario name.
         num_controlled: ``k``.
         render_mode: ``None`` or ``"rgb_array"``.
-        **kwargs: other :class:`~ctt_rl.envs.core.EnvConfig` fields.
+        **kwargs: other :class:`~ctt_rl.envs.config.EnvConfig` fields.
 
     Raises:
         ValueError: an unknown ``render_mode``.

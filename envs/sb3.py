@@ -42,7 +42,7 @@ class CTTVecEnv(VecEnv):
         num_envs: ``B``.
         seed: base seed (scene ``i``'s episodes come from ``SeedSequence(seed).spawn``).
         render_mode: ``None`` or ``"rgb_array"`` (:meth:`get_images`).
-        **kwargs: :class:`~ctt_rl.envs.core.EnvConfig` fields.
+        **kwargs: :class:`~ctt_rl.envs.config.EnvConfig` fields.
 
     Raises:
         ValueError: an unknown ``render_mode``.

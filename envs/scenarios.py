@@ -132,7 +132,7 @@ SCENARIO_REVISIONS: dict[str, int] = {
 }
 """Revision of each scenario's episode starts. Bump a scenario's revision with every
 change that can alter its starts; training runs record it, and cached benchmark runs and
-evaluations are keyed by it (with :data:`~ctt_rl.envs.core.ENV_REVISIONS`). Revision 2
+evaluations are keyed by it (with :data:`~ctt_rl.envs.config.ENV_REVISIONS`). Revision 2
 of ``merge`` and ``intersection``: a start must leave ``goal_m + ROAD_MARGIN_M`` of road
 ahead of the ego (:func:`road_ahead`). Before, 18 of merge's first 100 held-out starts
 (seeds 10 000 on) and 4 of the intersection's had less road ahead than the goal, so no

@@ -94,7 +94,7 @@ def our_rate(
         b: scenes.
         seconds: timed wall time [s].
         action_type: the ego's action type.
-        **overrides: further :class:`~ctt_rl.envs.core.EnvConfig` fields.
+        **overrides: further :class:`~ctt_rl.envs.config.EnvConfig` fields.
 
     Returns:
         ``{"sim_s_per_s", "decisions", "wall_s"}``.

@@ -19,7 +19,7 @@ Progress (one line per run as it starts and ends) goes to stderr.
 
 Outputs in ``OUT``: ``benchmark.csv``, ``benchmark.md``, ``curves_SCENARIO.png`` (held-out
 success against decisions) and ``gifs/SCENARIO_PLANNER_TAG.gif`` (one episode per
-planner, ``TAG`` the env revision tag :func:`~ctt_rl.envs.core.revision_tag`);
+planner, ``TAG`` the env revision tag :func:`~ctt_rl.envs.config.revision_tag`);
 ``--json`` prints ``{"rows": [...]}``.
 
 Planners: ``mode_ppo`` (MaskablePPO on ``mode``), ``mode_ppo_prior`` (the same with its

@@ -242,7 +242,7 @@ def _write_card(path: Path, index: dict[str, dict[str, Any]]) -> None:
         "evaluation (episodes from seed 10 000 on, CTT traffic, deterministic actions).",
         "",
         "`env rev.` is the revision of the environment's action type the policy was trained",
-        "and evaluated on (`ctt_rl.envs.core.ENV_REVISIONS`), followed by `sS` where it was",
+        "and evaluated on (`ctt_rl.envs.config.ENV_REVISIONS`), followed by `sS` where it was",
         "trained on revision `S > 1` of the scenario's starts",
         "(`ctt_rl.envs.scenarios.SCENARIO_REVISIONS`).",
         "",
