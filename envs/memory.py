@@ -5,20 +5,10 @@ returns it to the system on ``free``; smaller blocks come from the heap. The thr
 starts at 128 KiB and grows *dynamically* to the size of the largest mmapped block ever
 freed (up to 32 MiB). The CTT's activations are large tensors whose sizes change with
 the scenes' agents and lanes, so after the first few re-plans they all land on the heap,
-which they fragment: freed blocks stay resident. ``ctt-rl bench --soak --soak-steps
-12800`` (B = 64, CTT traffic) grew from 710 MB (first 10 %) to 1 054 MB (last 10 %),
-+48 %, without any Python object leaking.
-
-Two remedies, both measured on 1 920-step B = 64 soaks on shared cores:
-
-* pinning the threshold at 64 KiB (``MALLOC_MMAP_THRESHOLD_=65536``) kept RSS at
-  439 → 441 MB but every large tensor then costs an ``mmap`` / ``munmap`` and fresh
-  zeroed pages (331 s against 220-331 s on the defaults);
-* ``malloc_trim(0)`` after every environment step hands the free pages inside the heap
-  back to the system: RSS 422 → 424 MB in 320 s, against 683 → 778 MB in 331 s on the
-  defaults, measured back to back.
-
-So :class:`~ctt_rl.envs.core.DrivingCore` calls :func:`trim_heap` after every step that
+which they fragment: freed blocks stay resident, and a long CTT rollout's resident
+memory grows without any Python object leaking. ``malloc_trim(0)`` after a step hands
+the free pages inside the heap back to the system (the measurements behind this choice
+are in docs/PERFORMANCE.md, "Heap fragmentation"), so :class:`~ctt_rl.envs.core.DrivingCore` calls :func:`trim_heap` after every step that
 ran a CTT. It does nothing where the C library is not glibc, or when
 ``CTT_RL_MALLOC=default`` asks to leave the allocator alone.
 """
