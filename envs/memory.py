@@ -8,8 +8,9 @@ the scenes' agents and lanes, so after the first few re-plans they all land on t
 which they fragment: freed blocks stay resident, and a long CTT rollout's resident
 memory grows without any Python object leaking. ``malloc_trim(0)`` after a step hands
 the free pages inside the heap back to the system (the measurements behind this choice
-are in docs/PERFORMANCE.md, "Heap fragmentation"), so :class:`~ctt_rl.envs.core.DrivingCore` calls :func:`trim_heap` after every step that
-ran a CTT. It does nothing where the C library is not glibc, or when
+are in docs/PERFORMANCE.md, "Heap fragmentation"), so
+:class:`~ctt_rl.envs.core.DrivingCore` calls :func:`trim_heap` after every step that ran
+a CTT. It does nothing where the C library is not glibc, or when
 ``CTT_RL_MALLOC=default`` asks to leave the allocator alone.
 """
 
