@@ -1,9 +1,11 @@
 """Tests of CTT evaluation: metrics over every window, the baselines, the ``eval-ctt``
-JSON report, latency timing and the missing-checkpoint errors."""
+JSON report, latency timing, the missing-checkpoint errors (one line each), an empty
+dataset and the ``K`` a no-mode model reports."""
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import math
@@ -14,13 +16,14 @@ import torch
 from helpers import tiny_ctt_config
 
 import ctt_rl.pretrained
-from ctt_rl.data.dataset import SceneDataset
+from ctt_rl.data.dataset import SceneDataset, write_manifest
 from ctt_rl.metrics import METRIC_KEYS
-from ctt_rl.model.checkpoint import load_model
+from ctt_rl.model.checkpoint import load_model, save_checkpoint
 from ctt_rl.model.ctt import build_model
 from ctt_rl.pretrained import load_pretrained
 from ctt_rl.train.cli import main
 from ctt_rl.train.eval_ctt import eval_report, evaluate, predict_latency
+from ctt_rl.train.train_ctt import load_windows
 
 torch.set_num_threads(1)
 
@@ -166,3 +169,57 @@ def test_eval_report_and_latency(data, ckpts) -> None:
     lat = predict_latency(load_model(ctt), batch, repeats=2, num_modes=2, warmup=0)
     assert set(lat) >= {"one_shot_s", "autoregressive_s", "one_shot_min_s", "repeats"}
     assert lat["one_shot_min_s"] <= lat["one_shot_s"]
+
+
+def strict_loads(text: str) -> dict:
+    """``json.loads`` that rejects NaN / Infinity (as strict parsers do)."""
+
+    def refuse(name: str) -> None:
+        raise ValueError(f"not strict JSON: {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.fixture(scope="module")
+def nomode_ckpt(data, tmp_path_factory) -> Path:
+    """An untrained no-mode baseline (4 latent codes) for the tiny dataset."""
+    b = load_windows([data])
+    torch.manual_seed(0)
+    model = build_model(
+        dataclasses.replace(TINY, mode_supervision=False), 20, b.num_hist, b.num_fut, b.dt
+    )
+    path = tmp_path_factory.mktemp("nomode_ckpt") / "nomode.pt"
+    save_checkpoint(path, model, step=0, epoch_state={}, rng_state={}, meta={})
+    return path
+
+
+def test_eval_ctt_ckpt_errors_are_one_line(data, tmp_path: Path) -> None:
+    for ckpt, needle in ((tmp_path, "is a directory"), (tmp_path / "x.pt", "is missing")):
+        rc, _, err = run_cli(["eval-ctt", "--ckpt", str(ckpt), "--data", str(data), "--quiet"])
+        assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+        assert err.startswith("ctt-rl eval-ctt: error: ")
+
+
+def test_eval_ctt_on_an_empty_dataset_is_an_error(nomode_ckpt, tmp_path: Path) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    write_manifest(empty, {"complete": True, "shards": []})
+    rc, out, err = run_cli(
+        ["eval-ctt", "--ckpt", str(nomode_ckpt), "--data", str(empty), "--json", "--quiet"]
+    )
+    assert rc == 2 and out == ""
+    assert "no windows to evaluate" in err and str(empty) in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_eval_ctt_reports_the_modes_a_no_mode_model_used(data, nomode_ckpt) -> None:
+    argv = ["eval-ctt", "--ckpt", str(nomode_ckpt), "--data", str(data), "--modes", "8"]
+    argv += ["--baseline-ckpt", str(nomode_ckpt), "--max-batches", "1", "--batch-size", "2"]
+    rc, out, err = run_cli([*argv, "--json", "--quiet", "--latency"])
+    assert rc == 0, err
+    report = strict_loads(out)
+    assert report["num_modes"] == 4  # its 4 latent codes, not the 8 asked for
+    assert report["baselines"]["no_mode_latent"]["num_modes"] == 4
+    assert report["latency"]["num_modes"] == 4
+    rc, out, _ = run_cli([*argv, "--quiet"])
+    assert rc == 0 and "K=4" in out

@@ -1,5 +1,6 @@
 """Tests of the dataset pipelines: simulated generation (seeding, workers, resuming,
-extending) and the CommonRoad import, on tiny configurations."""
+extending, durations too short for a window) and the CommonRoad import (resumed only from
+the same files), on tiny configurations."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from ctt_rl.data.dataset import DatasetError, SceneDataset, read_manifest, write
 from ctt_rl.data.highway import SCENARIOS, TrafficConfig, UnknownScenarioError, check_scenario
 from ctt_rl.data.windows import WindowConfig
 from ctt_rl.scene import SceneBatch
+from ctt_rl.train.cli import main
 from ctt_rl.train.generate import (
     GenerateConfig,
     episode_seed,
@@ -346,3 +348,62 @@ def test_generated_manifest_is_json_with_final_newline(base: Path) -> None:
     text = (base / "manifest.json").read_text()
     assert text.endswith("\n")
     assert json.loads(text) == read_manifest(base)
+
+
+def test_import_resumes_only_from_the_same_files(tmp_path: Path) -> None:
+    out = tmp_path / "cr"
+    a, b, c = (tmp_path / d / US101.name for d in "abc")
+    for d in (a, b, c):
+        d.parent.mkdir()
+    shutil.copy(US101, a)
+    shutil.copy(US101, c)  # the same content elsewhere
+    shutil.copy(LANKER_SHORT, b)  # other content under the same name
+    manifest = import_commonroad([a], out, progress=False)
+    (record,) = manifest["settings"]["files"]
+    assert record["name"] == US101.name and len(record["sha256"]) == 64
+    mtime = (out / "shard-00000.pt").stat().st_mtime_ns
+    assert import_commonroad([c], out, progress=False) == manifest
+    assert (out / "shard-00000.pt").stat().st_mtime_ns == mtime
+    before = (out / "manifest.json").read_bytes()
+    with pytest.raises(DatasetError, match="imported from other files"):
+        import_commonroad([b], out, progress=False)
+    assert (out / "manifest.json").read_bytes() == before
+    assert (out / "shard-00000.pt").stat().st_mtime_ns == mtime
+    # an import from before the content was recorded is not resumed blindly
+    old = read_manifest(out)
+    old["settings"]["files"] = [US101.name]
+    write_manifest(out, old)
+    with pytest.raises(DatasetError, match="recorded only its files' names"):
+        import_commonroad([a], out, progress=False)
+
+
+@pytest.mark.parametrize(
+    ("duration", "window", "ok"),
+    [
+        (5.0, WindowConfig(), False),  # 50 log frames; a window spans 5 s + 1 frame
+        (5.1, WindowConfig(), True),
+        (1.4, WindowConfig(min_fut_sec=0.4), False),  # 1 s history + 0.4 s
+        (1.5, WindowConfig(min_fut_sec=0.4), True),
+    ],
+)
+def test_generate_duration_must_hold_a_window(duration, window, ok) -> None:
+    make = lambda: GenerateConfig(  # noqa: E731
+        scenario="merge", traffic=TrafficConfig(duration=duration), window=window
+    )
+    if ok:
+        make()
+    else:
+        with pytest.raises(ValueError, match="too short for one window"):
+            make()
+
+
+def test_generate_cli_refuses_a_short_duration_before_writing(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "g"
+    argv = ["generate", "--scenario", "merge", "--episodes", "2", "--duration", "3"]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "ctt-rl generate: error: duration 3 s is too short for one window (1 s history + "
+        "4 s future at a 0.1 s log step): give --duration 5.1 or more"
+    )
+    assert not out.exists()

@@ -1,6 +1,7 @@
 """Tests of CTT training and checkpoints on a tiny model and a tiny simulated dataset:
-the loss goes down, checkpoints round-trip and refuse other networks, resuming is exact,
-and a two-process torchrun run works."""
+the loss goes down, checkpoints round-trip and refuse other networks, resuming is exact
+(also from ``train-ctt --resume`` with the data spelled another way, keeping the run's
+``--steps``), ``--threads 0`` is torch's default, and a two-process torchrun run works."""
 
 from __future__ import annotations
 
@@ -27,8 +28,9 @@ from ctt_rl.model.checkpoint import (
     save_checkpoint,
 )
 from ctt_rl.model.ctt import CTT, build_model
+from ctt_rl.train.cli import build_parser
 from ctt_rl.train.train_ctt import load_windows, train
-from ctt_rl.train.train_ctt_config import TrainConfig, lr_factor
+from ctt_rl.train.train_ctt_config import TrainConfig, config_from_args, lr_factor
 
 torch.set_num_threads(1)
 
@@ -346,3 +348,64 @@ def test_export_weights_drops_training_state(run, tmp_path: Path) -> None:
     a, b = load_model(src), load_model(dst)
     for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert ka == kb and torch.equal(va, vb)
+
+
+def run_cli(argv: list[str]) -> tuple[int, str, str]:
+    from ctt_rl.train.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def strict_loads(text: str) -> dict:
+    """``json.loads`` that rejects NaN / Infinity (as strict parsers do)."""
+
+    def refuse(name: str) -> None:
+        raise ValueError(f"not strict JSON: {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_resume_compares_resolved_data_paths_and_keeps_the_runs_steps(
+    data, tmp_path: Path, monkeypatch
+) -> None:
+    out = tmp_path / "run"
+    base = ["train-ctt", "--out", str(out), "--batch-size", "2", "--warmup", "1"]
+    base += ["--quiet", "--threads", "1", *TINY_ARGS.split()]
+    rc, stdout, err = run_cli([*base, "--data", str(data), "--steps", "4", "--stop-after", "1"])
+    assert rc == 0, err
+    assert strict_loads(stdout.strip().splitlines()[-1])["step"] == 1
+    # the same directory, spelled relative to another working directory
+    monkeypatch.chdir(data.parent)
+    rel = ["--data", f"./{data.name}/../{data.name}"]
+    rc, stdout, err = run_cli([*base, *rel, "--resume", "--stop-after", "1"])
+    assert rc == 0, err
+    assert strict_loads(stdout.strip().splitlines()[-1])["step"] == 2
+    ckpt = load_checkpoint(out / "ckpt_last.pt")
+    assert ckpt["meta"]["train_config"]["steps"] == 4  # not the default 2000
+    assert "note" not in err  # same total: the schedule is unchanged
+    # another total extends the run, saying how the cosine schedule moves
+    rc, stdout, err = run_cli([*base, *rel, "--resume", "--steps", "5"])
+    assert rc == 0, err
+    assert strict_loads(stdout.strip().splitlines()[-1])["step"] == 5
+    assert "cosine schedule now ends at step 5" in err and "the run had 4" in err
+    # another directory is still refused
+    other = tiny_merge_dataset(tmp_path / "other")
+    rc, _, err = run_cli([*base, "--data", str(other), "--resume"])
+    assert rc == 2 and "data (checkpoint" in err
+
+
+def test_steps_left_out_without_resume_is_the_default(tmp_path: Path) -> None:
+    args = build_parser().parse_args(["train-ctt", "--data", "d", "--out", str(tmp_path)])
+    assert args.steps is None
+    assert config_from_args(args).steps == TrainConfig.steps == 2000
+
+
+def test_train_ctt_threads_zero_is_torch_default() -> None:
+    base = ["train-ctt", "--data", "d", "--out", "o", "--steps", "1"]
+    for threads, want in (("0", None), ("2", 2)):
+        args = build_parser().parse_args([*base, "--threads", threads])
+        assert config_from_args(args).num_threads == want
+    assert config_from_args(build_parser().parse_args(base)).num_threads is None
