@@ -247,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_bench_arguments(b)
     b.set_defaults(fn=_delegate("bench_env"))
 
-    from ctt_rl.train.train_rl import add_arguments as add_train_rl_arguments
+    from ctt_rl.train.train_rl_config import add_arguments as add_train_rl_arguments
 
     rl = sub.add_parser("train-rl", help="train an RL ego policy (SB3; resumable)")
     add_train_rl_arguments(rl)

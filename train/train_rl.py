@@ -36,14 +36,14 @@ from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
 from ctt_rl.agents.evaluate import evaluate, sb3_policy
-from ctt_rl.agents.factory import ALGOS, algo_class, make_model
+from ctt_rl.agents.factory import algo_class, make_model
 from ctt_rl.agents.prior import PRIOR_ENV, is_prior_policy
-from ctt_rl.argtypes import nonnegative_int, positive_int
 from ctt_rl.data.dataset import atomic_write_bytes
-from ctt_rl.envs.config import ACTION_TYPES, TRAFFIC_POLICIES, EnvConfig, revision_record
+from ctt_rl.envs.config import EnvConfig, revision_record
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
 from ctt_rl.jsonio import strict_json
+from ctt_rl.train.train_rl_config import add_arguments, config_from_args
 
 __all__ = ["SETTINGS", "checkpoint_info", "main", "ppo_kwargs", "train_rl"]
 
@@ -517,76 +517,23 @@ def ppo_kwargs(algo: str, n_steps: int | None, num_envs: int) -> dict[str, Any]:
     return {"n_steps": n_steps, "batch_size": min(64, n_steps * num_envs)}
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Options of ``ctt-rl train-rl``."""
-    p.add_argument("--env", required=True, choices=sorted(ENV_IDS), help="environment id")
-    p.add_argument(
-        "--action-type",
-        required=True,
-        choices=ACTION_TYPES,
-        help="the ego's action space (each algorithm supports some: agents.factory.ALGOS)",
-    )
-    p.add_argument("--algo", required=True, choices=list(ALGOS), help="SB3 algorithm")
-    p.add_argument("--steps", type=positive_int, required=True, help="decisions in total")
-    p.add_argument("--out", required=True, type=Path, help="run directory")
-    p.add_argument(
-        "--traffic", default="ctt", choices=TRAFFIC_POLICIES, help="traffic (default: ctt)"
-    )
-    p.add_argument("--num-envs", type=positive_int, default=4, help="scenes per batch (default: 4)")
-    p.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
-    p.add_argument(
-        "--eval-every",
-        type=positive_int,
-        default=2000,
-        help="decisions between held-out evaluations (default: 2000)",
-    )
-    p.add_argument(
-        "--eval-episodes",
-        type=positive_int,
-        default=20,
-        help="episodes per held-out evaluation (default: 20)",
-    )
-    p.add_argument(
-        "--ckpt-every", type=positive_int, default=2000, help="decisions between checkpoints"
-    )
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--threads",
-        type=nonnegative_int,
-        default=None,
-        help="torch intra-op threads (0 or unset: torch's default)",
-    )
-    p.add_argument("--n-steps", type=positive_int, default=None, help="PPO rollout length per env")
-    p.add_argument(
-        "--prior-logits",
-        action="store_true",
-        help="start from the CTT's prior: mode logits = log prior + learned; trajectory "
-        "(PPO) mean = the CTT's plan + learned",
-    )
-
-
 def run_from_args(args: argparse.Namespace) -> int:
-    """Train as parsed and print one JSON summary."""
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    algo_kwargs = ppo_kwargs(args.algo, args.n_steps, args.num_envs)
+    """Train as parsed (a :class:`~ctt_rl.train.train_rl_config.TrainRLConfig`).
+
+    Prints one JSON summary.
+    """
+    cfg = config_from_args(args)
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    algo_kwargs = ppo_kwargs(cfg.algo, cfg.n_steps, cfg.num_envs)
     res = train_rl(
-        args.env,
-        args.action_type,
-        args.algo,
-        args.steps,
-        args.out,
-        traffic=args.traffic,
-        num_envs=args.num_envs,
-        seed=args.seed,
-        eval_every=args.eval_every,
-        eval_episodes=args.eval_episodes,
-        ckpt_every=args.ckpt_every,
-        resume=args.resume,
-        quiet=args.quiet,
+        cfg.env,
+        cfg.action_type,
+        cfg.algo,
+        cfg.steps,
+        cfg.out,
         algo_kwargs=algo_kwargs,
-        prior_logits=args.prior_logits,
+        **cfg.train_kwargs(),
     )
     print(strict_json(res))  # NaN / inf: null
     return 0
