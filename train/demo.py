@@ -77,9 +77,7 @@ def _first_decision(seed: int, planner: Any) -> str:
     if rel >= 0:
         a2a[0, rel] = a2a[rel, 0] = int(a[0, 0]) % 3
         pairs = [(0, rel)]
-    return describe_scene_mode(
-        final, a2a, dec["batch"].lane_id[0], agents=[0], pairs=pairs, sep=" "
-    )
+    return describe_scene_mode(final, a2a, dec.batch.lane_id[0], agents=[0], pairs=pairs, sep=" ")
 
 
 def _describe_first_mode(seed: int) -> str:
