@@ -9,8 +9,10 @@ a learning curve takes to reach a success level (:func:`first_reach`).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
-from collections.abc import Iterator
+import json
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +20,9 @@ from typing import Any
 from ctt_rl.agents.baselines import BASELINE_ENV
 from ctt_rl.agents.evaluate import EVAL_KEYS
 from ctt_rl.agents.prior import PRIOR_ENV
-from ctt_rl.envs.config import EnvConfig, revision_tag
+from ctt_rl.argtypes import positive_int
+from ctt_rl.envs.config import TRAFFIC_POLICIES, EnvConfig, revision_tag
+from ctt_rl.train.options import option
 
 __all__ = [
     "PLANNERS",
@@ -31,6 +35,7 @@ __all__ = [
     "RunBusy",
     "eval_file",
     "first_reach",
+    "parse_env_fields",
     "planner_env",
     "run_lock",
 ]
@@ -93,6 +98,41 @@ SHIP = ("mode_ppo", "mode_ppo_prior", "trajectory_ppo")
 """The planners whose trained policies the package ships."""
 
 
+def parse_env_fields(items: Sequence[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings as :class:`EnvConfig` fields (values parsed as JSON, else text).
+
+    Raises:
+        ValueError: a malformed item or a key that is not an ``EnvConfig`` field.
+    """
+    names = {f.name for f in dataclasses.fields(EnvConfig)}
+    fixed = {"scenario", "action_type", "traffic"}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--env {item!r}: expected KEY=VALUE")
+        if key not in names or key in fixed:
+            valid = ", ".join(sorted(names - fixed))
+            raise ValueError(f"--env {key!r} is not an environment field; valid: {valid}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+def _env_items(items: Sequence[str]) -> tuple[tuple[str, Any], ...]:
+    """``--env KEY=VALUE`` items as :attr:`BenchmarkConfig.env_kwargs`."""
+    return tuple(sorted(parse_env_fields(items).items()))
+
+
+_OUT_HELP = (
+    "directory of the table and its run cache; rerunning fills in what is missing, and "
+    "processes started on the same one share its runs; the table written holds the "
+    "--scenarios and --planners of this invocation"
+)
+
+
 @dataclass(frozen=True)
 class BenchmarkConfig:
     """One benchmark.
@@ -101,39 +141,63 @@ class BenchmarkConfig:
         out: output and cache directory.
         scenarios: scenario names.
         planners: planner names (:data:`PLANNERS`).
-        seeds: training seeds per RL planner.
+        seeds: training seeds per RL planner, 0 .. seeds-1.
         budget: training decisions per RL run (the fixed decision budget).
-        episodes: held-out evaluation episodes per planner and seed.
-        eval_every: decisions between periodic evaluations (sample efficiency).
-        eval_episodes: episodes per periodic evaluation.
-        num_envs: scenes per training batch.
+        episodes: held-out evaluation episodes per planner and seed (episode seeds
+            10 000 on).
+        eval_every: decisions between the periodic evaluations of the learning curves
+            (sample efficiency).
+        eval_episodes: episodes of each periodic evaluation.
+        num_envs: scenes per batch, in training and evaluation.
         traffic: traffic policy of our environments.
-        anchor_steps: training steps of the highway-env DQN recipe.
-        n_steps: PPO rollout length per scene (``None``: the factory's 128); small
+        anchor_steps: training steps of highway-env's DQN recipe.
+        n_steps: PPO rollout length per scene (``None``: the algorithm's, 128 for PPO); small
             budgets need short rollouts to get more than a handful of updates.
         gifs: write a GIF per scenario and planner.
         use_shipped: evaluate the package's shipped policy (:mod:`ctt_rl.pretrained`)
             of an RL planner instead of training one, where it ships one (``--quick``).
         policies_dir: where the shipped policies are (``None``: the package's).
         env_kwargs: extra :class:`EnvConfig` fields (tests use small scenes).
+
+    Each field but ``use_shipped`` and ``policies_dir`` is an option of ``ctt-rl
+    benchmark`` (:mod:`ctt_rl.train.options`; its extras in the field's metadata).
     """
 
-    out: str
-    scenarios: tuple[str, ...] = tuple(SCENARIO_IDS)
-    planners: tuple[str, ...] = tuple(PLANNERS)
-    seeds: int = 3
-    budget: int = 100_000
-    episodes: int = 100
-    eval_every: int = 5_000
-    eval_episodes: int = 20
-    num_envs: int = 8
-    traffic: str = "ctt"
-    anchor_steps: int = 20_000
-    n_steps: int | None = None
-    gifs: bool = True
-    use_shipped: bool = False
-    policies_dir: str | None = None
-    env_kwargs: tuple[tuple[str, Any], ...] = ()
+    out: str = option(type=Path, cli_default=Path("out/benchmark"), help=_OUT_HELP)
+    scenarios: tuple[str, ...] = option(
+        tuple(SCENARIO_IDS),
+        choices=list(SCENARIO_IDS),
+        metavar="SCENARIO",
+        help=f"any of {', '.join(SCENARIO_IDS)} (default: all)",
+    )
+    planners: tuple[str, ...] = option(
+        tuple(PLANNERS),
+        choices=list(PLANNERS),
+        metavar="PLANNER",
+        help=f"any of {', '.join(PLANNERS)} (default: all)",
+    )
+    seeds: int = option(3, type=positive_int)
+    budget: int = option(100_000, type=positive_int)
+    episodes: int = option(100, type=positive_int)
+    eval_every: int = option(5_000, type=positive_int)
+    eval_episodes: int = option(20, type=positive_int)
+    num_envs: int = option(8, type=positive_int)
+    traffic: str = option("ctt", choices=TRAFFIC_POLICIES)
+    anchor_steps: int = option(20_000, type=positive_int)
+    n_steps: int | None = option(None, type=positive_int)
+    gifs: bool = option(True, flag="--no-gifs", help="write no GIF of an episode per planner")
+    use_shipped: bool = option(False, flag=None)
+    policies_dir: str | None = option(None, flag=None)
+    env_kwargs: tuple[tuple[str, Any], ...] = option(
+        (),
+        flag="--env",
+        action="append",
+        cli_default=[],
+        metavar="KEY=VALUE",
+        convert=_env_items,
+        help="an EnvConfig field for every environment, e.g. follow_guard=traffic "
+        "(repeatable; an --out directory keeps the setting it was built with)",
+    )
 
     def __post_init__(self) -> None:
         bad = [p for p in self.planners if p not in PLANNERS]

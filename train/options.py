@@ -16,7 +16,7 @@ What argparse needs beyond that lives with the field, in ``metadata["cli"]``
 ``choices``, ``nargs``, ``metavar``, ``action``, ``required``
     as for ``add_argument``; a ``tuple[X, ...]`` field takes ``nargs="+"``, a field
     without a default is required.
-``default``
+``cli_default``
     the option's default where it differs from the field's (``None``: "not given").
 ``help``
     the help text where it should differ from the docstring's.
@@ -155,13 +155,13 @@ def add_options(
             p.add_argument(flag, help=doc, **kw)
             continue
         elem, is_tuple = _value_type(hints[f.name])
-        default = extra.get("default", f.default if has_default else None)
+        default = extra.get("cli_default", f.default if has_default else None)
         if is_tuple and isinstance(default, tuple):
             default = list(default)
         kw.update(
             type=extra.get("type", elem if elem in (int, float, str) else None),
             default=None if unset else default,
-            required=extra.get("required", not has_default and "default" not in extra),
+            required=extra.get("required", not has_default and "cli_default" not in extra),
         )
         for key in ("choices", "metavar", "nargs", "action"):
             if key in extra:
@@ -176,8 +176,8 @@ def add_options(
             kw.pop("type")
         elif track_given:
             kw["action"] = Given
-        if kw["type"] is None:
-            kw.pop("type")
+        if kw.get("type") is None:
+            kw.pop("type", None)
         if unset:
             doc += f" (default: {f.default})"
         elif not kw["required"] and default not in (None, (), [], "") and "(default" not in doc:
