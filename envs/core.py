@@ -162,6 +162,33 @@ class DrivingCore:
         return self._ep().scene_done
 
     @property
+    def rng_state(self) -> torch.Tensor:
+        """A copy of the state of the generator the core's CTT draws come from.
+
+        The mode draws of traffic re-plans and of ``mode`` decisions advance it; it is
+        seeded by :meth:`reset`. :meth:`set_rng_state` puts a saved state back.
+        """
+        return self._gen.get_state()
+
+    def set_rng_state(self, state: torch.Tensor) -> None:
+        """Continue the CTT draws from ``state`` (:attr:`rng_state`)."""
+        self._gen.set_state(state)
+
+    def mark_done(self, indices: Any, done: bool = True) -> None:
+        """Set the ``scene_done`` flag of the scenes ``indices`` to ``done``.
+
+        A scene marked done is not stepped (its state is frozen) until it is reset or
+        unmarked: the vector env holds the scenes it has just reset for one step this way.
+        """
+        ep = self._ep()
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size == 0:
+            return
+        flags = ep.scene_done.clone()
+        flags[torch.from_numpy(idx)] = done
+        self.episode = ep.replace(scene_done=flags)
+
+    @property
     def plan_fit_error(self) -> torch.Tensor:
         """``(B, k)`` [m] the plan prior's fit error at the latest observation.
 

@@ -5,7 +5,7 @@
   (``gym.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")``), Gymnasium's
   next-step autoreset.
 
-Keyword arguments are the fields of :class:`~ctt_rl.envs.core.EnvConfig`; an unknown one
+Keyword arguments are the fields of :class:`~ctt_rl.envs.config.EnvConfig`; an unknown one
 is an error that lists the valid ones. ``scenario`` is fixed by the id: passing another one
 (``gym.make("ctt_rl/Highway-v0", scenario="merge")``) is an error.
 """
@@ -235,7 +235,7 @@ class DrivingEnv(gym.Env):
         render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
         env_id: the id ``gym.make`` made it from (the registered ids pass it): it fixes
             ``scenario`` (:func:`make_config`).
-        **kwargs: :class:`~ctt_rl.envs.core.EnvConfig` fields.
+        **kwargs: :class:`~ctt_rl.envs.config.EnvConfig` fields.
 
     Raises:
         ValueError: an unknown ``render_mode``, a ``scenario`` the id contradicts.
@@ -322,7 +322,7 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
     After an episode ends in a scene, the next :meth:`step` resets that scene (its
     action is ignored) and returns the first observation of the new episode with reward
     0, as Gymnasium's ``AutoresetMode.NEXT_STEP`` prescribes. A step whose actions are
-    rejected (:class:`~ctt_rl.envs.core.InvalidActionError`) can be retried: the scenes it
+    rejected (:class:`~ctt_rl.envs.config.InvalidActionError`) can be retried: the scenes it
     reset are not reset again. ``mode`` actions: ``action_space.sample()`` draws a
     feasible mode per scene (:class:`ModeVectorActionSpace`).
 
@@ -331,7 +331,7 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
         render_mode: ``None`` or ``"rgb_array"``.
         env_id: the id ``gym.make_vec`` made it from (the registered ids pass it): it
             fixes ``scenario`` (:func:`make_config`).
-        **kwargs: :class:`~ctt_rl.envs.core.EnvConfig` fields.
+        **kwargs: :class:`~ctt_rl.envs.config.EnvConfig` fields.
 
     Raises:
         ValueError: an unknown ``render_mode``, a ``scenario`` the id contradicts.
@@ -431,7 +431,7 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
         """One decision in every scene (scenes that ended last step are reset instead).
 
         ``info`` holds ``metrics`` and ``reward_terms`` (every term of
-        :data:`~ctt_rl.envs.core.REWARD_TERMS`), ``{name: (B,)}``; a scene being reset
+        :data:`~ctt_rl.envs.config.REWARD_TERMS`), ``{name: (B,)}``; a scene being reset
         has reward terms 0.
         """
         if not self._rngs:
@@ -445,7 +445,7 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
             self._reset_done |= pending
         todo = np.flatnonzero(self._needs_reset)
         # the scenes reset now start with the next step: frozen (not stepped) for this one
-        self.core.scene_done[todo] = True
+        self.core.mark_done(todo)
         reward = np.zeros(b, dtype=np.float64)
         term = np.zeros(b, dtype=bool)
         trunc = np.zeros(b, dtype=bool)
@@ -467,7 +467,7 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
                 zeros = {t: np.zeros((b, 1), dtype=np.float32) for t in REWARD_TERMS}
                 info = {"reward_terms": zeros, "metrics": self.core.metrics()}
         finally:
-            self.core.scene_done[todo] = False
+            self.core.mark_done(todo, False)
         self._needs_reset = term | trunc
         self._reset_done[:] = False
         out = {
