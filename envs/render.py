@@ -17,6 +17,9 @@ import numpy as np
 __all__ = ["HumanViewer", "render_scene", "write_gif"]
 
 _HOMOTOPY = ("S", "CW", "CCW")
+_CAR_Z = 3
+"""Drawing order of the cars: above the lanes and plans (lines, zorder 2), which matplotlib
+would otherwise draw over patches (zorder 1), hiding every car under its lane."""
 
 
 def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0) -> np.ndarray:
@@ -79,12 +82,19 @@ def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0)
         corners = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
         rot = corners @ np.array([[c, s], [-s, c]]) + xy[a]
         color = "#222222" if crashed[a] else ("#e6194b" if a < k else "#4363d8")
-        ax.add_patch(Polygon(rot, closed=True, fc=color, ec="k", lw=0.5))
+        ax.add_patch(Polygon(rot, closed=True, fc=color, ec="k", lw=0.5, zorder=_CAR_Z))
     if dec is not None:
         j, h = int(dec["relevant"][i, 0]), int(dec["homotopy"][i, 0])
         if j >= 0 and valid[j]:
-            ax.add_patch(Circle(xy[j], 4.0, fill=False, ec="#f58231", lw=1.5))
-            ax.text(xy[j, 0], xy[j, 1] + 5, _HOMOTOPY[h], color="#f58231", ha="center")
+            ax.add_patch(Circle(xy[j], 4.0, fill=False, ec="#f58231", lw=1.5, zorder=_CAR_Z + 1))
+            ax.text(
+                xy[j, 0],
+                xy[j, 1] + 5,
+                _HOMOTOPY[h],
+                color="#f58231",
+                ha="center",
+                zorder=_CAR_Z + 1,
+            )
     t = float(ep.ep_t[i]) * core.cfg.dt
     ax.text(
         0.01,
