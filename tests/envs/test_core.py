@@ -1,5 +1,7 @@
 """DrivingCore with known answers: re-plans of scenes out of step, plan tracking between
-re-plans, per-episode mode metrics, long replay episodes, finished controlled agents."""
+re-plans, per-episode mode metrics, long replay episodes, finished controlled agents,
+CTT traffic that reacts to the ego, the follow guard, mode decisions executed
+consistently and on the road, the plan prior, the generator state and scenes held done."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from helpers import straight_road_start
 
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
@@ -16,6 +19,11 @@ from ctt_rl.envs.mode_actions import sample_mode
 from ctt_rl.envs.models import shared_model
 from ctt_rl.envs.scene_input import crop_to_used
 from ctt_rl.envs.traffic import replan_traffic, set_plan
+
+torch.set_num_threads(1)
+
+# small but real: the shipped checkpoint, fewer agents and modes than the defaults
+FAST = {"num_agents": 8, "num_modes": 2}
 
 
 def _control_core(b: int = 3) -> DrivingCore:
@@ -43,7 +51,7 @@ def test_traffic_replan_of_out_of_step_scenes_runs_only_those_and_matches_the_wh
     # the plans a re-plan of the whole batch sets: the same CTT call, the same draws
     pred = core.model.predict(core.scene_batch(), num_modes=core.cfg.num_modes)
     gen = torch.Generator()
-    gen.set_state(core._gen.get_state())  # the draws the step will make
+    gen.set_state(core.rng_state)  # the draws the step will make
     choice = sample_mode(pred.log_prob, core.cfg.mode_temperature, gen)
     whole = pred.xy[torch.arange(3), choice]
     before = core.episode.plan_xy.clone()
@@ -222,8 +230,8 @@ def test_no_mode_baseline_drives_the_traffic(plan_prior: bool) -> None:
     with torch.no_grad():
         pred = baseline.predict(batch, num_modes=env_cfg.num_modes)
     gen, again = torch.Generator(), torch.Generator()
-    gen.set_state(core._gen.get_state())
-    again.set_state(core._gen.get_state())
+    gen.set_state(core.rng_state)
+    again.set_state(core.rng_state)
     choice = sample_mode(pred.log_prob, env_cfg.mode_temperature, gen)
     out = replan_traffic(baseline, batch, torch.ones(2, dtype=torch.bool), env_cfg, again)
     assert out is not None
@@ -238,14 +246,6 @@ def test_no_mode_baseline_drives_the_traffic(plan_prior: bool) -> None:
     mode_cfg = dataclasses.replace(env_cfg, action_type="mode", plan_prior=False)
     with pytest.raises(ValueError, match="needs a CTT trained with mode supervision"):
         DrivingCore(mode_cfg, 1, model=baseline)
-
-
-def test_idm_params_may_be_a_dict_like_the_other_parameter_groups() -> None:
-    from ctt_rl.envs.idm import IDMParams
-
-    cfg = EnvConfig(traffic="idm", idm_params={"time_headway": 2.0}, guard_params={"delta": 3.0})
-    assert cfg.idm_params == IDMParams(time_headway=2.0)
-    assert cfg.guard_params == IDMParams(delta=3.0)
 
 
 @pytest.mark.parametrize(
@@ -281,7 +281,205 @@ def test_a_rejected_step_changes_nothing(action_type: str, bad: np.ndarray, matc
             with pytest.raises(InvalidActionError, match=match):
                 core.step(bad)
         obs, reward, *_ = core.step(good)
-        runs.append((obs, reward, core.state.xy.clone(), core._gen.get_state()))
+        runs.append((obs, reward, core.state.xy.clone(), core.rng_state))
     (o1, r1, x1, g1), (o2, r2, x2, g2) = runs
     assert all(np.array_equal(o1[k], o2[k]) for k in o1) and np.array_equal(r1, r2)
     assert torch.equal(x1, x2) and torch.equal(g1, g2)
+
+
+def test_ctt_traffic_reacts_to_a_braking_ego_and_replay_does_not() -> None:
+    """The ego brakes hard in front of a follower on a straight one-lane road.
+
+    Under ``replay`` the follower keeps its logged 15 m/s and runs into the ego. The
+    CTT-driven follower re-plans from the history (ego included), sees the ego
+    decelerate, slows down and stops behind it. With the shipped checkpoint this needs
+    a re-plan every step (``replan_sec=0.2``): at the default 1 s the decoded braking
+    comes too late in each plan to be tracked (measured; noted on the issue).
+    """
+    start = straight_road_start([(45.0, 0.0, 15.0), (5.0, 0.0, 15.0)], lanes_y=(0.0,))
+    result = {}
+    for traffic in ("ctt", "replay"):
+        cfg = EnvConfig(
+            action_type="control",
+            traffic=traffic,
+            num_agents=2,
+            mode_temperature=0,
+            replan_sec=0.2,
+        )
+        core = DrivingCore(cfg, 1, model=shared_model(None))
+        core.reset([np.random.default_rng(0)], starts=[start])
+        speed = []
+        for _ in range(30):  # 6 s: the ego stops after 2.5 s, replay hits it at 4.6 s
+            core.step(np.array([[[-0.6, 0.0]]], dtype=np.float32))
+            speed.append(float(core.state.speed[0, 1]))
+        result[traffic] = (bool(core.state.crashed[0, 0]), np.array(speed))
+    crashed_replay, v_replay = result["replay"]
+    crashed_ctt, v_ctt = result["ctt"]
+    assert crashed_replay and np.allclose(v_replay[:20], 15.0)
+    assert not crashed_ctt
+    assert v_ctt[19] < 5.0  # 4 s in, the CTT follower has slowed from 15 m/s to a crawl
+
+
+def test_follow_guard_makes_ctt_traffic_stop_behind_a_braking_ego() -> None:
+    """At the default re-plan period (1 s) the CTT follower's plans slow too little
+    behind an ego that brakes hard (15 to 13-14 m/s in 4 s), and it runs into the ego;
+    with ``follow_guard`` its tracking controller brakes behind the ego instead
+    (``"traffic"``; ``"all"`` would not touch the ego's ``control`` actions either)."""
+    start = straight_road_start([(45.0, 0.0, 15.0), (5.0, 0.0, 15.0)], lanes_y=(0.0,))
+    result = {}
+    for guard in ("off", "traffic"):
+        cfg = EnvConfig(
+            action_type="control",
+            traffic="ctt",
+            num_agents=2,
+            mode_temperature=0,
+            follow_guard=guard,
+        )
+        assert cfg.replan_sec == 1.0
+        core = DrivingCore(cfg, 1, model=shared_model(None))
+        core.reset([np.random.default_rng(0)], starts=[start])
+        speed, gap = [], []
+        for _ in range(30):  # 6 s: the ego stops after 2.5 s
+            core.step(np.array([[[-0.6, 0.0]]], dtype=np.float32))
+            st = core.state
+            speed.append(float(st.speed[0, 1]))
+            gap.append(float(st.xy[0, 0, 0] - st.xy[0, 1, 0]) - 4.5)  # bumper to bumper
+        result[guard] = (bool(core.state.crashed[0, 0]), np.array(speed), np.array(gap))
+    crashed, v_free, _ = result["off"]
+    assert crashed and v_free[20] > 12.0  # barely slower 4 s in
+    crashed, v_guard, gap = result["traffic"]
+    assert not crashed and gap.min() > 1.0
+    assert v_guard[-1] < 0.3 * v_guard[0]
+
+
+def test_follow_guard_all_brakes_the_ego_before_a_stopped_car() -> None:
+    """``"all"`` guards the controlled agent's plan too: asked to keep 15 m/s towards a
+    car standing in its lane, the ego crashes unguarded (and with ``"traffic"``, which
+    leaves it alone) and stops behind the car with ``"all"``."""
+    start = straight_road_start([(0.0, 0.0, 15.0), (60.0, 0.0, 0.0)], lanes_y=(0.0,))
+    crashed = {}
+    for guard in ("off", "traffic", "all"):
+        cfg = EnvConfig(action_type="trajectory", traffic="replay", num_agents=2)
+        cfg = dataclasses.replace(cfg, follow_guard=guard)
+        core = DrivingCore(cfg, 1)
+        core.reset([np.random.default_rng(0)], starts=[start])
+        for _ in range(8):
+            if core.scene_done.all():
+                break
+            core.step(np.array([[[0.0, 0.0]]], dtype=np.float32))  # mid speed range, keep lane
+        crashed[guard] = bool(core.metrics()["collision"][0, 0])
+    assert crashed == {"off": True, "traffic": True, "all": False}
+
+
+def test_mode_actions_are_executed_consistently() -> None:
+    """A chosen (feasible) mode gives an ego trajectory with its factors in >= 95 % of
+    decisions, on a fixed seed set with the shipped checkpoint."""
+    rng = np.random.default_rng(0)
+    total = consistent = 0
+    for scenario in ("highway", "merge", "roundabout", "intersection"):
+        core = DrivingCore(
+            EnvConfig(scenario=scenario, action_type="mode", num_modes=2),
+            3,
+            model=shared_model(None),
+        )
+        core.reset([np.random.default_rng(s) for s in range(3)])
+        for _ in range(4):
+            masks = core.action_masks()[:, 0]
+            a = np.array([rng.choice(np.flatnonzero(m)) for m in masks])[:, None]
+            live = ~core.scene_done.numpy()
+            core.step(a)
+            ok = core.metrics()["mode_consistent"][:, 0]
+            total += int(live.sum())
+            consistent += int((ok & live).sum())
+    assert total >= 40
+    assert consistent / total >= 0.95, (consistent, total)
+
+
+def test_executed_mode_plans_stay_on_the_road() -> None:
+    """With ``plan_on_road`` (the default) the ego's executed plan is a fixed point of
+    ``onto_road``: no waypoint off the road beside a lane (the roundabout's entries are
+    where the decoder cuts corners)."""
+    from ctt_rl.envs.lanes import onto_road
+
+    worst = {}
+    for on_road in (True, False):
+        core = DrivingCore(
+            EnvConfig(scenario="roundabout", action_type="mode", num_modes=2, plan_on_road=on_road),
+            4,
+            model=shared_model(None),
+        )
+        core.reset([np.random.default_rng(s) for s in range(4)])
+        worst[on_road] = 0.0
+        for _ in range(3):
+            prior = torch.where(core.decision.mask, core.decision.prior, -1.0)
+            core.step(prior.argmax(-1).numpy())
+            st, plan = core.state, core.episode.plan_xy[:, 0]
+            again = onto_road(plan, st.lane_xy, st.lane_width, st.lane_valid)
+            worst[on_road] = max(worst[on_road], float((again - plan).norm(dim=-1).max()))
+    assert worst[True] < 1e-4
+    assert worst[False] > 0.5  # the raw decodes do leave the road on these seeds
+
+
+def _plan_prior_core(b: int = 2) -> DrivingCore:
+    cfg = EnvConfig(scenario="merge", action_type="trajectory", plan_prior=True, **FAST)
+    core = DrivingCore(cfg, b, model=shared_model(None))
+    core.reset([np.random.default_rng(i) for i in range(b)])
+    return core
+
+
+def test_plan_prior_observation_is_the_ctt_plan_and_driving_it_repeats() -> None:
+    core = _plan_prior_core()
+    obs = core.reset([np.random.default_rng(i) for i in range(2)])
+    prior = obs["plan_prior"]
+    assert prior.shape == (2, 1, 2) and np.all(np.abs(prior) <= 1)
+    # the prior is the action of the ego's plan in the CTT's most likely scene mode
+    ml = core.plan_action(core.episode.ml_plan_xy, core.episode.ml_plan_speed).numpy()
+    np.testing.assert_array_equal(prior, ml)
+    runs = []
+    for _ in range(2):
+        obs = core.reset([np.random.default_rng(i) for i in range(2)])
+        seen = []
+        for _ in range(4):
+            obs, *_ = core.step(obs["plan_prior"])
+            seen.append(obs["plan_prior"].copy())
+        runs.append(np.stack(seen))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert core.metrics()["progress_m"].min() > 20.0  # the CTT's plans drive on
+
+
+def test_rng_state_is_a_copy_and_set_rng_state_repeats_the_draws() -> None:
+    core = _control_core(2)
+    saved = core.rng_state
+    for _ in range(core.cfg.replan_steps):  # a traffic re-plan: draws from the generator
+        core.step(_hold(core))
+    assert not torch.equal(core.rng_state, saved)  # it advanced; the copy did not
+    core.set_rng_state(saved)
+    assert torch.equal(core.rng_state, saved)
+    gen = torch.Generator()
+    gen.set_state(saved)
+    probe = torch.Generator()
+    probe.set_state(core.rng_state)
+    assert torch.equal(torch.rand(4, generator=gen), torch.rand(4, generator=probe))
+
+
+def test_a_scene_marked_done_is_not_stepped_until_unmarked() -> None:
+    start = straight_road_start([(0.0, 0.0, 10.0), (30.0, 0.0, 10.0)])
+    cfg = EnvConfig(scenario="highway", action_type="meta", traffic="idm", num_agents=2)
+    core = DrivingCore(cfg, 2)
+    core.reset([np.random.default_rng(i) for i in range(2)], starts=[start, start])
+    core.mark_done(np.array([1]))
+    assert core.scene_done.tolist() == [False, True]
+    before = core.state.xy[1].clone()
+    idle = np.ones((2, 1), np.int64)
+    core.step(idle)
+    assert core.ep_t.tolist() == [cfg.decision_steps, 0]
+    assert torch.equal(core.state.xy[1], before)  # frozen
+    first = core.state.xy[0].clone()
+    core.mark_done([1], False)
+    core.mark_done([])  # nothing to mark
+    assert core.scene_done.tolist() == [False, False]
+    core.step(idle)
+    assert core.ep_t.tolist() == [2 * cfg.decision_steps, cfg.decision_steps]
+    # scene 1 runs scene 0's first decision one decision late: the same arithmetic in
+    # another row of the batch (tolerance for row-dependent float rounding of reductions)
+    torch.testing.assert_close(core.state.xy[1], first, atol=1e-5, rtol=0)

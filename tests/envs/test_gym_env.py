@@ -1,28 +1,198 @@
-"""Fixes of the environment API layer: picklable mode action spaces, the vector env's
-seeding, reset options, feasible samples and retry of a rejected step, rendering that
-leaves matplotlib's backend alone, frame rates and single-agent checks; scenarios fixed by
-the id, the vector env's reset metrics and stable reward-term keys, the parallel env's
-space dicts, state and render mode, and the SB3 adapter's indices, seeds and frames."""
+"""The Gymnasium single and vector environments (``ctt_rl.envs.gym_env``): API checks of
+every id and action type, seeded determinism, next-step autoreset, named reward terms,
+clear errors; picklable mode action spaces whose samples are feasible, the vector env's
+seeding, reset options and retry of a rejected step, frame rates, single-agent checks
+and scenarios fixed by the id."""
 
 from __future__ import annotations
 
 import copy
 import pickle
+import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from gymnasium.utils.env_checker import check_env
 from helpers import straight_road_start
 
 import ctt_rl  # noqa: F401  (registers the ids)
-from ctt_rl.envs import parallel_env
-from ctt_rl.envs.config import InvalidActionError
+from ctt_rl.envs import ENV_IDS, parallel_env
+from ctt_rl.envs.config import ACTION_TYPES, REWARD_TERMS, InvalidActionError
 from ctt_rl.envs.gym_env import ModeActionSpace, ModeVectorActionSpace
 
 torch.set_num_threads(1)
 
+# small but real: the shipped checkpoint, fewer agents and modes than the defaults
+FAST = {"num_agents": 8, "num_modes": 2}
+# IDM traffic: the adapter, not the traffic, is tested
 TINY = {"traffic": "idm", "num_agents": 6, "num_modes": 2}
+# warnings check_env may raise that are about its own heuristics, not our env
+WHITELIST: tuple[str, ...] = ()
+
+
+def _random_action(env, obs, rng: np.random.Generator):
+    if env.unwrapped.cfg.action_type == "mode":
+        mask = env.unwrapped.action_masks()
+        return int(rng.choice(np.flatnonzero(mask)))
+    if env.unwrapped.cfg.action_type == "meta":
+        return int(rng.integers(5))
+    return rng.uniform(-1, 1, size=2).astype(np.float32)
+
+
+@pytest.mark.parametrize("action_type", ACTION_TYPES)
+@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
+def test_check_env_every_id_and_action_type(env_id: str, action_type: str) -> None:
+    # check_env samples its step action before a reset, so a mode that is feasible in the
+    # previous scene may be masked in the next: mode envs replace it (and count it)
+    kw = {"infeasible": "replace"} if action_type == "mode" else {}
+    env = gym.make(env_id, action_type=action_type, render_mode="rgb_array", **FAST, **kw)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, skip_render_check=False)
+    bad = [str(w.message) for w in caught if not any(s in str(w.message) for s in WHITELIST)]
+    assert not bad, bad
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[-1] == 3
+    env.close()
+
+
+def test_unknown_keyword_lists_the_valid_ones() -> None:
+    with pytest.raises(TypeError, match=r"unknown keyword argument\(s\) trafic.*valid:.*traffic"):
+        gym.make("ctt_rl/Highway-v0", trafic="idm")
+    with pytest.raises(ValueError, match="unknown traffic 'rule'"):
+        gym.make("ctt_rl/Highway-v0", traffic="rule")
+    with pytest.raises(ValueError, match="unknown action_type"):
+        gym.make("ctt_rl/Highway-v0", action_type="steer")
+
+
+def test_masked_mode_action_is_rejected_with_a_clear_error() -> None:
+    env = gym.make("ctt_rl/Merge-v0", traffic="idm", **FAST)
+    env.reset(seed=0)
+    mask = env.unwrapped.action_masks()
+    assert mask.any() and not mask.all()  # some modes are infeasible
+    with pytest.raises(InvalidActionError, match="masked"):
+        env.step(int(np.flatnonzero(~mask)[0]))
+    with pytest.raises(InvalidActionError, match=r"\[0, 9\)"):
+        env.step(9)
+
+
+def _rollout_single(env_id: str, seed: int, steps: int, **kw) -> list[np.ndarray]:
+    env = gym.make(env_id, **kw)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(steps):
+        obs, r, term, trunc, info = env.step(_random_action(env, obs, rng))
+        out.append(np.concatenate([obs["ego"], obs["agents"].ravel(), [r]]))
+        if term or trunc:
+            obs, _ = env.reset()
+    return out
+
+
+def test_single_rollouts_repeat_exactly_from_the_same_seed() -> None:
+    kw = {"action_type": "control", "traffic": "ctt", **FAST}
+    a = _rollout_single("ctt_rl/Highway-v0", 7, 200, **kw)
+    b = _rollout_single("ctt_rl/Highway-v0", 7, 200, **kw)
+    c = _rollout_single("ctt_rl/Highway-v0", 8, 20, **kw)
+    assert len(a) == 200
+    np.testing.assert_array_equal(np.stack(a), np.stack(b))
+    assert not np.array_equal(np.stack(a[:20]), np.stack(c))
+
+
+def _rollout_vec(seed: int, steps: int) -> np.ndarray:
+    env = gym.make_vec(
+        "ctt_rl/Merge-v0",
+        num_envs=2,
+        vectorization_mode="vector_entry_point",
+        action_type="control",
+        **FAST,
+    )
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(steps):
+        a = rng.uniform(-1, 1, size=(2, 2)).astype(np.float32)
+        obs, r, term, trunc, info = env.step(a)
+        out.append(np.concatenate([obs["ego"].ravel(), r]))
+    return np.stack(out)
+
+
+def test_batched_rollouts_repeat_exactly_from_the_same_seed() -> None:
+    a, b = _rollout_vec(3, 200), _rollout_vec(3, 200)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (200, 2 * 8 + 2)
+
+
+def _highway_vec(**kw) -> gym.vector.VectorEnv:
+    """Two batched highway scenes with IDM traffic."""
+    vec = {"num_envs": 2, "vectorization_mode": "vector_entry_point"}
+    return gym.make_vec("ctt_rl/Highway-v0", **vec, traffic="idm", **kw)
+
+
+def test_vector_env_autoresets_on_the_next_step() -> None:
+    env = _highway_vec(action_type="meta", episode_sec=2.0)
+    env.reset(seed=0)
+    ends = []
+    rewards = []
+    for _ in range(5):
+        _, r, term, trunc, info = env.step(np.array([1, 1]))
+        ends.append(term | trunc)
+        rewards.append(r)
+    # 2 s episodes of 1 s decisions: end at step 2, reset at step 3 (reward 0), end at 5
+    assert ends[1].all() and not ends[2].any() and not ends[3].any() and ends[4].all()
+    assert (rewards[2] == 0).all() and (rewards[3] != 0).all()
+    assert set(info["reward_terms"]) == set(REWARD_TERMS)
+
+
+def test_vector_env_autoreset_of_one_scene_does_not_step_its_new_episode() -> None:
+    """Scene 0 steers off the road while scene 1 drives on: the step after scene 0 ends
+    returns its new episode's first observation (nothing stepped, reward 0), and scene 1
+    goes on being stepped."""
+    env = _highway_vec(action_type="control", num_agents=6)
+    env.reset(seed=0)
+    core = env.unwrapped.core
+    a = np.array([[0.0, 1.0], [0.0, 0.0]], dtype=np.float32)  # full left yaw / straight
+    for _ in range(60):
+        _, _, term, trunc, _ = env.step(a)
+        if term[0] or trunc[0]:
+            break
+    assert term[0] and not (term[1] or trunc[1])
+    t1 = int(core.ep_t[1])
+    obs, r, term, trunc, _ = env.step(a)
+    assert int(core.ep_t[0]) == 0 and int(core.ep_t[1]) == t1 + 1
+    assert r[0] == 0 and not (term[0] or trunc[0])
+    assert obs["ego"][0, -1] == 0  # elapsed time of the new episode
+    env.step(a)
+    assert int(core.ep_t[0]) == 1
+
+
+def test_info_holds_named_reward_terms_and_metrics() -> None:
+    env = gym.make("ctt_rl/Roundabout-v0", action_type="mode", **FAST)
+    obs, _ = env.reset(seed=1)
+    action = int(np.argmax(obs["mode_prior"]))
+    obs, r, term, trunc, info = env.step(action)
+    assert set(info["reward_terms"]) == set(REWARD_TERMS)
+    weights = env.unwrapped.cfg.reward.as_dict()
+    assert r == pytest.approx(sum(weights[k] * v for k, v in info["reward_terms"].items()), 1e-5)
+    m = info["metrics"]
+    for key in ("collision", "off_road", "success", "progress_m", "jerk", "min_ttc"):
+        assert key in m
+    assert m["progress_m"] > 0 and m["chosen_mode"] == action and m["decisions"] == 1
+    assert m["mode_consistent"] in (True, False)
+
+
+def test_check_env_with_the_plan_prior() -> None:
+    env = gym.make("ctt_rl/Roundabout-v0", action_type="trajectory", plan_prior=True, **FAST)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    bad = [str(w.message) for w in caught if not any(s in str(w.message) for s in WHITELIST)]
+    assert not bad, bad
+    obs, _ = env.reset(seed=0)
+    assert "plan_prior" in obs and env.observation_space.contains(obs)
 
 
 def _vec(num_envs: int = 2, scenario: str = "Merge", **kw) -> gym.vector.VectorEnv:
@@ -51,12 +221,6 @@ def test_mode_action_spaces_pickle_and_unpickled_ones_sample_uniformly() -> None
     loaded = pickle.loads(pickle.dumps(vec.action_space))
     assert isinstance(loaded, ModeVectorActionSpace) and loaded == vec.action_space
     assert loaded.contains(loaded.sample())
-
-    pz = parallel_env(scenario="merge", num_controlled=2, action_type="mode", **TINY)
-    pz.reset(seed=0)
-    for agent in pz.possible_agents:
-        loaded = pickle.loads(pickle.dumps(pz.action_space(agent)))
-        assert loaded == pz.action_space(agent) and loaded.contains(loaded.sample())
 
 
 def test_maskable_ppo_saves_and_loads_on_a_mode_env(tmp_path) -> None:
@@ -155,21 +319,6 @@ def test_a_rejected_vector_step_can_be_retried_without_losing_an_episode() -> No
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
-def test_render_leaves_the_matplotlib_backend_alone() -> None:
-    import matplotlib
-
-    old = matplotlib.get_backend()
-    matplotlib.use("svg")
-    try:
-        env = gym.make("ctt_rl/Highway-v0", action_type="meta", render_mode="rgb_array", **TINY)
-        env.reset(seed=0)
-        frame = env.render()
-        assert frame.dtype == np.uint8 and frame.shape == (480, 480, 3)
-        assert matplotlib.get_backend() == "svg"
-    finally:
-        matplotlib.use(old)
-
-
 @pytest.mark.parametrize(
     ("action_type", "kw", "fps"),
     [
@@ -199,18 +348,6 @@ def test_vector_and_sb3_envs_reject_several_controlled_agents_at_construction() 
         CTTVecEnv(num_envs=2, scenario="merge", action_type="meta", num_controlled=2, **TINY)
     with pytest.raises(ValueError, match=msg):
         gym.make("ctt_rl/Merge-v0", action_type="meta", num_controlled=2, **TINY)
-
-
-def test_parallel_env_reset_options_like_the_single_env() -> None:
-    start = straight_road_start([(45.0, 0.0, 15.0), (5.0, 0.0, 15.0), (80.0, 3.5, 12.0)])
-    pz = parallel_env(scenario="highway", num_controlled=2, action_type="meta", **TINY)
-    obs, _ = pz.reset(seed=0, options={"start": start})
-    single = gym.make("ctt_rl/Highway-v0", action_type="meta", **TINY)
-    one, _ = single.reset(seed=0, options={"start": start})
-    for k in one:  # the same scene from the first agent: the same observation
-        np.testing.assert_array_equal(obs["agent_0"][k], one[k])
-    again, _ = pz.reset(seed=0, options={"start": start, "other": 1})  # PettingZoo's test does
-    np.testing.assert_array_equal(again["agent_0"]["ego"], obs["agent_0"]["ego"])
 
 
 def test_a_scenario_contradicting_the_id_is_an_error() -> None:
@@ -257,90 +394,3 @@ def test_vector_reset_info_holds_the_metrics_and_step_info_keys_are_stable() -> 
     for v in infos[2]["reward_terms"].values():
         assert v.shape == (2,) and v.dtype == np.float32 and not v.any()
     assert infos[1]["reward_terms"]["progress"].dtype == np.float32
-
-
-def test_parallel_env_space_dicts_state_and_render_mode() -> None:
-    from gymnasium import spaces
-
-    with pytest.raises(ValueError, match=r"render_mode 'human': choose None or \['rgb_array'\]"):
-        parallel_env(scenario="merge", num_controlled=2, render_mode="human", **TINY)
-    pz = parallel_env(
-        scenario="merge", num_controlled=2, action_type="meta", render_mode="rgb_array", **TINY
-    )
-    assert set(pz.observation_spaces) == set(pz.action_spaces) == set(pz.possible_agents)
-    for a in pz.possible_agents:
-        assert pz.observation_spaces[a] is pz.observation_space(a)
-        assert pz.action_spaces[a] is pz.action_space(a)
-    with pytest.raises(RuntimeError, match=r"reset\(\) before state\(\)"):
-        pz.state()
-    obs, _ = pz.reset(seed=0)
-    space = pz.observation_space("agent_0")
-    expect = np.concatenate([spaces.flatten(space, obs[a]) for a in pz.possible_agents])
-    state = pz.state()
-    assert isinstance(pz.state_space, spaces.Box) and state.shape == pz.state_space.shape
-    assert state.dtype == np.float32 and pz.state_space.contains(state)
-    np.testing.assert_array_equal(state, expect)
-    obs, *_ = pz.step(dict.fromkeys(pz.agents, 1))
-    after = pz.state()
-    assert pz.state_space.contains(after) and not np.array_equal(after, state)
-    np.testing.assert_array_equal(after[: expect.size // 2], spaces.flatten(space, obs["agent_0"]))
-    frame = pz.render()
-    assert frame.dtype == np.uint8 and frame.shape == (480, 480, 3)
-    quiet = parallel_env(scenario="merge", num_controlled=2, action_type="meta", **TINY)
-    quiet.reset(seed=0)
-    with pytest.warns(UserWarning, match="render_mode"):
-        assert quiet.render() is None
-
-
-def _sb3(**kw):
-    from ctt_rl.envs.sb3 import CTTVecEnv
-
-    return CTTVecEnv(num_envs=2, scenario="highway", action_type="meta", **{**TINY, **kw})
-
-
-def test_sb3_set_attr_and_env_method_refuse_a_subset_of_the_shared_scenes() -> None:
-    venv = _sb3(seed=0)
-    venv.set_attr("tag", 1)
-    venv.set_attr("tag", 2, indices=[1, 0])
-    assert venv.get_attr("tag") == [2, 2] and venv.get_attr("tag", indices=1) == [2]
-    with pytest.raises(ValueError, match=r"set_attr\('tag'\): the 2 scenes share one adapter"):
-        venv.set_attr("tag", 3, indices=[0])
-    assert venv.get_attr("tag") == [2, 2]  # nothing was set
-    with pytest.raises(IndexError, match=r"env indices \[2\] outside \[0, 2\)"):
-        venv.set_attr("tag", 3, indices=[0, 1, 2])
-    with pytest.raises(ValueError, match=r"env_method\('seed'\): the 2 scenes share"):
-        venv.env_method("seed", 0, indices=0)
-    venv.reset()
-    masks = venv.env_method("action_masks", indices=np.int64(1))  # per scene: any subset
-    assert len(masks) == 1 and masks[0].shape == (5,)
-
-
-def test_sb3_seed_returns_the_seed_used_and_none_draws_a_repeatable_one() -> None:
-    venv = _sb3(seed=3)
-    first = venv.reset()
-    assert venv.seed(3) == [3, 3]
-    np.testing.assert_array_equal(venv.reset()["ego"], first["ego"])  # the constructor's seed
-    drawn = venv.seed()
-    assert len(drawn) == 2 and drawn[0] == drawn[1] and isinstance(drawn[0], int)
-    a = venv.reset()
-    venv.seed(drawn[0])
-    np.testing.assert_array_equal(venv.reset()["ego"], a["ego"])
-
-
-def test_sb3_rgb_array_renders_every_scene() -> None:
-    with pytest.raises(ValueError, match=r"CTTVecEnv: render_mode 'human'"):
-        _sb3(render_mode="human")
-    venv = _sb3(seed=0, render_mode="rgb_array")
-    assert venv.render_mode == "rgb_array" and venv.get_attr("render_mode") == ["rgb_array"] * 2
-    assert "rgb_array" in venv.metadata["render_modes"] and venv.metadata["render_fps"] == 1
-    venv.reset()
-    frames = venv.get_images()
-    assert len(frames) == 2
-    assert all(f.dtype == np.uint8 and f.shape == (480, 480, 3) for f in frames)
-    tiled = venv.render()
-    assert tiled.dtype == np.uint8 and tiled.ndim == 3 and tiled.size >= 2 * frames[0].size
-    quiet = _sb3(seed=0)
-    assert quiet.render_mode is None
-    quiet.reset()
-    with pytest.warns(UserWarning, match="get_images\\(\\) needs render_mode='rgb_array'"):
-        assert quiet.get_images() == [None, None]
