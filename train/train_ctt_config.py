@@ -10,7 +10,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ctt_rl.argtypes import (
-    attribute_docs,
     nonnegative_float,
     nonnegative_int,
     positive_float,
@@ -18,6 +17,7 @@ from ctt_rl.argtypes import (
 )
 from ctt_rl.model.checkpoint import load_checkpoint
 from ctt_rl.model.config import CTTConfig
+from ctt_rl.train.options import add_options, config_kwargs, option
 
 __all__ = [
     "LAST",
@@ -44,12 +44,17 @@ RESUMABLE = frozenset(
 PATH_SETTINGS = ("data", "init")
 
 
-# CLI spellings of CTTConfig booleans that default to True
-_BOOL_FLAGS = {
-    "mode_supervision": "--no-mode-supervision",
-    "use_dynamics": "--no-dynamics",
-    "diverse_lane_samples": "--no-diverse-lanes",
+# CLI extras of CTTConfig fields (the model layer knows no options): the spellings of
+# the booleans that default to True
+MODEL_OPTIONS = {
+    "use_dynamics": {"flag": "--no-dynamics"},
+    "diverse_lane_samples": {"flag": "--no-diverse-lanes"},
 }
+
+_STEPS_HELP = (
+    "optimizer steps in total (default: 2000; with --resume: the run's). Another total "
+    "on --resume extends the run, re-laying the LR schedule over it"
+)
 
 
 @dataclass(frozen=True)
@@ -66,7 +71,7 @@ class TrainConfig:
         batch_size: windows per step (global, over all processes).
         lr: peak learning rate of AdamW.
         weight_decay: AdamW weight decay (not applied to biases and norm weights).
-        warmup: linear warm-up steps.
+        warmup: linear warm-up steps of the learning rate.
         schedule: ``"cosine"`` (decay to ``min_lr_ratio * lr`` at ``steps``) or
             ``"constant"`` after the warm-up.
         min_lr_ratio: final LR of the cosine schedule, as a fraction of ``lr``.
@@ -74,11 +79,13 @@ class TrainConfig:
         seed: seeds model initialisation and the data order.
         eval_every: validate every this many steps (and at the last step).
         ckpt_every: checkpoint every this many steps (and at the end).
-        log_every: log training scalars (means over the interval) every this many steps.
+        log_every: log training scalars (TensorBoard; means over the interval) every this
+            many steps.
         val_batches: validation batches (of ``batch_size``) per validation, a fixed
             seeded subset of the validation windows.
         val_modes: modes predicted in validation (default ``model.num_modes``).
-        num_threads: ``torch.set_num_threads`` (``None``: leave it).
+        num_threads: torch intra-op threads (``None``, or ``--threads 0``: torch's
+            default).
         device: ``"cpu"`` or ``"cuda"`` (under torchrun: the local rank's GPU, NCCL).
         init: warm-start from this checkpoint's weights (same network config, checked);
             the optimizer, schedule and data order start fresh. Used to continue a
@@ -87,26 +94,28 @@ class TrainConfig:
     """
 
     data: tuple[str, ...]
-    out: str
+    out: str = option(type=Path)
     val: tuple[str, ...] = ()
-    steps: int = 2000
-    batch_size: int = 8
-    lr: float = 5e-4
-    weight_decay: float = 0.01
-    warmup: int = 100
-    schedule: str = "cosine"
-    min_lr_ratio: float = 0.05
-    grad_clip: float = 1.0
+    steps: int = option(2000, type=positive_int, cli_default=None, help=_STEPS_HELP)
+    batch_size: int = option(8, type=positive_int)
+    lr: float = option(5e-4, type=positive_float)
+    weight_decay: float = option(0.01, type=nonnegative_float)
+    warmup: int = option(100, type=nonnegative_int)
+    schedule: str = option("cosine", choices=("cosine", "constant"))
+    min_lr_ratio: float = option(0.05, type=nonnegative_float)
+    grad_clip: float = option(1.0, type=nonnegative_float)
     seed: int = 0
-    eval_every: int = 250
-    ckpt_every: int = 500
-    log_every: int = 10
-    val_batches: int = 8
-    val_modes: int | None = None
-    num_threads: int | None = None
-    device: str = "cpu"
+    eval_every: int = option(250, type=positive_int)
+    ckpt_every: int = option(500, type=positive_int)
+    log_every: int = option(10, type=positive_int)
+    val_batches: int = option(8, type=positive_int)
+    val_modes: int | None = option(None, type=positive_int)
+    num_threads: int | None = option(
+        None, flag="--threads", type=nonnegative_int, convert=lambda n: n or None
+    )
+    device: str = option("cpu", choices=("cpu", "cuda"))
     init: str | None = None
-    model: CTTConfig = CTTConfig()
+    model: CTTConfig = option(CTTConfig(), flag=None)  # its own option group
 
     def __post_init__(self) -> None:
         for name in ("data", "val"):
@@ -162,120 +171,19 @@ def lr_factor(step: int, cfg: TrainConfig) -> float:
 
 # ---------------------------------------------------------------------------- CLI
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
-    """The options of ``ctt-rl train-ctt`` / ``python -m ctt_rl.train.train_ctt``."""
-    d = TrainConfig
-    pos, nonneg = positive_int, nonnegative_int
-    p.add_argument("--data", nargs="+", required=True, help="training dataset directories")
-    p.add_argument("--val", nargs="+", default=[], help="validation dataset directories")
-    p.add_argument("--out", required=True, type=Path, help="output directory")
-    p.add_argument(
-        "--steps",
-        type=pos,
-        default=None,
-        help=f"optimizer steps in total (default: {d.steps}; with --resume: the run's). "
-        "Another total on --resume extends the run, re-laying the LR schedule over it",
-    )
-    p.add_argument(
-        "--batch-size", type=pos, default=d.batch_size, help="global batch (default: %(default)s)"
-    )
-    p.add_argument(
-        "--lr", type=positive_float, default=d.lr, help="peak learning rate (default: %(default)s)"
-    )
-    p.add_argument(
-        "--weight-decay",
-        type=nonnegative_float,
-        default=d.weight_decay,
-        help="AdamW weight decay (default: %(default)s)",
-    )
-    p.add_argument(
-        "--warmup", type=nonneg, default=d.warmup, help="warm-up steps (default: %(default)s)"
-    )
-    p.add_argument("--schedule", choices=("cosine", "constant"), default=d.schedule)
-    p.add_argument(
-        "--min-lr-ratio",
-        type=nonnegative_float,
-        default=d.min_lr_ratio,
-        help="the cosine schedule's final learning rate over the peak (default: %(default)s)",
-    )
-    p.add_argument(
-        "--grad-clip", type=nonnegative_float, default=d.grad_clip, help="0: no clipping"
-    )
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument(
-        "--eval-every",
-        type=pos,
-        default=d.eval_every,
-        help="steps between validations (default: %(default)s)",
-    )
-    p.add_argument(
-        "--ckpt-every",
-        type=pos,
-        default=d.ckpt_every,
-        help="steps between checkpoints (default: %(default)s)",
-    )
-    p.add_argument(
-        "--log-every",
-        type=pos,
-        default=d.log_every,
-        help="steps between TensorBoard scalars (default: %(default)s)",
-    )
-    p.add_argument(
-        "--val-batches",
-        type=pos,
-        default=d.val_batches,
-        help="validation batches per evaluation (default: %(default)s)",
-    )
-    p.add_argument("--val-modes", type=pos, default=None, help="default: --num-modes")
-    p.add_argument(
-        "--threads",
-        type=nonneg,
-        default=None,
-        help="torch intra-op threads (0 or unset: torch's default)",
-    )
-    p.add_argument("--device", choices=("cpu", "cuda"), default=d.device)
+    """The options of ``ctt-rl train-ctt`` / ``python -m ctt_rl.train.train_ctt``.
+
+    One per :class:`TrainConfig` field, the run's ``--resume``, ``--stop-after`` and
+    ``--quiet``, and a group of one per :class:`CTTConfig` field (left out: its default).
+    """
+    add_options(p, TrainConfig)
     p.add_argument("--resume", action="store_true", help="continue OUT/ckpt_last.pt")
     p.add_argument(
-        "--init",
-        default=None,
-        help="warm-start from this checkpoint's weights (same model config); fresh optimizer",
+        "--stop-after", type=positive_int, default=None, help="stop (checkpointed) after N steps"
     )
-    p.add_argument("--stop-after", type=pos, default=None, help="stop (checkpointed) after N steps")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("model (CTTConfig; defaults as there)")
-    docs = attribute_docs(CTTConfig)
-    for f in dataclasses.fields(CTTConfig):
-        dest = f"model_{f.name}"
-        what = docs.get(f.name, "").replace("``", "").replace("%", "%%")
-        if isinstance(f.default, bool):
-            if f.default:
-                flag = _BOOL_FLAGS.get(f.name, "--no-" + f.name.replace("_", "-"))
-                g.add_argument(
-                    flag,
-                    dest=dest,
-                    action="store_const",
-                    const=False,
-                    default=None,
-                    help=f"sets {f.name}=False; {f.name}: {what}",
-                )
-            else:
-                flag = "--" + f.name.replace("_", "-")
-                g.add_argument(
-                    flag,
-                    dest=dest,
-                    action="store_const",
-                    const=True,
-                    default=None,
-                    help=what,
-                )
-        else:
-            g.add_argument(
-                "--" + f.name.replace("_", "-"),
-                dest=dest,
-                type=type(f.default),
-                default=None,
-                metavar=type(f.default).__name__.upper(),
-                help=f"{what} (default {f.default})",
-            )
+    add_options(g, CTTConfig, overrides=MODEL_OPTIONS, dest_prefix="model_", unset=True)
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -288,34 +196,12 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     Raises:
         CheckpointError: ``--resume`` without ``--steps`` and an unreadable checkpoint.
     """
-    model = {
-        f.name: getattr(args, f"model_{f.name}")
-        for f in dataclasses.fields(CTTConfig)
-        if getattr(args, f"model_{f.name}", None) is not None
-    }
-    return TrainConfig(
-        data=tuple(args.data),
-        val=tuple(args.val),
-        out=str(args.out),
-        steps=_steps_from_args(args),
-        batch_size=args.batch_size,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        warmup=args.warmup,
-        schedule=args.schedule,
-        min_lr_ratio=args.min_lr_ratio,
-        grad_clip=args.grad_clip,
-        seed=args.seed,
-        eval_every=args.eval_every,
-        ckpt_every=args.ckpt_every,
-        log_every=args.log_every,
-        val_batches=args.val_batches,
-        val_modes=args.val_modes,
-        num_threads=args.threads or None,  # --threads 0: torch's default, as documented
-        device=args.device,
-        init=args.init,
-        model=dataclasses.replace(CTTConfig(), **model),
+    model = config_kwargs(
+        args, CTTConfig, overrides=MODEL_OPTIONS, dest_prefix="model_", unset=True
     )
+    kw = config_kwargs(args, TrainConfig)
+    kw["steps"] = _steps_from_args(args)
+    return TrainConfig(**kw, model=dataclasses.replace(CTTConfig(), **model))
 
 
 def _steps_from_args(args: argparse.Namespace) -> int:
