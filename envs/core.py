@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ctt_rl.envs.config import NUM_HIST, REWARD_TERMS, EnvConfig, check_actions
-from ctt_rl.envs.episode import EpisodeState, push_history, start_episodes
+from ctt_rl.envs.config import REWARD_TERMS, EnvConfig, check_actions
+from ctt_rl.envs.episode import EpisodeState, draw_starts, push_history, start_episodes
 from ctt_rl.envs.idm import IDMPolicy
 from ctt_rl.envs.lane_plans import (
     action_plan,
@@ -60,10 +60,10 @@ from ctt_rl.envs.mode_actions import (
     plan_consistency,
     prepare_mode_decision,
 )
-from ctt_rl.envs.models import shared_model
+from ctt_rl.envs.models import check_model, shared_model
 from ctt_rl.envs.observe import observe
 from ctt_rl.envs.rewards import account, metrics
-from ctt_rl.envs.scenarios import Start, sample_start
+from ctt_rl.envs.scenarios import Start
 from ctt_rl.envs.scene_input import crop_to_used, scene_batch
 from ctt_rl.envs.sim import step
 from ctt_rl.envs.state import SimConfig, SimState
@@ -110,20 +110,7 @@ class DrivingCore:
         self.model = None
         if self.needs_model:
             self.model = model if model is not None else shared_model(cfg.checkpoint)
-        self.num_fut = 20
-        if self.model is not None:
-            if cfg.action_type == "mode" and not self.model.cfg.mode_supervision:
-                raise ValueError(
-                    "action_type='mode' needs a CTT trained with mode supervision: the "
-                    "no-mode baseline's latent codes are not scene modes it can be "
-                    "conditioned on (use it as traffic with another action type)"
-                )
-            if abs(self.model.dt - cfg.dt) > 1e-6 or self.model.num_hist != NUM_HIST:
-                raise ValueError(
-                    f"the CTT was trained at dt={self.model.dt} with {self.model.num_hist} "
-                    f"history frames; the environment runs dt={cfg.dt} with {NUM_HIST}"
-                )
-            self.num_fut = self.model.num_fut
+        self.num_fut = 20 if self.model is None else check_model(self.model, cfg)
         self.sim_cfg = SimConfig()
         self.idm = IDMPolicy(cfg.idm_params, dt=cfg.dt)
         self.starts: list[Start | None] = [None] * num_envs
@@ -221,24 +208,8 @@ class DrivingCore:
         if starts is not None and len(starts) != len(indices):
             raise ValueError("one start per reset scene")
         cfg = self.cfg
-        for n, (i, rng) in enumerate(zip(indices, rngs, strict=True)):
-            if starts is not None:
-                if starts[n].num_agents > cfg.num_agents:
-                    raise ValueError(
-                        f"start {starts[n].name} has {starts[n].num_agents} agents, "
-                        f"more than num_agents={cfg.num_agents}"
-                    )
-                self.starts[i] = starts[n]
-                continue
-            self.starts[i] = sample_start(
-                cfg.scenario,
-                rng,
-                num_agents=cfg.num_agents,
-                num_hist=NUM_HIST,
-                dt=cfg.dt,
-                with_future=cfg.traffic == "replay" or cfg.scenario == "ngsim",
-                episode_sec=cfg.episode_sec,
-            )
+        for i, s in zip(indices, draw_starts(cfg, rngs, starts), strict=True):
+            self.starts[i] = s
         if indices:
             self._gen.manual_seed(int(rngs[0].integers(2**62)))
         mask = torch.zeros(self.num_envs, dtype=torch.bool)

@@ -19,10 +19,11 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
-from ctt_rl.envs.config import NUM_HIST
-from ctt_rl.envs.scenarios import Start
+from ctt_rl.envs.config import NUM_HIST, EnvConfig
+from ctt_rl.envs.scenarios import Start, sample_start
 from ctt_rl.envs.state import SimState
 
 __all__ = ["EpisodeState", "push_history", "start_episodes"]
@@ -190,6 +191,41 @@ _PER_CONTROLLED = frozenset(
     if f.name not in _PER_AGENT
     and f.name not in ("ep_t", "scene_done", "goal", "since_replan", "window_age")
 )
+
+
+def draw_starts(
+    cfg: EnvConfig, rngs: Sequence[np.random.Generator], starts: Sequence[Start] | None = None
+) -> list[Start]:
+    """The starts of the scenes being reset: ``starts`` checked, or drawn from ``rngs``.
+
+    Args:
+        cfg: the settings (scenario, agents, time step, time limit, traffic).
+        rngs: one generator per reset scene.
+        starts: given starts (hand-built scenes, tests) instead of drawing them.
+
+    Raises:
+        ValueError: a given start with more agents than ``cfg.num_agents``.
+    """
+    if starts is not None:
+        for s in starts:
+            if s.num_agents > cfg.num_agents:
+                raise ValueError(
+                    f"start {s.name} has {s.num_agents} agents, "
+                    f"more than num_agents={cfg.num_agents}"
+                )
+        return list(starts)
+    return [
+        sample_start(
+            cfg.scenario,
+            rng,
+            num_agents=cfg.num_agents,
+            num_hist=NUM_HIST,
+            dt=cfg.dt,
+            with_future=cfg.traffic == "replay" or cfg.scenario == "ngsim",
+            episode_sec=cfg.episode_sec,
+        )
+        for rng in rngs
+    ]
 
 
 def start_episodes(

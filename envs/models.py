@@ -1,13 +1,14 @@
-"""The CTT the environments run, loaded once per process and checkpoint."""
+"""The CTT the environments run: loaded once per checkpoint, checked against the settings."""
 
 from __future__ import annotations
 
 import functools
 from typing import Any
 
+from ctt_rl.envs.config import NUM_HIST, EnvConfig
 from ctt_rl.pretrained import load_pretrained
 
-__all__ = ["shared_model"]
+__all__ = ["check_model", "shared_model"]
 
 
 @functools.lru_cache(maxsize=4)
@@ -19,3 +20,24 @@ def shared_model(checkpoint: str | None) -> Any:
     model = load_pretrained(checkpoint)
     model.eval()
     return model
+
+
+def check_model(model: Any, cfg: EnvConfig) -> int:
+    """Check that ``model`` can run ``cfg``'s environment; return its future frames ``Tf``.
+
+    Raises:
+        ValueError: ``mode`` actions with the no-mode baseline (its latent codes are not
+            scene modes), or a model trained at another ``dt`` or history length.
+    """
+    if cfg.action_type == "mode" and not model.cfg.mode_supervision:
+        raise ValueError(
+            "action_type='mode' needs a CTT trained with mode supervision: the "
+            "no-mode baseline's latent codes are not scene modes it can be "
+            "conditioned on (use it as traffic with another action type)"
+        )
+    if abs(model.dt - cfg.dt) > 1e-6 or model.num_hist != NUM_HIST:
+        raise ValueError(
+            f"the CTT was trained at dt={model.dt} with {model.num_hist} "
+            f"history frames; the environment runs dt={cfg.dt} with {NUM_HIST}"
+        )
+    return int(model.num_fut)
