@@ -26,7 +26,7 @@ from ctt_rl.envs.config import NUM_HIST, EnvConfig
 from ctt_rl.envs.scenarios import Start, sample_start
 from ctt_rl.envs.state import SimState
 
-__all__ = ["EpisodeState", "push_history", "start_episodes"]
+__all__ = ["EpisodeState", "draw_starts", "push_history", "start_episodes"]
 
 _BOOL = frozenset(
     {

@@ -1,4 +1,5 @@
-"""Fixtures shared by several test modules: a tiny merge dataset and tiny checkpoints."""
+"""Fixtures shared by the test modules: one torch thread per test, a tiny merge dataset
+and tiny checkpoints."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import dataclasses
 from pathlib import Path
 
 import pytest
+import torch
 from helpers import tiny_ctt_config, tiny_merge_dataset
 
 from ctt_rl.model.config import CTTConfig
@@ -13,6 +15,16 @@ from ctt_rl.train.train_ctt import train
 from ctt_rl.train.train_ctt_config import TrainConfig
 
 TINY = tiny_ctt_config()
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Every test starts on one torch thread, whatever an earlier test set.
+
+    ``make test`` runs two pytest workers on two cores; a test that runs a pipeline with
+    torch's default thread count (``--threads 0``) must not leave its worker on two.
+    """
+    torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

@@ -47,6 +47,9 @@ def test_check_env_every_id_and_action_type(env_id: str, action_type: str) -> No
     # check_env samples its step action before a reset, so a mode that is feasible in the
     # previous scene may be masked in the next: mode envs replace it (and count it)
     kw = {"infeasible": "replace"} if action_type == "mode" else {}
+    # the API does not depend on the traffic: CTT traffic on merge, IDM elsewhere (mode
+    # actions run the CTT for the decision either way)
+    kw["traffic"] = "ctt" if env_id == "ctt_rl/Merge-v0" else "idm"
     env = gym.make(env_id, action_type=action_type, render_mode="rgb_array", **FAST, **kw)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
