@@ -1,4 +1,4 @@
-"""The experiment scripts in ``experiments/`` on tiny data and checkpoints."""
+"""experiments/diagnose_ranking.py on a tiny dataset and checkpoints."""
 
 from __future__ import annotations
 
@@ -15,19 +15,8 @@ from ctt_rl.model.checkpoint import load_model
 from ctt_rl.modes import relabel
 from experiments.diagnose_ranking import VARIANTS, consistent_first
 from experiments.diagnose_ranking import main as diag_main
-from experiments.latency_ctt import main as latency_main
 
 torch.set_num_threads(1)
-
-
-def test_latency_script_times_one_and_64_scenes(data, ckpts, capsys) -> None:
-    ctt, _ = ckpts
-    argv = ["--ckpt", str(ctt), "--data", str(data), "--repeats", "1", "--threads", "1"]
-    assert latency_main([*argv, "--modes", "2"]) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert set(out) == {"b1", "b64"}
-    assert out["b64"]["batch_size"] == 64 and out["b1"]["batch_size"] == 1
-    assert out["b64"]["one_shot_s"] > 0 and out["b64"]["autoregressive_s"] > 0
 
 
 def test_diagnose_ranking_variants(data, ckpts, capsys) -> None:
