@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from ctt_rl.argtypes import nonnegative_float, positive_float, positive_int
+from ctt_rl.argtypes import nonnegative_float, positive_float
 from ctt_rl.jsonio import strict_json
 
 __all__ = ["main", "build_parser"]
@@ -32,18 +32,9 @@ reports for a program killed by ``SIGPIPE``."""
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
-    from ctt_rl.data.highway import TrafficConfig
-    from ctt_rl.data.windows import WindowConfig
-    from ctt_rl.train.generate import GenerateConfig, generate_dataset
+    from ctt_rl.train.generate import config_from_args, generate_dataset
 
-    cfg = GenerateConfig(
-        scenario=args.scenario,
-        episodes=args.episodes,
-        seed=args.seed,
-        episodes_per_shard=args.episodes_per_shard,
-        traffic=TrafficConfig(duration=args.duration),
-        window=WindowConfig(stride_sec=args.stride),
-    )
+    cfg = config_from_args(args)
     t = time.perf_counter()
     manifest = generate_dataset(cfg, args.out, workers=args.workers, progress=not args.quiet)
     wall = time.perf_counter() - t
@@ -64,10 +55,9 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
-    from ctt_rl.data.windows import WindowConfig
-    from ctt_rl.train.generate import import_commonroad
+    from ctt_rl.train.generate import import_commonroad, import_window_from_args
 
-    window = WindowConfig(min_fut_sec=0.4, stride_sec=args.stride, egos_per_time=args.egos_per_time)
+    window = import_window_from_args(args)
     manifest = import_commonroad(args.files, args.out, window, progress=not args.quiet)
     windows = sum(r["windows"] for r in manifest["shards"])
     print(strict_json({"out": str(args.out), "files": len(args.files), "windows": windows}))
@@ -137,7 +127,7 @@ def _delegate(module: str) -> Callable[[argparse.Namespace], int]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``ctt-rl``."""
-    from ctt_rl.data.highway import SCENARIOS
+    from ctt_rl.train.generate import add_generate_arguments, add_import_arguments
 
     p = argparse.ArgumentParser(
         prog="ctt-rl",
@@ -148,54 +138,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     g = sub.add_parser("generate", help="simulate highway-env traffic logs into a dataset")
-    g.add_argument("--scenario", required=True, choices=SCENARIOS, help="highway-env road")
-    g.add_argument(
-        "--episodes", type=positive_int, default=20, help="simulated episodes (default: 20)"
-    )
-    g.add_argument(
-        "--out", required=True, type=Path, help="dataset directory (resumes one it started)"
-    )
-    g.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default: 0)")
-    g.add_argument(
-        "--workers",
-        type=positive_int,
-        default=min(2, os.cpu_count() or 1),
-        help="processes (default: %(default)s)",
-    )
-    g.add_argument(
-        "--episodes-per-shard",
-        type=positive_int,
-        default=5,
-        help="episodes per shard file, the unit of resuming (default: 5)",
-    )
-    g.add_argument(
-        "--duration", type=positive_float, default=40.0, help="seconds per episode (default: 40)"
-    )
-    g.add_argument(
-        "--stride",
-        type=nonnegative_float,
-        default=1.0,
-        help="seconds between windows; 0: a window at every log step (default: 1)",
-    )
-    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_generate_arguments(g)
     g.set_defaults(fn=_cmd_generate)
 
     i = sub.add_parser("import-commonroad", help="import CommonRoad XML files as a dataset")
-    i.add_argument("files", nargs="+", help="CommonRoad scenario XML files")
-    i.add_argument("--out", required=True, type=Path, help="dataset directory")
-    i.add_argument(
-        "--stride",
-        type=nonnegative_float,
-        default=1.0,
-        help="seconds between windows; 0: a window at every log step (default: 1)",
-    )
-    i.add_argument(
-        "--egos-per-time",
-        type=positive_int,
-        default=1,
-        help="windows per time, centred on different cars (default: 1)",
-    )
-    i.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_import_arguments(i)
     i.set_defaults(fn=_cmd_import)
 
     s = sub.add_parser("dataset-stats", help="scene-mode statistics of a dataset")

@@ -10,6 +10,7 @@ new ``--out``). An import resumes only from the same files (matched by content).
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import hashlib
 import json
@@ -24,13 +25,43 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ctt_rl.argtypes import nonnegative_float, positive_float, positive_int
 from ctt_rl.data.commonroad import load_commonroad
 from ctt_rl.data.dataset import DatasetError, read_manifest, read_shard, write_manifest, write_shard
 from ctt_rl.data.highway import SCENARIOS, TrafficConfig, check_scenario, simulate_episode
 from ctt_rl.data.windows import WindowConfig, cut_windows
 from ctt_rl.scene import SceneBatch, collate
+from ctt_rl.train.options import add_options, config_kwargs, option
 
-__all__ = ["GenerateConfig", "generate_dataset", "import_commonroad", "episode_seed"]
+__all__ = [
+    "GenerateConfig",
+    "IMPORT_WINDOW",
+    "TRAFFIC_OPTIONS",
+    "WINDOW_OPTIONS",
+    "add_generate_arguments",
+    "add_import_arguments",
+    "config_from_args",
+    "episode_seed",
+    "generate_dataset",
+    "import_commonroad",
+    "import_window_from_args",
+]
+
+TRAFFIC_OPTIONS: dict[str, dict[str, Any]] = {"duration": {"type": positive_float}}
+"""The :class:`~ctt_rl.data.highway.TrafficConfig` fields that are ``generate`` options,
+with their extras (:mod:`ctt_rl.train.options`; the data layer knows no command line)."""
+
+WINDOW_OPTIONS: dict[str, dict[str, Any]] = {
+    "stride_sec": {"flag": "--stride", "type": nonnegative_float},
+    "egos_per_time": {"type": positive_int},
+}
+"""The :class:`~ctt_rl.data.windows.WindowConfig` fields that are options, with their
+extras: ``generate`` takes ``--stride`` (simulated logs have their ego), ``import-commonroad``
+both."""
+
+IMPORT_WINDOW = WindowConfig(min_fut_sec=0.4)
+"""The windows ``import-commonroad`` cuts where its options leave them: a recording may end
+0.4 s after a window's current frame (its last frames padded invalid)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,24 +69,24 @@ class GenerateConfig:
     """One simulated dataset.
 
     Attributes:
-        scenario: one of :data:`~ctt_rl.data.highway.SCENARIOS`.
-        episodes: number of episodes.
-        seed: base seed.
-        episodes_per_shard: episodes per shard file (the unit of resumption).
+        scenario: the highway-env road (:data:`~ctt_rl.data.highway.SCENARIOS`).
+        episodes: simulated episodes.
+        seed: base seed: episode ``k`` is seeded from ``(seed, scenario, k)``.
+        episodes_per_shard: episodes per shard file, the unit of resuming.
         lane_points: points per lane segment.
         max_segment_length: longest lane segment [m].
         traffic: traffic randomisation.
         window: window cutting.
     """
 
-    scenario: str
-    episodes: int = 20
+    scenario: str = option(choices=SCENARIOS, help="the highway-env road")
+    episodes: int = option(20, type=positive_int)
     seed: int = 0
-    episodes_per_shard: int = 5
-    lane_points: int = 20
-    max_segment_length: float = 50.0
-    traffic: TrafficConfig = TrafficConfig()
-    window: WindowConfig = WindowConfig()
+    episodes_per_shard: int = option(5, type=positive_int)
+    lane_points: int = option(20, flag=None)
+    max_segment_length: float = option(50.0, flag=None)
+    traffic: TrafficConfig = option(TrafficConfig(), flag=None)  # options: TRAFFIC_OPTIONS
+    window: WindowConfig = option(WindowConfig(), flag=None)  # options: WINDOW_OPTIONS
 
     def __post_init__(self) -> None:
         check_scenario(self.scenario)
@@ -362,3 +393,61 @@ def manifest_summary(manifest: dict) -> str:
     return json.dumps(
         {"kind": manifest["kind"], "shards": len(manifest["shards"]), "windows": windows}
     )
+
+
+# ---------------------------------------------------------------------------- CLI
+def add_generate_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``ctt-rl generate``.
+
+    One per :class:`GenerateConfig` field that has one, ``--duration``
+    (:data:`TRAFFIC_OPTIONS`), ``--stride`` (:data:`WINDOW_OPTIONS`), and the run's
+    ``--out``, ``--workers`` and ``--quiet``.
+    """
+    add_options(p, GenerateConfig)
+    add_options(p, TrafficConfig, only=TRAFFIC_OPTIONS, overrides=TRAFFIC_OPTIONS)
+    add_options(p, WindowConfig, only=("stride_sec",), overrides=WINDOW_OPTIONS)
+    p.add_argument(
+        "--out", required=True, type=Path, help="dataset directory (resumes one it started)"
+    )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=min(2, os.cpu_count() or 1),
+        help="processes (default: %(default)s)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace) -> GenerateConfig:
+    """The :class:`GenerateConfig` of parsed :func:`add_generate_arguments` options.
+
+    Raises:
+        ValueError: a duration too short for one window (:class:`GenerateConfig`).
+    """
+    traffic = config_kwargs(args, TrafficConfig, only=TRAFFIC_OPTIONS, overrides=TRAFFIC_OPTIONS)
+    window = config_kwargs(args, WindowConfig, only=("stride_sec",), overrides=WINDOW_OPTIONS)
+    return GenerateConfig(
+        **config_kwargs(args, GenerateConfig),
+        traffic=TrafficConfig(**traffic),
+        window=WindowConfig(**window),
+    )
+
+
+def add_import_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``ctt-rl import-commonroad``.
+
+    The files, ``--out``, one per :data:`WINDOW_OPTIONS` entry and ``--quiet``.
+    """
+    p.add_argument("files", nargs="+", help="CommonRoad scenario XML files")
+    p.add_argument("--out", required=True, type=Path, help="dataset directory")
+    add_options(p, WindowConfig, only=WINDOW_OPTIONS, overrides=WINDOW_OPTIONS)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def import_window_from_args(args: argparse.Namespace) -> WindowConfig:
+    """The :class:`WindowConfig` of parsed :func:`add_import_arguments` options.
+
+    :data:`IMPORT_WINDOW` with the options' values.
+    """
+    kw = config_kwargs(args, WindowConfig, only=WINDOW_OPTIONS, overrides=WINDOW_OPTIONS)
+    return dataclasses.replace(IMPORT_WINDOW, **kw)

@@ -195,7 +195,7 @@ class TrafficConfig:
     """Randomised traffic of one episode; every ``(lo, hi)`` is drawn uniformly.
 
     Attributes:
-        duration: simulated seconds [s].
+        duration: simulated seconds per episode [s].
         dt: simulation and log step [s].
         density: vehicles per 100 m of lane at the start and in the inflow.
         desired_speed: IDM desired speed on highway / merge [m/s].

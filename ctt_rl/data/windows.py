@@ -22,7 +22,8 @@ class WindowConfig:
         hist_sec: history length before the current frame [s].
         fut_sec: future length after the current frame [s].
         step_sec: model step between frames [s]; a multiple of the log step.
-        stride_sec: time between the current frames of consecutive windows [s].
+        stride_sec: time between the current frames of consecutive windows [s]; 0: a
+            window at every log step.
         max_agents: at most this many agents (ego included), nearest the ego first.
         agent_radius: agents farther than this from the ego at the current frame are
             left out [m].

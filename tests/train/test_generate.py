@@ -16,12 +16,15 @@ from ctt_rl.data.dataset import DatasetError, SceneDataset, read_manifest, write
 from ctt_rl.data.highway import SCENARIOS, TrafficConfig, UnknownScenarioError, check_scenario
 from ctt_rl.data.windows import WindowConfig
 from ctt_rl.scene import SceneBatch
-from ctt_rl.train.cli import main
+from ctt_rl.train.cli import build_parser, main
 from ctt_rl.train.generate import (
+    IMPORT_WINDOW,
     GenerateConfig,
+    config_from_args,
     episode_seed,
     generate_dataset,
     import_commonroad,
+    import_window_from_args,
 )
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "commonroad"
@@ -407,3 +410,23 @@ def test_generate_cli_refuses_a_short_duration_before_writing(tmp_path: Path, ca
         "4 s future at a 0.1 s log step): give --duration 5.1 or more"
     )
     assert not out.exists()
+
+
+def test_the_cli_options_are_the_configs_fields_with_their_defaults() -> None:
+    p = build_parser()
+    args = p.parse_args(["generate", "--scenario", "merge", "--out", "d"])
+    assert config_from_args(args) == GenerateConfig(scenario="merge")
+    argv = "--episodes 3 --seed 7 --episodes-per-shard 2 --duration 9 --stride 0".split()
+    got = config_from_args(p.parse_args(["generate", "--scenario", "highway", "--out", "d", *argv]))
+    assert got == GenerateConfig(
+        scenario="highway",
+        episodes=3,
+        seed=7,
+        episodes_per_shard=2,
+        traffic=TrafficConfig(duration=9.0),
+        window=WindowConfig(stride_sec=0.0),
+    )
+    args = p.parse_args(["import-commonroad", "a.xml", "--out", "d"])
+    assert import_window_from_args(args) == IMPORT_WINDOW == WindowConfig(min_fut_sec=0.4)
+    args = p.parse_args(["import-commonroad", "a.xml", "--out", "d", "--egos-per-time", "3"])
+    assert import_window_from_args(args).egos_per_time == 3
