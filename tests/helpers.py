@@ -224,3 +224,43 @@ def straight_road_start(
         lane_source_id=np.array(ids),
         goal_m=1000.0,
     )
+
+
+SIM_DT = 0.1
+"""The step of :func:`run_steps` [s]."""
+
+SIM_LANES = straight_lanes()[0][None, :, :, :2].contiguous()
+"""``(1, 3, 20, 2)`` lane centrelines along x from -30 to 170 m at y = 0, 3.5, 7."""
+
+
+def sim_state(xy, heading, speed, lanes=SIM_LANES, **kw):
+    """A :class:`~ctt_rl.envs.state.SimState` of agents at ``xy`` (``(N, 2)`` or
+    ``(B, N, 2)``), ``heading`` and ``speed`` broadcast over them, on ``lanes`` (``None``:
+    no map); ``kw`` as for ``SimState.create``."""
+    from ctt_rl.envs.state import SimState
+
+    xy = torch.as_tensor(xy, dtype=torch.float32)
+    if xy.dim() == 2:
+        xy = xy[None]
+    b, n = xy.shape[:2]
+    heading = torch.as_tensor(heading, dtype=torch.float32).expand(b, n)
+    speed = torch.as_tensor(speed, dtype=torch.float32).expand(b, n)
+    lanes = None if lanes is None else lanes.expand(b, *lanes.shape[1:])
+    return SimState.create(xy, heading, speed, lane_xy=lanes, **kw)
+
+
+def zero_controls(state) -> torch.Tensor:
+    """``(B, N)`` zeros: no acceleration or yaw rate for any agent of ``state``."""
+    return torch.zeros_like(state.speed)
+
+
+def run_steps(state, accel, yaw_rate, steps, config=None):
+    """``state`` and the states of ``steps`` :func:`~ctt_rl.envs.sim.step` calls of
+    :data:`SIM_DT` with the same controls (``config``: the default ``SimConfig``)."""
+    from ctt_rl.envs.sim import step
+    from ctt_rl.envs.state import DEFAULT_SIM_CONFIG
+
+    out = [state]
+    for _ in range(steps):
+        out.append(step(out[-1], accel, yaw_rate, SIM_DT, config or DEFAULT_SIM_CONFIG))
+    return out
