@@ -1,5 +1,6 @@
-"""Tests of ``ctt-rl render``: strict JSON on stdout, shipped SB3 zips played with their
-own algorithm and action type, and a zip that does not tell its algorithm."""
+"""Tests of ``ctt-rl render``: a GIF of the episode's frames, ``ctt_plan`` given its
+plan-prior env, bad policies refused, strict JSON on stdout, shipped SB3 zips played with
+their own algorithm and action type, and a zip that does not tell its algorithm."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import zipfile
 from pathlib import Path
 
 import torch
+from PIL import Image
 
 from ctt_rl.agents.shipped import POLICIES_DIR
 from ctt_rl.train import render_env
@@ -85,3 +87,32 @@ def test_render_of_a_zip_that_does_not_tell_its_algorithm(tmp_path: Path, capsys
     err = capsys.readouterr().err.strip()
     assert "cannot load it as a SAC policy" in err and len(err.splitlines()) == 1
     assert main([*base, "--algo", "PPO"]) == 0
+
+
+def test_render_writes_a_gif(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "merge.gif"
+    rc = main(
+        ["render", "--env", "ctt_rl/Merge-v0", "--policy", "greedy", "--out", str(out)]
+        + ["--max-decisions", "3"]
+    )
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["frames"] == 4 and res["decisions"] == 3
+    with Image.open(out) as im:
+        assert im.n_frames == 4 and im.size == (480, 480)
+
+
+def test_render_gives_ctt_plan_its_plan_prior_env(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "plan.gif"
+    args = ["render", "--env", "ctt_rl/Highway-v0", "--policy", "ctt_plan", "--out", str(out)]
+    assert main([*args, "--action-type", "trajectory", "--max-decisions", "2"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["frames"] == 3 and res["progress_m"] > 10.0
+
+
+def test_render_refuses_bad_policies(tmp_path: Path, capsys) -> None:
+    base = ["render", "--env", "ctt_rl/Highway-v0", "--out", str(tmp_path / "x.gif")]
+    assert main([*base, "--policy", "greedy", "--action-type", "meta"]) == 2
+    assert "needs action_type='mode'" in capsys.readouterr().err
+    assert main([*base, "--policy", "nope.zip"]) == 2
+    assert "no such policy checkpoint" in capsys.readouterr().err
