@@ -264,3 +264,7 @@ def run_steps(state, accel, yaw_rate, steps, config=None):
     for _ in range(steps):
         out.append(step(out[-1], accel, yaw_rate, SIM_DT, config or DEFAULT_SIM_CONFIG))
     return out
+
+
+FAST_ENV = {"num_agents": 8, "num_modes": 2}
+"""Env fields of small, fast environments for agents tests (8 agent slots, 2 modes)."""
