@@ -1,4 +1,5 @@
-"""Final-lane labels of real NGSIM windows against commonroad-io's own lanelet lookup."""
+"""``ctt_rl.data.stats.window_report`` on real NGSIM windows: final-lane labels against
+commonroad-io's own lanelet lookup, close pairs of every homotopy class."""
 
 from pathlib import Path
 
