@@ -43,6 +43,7 @@ from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.memory import heap_trimming
 from ctt_rl.envs.models import shared_model
 from ctt_rl.envs.scenarios import SCENARIO_SPECS
+from ctt_rl.train.options import module_main
 
 __all__ = [
     "CROP_SETTINGS",
@@ -385,9 +386,7 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m ctt_rl.train.bench_env``."""
-    p = argparse.ArgumentParser(description=__doc__)
-    add_arguments(p)
-    return run_from_args(p.parse_args(argv))
+    return module_main(argv, __doc__, add_arguments, run_from_args)
 
 
 if __name__ == "__main__":

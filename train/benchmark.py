@@ -74,6 +74,7 @@ from ctt_rl.train.benchmark_config import (
 )
 from ctt_rl.train.benchmark_options import add_arguments, config_from_args
 from ctt_rl.train.benchmark_outputs import ship_policies, write_outputs
+from ctt_rl.train.options import module_main
 from ctt_rl.train.train_rl import MODEL, ppo_kwargs, train_rl
 
 __all__ = ["main", "run_benchmark", "run_from_args"]
@@ -452,9 +453,7 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m ctt_rl.train.benchmark``."""
-    p = argparse.ArgumentParser(description=__doc__)
-    add_arguments(p)
-    return run_from_args(p.parse_args(argv))
+    return module_main(argv, __doc__, add_arguments, run_from_args)
 
 
 if __name__ == "__main__":

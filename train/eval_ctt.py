@@ -36,6 +36,7 @@ from ctt_rl.model.base import RANKINGS, SceneModel
 from ctt_rl.model.checkpoint import CheckpointError
 from ctt_rl.model.types import Prediction
 from ctt_rl.scene import SceneBatch
+from ctt_rl.train.options import module_main
 
 __all__ = [
     "evaluate",
@@ -423,15 +424,16 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m ctt_rl.train.eval_ctt``; expected errors print one line, exit 2."""
-    p = argparse.ArgumentParser(prog="python -m ctt_rl.train.eval_ctt", description=__doc__)
-    p.formatter_class = argparse.RawDescriptionHelpFormatter
-    add_eval_arguments(p)
-    args = p.parse_args(argv)
-    try:
-        return run_from_args(args)
-    except (DatasetError, OSError, ValueError) as e:
-        print(f"eval-ctt: error: {e}", file=sys.stderr)
-        return 2
+    return module_main(
+        argv,
+        __doc__,
+        add_eval_arguments,
+        run_from_args,
+        prog="python -m ctt_rl.train.eval_ctt",
+        name="eval-ctt",
+        raw_description=True,
+        errors=(DatasetError, OSError, ValueError),
+    )
 
 
 if __name__ == "__main__":

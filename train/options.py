@@ -33,15 +33,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import re
+import sys
 import types
 import typing
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from ctt_rl.argtypes import attribute_docs
 
-__all__ = ["Given", "add_options", "cli_fields", "config_kwargs", "option"]
+__all__ = ["Given", "add_options", "cli_fields", "config_kwargs", "module_main", "option"]
 
 _ROLE = re.compile(r":\w+:`~?(?:[\w.]*\.)?([^`]+)`")
 
@@ -216,3 +217,39 @@ def config_kwargs(
             value = str(value)
         out[f.name] = value
     return out
+
+
+def module_main(
+    argv: Sequence[str] | None,
+    description: str | None,
+    add_arguments: Callable[[argparse.ArgumentParser], None],
+    run: Callable[[argparse.Namespace], int],
+    *,
+    prog: str | None = None,
+    name: str | None = None,
+    raw_description: bool = False,
+    errors: tuple[type[BaseException], ...] = (),
+) -> int:
+    """The ``main`` of a ``python -m ctt_rl.train.X`` module: parse ``argv`` and run.
+
+    Args:
+        argv: the arguments (``None``: ``sys.argv[1:]``).
+        description: the parser's description (the module docstring, shown as written).
+        add_arguments: adds the module's options to a parser.
+        run: runs the parsed namespace, returns the exit status.
+        prog: the program name in usage lines (default argparse's).
+        name: the command's name in error lines (default ``prog``).
+        raw_description: show the description as written (default: re-wrapped).
+        errors: exceptions that are expected: each prints one line
+            ``NAME: error: MESSAGE`` on stderr and the status is 2.
+    """
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    if raw_description:
+        p.formatter_class = argparse.RawDescriptionHelpFormatter
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run(args)
+    except errors as e:
+        print(f"{name or p.prog}: error: {e}", file=sys.stderr)
+        return 2

@@ -32,6 +32,7 @@ from ctt_rl.envs.config import ACTION_TYPES, TRAFFIC_POLICIES
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.render import write_gif
 from ctt_rl.jsonio import strict_json
+from ctt_rl.train.options import module_main
 from ctt_rl.train.train_rl import MODEL, checkpoint_info
 
 __all__ = ["make_policy", "policy_info", "render_episode", "main"]
@@ -296,9 +297,7 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m ctt_rl.train.render_env``."""
-    p = argparse.ArgumentParser(description=__doc__)
-    add_arguments(p)
-    return run_from_args(p.parse_args(argv))
+    return module_main(argv, __doc__, add_arguments, run_from_args)
 
 
 if __name__ == "__main__":

@@ -69,6 +69,7 @@ from ctt_rl.model.checkpoint import (
 )
 from ctt_rl.model.ctt import CTT, build_model
 from ctt_rl.scene import SceneBatch, collate
+from ctt_rl.train.options import module_main
 from ctt_rl.train.train_ctt_config import (
     LAST,
     TrainConfig,
@@ -461,15 +462,16 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m ctt_rl.train.train_ctt``; expected errors print one line, exit 2."""
-    p = argparse.ArgumentParser(prog="python -m ctt_rl.train.train_ctt", description=__doc__)
-    p.formatter_class = argparse.RawDescriptionHelpFormatter
-    add_train_arguments(p)
-    args = p.parse_args(argv)
-    try:
-        return run_from_args(args)
-    except (DatasetError, FileNotFoundError, ValueError) as e:
-        print(f"train-ctt: error: {e}", file=sys.stderr)
-        return 2
+    return module_main(
+        argv,
+        __doc__,
+        add_train_arguments,
+        run_from_args,
+        prog="python -m ctt_rl.train.train_ctt",
+        name="train-ctt",
+        raw_description=True,
+        errors=(DatasetError, FileNotFoundError, ValueError),
+    )
 
 
 if __name__ == "__main__":

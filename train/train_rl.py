@@ -43,6 +43,7 @@ from ctt_rl.envs.config import EnvConfig, revision_record
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.sb3 import CTTVecEnv
 from ctt_rl.jsonio import strict_json
+from ctt_rl.train.options import module_main
 from ctt_rl.train.train_rl_config import add_arguments, config_from_args
 
 __all__ = ["SETTINGS", "checkpoint_info", "main", "ppo_kwargs", "train_rl"]
@@ -541,9 +542,7 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m ctt_rl.train.train_rl``."""
-    p = argparse.ArgumentParser(description=__doc__)
-    add_arguments(p)
-    return run_from_args(p.parse_args(argv))
+    return module_main(argv, __doc__, add_arguments, run_from_args)
 
 
 if __name__ == "__main__":
