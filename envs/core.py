@@ -299,8 +299,12 @@ class DrivingCore:
         return plan_action(self.state, xy, speed, self.cfg, self.num_fut)[0]
 
     @torch.no_grad()
-    def _replan_traffic(self, due: torch.Tensor) -> None:
-        """Re-plan the traffic of the live scenes of ``due`` (action types but ``mode``)."""
+    def replan_traffic(self, due: torch.Tensor) -> None:
+        """Re-plan the traffic of the live scenes of ``due`` ``(B,)`` bool now.
+
+        What a step does every ``replan_sec`` under action types other than ``mode``
+        (it draws from the core's generator); ``ctt-rl bench`` times it.
+        """
         ep, st = self._ep(), self.state
         assert st is not None and self.decision is None
         which = due & ~ep.scene_done
@@ -316,7 +320,7 @@ class DrivingCore:
         ep = self._ep()
         due = (ep.since_replan >= self.cfg.replan_steps) & ~ep.scene_done
         if bool(due.any()):
-            self._replan_traffic(due)
+            self.replan_traffic(due)
         assert self.state is not None
         self.episode = fit_plan_prior(self.state, self._ep(), due, self.cfg, self.num_fut)
 
@@ -366,7 +370,7 @@ class DrivingCore:
             plan_ok = lane_ok & h_ok
         elif cfg.action_type in ("trajectory", "meta"):
             if cfg.traffic == "ctt":
-                self._replan_traffic(self._ep().since_replan >= cfg.replan_steps)
+                self.replan_traffic(self._ep().since_replan >= cfg.replan_steps)
             pxy, psp, ep = action_plan(st, self._ep(), actions, cfg, self.num_fut)
             if ego_plan is not None:
                 pxy = pxy if ego_plan[0] is None else ego_plan[0]
@@ -378,7 +382,7 @@ class DrivingCore:
         for sub in range(cfg.decision_steps):
             st = self.state
             if cfg.action_type == "control" and cfg.traffic == "ctt":
-                self._replan_traffic(self._ep().since_replan >= cfg.replan_steps)
+                self.replan_traffic(self._ep().since_replan >= cfg.replan_steps)
             ep = self._ep()
             accel, yaw, scripted = traffic_controls(st, ep, cfg, self.idm)
             if cfg.action_type == "control":

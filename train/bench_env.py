@@ -146,8 +146,8 @@ def ctt_call_flops(b: int = 64, repeats: int = 3) -> dict[str, float]:
     """FLOPs and GFLOP/s of one traffic CTT call (``B`` scenes of 16 agents, 32 lanes).
 
     The call is the environment's own traffic re-plan of every scene
-    (``DrivingCore._replan_traffic``): encode, propose ``K`` modes, draw one per scene and
-    decode it.
+    (:meth:`~ctt_rl.envs.core.DrivingCore.replan_traffic`): encode, propose ``K`` modes, draw
+    one per scene and decode it.
 
     Returns:
         ``{"gflop", "seconds", "achieved_gflops", "matmul_gflops"}``; the matmul is a
@@ -160,12 +160,12 @@ def ctt_call_flops(b: int = 64, repeats: int = 3) -> dict[str, float]:
     every = torch.ones(b, dtype=torch.bool)
     with torch.no_grad():
         with FlopCounterMode(display=False) as counter:
-            core._replan_traffic(every)
+            core.replan_traffic(every)
         flops = counter.get_total_flops()
         times = []
         for _ in range(repeats):
             t = time.perf_counter()
-            core._replan_traffic(every)
+            core.replan_traffic(every)
             times.append(time.perf_counter() - t)
     sec = min(times)
     n = 2048
