@@ -256,7 +256,7 @@ def describe_constraints(
         sep: string between sentences.
 
     Returns:
-        The text; :func:`parse_scene_mode` reads it back to ``constraints``.
+        The text; :func:`~ctt_rl.language_parser.parse_scene_mode` reads it back to ``constraints``.
 
     Raises:
         ValueError: a lane index out of ``[0, M]`` or a lane id that is not unique.

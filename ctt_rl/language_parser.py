@@ -16,7 +16,7 @@ Grammar (case-insensitive; any run of whitespace separates words). A text is a l
     END        := ("ends" | "will end" | "should end" | "must end" | "finishes")
                   ["up"] ("on" | "in")
 
-    # final-lane factor, explicit (the form :func:`describe_scene_mode` writes)
+    # final-lane factor, explicit (the form :func:`~ctt_rl.language.describe_scene_mode` writes)
     AGENT END "lane" INT [","] [CLAUSE]
     CLAUSE     := START                                  # "..., its start lane"
                 | ("which" | "that") "continues" START   # "..., which continues ..."
@@ -50,7 +50,7 @@ Relational phrases are resolved against ``start_lane`` (each agent's current lan
 A CLAUSE after an explicit lane id is a gloss: the id decides the factor. The clause is
 checked when the context it needs is given (``its start lane``: ``start_lane``; the
 others: ``start_lane`` and ``lane_relation``, with the same meaning
-:func:`describe_scene_mode` uses) and ignored otherwise.
+:func:`~ctt_rl.language.describe_scene_mode` uses) and ignored otherwise.
 
 Every parse failure raises :class:`LanguageError` quoting the offending phrase: a
 statement that matches no pattern, an unknown agent or lane id, an agent passing itself,

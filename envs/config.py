@@ -41,9 +41,9 @@ type's revision with every change that can alter its episodes; training runs rec
 and cached benchmark runs and evaluations are keyed by it. Revision 2 of ``mode``:
 decoded ego plans are pulled back onto the road (:attr:`EnvConfig.plan_on_road`).
 Revision 2 of ``control``: CTT-driven cars track their plan from the pose it was made at
-(:attr:`DrivingCore.plan_origin_xy`), as under the other action types; before, every
-``control`` step restarted the tracked path at the car's current pose, so between
-re-plans it ran back to plan points already passed and the plan's speed changes (a
+(``EpisodeState.plan_origin_xy``, :mod:`ctt_rl.envs.episode`), as under the other action
+types; before, every ``control`` step restarted the tracked path at the car's current
+pose, so between re-plans it ran back to plan points already passed and the plan's speed changes (a
 braking plan) were not followed."""
 
 

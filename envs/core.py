@@ -162,25 +162,24 @@ class DrivingCore:
         self._gen.set_state(state)
 
     def mark_done(self, indices: Any, done: bool = True) -> None:
-        """Set the ``scene_done`` flag of the scenes ``indices`` to ``done``.
+        """Set the ``scene_done`` flag of the scenes ``indices`` (ints or a ``(B,)`` mask).
 
         A scene marked done is not stepped (its state is frozen) until it is reset or
         unmarked: the vector env holds the scenes it has just reset for one step this way.
         """
-        ep = self._ep()
-        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-        if idx.size == 0:
-            return
-        flags = ep.scene_done.clone()
-        flags[torch.from_numpy(idx)] = done
-        self.episode = ep.replace(scene_done=flags)
+        ep, idx = self._ep(), np.asarray(indices).reshape(-1)
+        idx = (np.flatnonzero(idx) if idx.dtype == bool else idx).astype(np.int64)
+        if idx.size:
+            flags = ep.scene_done.clone()
+            flags[torch.from_numpy(idx)] = done
+            self.episode = ep.replace(scene_done=flags)
 
     @property
     def plan_fit_error(self) -> torch.Tensor:
         """``(B, k)`` [m] the plan prior's fit error at the latest observation.
 
-        The mean distance of :attr:`plan_prior`'s lane path to the CTT plan it was fitted
-        to; NaN in scenes not re-planned at that observation (finished ones).
+        The mean distance of the ``plan_prior`` observation's lane path to the CTT plan
+        it was fitted to; NaN in scenes not re-planned at that observation (finished ones).
         """
         return self._ep().plan_fit_error
 

@@ -36,6 +36,8 @@ __all__ = [
     "ModeActionSpace",
     "ModeVectorActionSpace",
     "action_space",
+    "check_render_mode",
+    "check_single_agent",
     "make_config",
     "observation_space",
     "render_fps",
@@ -76,7 +78,7 @@ def make_config(env_id: str | None = None, **kwargs: Any) -> EnvConfig:
     return EnvConfig(**kwargs)
 
 
-def _check_render_mode(render_mode: str | None, modes: Sequence[str], name: str) -> None:
+def check_render_mode(render_mode: str | None, modes: Sequence[str], name: str) -> None:
     """Raise unless ``render_mode`` is ``None`` or one of ``modes``.
 
     Raises:
@@ -84,10 +86,6 @@ def _check_render_mode(render_mode: str | None, modes: Sequence[str], name: str)
     """
     if render_mode is not None and render_mode not in modes:
         raise ValueError(f"{name}: render_mode {render_mode!r}: choose None or {list(modes)}")
-
-
-def _core(cfg: EnvConfig, num_envs: int) -> DrivingCore:
-    return DrivingCore(cfg, num_envs)  # the CTT, if needed, from envs.models.shared_model
 
 
 def observation_space(cfg: EnvConfig) -> spaces.Dict:
@@ -195,7 +193,7 @@ def render_fps(cfg: EnvConfig) -> int:
     return max(1, round(1 / cfg.decision_sec))
 
 
-def _check_single_agent(cfg: EnvConfig, name: str) -> None:
+def check_single_agent(cfg: EnvConfig, name: str) -> None:
     """Raise unless ``cfg`` controls one agent per scene (the Gymnasium / SB3 envs)."""
     if cfg.num_controlled != 1:
         raise ValueError(
@@ -247,11 +245,11 @@ class DrivingEnv(gym.Env):
         self, render_mode: str | None = None, env_id: str | None = None, **kwargs: Any
     ) -> None:
         self.cfg = make_config(env_id, **kwargs)
-        _check_single_agent(self.cfg, "DrivingEnv")
-        _check_render_mode(render_mode, self.metadata["render_modes"], "DrivingEnv")
+        check_single_agent(self.cfg, "DrivingEnv")
+        check_render_mode(render_mode, self.metadata["render_modes"], "DrivingEnv")
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": render_fps(self.cfg)}
-        self.core = _core(self.cfg, 1)
+        self.core = DrivingCore(self.cfg, 1)
         self.observation_space = observation_space(self.cfg)
         self.action_space = action_space(self.cfg, self.core)
         self._viewer: Any = None
@@ -351,12 +349,12 @@ class DrivingVectorEnv(gym.vector.VectorEnv):
         **kwargs: Any,
     ) -> None:
         self.cfg = make_config(env_id, **kwargs)
-        _check_single_agent(self.cfg, "DrivingVectorEnv")
-        _check_render_mode(render_mode, self.metadata["render_modes"], "DrivingVectorEnv")
+        check_single_agent(self.cfg, "DrivingVectorEnv")
+        check_render_mode(render_mode, self.metadata["render_modes"], "DrivingVectorEnv")
         self.num_envs = num_envs
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": render_fps(self.cfg)}
-        self.core = _core(self.cfg, num_envs)
+        self.core = DrivingCore(self.cfg, num_envs)
         self.single_observation_space = observation_space(self.cfg)
         self.single_action_space = action_space(self.cfg)
         self.observation_space = gym.vector.utils.batch_space(

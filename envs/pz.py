@@ -22,10 +22,10 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.gym_env import (
-    _check_render_mode,
-    _core,
     action_space,
+    check_render_mode,
     make_config,
     observation_space,
     render_fps,
@@ -61,10 +61,10 @@ class DrivingParallelEnv(ParallelEnv):
         **kwargs: Any,
     ) -> None:
         self.cfg = make_config(scenario=scenario, num_controlled=num_controlled, **kwargs)
-        _check_render_mode(render_mode, self.metadata["render_modes"], "DrivingParallelEnv")
+        check_render_mode(render_mode, self.metadata["render_modes"], "DrivingParallelEnv")
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": render_fps(self.cfg)}
-        self.core = _core(self.cfg, 1)
+        self.core = DrivingCore(self.cfg, 1)
         self.possible_agents = [f"agent_{i}" for i in range(num_controlled)]
         self.agents: list[str] = []
         obs_space = observation_space(self.cfg)

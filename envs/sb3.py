@@ -22,11 +22,11 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.gym_env import (
-    _check_render_mode,
-    _check_single_agent,
-    _core,
     action_space,
+    check_render_mode,
+    check_single_agent,
     make_config,
     observation_space,
     render_fps,
@@ -56,10 +56,10 @@ class CTTVecEnv(VecEnv):
         **kwargs: Any,
     ) -> None:
         self.cfg = make_config(**kwargs)
-        _check_single_agent(self.cfg, "CTTVecEnv")
-        _check_render_mode(render_mode, ["rgb_array"], "CTTVecEnv")
+        check_single_agent(self.cfg, "CTTVecEnv")
+        check_render_mode(render_mode, ["rgb_array"], "CTTVecEnv")
         self.render_mode = render_mode  # read by VecEnv.__init__ (get_attr)
-        self.core = _core(self.cfg, num_envs)
+        self.core = DrivingCore(self.cfg, num_envs)
         super().__init__(num_envs, observation_space(self.cfg), action_space(self.cfg))
         self.metadata["render_fps"] = render_fps(self.cfg)
         self._seed = seed

@@ -38,7 +38,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Simulator settings shared by :func:`step` and the :class:`SimState` constructors.
+    """Simulator settings of :func:`~ctt_rl.envs.sim.step` and the :class:`SimState` constructors.
 
     Attributes:
         bounds: unicycle control / state bounds.

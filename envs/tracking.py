@@ -75,7 +75,7 @@ def pure_pursuit_yaw_rate(
         min_distance: floor on ``L`` [m] (damps the steering near the target).
 
     Returns:
-        ``(...)`` yaw rate [rad/s] (not clamped; :func:`step` applies the bounds).
+        ``(...)`` yaw rate [rad/s] (not clamped; :func:`~ctt_rl.envs.sim.step` applies the bounds).
     """
     local = rotate(target - xy, -heading)
     dist2 = (local**2).sum(-1).clamp_min(min_distance**2)
@@ -115,7 +115,7 @@ def track_trajectory(
 
     Returns:
         ``(accel, yaw_rate)``: ``(B, N)`` [m/s²] and ``(B, N)`` [rad/s], zero for
-        invalid agents; unclamped (the bounds are applied by :func:`step`).
+        invalid agents; unclamped (the bounds are applied by :func:`~ctt_rl.envs.sim.step`).
 
     Raises:
         ValueError: on mis-shaped targets.

@@ -60,7 +60,7 @@ def layer(module: str) -> int:
         "train": "train",
     }.get(sub)
     if name is None:
-        raise AssertionError(f"{module}: no layer assigned (add it to tests/test_layers.py)")
+        raise AssertionError(f"{module}: no layer assigned (add it to tests/test_imports.py)")
     return LAYERS.index(name)
 
 

@@ -151,10 +151,10 @@ class BenchmarkConfig:
         num_envs: scenes per batch, in training and evaluation.
         traffic: traffic policy of our environments.
         anchor_steps: training steps of highway-env's DQN recipe.
-        n_steps: PPO rollout length per scene (``None``: the algorithm's, 128 for PPO); small
+        n_steps: PPO rollout length per scene (unset: the algorithm's, 128 for PPO); small
             budgets need short rollouts to get more than a handful of updates.
         gifs: write a GIF per scenario and planner.
-        use_shipped: evaluate the package's shipped policy (:mod:`ctt_rl.pretrained`)
+        use_shipped: evaluate the package's shipped policy (:mod:`ctt_rl.agents.shipped`)
             of an RL planner instead of training one, where it ships one (``--quick``).
         policies_dir: where the shipped policies are (``None``: the package's).
         env_kwargs: extra :class:`EnvConfig` fields (tests use small scenes).

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import argparse
 
-from ctt_rl.train.benchmark_config import SHIP, BenchmarkConfig, parse_env_fields
+from ctt_rl.train.benchmark_config import SHIP, BenchmarkConfig
 from ctt_rl.train.options import add_options, config_kwargs
 
-__all__ = ["QUICK", "add_arguments", "config_from_args", "parse_env_fields"]
+__all__ = ["QUICK", "add_arguments", "config_from_args"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

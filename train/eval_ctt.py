@@ -155,7 +155,7 @@ def evaluate(
         max_batches: stop after this many batches (the first ones, in dataset order).
         autoregressive: use the autoregressive decoder.
         progress: progress bar on stderr.
-        ranking: how the CTT ranks its candidates (:data:`~ctt_rl.model.ctt.RANKINGS`).
+        ranking: how the CTT ranks its candidates (:data:`~ctt_rl.model.base.RANKINGS`).
 
     Windows with fewer future frames than the model predicts are padded (the padded
     frames are not scored); other mismatches are a ``ValueError`` naming the dataset.
@@ -230,7 +230,7 @@ def eval_report(
         progress: progress bars on stderr.
         latency: add ``"latency"``: :func:`predict_latency` on the first batch.
         ranking: how the CTT ranks its candidate scene modes
-            (:data:`~ctt_rl.model.ctt.RANKINGS`; the no-mode model ranks its codes by
+            (:data:`~ctt_rl.model.base.RANKINGS`; the no-mode model ranks its codes by
             its own head either way).
 
     Returns:

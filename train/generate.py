@@ -387,14 +387,6 @@ def import_commonroad(
     return manifest
 
 
-def manifest_summary(manifest: dict) -> str:
-    """One line saying what a manifest holds."""
-    windows = sum(r["windows"] for r in manifest["shards"])
-    return json.dumps(
-        {"kind": manifest["kind"], "shards": len(manifest["shards"]), "windows": windows}
-    )
-
-
 # ---------------------------------------------------------------------------- CLI
 def add_generate_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``ctt-rl generate``.

@@ -29,7 +29,8 @@ Outputs in ``out``::
 Python / NumPy / torch RNG states, data position and step are restored, so N steps then
 N resumed steps give the same parameters as 2N steps in one go (same thread count). The
 settings must be those of the run (the data directories compare as resolved paths, so
-``--data train`` resumes a run of ``--data /abs/train``), except for :data:`RESUMABLE`.
+``--data train`` resumes a run of ``--data /abs/train``), except for
+:data:`~ctt_rl.train.train_ctt_config.RESUMABLE`.
 ``--resume`` without ``--steps`` keeps the run's total; another ``--steps`` extends (or
 ends) the run there: the LR schedule is then laid over the new total from the step
 reached, so a cosine schedule's LR jumps to the new curve (a note on stderr says by how
@@ -248,7 +249,8 @@ def train(
 
     Raises:
         CheckpointError: resuming without a checkpoint, from a run with other settings
-            (:data:`RESUMABLE` may differ; ``steps`` extends the run, module doc), or
+            (:data:`~ctt_rl.train.train_ctt_config.RESUMABLE` may differ; ``steps`` extends
+            the run, module doc), or
             starting fresh over an existing run.
         DatasetError: for bad datasets.
         FloatingPointError: if the loss becomes non-finite.

@@ -32,7 +32,7 @@ from ctt_rl.model.types import Prediction
 from ctt_rl.modes import Homotopy
 from ctt_rl.scene import SceneBatch
 
-__all__ = ["CTT", "Encoded", "Candidates", "Proposal", "RANKINGS", "build_model"]
+__all__ = ["CTT", "Proposal", "build_model"]
 
 
 @dataclass

@@ -109,7 +109,7 @@ class EdgeUpdate(nn.Module):
 
     The MLP's first (linear) layer is applied to ``x_i``, ``x_j`` and ``e_ij`` separately
     and summed, which equals a linear layer on the concatenation without building the
-    ``(Q, K, 2d + e)`` tensor (4x faster on CPU at encoder sizes).
+    ``(Q, K, 2d + e)`` tensor.
     """
 
     def __init__(self, d: int, d_edge: int, hidden: int | None = None):

@@ -483,3 +483,14 @@ def test_a_scene_marked_done_is_not_stepped_until_unmarked() -> None:
     # scene 1 runs scene 0's first decision one decision late: the same arithmetic in
     # another row of the batch (tolerance for row-dependent float rounding of reductions)
     torch.testing.assert_close(core.state.xy[1], first, atol=1e-5, rtol=0)
+
+
+def test_mark_done_takes_a_mask_as_well_as_indices() -> None:
+    cfg = EnvConfig(scenario="highway", action_type="meta", traffic="idm", num_agents=2)
+    start = straight_road_start([(0.0, 0.0, 10.0), (30.0, 0.0, 10.0)])
+    core = DrivingCore(cfg, 3)
+    core.reset([np.random.default_rng(i) for i in range(3)], starts=[start] * 3)
+    core.mark_done(np.array([False, False, True]))  # a mask, not the indices 0, 0, 1
+    assert core.scene_done.tolist() == [False, False, True]
+    core.mark_done(np.array([True, True, True]), False)
+    assert core.scene_done.tolist() == [False, False, False]

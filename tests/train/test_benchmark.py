@@ -192,7 +192,8 @@ def test_quick_flag_evaluates_shipped_policies_at_reduced_sizes() -> None:
 def test_env_fields_from_the_command_line_and_one_setting_per_out_dir(tmp_path: Path) -> None:
     import argparse
 
-    from ctt_rl.train.benchmark_options import add_arguments, config_from_args, parse_env_fields
+    from ctt_rl.train.benchmark_config import parse_env_fields
+    from ctt_rl.train.benchmark_options import add_arguments, config_from_args
 
     p = argparse.ArgumentParser()
     add_arguments(p)
