@@ -10,6 +10,7 @@ every checkpoint.
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 
 import torch
@@ -174,7 +175,7 @@ class _Block(nn.Module):
         return {"x_a": xt.transpose(1, 2), "x_l": x_l, "e_aa": e_aa, "e_al": e_al, "e_ll": e_ll}
 
 
-class Encoder(nn.Module):
+class Encoder(nn.Module, abc.ABC):
     """The encoder part of a CTT model (combined by inheritance, see the module).
 
     The model sets ``cfg``, ``lane_points``, ``num_hist``, ``num_fut`` and ``dt`` and
@@ -280,6 +281,7 @@ class Encoder(nn.Module):
             pooled_aa,
         )
 
+    @abc.abstractmethod
     def _marginal_logits(
         self,
         batch: SceneBatch,
@@ -289,4 +291,3 @@ class Encoder(nn.Module):
         pooled_aa: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, N, M + 1)`` a2l and ``(B, N, N, 3)`` a2a logits (each model's own)."""
-        raise NotImplementedError
