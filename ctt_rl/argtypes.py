@@ -15,6 +15,7 @@ __all__ = [
     "nonnegative_float",
     "nonnegative_int",
     "positive_float",
+    "probability",
     "positive_int",
 ]
 
@@ -69,6 +70,18 @@ def nonnegative_float(text: str) -> float:
     value = _float(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
+def probability(text: str) -> float:
+    """A number in ``(0, 1)``.
+
+    Raises:
+        argparse.ArgumentTypeError: otherwise.
+    """
+    value = _float(text)
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be in (0, 1)")
     return value
 
 

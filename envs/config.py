@@ -22,6 +22,7 @@ __all__ = [
     "ENV_REVISIONS",
     "FOLLOW_GUARDS",
     "HOMOTOPY_OPTIONS",
+    "MODE_MASKS",
     "META_ACTIONS",
     "META_SPEED_STEP",
     "NUM_HIST",
@@ -35,11 +36,14 @@ __all__ = [
     "revision_tag",
 ]
 
-ENV_REVISIONS: dict[str, int] = {"mode": 2, "trajectory": 1, "control": 2, "meta": 1}
+ENV_REVISIONS: dict[str, int] = {"mode": 3, "trajectory": 1, "control": 2, "meta": 1}
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it. Revision 2 of ``mode``:
 decoded ego plans are pulled back onto the road (:attr:`EnvConfig.plan_on_road`).
+Revision 3 of ``mode``: an autoreset prepares the decision of the reset scenes only
+(before, of the whole batch, which under ``mode_mask="decoded"`` drew every scene's
+executed decodes again).
 Revision 2 of ``control``: CTT-driven cars track their plan from the pose it was made at
 (``EpisodeState.plan_origin_xy``, :mod:`ctt_rl.envs.episode`), as under the other action
 types; before, every ``control`` step restarted the tracked path at the car's current
@@ -78,6 +82,8 @@ FOLLOW_GUARDS: tuple[str, ...] = ("off", "traffic", "all")
 TRAFFIC_POLICIES: tuple[str, ...] = ("ctt", "idm", "replay")
 META_ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
 """highway-env's ``DiscreteMetaAction`` order."""
+MODE_MASKS = ("decoded", "learned", "prior")
+"""The ``EnvConfig.mode_mask`` options."""
 HOMOTOPY_OPTIONS: tuple[Homotopy, ...] = (Homotopy.S, Homotopy.CW, Homotopy.CCW)
 REWARD_TERMS: tuple[str, ...] = (
     "progress",
@@ -163,7 +169,12 @@ class EnvConfig:
             ``k = 1`` it is then executed as is).
             ``"prior"``: those whose final lane has marginal probability >= 1e-3 and,
             for CW / CCW, that have a relevant agent (cheaper; the decoder may then
-            not realise the mode).
+            not realise the mode). ``"learned"``: the prior's, kept where the
+            realisability head (:mod:`~ctt_rl.envs.realisability`, fitted to the
+            checkpoint's own decodes) predicts that a decode carries the action out;
+            the decision's one decoder call then decodes the chosen action's
+            ``num_modes`` modes and executes one that carries it out (exact like
+            ``"decoded"`` for the executed plan, at the cost of one action's decodes).
         plan_on_road: in ``mode`` (and for ``plan_prior``), pull the controlled agents'
             decoded waypoints that cut a curve or junction off the road back inside their
             nearest lane (:func:`~ctt_rl.envs.lanes.onto_road`, to 0.5 m inside its edge)
@@ -202,6 +213,9 @@ class EnvConfig:
             ``replaced_actions`` metric; for generic tools that sample unmasked actions).
         episode_sec: time limit [s] (``None``: the scenario's).
         checkpoint: CTT checkpoint (``None``: the shipped one).
+        realisability_head: the realisability head of ``mode_mask="learned"`` (``None``:
+            the one shipped for the shipped checkpoint; another checkpoint needs its
+            own, ``ctt-rl fit-mask``).
         idm_params: IDM parameters of ``traffic="idm"`` (desired speed per agent: its
             start speed, at least 5 m/s).
         reward: reward weights.
@@ -236,6 +250,7 @@ class EnvConfig:
     infeasible: str = "raise"
     episode_sec: float | None = None
     checkpoint: str | None = None
+    realisability_head: str | None = None
     idm_params: IDMParams = field(default_factory=IDMParams)
     reward: RewardWeights = field(default_factory=RewardWeights)
     validate: bool = False
@@ -287,8 +302,8 @@ class EnvConfig:
                     "plan_prior re-plans once per decision: it needs replan_sec == "
                     f"decision_sec, got {self.replan_sec} and {self.decision_sec}"
                 )
-        if self.mode_mask not in ("decoded", "prior"):
-            raise ValueError(f"mode_mask {self.mode_mask!r}: choose 'decoded' or 'prior'")
+        if self.mode_mask not in MODE_MASKS:
+            raise ValueError(f"mode_mask {self.mode_mask!r}: choose one of {', '.join(MODE_MASKS)}")
         if self.obs_lane_points < 2 or self.mode_temperature < 0:
             raise ValueError("obs_lane_points >= 2 and mode_temperature >= 0")
         if isinstance(self.reward, dict):

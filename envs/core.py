@@ -57,11 +57,13 @@ from ctt_rl.envs.memory import trim_heap
 from ctt_rl.envs.mode_actions import (
     ModeDecision,
     choose_modes,
+    merge_decisions,
     plan_consistency,
     prepare_mode_decision,
 )
-from ctt_rl.envs.models import check_model, shared_model
+from ctt_rl.envs.models import check_model, realisability_head, shared_model
 from ctt_rl.envs.observe import observe
+from ctt_rl.envs.realisability import RealisabilityHead, check_head
 from ctt_rl.envs.rewards import account, metrics
 from ctt_rl.envs.scenarios import Start
 from ctt_rl.envs.scene_input import crop_to_used, scene_batch
@@ -98,9 +100,17 @@ class DrivingCore:
         model: a CTT (default: ``cfg.checkpoint`` or the shipped one, loaded once per
             process by :func:`~ctt_rl.envs.models.shared_model`); only needed when
             ``cfg.needs_model``.
+        head: the realisability head of ``mode_mask="learned"`` (default:
+            ``cfg.realisability_head`` or the shipped one); checked against the model.
     """
 
-    def __init__(self, cfg: EnvConfig, num_envs: int = 1, model: Any = None) -> None:
+    def __init__(
+        self,
+        cfg: EnvConfig,
+        num_envs: int = 1,
+        model: Any = None,
+        head: RealisabilityHead | None = None,
+    ) -> None:
         if num_envs < 1:
             raise ValueError("num_envs must be >= 1")
         self.cfg = cfg
@@ -111,6 +121,14 @@ class DrivingCore:
         if self.needs_model:
             self.model = model if model is not None else shared_model(cfg.checkpoint)
         self.num_fut = 20 if self.model is None else check_model(self.model, cfg)
+        self.head = None
+        """The realisability head of ``mode_mask="learned"`` (else ``None``)."""
+        if cfg.action_type == "mode" and cfg.mode_mask == "learned":
+            if head is not None:
+                check_head(head, self.model)
+                self.head = head
+            else:
+                self.head = realisability_head(cfg.realisability_head, self.model)
         self.sim_cfg = SimConfig()
         self.idm = IDMPolicy(cfg.idm_params, dt=cfg.dt)
         self.starts: list[Start | None] = [None] * num_envs
@@ -232,7 +250,7 @@ class DrivingCore:
             new = new.where(mask, self.episode)
         self.episode = new
         self.render_info = None
-        self._prepare_decision()
+        self._prepare_decision(None if len(indices) == self.num_envs else indices)
         return self.observe()
 
     def _refresh_window(self) -> None:
@@ -268,17 +286,33 @@ class DrivingCore:
         return batch, lanes
 
     @torch.no_grad()
-    def _prepare_decision(self) -> None:
-        """The ``mode`` decision (options, prior, mask), or the ``plan_prior`` re-plan."""
+    def _prepare_decision(self, indices: list[int] | None = None) -> None:
+        """The ``mode`` decision (options, prior, mask), or the ``plan_prior`` re-plan.
+
+        With ``indices`` (an autoreset of those scenes) only they are prepared; the other
+        scenes keep their rows of the current decision, whose state has not changed.
+        """
         if self.cfg.action_type != "mode":
             self.decision = None
             if self.cfg.plan_prior:
                 self._prepare_plan_prior()
             return
-        assert self.state is not None
+        st = self.state
+        assert st is not None
         batch, lanes = self._scene_input()
+        if indices is not None and self.decision is not None:
+            if not indices:
+                return
+            idx = torch.as_tensor(indices, dtype=torch.int64)
+            sub = prepare_mode_decision(
+                self.model, batch[idx], lanes[idx], st.index(idx), self.cfg, self._gen, self.head
+            )
+            merged = merge_decisions(self.decision, sub, idx)
+            if merged is not None:
+                self.decision = merged
+                return
         self.decision = prepare_mode_decision(
-            self.model, batch, lanes, self.state, self.cfg, self._gen
+            self.model, batch, lanes, st, self.cfg, self._gen, self.head
         )
 
     def action_masks(self) -> np.ndarray:

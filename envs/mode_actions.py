@@ -17,18 +17,23 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ctt_rl.envs.config import HOMOTOPY_OPTIONS, EnvConfig, InvalidActionError
+from ctt_rl.envs.realisability import RealisabilityHead, action_features
 from ctt_rl.envs.state import SimState
 from ctt_rl.modes import relabel
 from ctt_rl.scene import SceneBatch
 
 __all__ = [
+    "ActionDecodes",
     "ModeChoice",
     "ModeDecision",
     "choose_modes",
     "conditions",
+    "decode_actions",
     "decode_every_action",
+    "merge_decisions",
     "plan_consistency",
     "prepare_mode_decision",
     "relevant_agent",
@@ -70,6 +75,50 @@ class ModeDecision:
             raise ValueError("ModeDecision.prior and mask must be (B, k, A), mask bool")
         if self.relevant.shape != self.mask.shape[:2]:
             raise ValueError("ModeDecision.relevant must be (B, k)")
+
+
+def merge_decisions(
+    old: ModeDecision, sub: ModeDecision, index: torch.Tensor
+) -> ModeDecision | None:
+    """``old`` with the scenes ``index`` ``(S,)`` replaced by ``sub``'s ``S`` scenes.
+
+    Returns:
+        The merged decision, or ``None`` where the two do not have the same shapes
+        beyond the batch (e.g. cropped CTT inputs of other widths), or only one of them
+        holds ``plans``.
+    """
+
+    def put(mine: torch.Tensor, theirs: torch.Tensor) -> torch.Tensor:
+        out = mine.clone()
+        out[index] = theirs
+        return out
+
+    old_t, sub_t = old.batch.tensors(), sub.batch.tensors()
+    pairs: list[tuple[torch.Tensor, torch.Tensor]] = [(old_t[k], sub_t[k]) for k in old_t]
+    fields = [f.name for f in dataclasses.fields(old.enc)]
+    pairs += [(getattr(old.enc, f), getattr(sub.enc, f)) for f in fields]
+    names = ("lane_idx", "relevant", "prior", "mask", "scene_lanes")
+    pairs += [(getattr(old, f), getattr(sub, f)) for f in names]
+    if (old.plans is None) != (sub.plans is None):
+        return None
+    if old.plans is not None and sub.plans is not None:
+        pairs += list(zip(old.plans, sub.plans, strict=True))
+    if any(a.shape[1:] != b.shape[1:] or a.dtype != b.dtype for a, b in pairs):
+        return None
+    batch = dataclasses.replace(old.batch, **{k: put(old_t[k], sub_t[k]) for k in old_t})
+    enc = dataclasses.replace(
+        old.enc, **{f: put(getattr(old.enc, f), getattr(sub.enc, f)) for f in fields}
+    )
+    plans = None
+    if old.plans is not None and sub.plans is not None:
+        xy, hd, sp = (put(a, b) for a, b in zip(old.plans, sub.plans, strict=True))
+        plans = (xy, hd, sp)
+    return ModeDecision(
+        batch,
+        enc,
+        *(put(getattr(old, f), getattr(sub, f)) for f in names),
+        plans=plans,
+    )
 
 
 @dataclass(frozen=True)
@@ -130,6 +179,7 @@ def prepare_mode_decision(
     st: SimState,
     cfg: EnvConfig,
     generator: torch.Generator,
+    head: RealisabilityHead | None = None,
 ) -> ModeDecision:
     """Encode the scenes and build the mode options, prior and mask.
 
@@ -141,6 +191,7 @@ def prepare_mode_decision(
         cfg: the settings (``num_controlled``, ``lane_options``, ``relevant_radius``,
             ``mode_mask``, ``num_modes``, ``mode_temperature``).
         generator: draws the executed decodes (``mode_mask="decoded"``).
+        head: the realisability head (``mode_mask="learned"``).
     """
     enc = model.encode(batch)
     a2l = enc.a2l_logits.softmax(-1)  # (B, N, L + 1)
@@ -177,6 +228,14 @@ def prepare_mode_decision(
         keep = mask & realised
         # never leave an agent without an action: fall back to the prior's feasible set
         mask = torch.where(keep.any(-1, keepdim=True), keep, mask)
+    elif cfg.mode_mask == "learned":
+        if head is None:
+            raise ValueError("mode_mask='learned' needs the realisability head")
+        logit = head(action_features(batch, enc, lane_idx, rel)).masked_fill(~mask, -math.inf)
+        keep = mask & (logit >= head.logit_threshold)
+        # never leave an agent without an action: the one most likely carried out
+        best = F.one_hot(logit.argmax(-1), mask.shape[-1]).bool()
+        mask = torch.where(keep.any(-1, keepdim=True), keep, best & mask)
     prior = torch.where(mask, prior.flatten(-2), 0.0)
     prior = prior / prior.sum(-1, keepdim=True).clamp_min(1e-12)
     return ModeDecision(batch, enc, lane_idx, rel, prior, mask, scene_lanes, plans)
@@ -222,6 +281,69 @@ def conditions(
     return final, a2a, hom
 
 
+@dataclass(frozen=True)
+class ActionDecodes:
+    """The ``K`` conditioned decodes of a set of (scene, agent, action) rows.
+
+    Row ``r`` of the ``B × k × A`` (scene-major) rows of a decision is decoded when
+    ``sel`` holds it; the tensors below have one row per decoded row, ``S``.
+
+    Attributes:
+        sel: ``(S,)`` int64 flat row index ``(scene * k + agent) * A + action``.
+        pred: the CTT's prediction of those rows (``K`` modes each).
+        ok: ``(S, K)`` bool, the decode carries the row's clamped factors (final lane
+            and homotopy with the relevant agent) and the mode exists.
+    """
+
+    sel: torch.Tensor
+    pred: Any
+    ok: torch.Tensor
+
+
+def decode_actions(
+    model: Any,
+    batch: SceneBatch,
+    enc: Any,
+    todo: torch.Tensor,
+    lane_idx: torch.Tensor,
+    relevant: torch.Tensor,
+    num_modes: int,
+) -> ActionDecodes:
+    """Decode the (scene, agent, action) rows ``todo`` ``(B, k, A)``, one agent clamped each.
+
+    Each row clamps one controlled agent's action (its final lane and its homotopy with
+    its relevant agent) and leaves every other factor free; the rows go through one
+    batched ``predict`` of ``num_modes`` modes, and every decode is relabelled to tell
+    whether it carries the clamped factors.
+    """
+    b, k, na = todo.shape
+    rep = k * na
+    a = torch.arange(na)
+    lane_slot = (a // len(HOMOTOPY_OPTIONS))[None, None, :, None].expand(b, k, na, k)
+    h_slot = (a % len(HOMOTOPY_OPTIONS))[None, None, :, None].expand(b, k, na, k)
+    clamp = torch.eye(k, dtype=torch.bool)[None, :, None, :].expand(b, k, na, k)
+    flat = (x.reshape(b * rep, k) for x in (lane_slot, h_slot, clamp))
+    final, a2a, hom = conditions(lane_idx, relevant, batch.num_agents, *flat)
+    sel = torch.nonzero(todo.flatten()).flatten()  # rows decoded, scene-major
+    scene = sel // rep
+    rb = batch.map_tensors(lambda t: t[scene])
+    renc = dataclasses.replace(
+        enc, **{f.name: getattr(enc, f.name)[scene] for f in dataclasses.fields(enc)}
+    )
+    final, a2a, hom = final[sel], a2a[sel], hom[sel]
+    pred = model.predict(rb, num_modes=num_modes, condition=(final, a2a), encoded=renc)
+    # label all K decodes of every row
+    modes = relabel(rb, pred.xy, pred.heading, pred.speed, history=False)  # (S, K, ...)
+    rows = torch.arange(sel.numel())
+    who = torch.arange(k).repeat_interleave(na).repeat(b)[sel]  # agent clamped per row
+    rel = relevant[scene].gather(1, who[:, None])[:, 0]
+    kk = pred.log_prob.shape[1]
+    lane_ok = modes.final_lane[rows, :, who] == final[rows, who][:, None]  # (S, K)
+    got = modes.a2a[rows[:, None], torch.arange(kk)[None], who[:, None], rel.clamp_min(0)[:, None]]
+    h_ok = (rel[:, None] < 0) | (got == hom[rows, who][:, None])
+    return ActionDecodes(sel, pred, lane_ok & h_ok & pred.mode_valid)
+
+
 def decode_every_action(
     model: Any,
     batch: SceneBatch,
@@ -235,10 +357,10 @@ def decode_every_action(
     """Decode every feasible (agent, action) alone; ``(B, k, A)`` bool, it is realised.
 
     Only the actions the prior ``mask`` allows are decoded (a scene with none decodes
-    all of its actions); masked ones come back unrealised. The executed decode of each
-    action is drawn among its ``K`` decodes that carry its factors, with one draw per
-    (agent, action) whether decoded or not, so the generator advances the same way
-    whatever the mask.
+    all of its actions; :func:`decode_actions`); masked ones come back unrealised. The
+    executed decode of each action is drawn among its ``K`` decodes that carry its
+    factors, with one draw per (agent, action) whether decoded or not, so the generator
+    advances the same way whatever the mask.
 
     Returns:
         ``(realised (B, k, A), plans)``: with ``k = 1`` the drawn decodes
@@ -246,31 +368,11 @@ def decode_every_action(
     """
     b, k, na = mask.shape
     rep = k * na
-    a = torch.arange(na)
-    lane_slot = (a // len(HOMOTOPY_OPTIONS))[None, None, :, None].expand(b, k, na, k)
-    h_slot = (a % len(HOMOTOPY_OPTIONS))[None, None, :, None].expand(b, k, na, k)
-    clamp = torch.eye(k, dtype=torch.bool)[None, :, None, :].expand(b, k, na, k)
-    flat = (x.reshape(b * rep, k) for x in (lane_slot, h_slot, clamp))
-    final, a2a, hom = conditions(lane_idx, relevant, batch.num_agents, *flat)
-    todo = (mask | ~mask.flatten(1).any(-1)[:, None, None]).flatten()  # (B * rep,)
-    sel = torch.nonzero(todo).flatten()  # rows decoded, scene-major
-    scene = sel // rep
-    rb = batch.map_tensors(lambda t: t[scene])
-    renc = dataclasses.replace(
-        enc, **{f.name: getattr(enc, f.name)[scene] for f in dataclasses.fields(enc)}
-    )
-    final, a2a, hom = final[sel], a2a[sel], hom[sel]
-    pred = model.predict(rb, num_modes=cfg.num_modes, condition=(final, a2a), encoded=renc)
-    # label all K decodes of every action; draw among those that carry its factors
-    modes = relabel(rb, pred.xy, pred.heading, pred.speed, history=False)  # (S, K, ...)
+    todo = mask | ~mask.flatten(1).any(-1)[:, None, None]
+    out = decode_actions(model, batch, enc, todo, lane_idx, relevant, cfg.num_modes)
+    sel, pred, ok = out.sel, out.pred, out.ok
     rows = torch.arange(sel.numel())
-    who = torch.arange(k).repeat_interleave(na).repeat(b)[sel]  # agent clamped per row
-    rel = relevant[scene].gather(1, who[:, None])[:, 0]
     kk = pred.log_prob.shape[1]
-    lane_ok = modes.final_lane[rows, :, who] == final[rows, who][:, None]  # (S, K)
-    got = modes.a2a[rows[:, None], torch.arange(kk)[None], who[:, None], rel.clamp_min(0)[:, None]]
-    h_ok = (rel[:, None] < 0) | (got == hom[rows, who][:, None])
-    ok = lane_ok & h_ok & pred.mode_valid
     realised = torch.zeros(b * rep, dtype=torch.bool)
     realised[sel] = ok.any(-1)
     logp = torch.zeros(b * rep, kk)  # rows not decoded draw from a uniform (unused)
@@ -280,12 +382,12 @@ def decode_every_action(
     choice = sample_mode(logp, cfg.mode_temperature, generator)[sel]
     plans = None
     if k == 1:
-        out = []
+        out_plans = []
         for x in (pred.xy, pred.heading, pred.speed):
             full = x.new_full((b * rep, *x.shape[2:]), math.nan)
             full[sel] = x[rows, choice]
-            out.append(full.view(b, na, *x.shape[2:]))
-        plans = (out[0], out[1], out[2])
+            out_plans.append(full.view(b, na, *x.shape[2:]))
+        plans = (out_plans[0], out_plans[1], out_plans[2])
     return realised.view(b, k, na), plans
 
 

@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 from typing import Any
 
 from ctt_rl.envs.config import NUM_HIST, EnvConfig
-from ctt_rl.pretrained import load_pretrained
+from ctt_rl.envs.realisability import RealisabilityHead, check_head, load_head
+from ctt_rl.pretrained import PRETRAINED_PATH, load_pretrained
 
-__all__ = ["check_model", "shared_model"]
+__all__ = ["SHIPPED_HEAD_PATH", "check_model", "realisability_head", "shared_model"]
+
+SHIPPED_HEAD_PATH = PRETRAINED_PATH.with_name("realisability_default.pt")
+"""The realisability head fitted to the shipped checkpoint (``mode_mask="learned"``)."""
 
 
 @functools.lru_cache(maxsize=4)
@@ -41,3 +46,22 @@ def check_model(model: Any, cfg: EnvConfig) -> int:
             f"history frames; the environment runs dt={cfg.dt} with {NUM_HIST}"
         )
     return int(model.num_fut)
+
+
+def realisability_head(path: str | None, model: Any) -> RealisabilityHead:
+    """The realisability head at ``path`` (``None``: the shipped one) checked against ``model``.
+
+    The file is read once per process; the check runs on every call.
+
+    Raises:
+        FileNotFoundError: no such head file.
+        ValueError: the head was fitted to another CTT than ``model``.
+    """
+    head = _cached_head(str(Path(path) if path is not None else SHIPPED_HEAD_PATH))
+    check_head(head, model)
+    return head
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_head(path: str) -> RealisabilityHead:
+    return load_head(path)

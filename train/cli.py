@@ -185,6 +185,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_arguments(e)
     e.set_defaults(fn=_delegate("eval_ctt"))
 
+    from ctt_rl.train.fit_mask import add_arguments as add_fit_mask_arguments
+
+    fm = sub.add_parser(
+        "fit-mask", help="fit the learned mode mask's realisability head to a CTT's decodes"
+    )
+    add_fit_mask_arguments(fm)
+    fm.set_defaults(fn=_delegate("fit_mask"))
+
     from ctt_rl.train.bench_env import add_arguments as add_bench_arguments
     from ctt_rl.train.render_env import add_arguments as add_render_arguments
 
