@@ -157,7 +157,7 @@ def fit(
         "base_rate": float(yh.mean()),
         "train_rows": int(len(y)),
         "held_rows": int(len(yh)),
-        "train_loss": float(loss),
+        "train_loss": float(loss.detach()),
     }
     return head, stats
 
