@@ -171,10 +171,9 @@ class EnvConfig:
             for CW / CCW, that have a relevant agent (cheaper; the decoder may then
             not realise the mode). ``"learned"``: the prior's, kept where the
             realisability head (:mod:`~ctt_rl.envs.realisability`, fitted to the
-            checkpoint's own decodes) predicts that a decode carries the action out;
-            the decision's one decoder call then decodes the chosen action's
-            ``num_modes`` modes and executes one that carries it out (exact like
-            ``"decoded"`` for the executed plan, at the cost of one action's decodes).
+            checkpoint's own decodes) predicts that a decode carries the action out
+            (the agent's most likely one where it predicts none); the decision then
+            decodes only the drawn mode of the chosen actions, as ``"prior"`` does.
         plan_on_road: in ``mode`` (and for ``plan_prior``), pull the controlled agents'
             decoded waypoints that cut a curve or junction off the road back inside their
             nearest lane (:func:`~ctt_rl.envs.lanes.onto_road`, to 0.5 m inside its edge)

@@ -9,7 +9,6 @@ IDM + lane keeping; ``"replay"`` replays the log.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 import numpy as np
@@ -24,13 +23,11 @@ from ctt_rl.envs.sim import Scripted
 from ctt_rl.envs.state import SimConfig, SimState
 from ctt_rl.envs.tracking import track_trajectory
 from ctt_rl.model.dynamics import yaw_rate_limit
-from ctt_rl.modes import relabel
 from ctt_rl.scene import SceneBatch
 
 __all__ = [
     "control_actions",
     "mode_plans",
-    "replan_carried",
     "replan_mode",
     "replan_traffic",
     "set_plan",
@@ -106,47 +103,6 @@ def replan_mode(
     return out["xy"][:, 0], out["heading"][:, 0], out["speed"][:, 0]
 
 
-@torch.no_grad()
-def replan_carried(
-    model: Any,
-    dec: ModeDecision,
-    choice: ModeChoice,
-    cfg: EnvConfig,
-    generator: torch.Generator,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The decision's joint decode of its ``K`` modes, one drawn that carries the choice out.
-
-    One decoder call decodes the ``num_modes`` modes proposed under the chosen
-    actions' condition; every decode is relabelled, and the executed one is drawn among
-    those in which every controlled agent ends on its chosen lane and passes its
-    relevant agent on the chosen side (among all ``K`` where none does), as the
-    ``"decoded"`` mask draws it.
-
-    Returns:
-        ``(xy (B, N', Tf, 2), heading, speed (B, N', Tf))`` of the drawn modes.
-    """
-    batch, enc = dec.batch, dec.enc
-    pred = model.predict(batch, num_modes=cfg.num_modes, condition=choice.condition, encoded=enc)
-    modes = relabel(batch, pred.xy, pred.heading, pred.speed, history=False)  # (B, K, ...)
-    b, k = choice.actions.shape
-    final, a2a = choice.condition
-    want_lane = final[:, None, :k]  # (B, 1, k), -1 free
-    lane_ok = (want_lane < 0) | (modes.final_lane[:, :, :k] == want_lane)  # (B, K, k)
-    rel = dec.relevant.clamp_min(0)
-    rows, ag = torch.arange(b)[:, None], torch.arange(k)[None]
-    want_h = torch.where(dec.relevant >= 0, a2a[rows, ag, rel], -1)[:, None]  # (B, 1, k)
-    got_h = modes.a2a[
-        rows[..., None], torch.arange(pred.xy.shape[1])[None, :, None], ag[:, None], rel[:, None]
-    ]
-    ok = (lane_ok & ((want_h < 0) | (got_h == want_h))).all(-1) & pred.mode_valid  # (B, K)
-    logp = torch.where(
-        ok.any(-1, keepdim=True), pred.log_prob.masked_fill(~ok, -math.inf), pred.log_prob
-    )
-    pick = sample_mode(logp, cfg.mode_temperature, generator)
-    r = torch.arange(b)
-    return pred.xy[r, pick], pred.heading[r, pick], pred.speed[r, pick]
-
-
 def mode_plans(
     model: Any,
     dec: ModeDecision,
@@ -158,8 +114,7 @@ def mode_plans(
     """Everyone's executed plans of a ``mode`` decision ``(B, N', Tf, ...)``.
 
     The decode of the chosen actions (``dec.plans`` where every action was decoded
-    already, :func:`replan_carried` under the ``"learned"`` mask, else
-    :func:`replan_mode`), with ``plan_on_road`` the controlled agents'
+    already, else :func:`replan_mode`), with ``plan_on_road`` the controlled agents'
     waypoints that leave the road pulled back onto it.
 
     Returns:
@@ -169,8 +124,6 @@ def mode_plans(
     if dec.plans is not None:  # k = 1: every action was decoded already
         rows, a = torch.arange(b), choice.actions.reshape(b)
         xy, hd, sp = (p[rows, a] for p in dec.plans)
-    elif cfg.mode_mask == "learned":
-        xy, hd, sp = replan_carried(model, dec, choice, cfg, generator)
     else:
         xy, hd, sp = replan_mode(model, dec, choice.condition, cfg, generator)
     if cfg.plan_on_road:

@@ -115,20 +115,15 @@ def test_the_learned_mask_keeps_what_the_head_predicts_and_never_nothing() -> No
     assert core.decision.mask[0, 0].tolist() == [i == 2 for i in range(9)]
 
 
-def test_the_learned_mask_executes_a_decode_that_carries_the_action_out() -> None:
-    cfg = EnvConfig(num_agents=4, mode_mask="learned", mode_temperature=1.0)
-    core = _core(cfg, _Const([5.0] * 9))
-    dec = core.decision
-    assert dec is not None
-    ref = DrivingCore(EnvConfig(num_agents=4, mode_mask="decoded"), 1, model=core.model)
-    start = straight_road_start([(0.0, 0.0, 10.0), (30.0, 3.5, 10.0)])
-    ref.reset([np.random.default_rng(0)], starts=[start])
-    realisable = ref.decision.mask[0, 0] & dec.mask[0, 0]
-    a = int(torch.nonzero(realisable)[0])
-    core.step(np.array([[a]]))
-    assert bool(core.last_consistency["lane"][0, 0]) and bool(
-        core.last_consistency["homotopy"][0, 0]
-    )
+def test_the_learned_mask_executes_the_chosen_action_as_the_prior_mask_does() -> None:
+    # the same action from the same seeded state: the same one decode is executed
+    learned = _core(EnvConfig(num_agents=4, mode_mask="learned"), _Const([5.0] * 9))
+    prior = _core(EnvConfig(num_agents=4, mode_mask="prior"))
+    assert torch.equal(learned.decision.mask, prior.decision.mask)  # the head keeps all
+    for core in (learned, prior):
+        core.step(np.array([[3]]))
+    assert torch.equal(learned.state.xy, prior.state.xy)
+    assert torch.equal(learned.episode.plan_xy, prior.episode.plan_xy)
 
 
 def test_an_autoreset_prepares_only_the_reset_scenes() -> None:
