@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 
+import numba
+import numpy as np
 import torch
 
 from ctt_rl.geometry import PolylineProjection, project_to_polyline
@@ -47,10 +49,20 @@ def near_lane_projection(
 ) -> tuple[PolylineProjection, torch.Tensor, torch.Tensor]:
     """Project every agent onto its ``count`` nearest valid lanes only.
 
-    The candidates are the lanes with the nearest *points* (one ``cdist``); the nearest
-    lane by segment distance is among them unless ``count`` lanes have points closer
-    than half a point spacing to it, so lane keeping and off-road tests need not project
-    onto every lane of the map (which dominated the step time).
+    The candidates are the lanes with the nearest *points* (squared point distances,
+    ties to the lower lane index); the nearest lane by segment distance is among them
+    unless ``count`` lanes have points closer than half a point spacing to it, so lane
+    keeping and off-road tests need not project onto every lane of the map (which
+    dominated the step time). Each candidate's projection is
+    :func:`~ctt_rl.geometry.project_to_polyline`'s, with the same float32 operations in
+    the same order (arc lengths summed in float64 like ``torch.cumsum``; segment lengths,
+    square roots and ``atan2`` by torch itself), so the fields are its values bit for bit
+    (test: random maps).
+
+    The search and the projections run in one compiled loop over the agents
+    (:func:`_near_lanes_kernel`, numba): done with torch operators they cost a third of
+    an IDM step, mostly operator dispatch and ``(..., 2)``-shaped temporaries. Inputs on
+    another device are computed on the CPU and moved back; there is no gradient.
 
     Args:
         xy: ``(B, N, 2)`` [m].
@@ -61,17 +73,193 @@ def near_lane_projection(
     Returns:
         ``(projection, lane, ok)``: the projection with fields ``(B, N, C)``, the lane
         index of each candidate ``(B, N, C)`` int64 and ``ok`` ``(B, N, C)`` (a valid
-        lane; scenes with fewer valid lanes than ``C`` pad with invalid ones).
+        lane; scenes with fewer valid lanes than ``C`` pad with invalid ones, lowest
+        index first).
     """
     b, n = xy.shape[:2]
     m, p = lane_xy.shape[1:3]
     c = min(count, m)
-    d = torch.cdist(xy, lane_xy.reshape(b, m * p, 2)).view(b, n, m, p).amin(-1)
-    d = torch.where(lane_valid[:, None], d, math.inf)
-    near, lane = d.topk(c, dim=-1, largest=False, sorted=True)
-    rows = torch.arange(b, device=xy.device)[:, None, None]
-    proj = project_to_polyline(xy[:, :, None, :], lane_xy[rows, lane])
-    return proj, lane, torch.isfinite(near)
+    dev = xy.device
+    f32 = {"dtype": torch.float32}
+    out = [torch.empty(b, n, c, **f32) for _ in range(6)]
+    seg = torch.empty(b, n, c, dtype=torch.int64)
+    lane = torch.empty(b, n, c, dtype=torch.int64)
+    ok = torch.empty(b, n, c, dtype=torch.bool)
+    if b * n * c > 0:
+        lane_xy = lane_xy.detach().to("cpu", torch.float32).contiguous()
+        # segment lengths by torch's own norm, whose rounding the kernel cannot redo
+        raw_len = (lane_xy[:, :, 1:] - lane_xy[:, :, :-1]).norm(dim=-1)
+        _near_lanes_kernel(
+            xy.detach().to("cpu", torch.float32).contiguous().numpy(),
+            lane_xy.numpy(),
+            raw_len.numpy(),
+            lane_valid.detach().to("cpu", torch.bool).contiguous().numpy(),
+            *(t.numpy() for t in out),
+            seg.numpy(),
+            lane.numpy(),
+            ok.numpy(),
+        )
+    s, lateral, ux, uy, dist2, length = out
+    # torch's sqrt and atan2 round some values unlike the kernel's (libm) ones
+    heading, distance = torch.atan2(uy, ux), dist2.clamp_min(1e-12).sqrt()
+    proj = PolylineProjection(s, lateral, heading, distance, length, seg)
+    if dev.type != "cpu":
+        proj = PolylineProjection(*(f.to(dev) for f in proj))
+        lane, ok = lane.to(dev), ok.to(dev)
+    return proj, lane, ok
+
+
+_F0 = np.float32(0.0)
+_EPS_LEN = np.float32(1e-6)
+
+
+@numba.njit(cache=True, nogil=True)
+def _near_lanes_kernel(
+    xy: np.ndarray,
+    lane_xy: np.ndarray,
+    raw_len: np.ndarray,
+    lane_valid: np.ndarray,
+    s_out: np.ndarray,
+    lat_out: np.ndarray,
+    ux_out: np.ndarray,
+    uy_out: np.ndarray,
+    dist_out: np.ndarray,
+    len_out: np.ndarray,
+    seg_out: np.ndarray,
+    lane_out: np.ndarray,
+    ok_out: np.ndarray,
+) -> None:  # pragma: no cover - compiled; tested through near_lane_projection
+    """:func:`near_lane_projection` of every agent, written into the ``*_out`` arrays.
+
+    Per agent: the ``C`` valid lanes with the nearest points (a lane whose bounding box
+    is farther than the ``C``-th candidate is skipped, which leaves the result as the full
+    scan's), then :func:`~ctt_rl.geometry.project_to_polyline` onto each, in float32 (the
+    arc lengths summed in float64 as ``torch.cumsum`` does).
+
+    Args:
+        xy: ``(B, N, 2)`` float32 [m].
+        lane_xy: ``(B, M, P, 2)`` float32 [m].
+        raw_len: ``(B, M, P - 1)`` float32 segment lengths [m] (``torch.norm``'s).
+        lane_valid: ``(B, M)`` bool.
+        s_out: ``(B, N, C)`` float32 arc length of the projection [m].
+        lat_out: ``(B, N, C)`` float32 signed lateral offset [m].
+        ux_out: ``(B, N, C)`` float32 lane direction at the projection, ``x``.
+        uy_out: ``(B, N, C)`` float32 the same, ``y``.
+        dist_out: ``(B, N, C)`` float32 *squared* distance to the lane [m²].
+        len_out: ``(B, N, C)`` float32 lane length [m].
+        seg_out: ``(B, N, C)`` int64 nearest segment.
+        lane_out: ``(B, N, C)`` int64 lane of each candidate.
+        ok_out: ``(B, N, C)`` bool, the candidate is a valid lane.
+    """
+    b, n = xy.shape[0], xy.shape[1]
+    m, p = lane_xy.shape[1], lane_xy.shape[2]
+    c = s_out.shape[2]
+    best = np.empty(c, dtype=np.float32)
+    pick = np.empty(c, dtype=np.int64)
+    box = np.empty((m, 4), dtype=np.float32)  # bounding box of every lane of the scene
+    # every segment of the scene's lanes: start, unit direction, clamped length, the
+    # arc length at its start (float64 sums like torch.cumsum), zero length
+    seg_a = np.empty((m, p - 1, 2), dtype=np.float32)
+    seg_u = np.empty((m, p - 1, 2), dtype=np.float32)
+    seg_l = np.empty((m, p - 1), dtype=np.float32)
+    seg_s = np.empty((m, p), dtype=np.float32)
+    seg_0 = np.empty((m, p - 1), dtype=np.bool_)
+    for bi in range(b):
+        for mi in range(m):
+            box[mi, 0] = box[mi, 2] = lane_xy[bi, mi, 0, 0]
+            box[mi, 1] = box[mi, 3] = lane_xy[bi, mi, 0, 1]
+            cum = 0.0
+            for si in range(p - 1):
+                ax, ay = lane_xy[bi, mi, si, 0], lane_xy[bi, mi, si, 1]
+                x, y = lane_xy[bi, mi, si + 1, 0], lane_xy[bi, mi, si + 1, 1]
+                box[mi, 0] = min(box[mi, 0], x)
+                box[mi, 1] = min(box[mi, 1], y)
+                box[mi, 2] = max(box[mi, 2], x)
+                box[mi, 3] = max(box[mi, 3], y)
+                dx, dy = x - ax, y - ay
+                raw = raw_len[bi, mi, si]
+                seg = raw if raw > _EPS_LEN else _EPS_LEN
+                seg_a[mi, si, 0], seg_a[mi, si, 1] = ax, ay
+                seg_u[mi, si, 0], seg_u[mi, si, 1] = dx / seg, dy / seg
+                seg_l[mi, si] = seg
+                seg_0[mi, si] = raw <= _EPS_LEN
+                seg_s[mi, si] = np.float32(cum)
+                cum = cum + np.float64(seg)
+            seg_s[mi, p - 1] = np.float32(cum)
+        for ni in range(n):
+            qx, qy = xy[bi, ni, 0], xy[bi, ni, 1]
+            found = 0  # candidates in pick[:found], sorted by best (ties: lower index)
+            for mi in range(m):
+                if not lane_valid[bi, mi]:
+                    continue
+                if found == c:
+                    # a lower bound of the lane's point distances (float rounding is
+                    # monotonic, so it never exceeds them): a lane that cannot beat the
+                    # c-th candidate is skipped; the result is that of the full scan
+                    ex = max(box[mi, 0] - qx, qx - box[mi, 2], _F0)
+                    ey = max(box[mi, 1] - qy, qy - box[mi, 3], _F0)
+                    if ex * ex + ey * ey >= best[c - 1]:
+                        continue
+                d2 = np.float32(np.inf)
+                for pi in range(p):
+                    dx = lane_xy[bi, mi, pi, 0] - qx
+                    dy = lane_xy[bi, mi, pi, 1] - qy
+                    e = dx * dx + dy * dy
+                    if e < d2:
+                        d2 = e
+                if found < c:
+                    j = found
+                    found += 1
+                elif d2 < best[c - 1]:
+                    j = c - 1
+                else:
+                    continue
+                while j > 0 and best[j - 1] > d2:
+                    best[j] = best[j - 1]
+                    pick[j] = pick[j - 1]
+                    j -= 1
+                best[j] = d2
+                pick[j] = mi
+            k = found
+            mi = 0
+            while k < c:  # too few valid lanes: pad with invalid ones
+                if not lane_valid[bi, mi]:
+                    pick[k] = mi
+                    k += 1
+                mi += 1
+            for ci in range(c):
+                mi = pick[ci]
+                lane_out[bi, ni, ci] = mi
+                ok_out[bi, ni, ci] = ci < found
+                # project_to_polyline onto lane mi: the first nearest segment
+                kbest = 0
+                dbest = np.float32(np.inf)
+                along_k = _F0
+                lat_k = _F0
+                for si in range(p - 1):
+                    ux, uy = seg_u[mi, si, 0], seg_u[mi, si, 1]
+                    rx, ry = qx - seg_a[mi, si, 0], qy - seg_a[mi, si, 1]
+                    along = rx * ux + ry * uy
+                    across = ux * ry - uy * rx
+                    if seg_0[mi, si]:
+                        d2 = rx * rx + ry * ry
+                    else:
+                        cl = along if along > _F0 else _F0
+                        cl = cl if cl < seg_l[mi, si] else seg_l[mi, si]
+                        e = along - cl
+                        d2 = e * e + across * across
+                    if d2 < dbest:
+                        dbest = d2
+                        kbest = si
+                        along_k = along
+                        lat_k = across
+                s_out[bi, ni, ci] = seg_s[mi, kbest] + along_k
+                lat_out[bi, ni, ci] = lat_k
+                ux_out[bi, ni, ci] = seg_u[mi, kbest, 0]
+                uy_out[bi, ni, ci] = seg_u[mi, kbest, 1]
+                dist_out[bi, ni, ci] = dbest
+                len_out[bi, ni, ci] = seg_s[mi, p - 1]
+                seg_out[bi, ni, ci] = kbest
 
 
 def onto_road(

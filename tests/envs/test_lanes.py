@@ -8,7 +8,8 @@ import math
 import torch
 from helpers import SIM_LANES
 
-from ctt_rl.envs.lanes import onto_road, point_along_polyline
+from ctt_rl.envs.lanes import near_lane_projection, onto_road, point_along_polyline
+from ctt_rl.geometry import project_to_polyline
 
 
 def test_point_along_polyline_interpolates_and_extrapolates():
@@ -47,3 +48,47 @@ def test_onto_road_pulls_points_beside_the_road_back_and_leaves_the_rest():
     # no lanes: unchanged
     none = onto_road(p, arc[:, :0], torch.zeros(1, 0), torch.zeros(1, 0, dtype=torch.bool))
     assert torch.equal(none, p)
+
+
+def _reference_near_lanes(xy, lane_xy, lane_valid, count):
+    """The torch formulation: nearest points in float64, then project_to_polyline."""
+    b, n = xy.shape[:2]
+    m, p = lane_xy.shape[1:3]
+    d = (xy[:, :, None, None].double() - lane_xy[:, None].double()).norm(dim=-1).amin(-1)
+    d = torch.where(lane_valid[:, None], d, math.inf)
+    near, lane = d.topk(min(count, m), dim=-1, largest=False, sorted=True)
+    rows = torch.arange(b)[:, None, None]
+    return project_to_polyline(xy[:, :, None], lane_xy[rows, lane]), lane, torch.isfinite(near)
+
+
+def test_near_lane_projection_equals_the_torch_formulation():
+    g = torch.Generator().manual_seed(0)
+    b, n, m, p = 5, 7, 9, 12
+    steps = torch.randn(b, m, p, 2, generator=g) * 2 + torch.tensor([3.0, 0.0])
+    lane_xy = steps.cumsum(2) + torch.randn(b, m, 1, 2, generator=g) * 20
+    lane_xy[0, 2, 4] = lane_xy[0, 2, 3]  # a zero-length segment
+    lane_valid = torch.rand(b, m, generator=g) > 0.2
+    lane_valid[1, 3:] = False  # fewer valid lanes than candidates
+    lane_valid[2] = False  # no valid lane
+    xy = torch.randn(b, n, 2, generator=g) * 25
+    got, lane, ok = near_lane_projection(xy, lane_xy, lane_valid, count=4)
+    want, want_lane, want_ok = _reference_near_lanes(xy, lane_xy, lane_valid, 4)
+    assert torch.equal(ok, want_ok)
+    assert torch.equal(lane[ok], want_lane[ok])
+    assert not bool(lane_valid.gather(1, lane.flatten(1)).view_as(ok)[~ok].any())
+    for name, x, y in zip(got._fields, got, want, strict=True):
+        assert torch.equal(x[ok], y[ok]), name
+    # padding lanes are the invalid ones, lowest index first
+    pads = lane[1, 0][~ok[1, 0]].tolist()
+    assert pads and pads == [i for i in range(m) if not lane_valid[1, i]][: len(pads)]
+    assert lane[2, 0].tolist() == [0, 1, 2, 3]
+
+
+def test_near_lane_projection_breaks_ties_to_the_lower_lane():
+    line = torch.stack([torch.linspace(0, 50, 11), torch.zeros(11)], -1)
+    lane_xy = torch.stack([line + torch.tensor([0.0, 3.5]), line, line, line], 0)[None]
+    xy = torch.tensor([[[20.0, 1.0]]])
+    _, lane, ok = near_lane_projection(xy, lane_xy, torch.ones(1, 4, dtype=torch.bool), 3)
+    assert lane[0, 0].tolist() == [1, 2, 3] and bool(ok.all())
+    empty = near_lane_projection(xy, lane_xy[:, :0], torch.zeros(1, 0, dtype=torch.bool))
+    assert empty[1].shape == (1, 1, 0)
