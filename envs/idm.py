@@ -21,11 +21,10 @@ from typing import NamedTuple
 
 import torch
 
-from ctt_rl.envs.lanes import point_along_polyline
+from ctt_rl.envs.lanes import aim_along_lanes, lane_links
 from ctt_rl.envs.state import SimState, lane_candidates
 from ctt_rl.envs.tracking import pairwise_frame, pure_pursuit_yaw_rate
 from ctt_rl.geometry import wrap_angle
-from ctt_rl.scene import LaneRelation
 
 __all__ = [
     "GUARD_PARAMS",
@@ -292,27 +291,12 @@ class IDMPolicy:
         """
         if state.num_lanes == 0 or state.num_agents == 0:
             return torch.zeros_like(state.speed)
-        b = state.batch_size
-        proj, cand, valid = lane_candidates(state)
+        near = lane_candidates(state)
+        proj, _, valid = near
         aligned = wrap_angle(proj.heading - state.heading[..., None]).abs() < self.max_lane_angle
-        ok = aligned & valid
-        dist = torch.where(ok, proj.distance, math.inf)
-        j = dist.argmin(-1, keepdim=True)  # (B, N, 1) among the candidates
-        lane = torch.gather(cand, 2, j)[..., 0]  # (B, N)
-        has_lane = ok.any(-1)
-        rows = torch.arange(b, device=lane.device)[:, None]
-        s = torch.gather(proj.s, 2, j)[..., 0] + self.lookahead
-        # successor of every lane (lowest index with a NEXT link to a valid lane)
-        nxt_mask = (state.lane_relation == LaneRelation.NEXT) & state.lane_valid[:, None]
-        has_next = nxt_mask.any(-1)  # (B, M)
-        nxt = nxt_mask.to(torch.float32).argmax(-1)  # first True
-        seg_len = (state.lane_xy[:, :, 1:] - state.lane_xy[:, :, :-1]).norm(dim=-1)
-        lane_len = seg_len.sum(-1)  # (B, M)
-        for _ in range(self.max_hops):
-            length = lane_len[rows, lane]
-            move = (s > length) & has_next[rows, lane]
-            s = torch.where(move, s - length, s)
-            lane = torch.where(move, nxt[rows, lane], lane)
-        aim = point_along_polyline(state.lane_xy[rows, lane], s)  # (B, N, 2)
+        links = lane_links(state.lane_xy, state.lane_valid, state.lane_relation)
+        aim, has_lane = aim_along_lanes(
+            near, aligned & valid, self.lookahead, state.lane_xy, links, self.max_hops
+        )
         yaw_rate = pure_pursuit_yaw_rate(state.xy, state.heading, state.speed, aim)
         return torch.where(has_lane, yaw_rate, 0.0)

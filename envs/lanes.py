@@ -9,15 +9,22 @@ polyline by arc length. Shapes: ``B`` scenes, ``N`` agents, ``M`` lanes of ``P``
 from __future__ import annotations
 
 import math
+import weakref
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numba
 import numpy as np
 import torch
 
 from ctt_rl.geometry import PolylineProjection, project_to_polyline
+from ctt_rl.scene import LaneRelation
 
 __all__ = [
     "NEAR_LANES",
+    "LaneLinks",
+    "aim_along_lanes",
+    "lane_links",
     "lane_projection",
     "near_lane_projection",
     "off_road_mask",
@@ -42,6 +49,72 @@ def lane_projection(xy: torch.Tensor, lane_xy: torch.Tensor) -> PolylineProjecti
 
 NEAR_LANES = 6
 """Lanes per agent that :func:`near_lane_projection` projects onto."""
+
+
+class LaneLinks(NamedTuple):
+    """What the lane followers need of a map besides its points (all per scene).
+
+    Attributes:
+        seg_len: ``(B, M, P - 1)`` segment lengths [m].
+        length: ``(B, M)`` lane lengths (``seg_len.sum(-1)``) [m].
+        next: ``(B, M)`` int64 successor: the lowest-index valid lane with a ``NEXT``
+            link from it (0 without one).
+        has_next: ``(B, M)`` bool, the lane has a successor.
+    """
+
+    seg_len: torch.Tensor
+    length: torch.Tensor
+    next: torch.Tensor
+    has_next: torch.Tensor
+
+
+_KEPT: dict[tuple[Any, ...], tuple[list[weakref.ref[torch.Tensor]], Any]] = {}
+"""Values derived from map tensors (:func:`_kept`): a handful of maps are in use at a time."""
+
+
+def lane_links(
+    lane_xy: torch.Tensor, lane_valid: torch.Tensor, lane_relation: torch.Tensor
+) -> LaneLinks:
+    """:class:`LaneLinks` of a map, computed once per map.
+
+    A map stays the same tensors over the steps between two lane-window changes, so the
+    result is kept (for a few maps at a time) while the three tensors are alive and
+    unmodified. Callers must not modify it.
+
+    Args:
+        lane_xy: ``(B, M, P, 2)`` [m].
+        lane_valid: ``(B, M)`` bool.
+        lane_relation: ``(B, M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
+
+    Returns:
+        The map's :class:`LaneLinks`.
+    """
+
+    def build() -> LaneLinks:
+        seg_len = _segment_lengths(lane_xy)
+        nxt_mask = (lane_relation == LaneRelation.NEXT) & lane_valid[:, None]
+        nxt = nxt_mask.to(torch.float32).argmax(-1)  # the first True
+        return LaneLinks(seg_len, seg_len.sum(-1), nxt, nxt_mask.any(-1))
+
+    return _kept("links", (lane_xy, lane_valid, lane_relation), build)
+
+
+def _segment_lengths(lane_xy: torch.Tensor) -> torch.Tensor:
+    """``(B, M, P - 1)`` segment lengths of ``(B, M, P, 2)`` lanes [m], kept per map."""
+    return _kept("seg", (lane_xy,), lambda: (lane_xy[:, :, 1:] - lane_xy[:, :, :-1]).norm(dim=-1))
+
+
+def _kept(name: str, ts: tuple[torch.Tensor, ...], build: Callable[[], Any]) -> Any:
+    """``build()`` of the tensors ``ts``, kept while they are alive and unmodified."""
+    key = (name, *(v for t in ts for v in (id(t), t._version)))
+    hit = _KEPT.get(key)
+    if hit is not None and all(r() is t for r, t in zip(hit[0], ts, strict=True)):
+        return hit[1]
+    value = build()
+    if len(_KEPT) >= 16:
+        _KEPT.pop(next(iter(_KEPT)))
+    _KEPT[key] = ([weakref.ref(t) for t in ts], value)
+    return value
 
 
 def near_lane_projection(
@@ -86,14 +159,13 @@ def near_lane_projection(
     lane = torch.empty(b, n, c, dtype=torch.int64)
     ok = torch.empty(b, n, c, dtype=torch.bool)
     if b * n * c > 0:
-        lane_xy = lane_xy.detach().to("cpu", torch.float32).contiguous()
         # segment lengths by torch's own norm, whose rounding the kernel cannot redo
-        raw_len = (lane_xy[:, :, 1:] - lane_xy[:, :, :-1]).norm(dim=-1)
+        raw_len = _segment_lengths(lane_xy)
         _near_lanes_kernel(
-            xy.detach().to("cpu", torch.float32).contiguous().numpy(),
-            lane_xy.numpy(),
-            raw_len.numpy(),
-            lane_valid.detach().to("cpu", torch.bool).contiguous().numpy(),
+            _np(xy, torch.float32),
+            _np(lane_xy, torch.float32),
+            _np(raw_len, torch.float32),
+            _np(lane_valid, torch.bool),
             *(t.numpy() for t in out),
             seg.numpy(),
             lane.numpy(),
@@ -107,6 +179,11 @@ def near_lane_projection(
         proj = PolylineProjection(*(f.to(dev) for f in proj))
         lane, ok = lane.to(dev), ok.to(dev)
     return proj, lane, ok
+
+
+def _np(t: torch.Tensor, dtype: torch.dtype) -> np.ndarray:
+    """A contiguous CPU array of ``t`` (its own memory where it already is one)."""
+    return t.detach().to("cpu", dtype).contiguous().numpy()
 
 
 _F0 = np.float32(0.0)
@@ -260,6 +337,133 @@ def _near_lanes_kernel(
                 dist_out[bi, ni, ci] = dbest
                 len_out[bi, ni, ci] = seg_s[mi, p - 1]
                 seg_out[bi, ni, ci] = kbest
+
+
+def aim_along_lanes(
+    near: tuple[PolylineProjection, torch.Tensor, torch.Tensor],
+    follow: torch.Tensor,
+    ahead: float,
+    lane_xy: torch.Tensor,
+    links: LaneLinks,
+    max_hops: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The point ``ahead`` metres along each agent's nearest followed lane.
+
+    Among each agent's candidate lanes (:func:`near_lane_projection`) that it may
+    ``follow``, the nearest is taken (the first of equals); the point lies ``ahead``
+    further along it from the projection, continuing onto ``NEXT`` successors
+    (:class:`LaneLinks`) for up to ``max_hops`` lanes and extrapolating past the last one
+    (:func:`point_along_polyline`). One compiled loop (:func:`_aim_kernel`) with the
+    same float32 operations as the torch formulation.
+
+    Args:
+        near: ``(projection, lane, ok)`` of :func:`near_lane_projection`, ``(B, N, C)``.
+        follow: ``(B, N, C)`` bool, candidates the agent may follow (valid included).
+        ahead: distance along the lanes [m].
+        lane_xy: ``(B, M, P, 2)`` [m].
+        links: :func:`lane_links` of the map.
+        max_hops: successors followed at most.
+
+    Returns:
+        ``(aim (B, N, 2) [m], has_lane (B, N) bool)``; without a lane to follow the aim
+        is the point along the first candidate (no candidates: the origin).
+    """
+    proj, lane, _ = near
+    b, n, c = lane.shape
+    dev = lane.device
+    aim = torch.zeros(b, n, 2, dtype=torch.float32)
+    has = torch.zeros(b, n, dtype=torch.bool)
+    if b * n * c > 0:
+        _aim_kernel(
+            _np(lane, torch.int64),
+            _np(follow, torch.bool),
+            _np(proj.distance, torch.float32),
+            _np(proj.s, torch.float32),
+            np.float32(ahead),
+            _np(lane_xy, torch.float32),
+            _np(links.seg_len, torch.float32),
+            _np(links.length, torch.float32),
+            _np(links.next, torch.int64),
+            _np(links.has_next, torch.bool),
+            max_hops,
+            aim.numpy(),
+            has.numpy(),
+        )
+    return aim.to(dev), has.to(dev)
+
+
+@numba.njit(cache=True, nogil=True)
+def _aim_kernel(
+    lane: np.ndarray,
+    follow: np.ndarray,
+    dist: np.ndarray,
+    s_proj: np.ndarray,
+    ahead: np.float32,
+    lane_xy: np.ndarray,
+    seg_len: np.ndarray,
+    length: np.ndarray,
+    nxt: np.ndarray,
+    has_next: np.ndarray,
+    max_hops: int,
+    aim_out: np.ndarray,
+    has_out: np.ndarray,
+) -> None:  # pragma: no cover - compiled; tested through aim_along_lanes
+    """:func:`aim_along_lanes` of every agent, written into ``aim_out`` and ``has_out``.
+
+    Args:
+        lane: ``(B, N, C)`` int64 candidate lanes.
+        follow: ``(B, N, C)`` bool.
+        dist: ``(B, N, C)`` float32 distance to each candidate [m].
+        s_proj: ``(B, N, C)`` float32 arc length of the projection [m].
+        ahead: distance along the lanes [m].
+        lane_xy: ``(B, M, P, 2)`` float32 [m].
+        seg_len: ``(B, M, P - 1)`` float32 segment lengths [m].
+        length: ``(B, M)`` float32 lane lengths [m].
+        nxt: ``(B, M)`` int64 successor.
+        has_next: ``(B, M)`` bool.
+        max_hops: successors followed at most.
+        aim_out: ``(B, N, 2)`` float32 [m].
+        has_out: ``(B, N)`` bool, some candidate may be followed.
+    """
+    b, n, c = lane.shape
+    p = lane_xy.shape[2]
+    for bi in range(b):
+        for ni in range(n):
+            j = 0
+            dbest = np.float32(np.inf)
+            found = False
+            for ci in range(c):
+                if follow[bi, ni, ci]:
+                    found = True
+                    if dist[bi, ni, ci] < dbest:
+                        dbest = dist[bi, ni, ci]
+                        j = ci
+            has_out[bi, ni] = found
+            mi = lane[bi, ni, j]
+            s = s_proj[bi, ni, j] + ahead
+            for _ in range(max_hops):
+                if s > length[bi, mi] and has_next[bi, mi]:
+                    s = s - length[bi, mi]
+                    mi = nxt[bi, mi]
+            # point_along_polyline: the segment k of s, extrapolated past the ends
+            k = 0
+            cum = 0.0  # float64, like torch.cumsum
+            start = _F0
+            for si in range(p - 2):
+                cum = cum + np.float64(seg_len[bi, mi, si])
+                if np.float32(cum) <= s:
+                    k += 1
+                    start = np.float32(cum)
+            # start is the arc length at segment k's start (cum values are increasing,
+            # so the ones below s are the first k)
+            ax, ay = lane_xy[bi, mi, k, 0], lane_xy[bi, mi, k, 1]
+            dx = lane_xy[bi, mi, k + 1, 0] - ax
+            dy = lane_xy[bi, mi, k + 1, 1] - ay
+            seg = seg_len[bi, mi, k]
+            seg = seg if seg > _EPS_LEN else _EPS_LEN
+            t = s - start
+            aim_out[bi, ni, 0] = ax + dx / seg * t
+            aim_out[bi, ni, 1] = ay + dy / seg * t
 
 
 def onto_road(

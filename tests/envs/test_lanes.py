@@ -8,8 +8,15 @@ import math
 import torch
 from helpers import SIM_LANES
 
-from ctt_rl.envs.lanes import near_lane_projection, onto_road, point_along_polyline
+from ctt_rl.envs.lanes import (
+    aim_along_lanes,
+    lane_links,
+    near_lane_projection,
+    onto_road,
+    point_along_polyline,
+)
 from ctt_rl.geometry import project_to_polyline
+from ctt_rl.scene import LaneRelation
 
 
 def test_point_along_polyline_interpolates_and_extrapolates():
@@ -92,3 +99,34 @@ def test_near_lane_projection_breaks_ties_to_the_lower_lane():
     assert lane[0, 0].tolist() == [1, 2, 3] and bool(ok.all())
     empty = near_lane_projection(xy, lane_xy[:, :0], torch.zeros(1, 0, dtype=torch.bool))
     assert empty[1].shape == (1, 1, 0)
+
+
+def test_aim_along_lanes_equals_the_torch_formulation():
+    g = torch.Generator().manual_seed(1)
+    b, n, m, p = 4, 6, 8, 10
+    steps = torch.randn(b, m, p, 2, generator=g) + torch.tensor([4.0, 0.0])
+    lane_xy = steps.cumsum(2) + torch.randn(b, m, 1, 2, generator=g) * 15
+    lane_xy[1, 2, 5] = lane_xy[1, 2, 4]  # a zero-length segment
+    lane_valid = torch.rand(b, m, generator=g) > 0.1
+    rel = torch.randint(0, 5, (b, m, m), generator=g)
+    xy = torch.randn(b, n, 2, generator=g) * 20
+    near = near_lane_projection(xy, lane_xy, lane_valid, count=3)
+    proj, cand, ok = near
+    follow = ok & (torch.rand(ok.shape, generator=g) > 0.3)
+    links = lane_links(lane_xy, lane_valid, rel)
+    assert lane_links(lane_xy, lane_valid, rel) is links  # kept per map
+    aim, has = aim_along_lanes(near, follow, 25.0, lane_xy, links, 4)
+    # the torch formulation (IDMPolicy.lane_keep_yaw_rate before the kernel)
+    j = torch.where(follow, proj.distance, math.inf).argmin(-1, keepdim=True)
+    lane = torch.gather(cand, 2, j)[..., 0]
+    s = torch.gather(proj.s, 2, j)[..., 0] + 25.0
+    nxt_mask = (rel == LaneRelation.NEXT) & lane_valid[:, None]
+    has_next, nxt = nxt_mask.any(-1), nxt_mask.to(torch.float32).argmax(-1)
+    lane_len = (lane_xy[:, :, 1:] - lane_xy[:, :, :-1]).norm(dim=-1).sum(-1)
+    rows = torch.arange(b)[:, None]
+    for _ in range(4):
+        move = (s > lane_len[rows, lane]) & has_next[rows, lane]
+        s = torch.where(move, s - lane_len[rows, lane], s)
+        lane = torch.where(move, nxt[rows, lane], lane)
+    assert torch.equal(has, follow.any(-1))
+    assert torch.equal(aim, point_along_polyline(lane_xy[rows, lane], s))
