@@ -60,12 +60,13 @@ import torch
 from tqdm.auto import tqdm
 
 from ctt_rl.argtypes import nonnegative_int, positive_float, positive_int
-from ctt_rl.envs.config import EnvConfig
+from ctt_rl.envs.config import MODE_MASKS, EnvConfig
 from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.memory import heap_trimming
 from ctt_rl.envs.models import shared_model
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.scenarios import SCENARIO_SPECS
+from ctt_rl.train.mode_consistency import mode_consistency
 from ctt_rl.train.options import module_main
 
 __all__ = [
@@ -646,6 +647,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="instead: CTT throughput with crop_agents off and on, in every scenario "
         "(--seconds each; --scenario does not apply)",
     )
+    which.add_argument(
+        "--consistency",
+        action="store_true",
+        help="instead: how often the chosen, unmasked mode action is carried out, on "
+        "--episodes held-out episodes per scenario (ctt_rl.train.mode_consistency)",
+    )
+    p.add_argument(
+        "--episodes",
+        type=positive_int,
+        default=100,
+        help="held-out episodes per scenario of --consistency (default: 100)",
+    )
+    p.add_argument(
+        "--mode-mask",
+        choices=MODE_MASKS,
+        default=None,
+        help="mode_mask of --consistency (default: the environment's default)",
+    )
     p.add_argument(
         "--soak-steps",
         type=positive_int,
@@ -671,6 +690,11 @@ def run_from_args(args: argparse.Namespace) -> int:
         res = soak(args.soak_steps, args.soak_envs, args.scenario)  # the bar: stderr
     elif args.crop:
         res = crop_speedup(args.seconds)
+    elif args.consistency:
+        res = {
+            s: mode_consistency(s, args.episodes, args.mode_mask)
+            for s in ("highway", "merge", "roundabout", "intersection")
+        }
     else:
         res = bench(
             args.seconds,
