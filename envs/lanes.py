@@ -24,6 +24,7 @@ __all__ = [
     "NEAR_LANES",
     "LaneLinks",
     "aim_along_lanes",
+    "along_path",
     "lane_links",
     "lane_projection",
     "near_lane_projection",
@@ -187,6 +188,7 @@ def _np(t: torch.Tensor, dtype: torch.dtype) -> np.ndarray:
 
 
 _F0 = np.float32(0.0)
+_F1 = np.float32(1.0)
 _EPS_LEN = np.float32(1e-6)
 
 
@@ -464,6 +466,140 @@ def _aim_kernel(
             t = s - start
             aim_out[bi, ni, 0] = ax + dx / seg * t
             aim_out[bi, ni, 1] = ay + dy / seg * t
+
+
+def along_path(
+    xy: torch.Tensor, path: torch.Tensor, values: torch.Tensor, ahead: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where each point is along its own polyline, the value there and a point ahead.
+
+    One compiled loop (:func:`_along_path_kernel`) for what
+    :func:`~ctt_rl.geometry.project_to_polyline`, :func:`value_along` and
+    :func:`point_along_polyline` give, with the same float32 operations in the same
+    order (segment lengths by torch's norm), so the results are theirs bit for bit
+    (test).
+
+    Args:
+        xy: ``(B, N, 2)`` points [m].
+        path: ``(B, N, T, 2)`` one polyline per point [m], ``T >= 2``.
+        values: ``(B, N, T)`` a value at every polyline point.
+        ahead: ``(B, N)`` distance further along [m].
+
+    Returns:
+        ``(s, value, slope, aim)``: the arc length of the projection ``s`` (``(B, N)``
+        [m], ``project_to_polyline(xy, path).s``), ``value_along(path, values, s)``
+        (``(B, N)`` each) and ``point_along_polyline(path, s + ahead)`` (``(B, N, 2)``).
+    """
+    b, n, t = path.shape[:3]
+    dev = xy.device
+    raw_len = (path[..., 1:, :] - path[..., :-1, :]).norm(dim=-1)
+    outs = [torch.zeros(b, n, dtype=torch.float32) for _ in range(3)]
+    aim = torch.zeros(b, n, 2, dtype=torch.float32)
+    if b * n > 0:
+        _along_path_kernel(
+            _np(xy, torch.float32),
+            _np(path, torch.float32),
+            _np(raw_len, torch.float32),
+            _np(values, torch.float32),
+            _np(ahead, torch.float32),
+            *(o.numpy() for o in outs),
+            aim.numpy(),
+        )
+    s, value, slope = (o.to(dev) for o in outs)
+    return s, value, slope, aim.to(dev)
+
+
+@numba.njit(cache=True, nogil=True)
+def _segment_at(cum_raw: np.ndarray, s: np.float32) -> int:  # pragma: no cover - compiled
+    """``_locate``'s segment of arc length ``s``: the interior arc lengths ``<= s``."""
+    k = 0
+    for i in range(1, cum_raw.shape[0] - 1):
+        if cum_raw[i] <= s:
+            k += 1
+    return k
+
+
+@numba.njit(cache=True, nogil=True)
+def _along_path_kernel(
+    xy: np.ndarray,
+    path: np.ndarray,
+    raw_len: np.ndarray,
+    values: np.ndarray,
+    ahead: np.ndarray,
+    s_out: np.ndarray,
+    value_out: np.ndarray,
+    slope_out: np.ndarray,
+    aim_out: np.ndarray,
+) -> None:  # pragma: no cover - compiled; tested through along_path
+    """:func:`along_path` of every point, written into the ``*_out`` arrays.
+
+    Args:
+        xy: ``(B, N, 2)`` float32 [m].
+        path: ``(B, N, T, 2)`` float32 [m].
+        raw_len: ``(B, N, T - 1)`` float32 segment lengths [m] (``torch.norm``'s).
+        values: ``(B, N, T)`` float32.
+        ahead: ``(B, N)`` float32 [m].
+        s_out: ``(B, N)`` float32 arc length of the projection [m].
+        value_out: ``(B, N)`` float32 value at ``s``.
+        slope_out: ``(B, N)`` float32 its derivative along the path (0 outside it).
+        aim_out: ``(B, N, 2)`` float32 the point ``ahead`` further [m].
+    """
+    b, n, t = path.shape[0], path.shape[1], path.shape[2]
+    cum_raw = np.empty(t, dtype=np.float32)  # _locate's: cumulative raw lengths
+    for bi in range(b):
+        for ni in range(n):
+            qx, qy = xy[bi, ni, 0], xy[bi, ni, 1]
+            # project_to_polyline (its arc lengths sum the clamped segment lengths)
+            dbest = np.float32(np.inf)
+            s = _F0
+            cum = 0.0
+            acc = 0.0
+            cum_raw[0] = _F0
+            for si in range(t - 1):
+                raw = raw_len[bi, ni, si]
+                acc = acc + np.float64(raw)
+                cum_raw[si + 1] = np.float32(acc)
+                seg = raw if raw > _EPS_LEN else _EPS_LEN
+                ax, ay = path[bi, ni, si, 0], path[bi, ni, si, 1]
+                ux = (path[bi, ni, si + 1, 0] - ax) / seg
+                uy = (path[bi, ni, si + 1, 1] - ay) / seg
+                rx, ry = qx - ax, qy - ay
+                along = rx * ux + ry * uy
+                if raw <= _EPS_LEN:
+                    d2 = rx * rx + ry * ry
+                else:
+                    across = ux * ry - uy * rx
+                    cl = along if along > _F0 else _F0
+                    cl = cl if cl < seg else seg
+                    e = along - cl
+                    d2 = e * e + across * across
+                if d2 < dbest:
+                    dbest = d2
+                    s = np.float32(cum) + along
+                cum = cum + np.float64(seg)
+            s_out[bi, ni] = s
+            # value_along
+            k = _segment_at(cum_raw, s)
+            seg_k = raw_len[bi, ni, k]
+            seg_c = seg_k if seg_k > _EPS_LEN else _EPS_LEN
+            v0, v1 = values[bi, ni, k], values[bi, ni, k + 1]
+            ok = seg_k > _EPS_LEN
+            w = (s - cum_raw[k]) / seg_c if ok else _F0
+            w = min(max(w, _F0), _F1)
+            inside = ok and s >= _F0 and s <= cum_raw[t - 1]
+            slope_out[bi, ni] = (v1 - v0) / seg_c if inside else _F0
+            value_out[bi, ni] = v0 + w * (v1 - v0)
+            # point_along_polyline at s + ahead
+            s2 = s + ahead[bi, ni]
+            k = _segment_at(cum_raw, s2)
+            seg_c = raw_len[bi, ni, k]
+            seg_c = seg_c if seg_c > _EPS_LEN else _EPS_LEN
+            ax, ay = path[bi, ni, k, 0], path[bi, ni, k, 1]
+            dx = path[bi, ni, k + 1, 0] - ax
+            dy = path[bi, ni, k + 1, 1] - ay
+            h = s2 - cum_raw[k]
+            aim_out[bi, ni, 0] = ax + dx / seg_c * h
+            aim_out[bi, ni, 1] = ay + dy / seg_c * h
 
 
 def onto_road(

@@ -12,9 +12,9 @@ from typing import NamedTuple
 
 import torch
 
-from ctt_rl.envs.lanes import point_along_polyline, value_along
+from ctt_rl.envs.lanes import along_path
 from ctt_rl.envs.state import SimState
-from ctt_rl.geometry import project_to_polyline, rotate
+from ctt_rl.geometry import rotate
 
 __all__ = ["PairFrame", "pairwise_frame", "pure_pursuit_yaw_rate", "track_trajectory", "ttc"]
 
@@ -137,11 +137,11 @@ def track_trajectory(
         )
     target_speed = target_speed.to(state.xy.dtype)
     v = state.speed
-    s = project_to_polyline(state.xy, target_xy).s  # (B, N)
-    v_ref, slope = value_along(target_xy, target_speed, s)
-    accel = slope * v.clamp_min(0) + (v_ref - v) / speed_time_constant
     look = (lookahead_time * v.abs()).clamp_min(min_lookahead)
-    aim = point_along_polyline(target_xy, s + look)
+    # the projection's arc length s, the reference speed there and the pursuit point
+    # s + look (project_to_polyline, value_along, point_along_polyline in one loop)
+    _, v_ref, slope, aim = along_path(state.xy, target_xy, target_speed, look)
+    accel = slope * v.clamp_min(0) + (v_ref - v) / speed_time_constant
     yaw_rate = pure_pursuit_yaw_rate(state.xy, state.heading, v, aim, min_lookahead)
     valid = state.valid
     return torch.where(valid, accel, 0.0), torch.where(valid, yaw_rate, 0.0)

@@ -10,10 +10,12 @@ from helpers import SIM_LANES
 
 from ctt_rl.envs.lanes import (
     aim_along_lanes,
+    along_path,
     lane_links,
     near_lane_projection,
     onto_road,
     point_along_polyline,
+    value_along,
 )
 from ctt_rl.geometry import project_to_polyline
 from ctt_rl.scene import LaneRelation
@@ -130,3 +132,21 @@ def test_aim_along_lanes_equals_the_torch_formulation():
         lane = torch.where(move, nxt[rows, lane], lane)
     assert torch.equal(has, follow.any(-1))
     assert torch.equal(aim, point_along_polyline(lane_xy[rows, lane], s))
+
+
+def test_along_path_equals_project_value_and_point_along():
+    g = torch.Generator().manual_seed(2)
+    b, n, t = 6, 5, 9
+    path = (torch.randn(b, n, t, 2, generator=g) + torch.tensor([2.0, 0.0])).cumsum(2)
+    path[0, 1, 3] = path[0, 1, 2]  # a zero-length segment
+    path[1, 2] = path[1, 2, :1]  # a path standing still
+    xy = path[:, :, 0] + torch.randn(b, n, 2, generator=g) * 4
+    xy[2, 0] = path[2, 0, -1] + 5.0  # beyond the end
+    values = torch.rand(b, n, t, generator=g) * 20
+    ahead = torch.rand(b, n, generator=g) * 8
+    s, value, slope, aim = along_path(xy, path, values, ahead)
+    want_s = project_to_polyline(xy, path).s
+    want_v, want_slope = value_along(path, values, want_s)
+    assert torch.equal(s, want_s)
+    assert torch.equal(value, want_v) and torch.equal(slope, want_slope)
+    assert torch.equal(aim, point_along_polyline(path, want_s + ahead))
