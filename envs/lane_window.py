@@ -142,9 +142,13 @@ def choose_window(
     else:
         sub = lanes.xysc[:, :, :: max(1, p // 5), :2]  # every 4th point: ranking only
         ps = sub.shape[2]
-        d = torch.cdist(sub.reshape(b, mf * ps, 2), anchors)
-        d = torch.where(ok[:, None], d, math.inf).amin(-1).view(b, mf, ps).amin(-1)
-        d = torch.where(lanes.valid, d, math.inf)
+        # invalid anchors become a copy of a valid one of their scene, which leaves the
+        # minimum over the anchors as it is (each distance is computed on its own) and
+        # saves masking the (B, M * ps, 3N) distances
+        first = anchors[torch.arange(b), ok.to(torch.int8).argmax(-1)][:, None]
+        anchors = torch.where(ok[..., None], anchors, first)
+        d = torch.cdist(sub.reshape(b, mf * ps, 2), anchors).amin(-1).view(b, mf, ps).amin(-1)
+        d = torch.where(lanes.valid & ok.any(-1, keepdim=True), d, math.inf)
         if mf < lw:
             d = torch.cat([d, torch.full((b, lw - mf), math.inf)], 1)
         order = torch.argsort(d, dim=-1, stable=True)[:, :lw]
