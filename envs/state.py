@@ -12,6 +12,7 @@ without any valid lane has no map, so nobody is off road there.
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -64,6 +65,10 @@ def _sfield(*spec: str | int, dtype: torch.dtype) -> Any:
 
 S_ = TypeVar("S_", bound="SimState")
 
+_FINITE = contextvars.ContextVar[dict[str, tuple[int, int]] | None]("_FINITE", default=None)
+"""While :meth:`SimState.replace` builds a copy: the source's float fields found finite,
+``{name: (id, version)}`` (:meth:`SimState.__post_init__` checks only the others)."""
+
 
 @dataclass(frozen=True)
 class SimState:
@@ -109,6 +114,8 @@ class SimState:
     def __post_init__(self) -> None:
         dims: dict[str, int] = {}
         device: torch.device | None = None
+        known = _FINITE.get() or {}
+        finite: dict[str, tuple[int, int]] = {}
         for f in dataclasses.fields(self):
             name, value = f.name, getattr(self, f.name)
             spec, dtype = f.metadata["spec"], f.metadata["dtype"]
@@ -134,11 +141,16 @@ class SimState:
                         f"{where}: dimension {d}={s} disagrees with {d}={dims[d]} of an "
                         "earlier field"
                     )
-            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-                bad = int((~torch.isfinite(value)).sum())
-                raise SimStateValidationError(f"{where}: {bad} non-finite value(s) (NaN/inf)")
+            if value.is_floating_point():
+                seen = (id(value), value._version)
+                # a field replace() kept from its source, unmodified, was checked there
+                if known.get(name) != seen and not bool(torch.isfinite(value).all()):
+                    bad = int((~torch.isfinite(value)).sum())
+                    raise SimStateValidationError(f"{where}: {bad} non-finite value(s) (NaN/inf)")
+                finite[name] = seen
         if dims["P"] < 2:
             raise SimStateValidationError("lane polylines need at least 2 points (P >= 2)")
+        object.__setattr__(self, "_finite", finite)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -307,10 +319,16 @@ class SimState:
     def replace(self: S_, **changes: Any) -> S_:
         """Return a copy with some fields replaced (validated again).
 
+        The fields it keeps from ``self`` are not scanned for non-finite values again
+        unless they were modified in place since (every other check runs on all fields).
         The copy keeps :func:`lane_candidates` computed on ``self`` when the tensors they
         depend on are the same, unmodified ones.
         """
-        new = dataclasses.replace(self, **changes)
+        token = _FINITE.set(self.__dict__.get("_finite"))
+        try:
+            new = dataclasses.replace(self, **changes)
+        finally:
+            _FINITE.reset(token)
         kept = kept_lane_candidates(self)
         if kept is not None and lane_key(new) == lane_key(self):
             remember_lane_candidates(new, kept)

@@ -50,6 +50,11 @@ def test_validation_rejects_bad_tensors():
         s.replace(xy=torch.zeros(1, 2, 3))
     with pytest.raises(TypeError):
         s.to(torch.float64)
+    # a kept field is not scanned again, unless it was modified in place since
+    kept = s.replace(t=s.t + 1)
+    s.heading[0, 0] = math.inf
+    with pytest.raises(SimStateValidationError, match="heading: .* non-finite"):
+        kept.replace(t=s.t)
 
 
 def test_generic_ops():
