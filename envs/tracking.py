@@ -38,12 +38,27 @@ class PairFrame(NamedTuple):
 def pairwise_frame(state: SimState) -> PairFrame:
     """Relative positions and speeds of all agent pairs (see :class:`PairFrame`).
 
+    Computed once per state: IDM's leaders of a state and the time to collision of the
+    step that produced it ask for the same frames. Callers must not modify them.
+
     Args:
         state: the state.
 
     Returns:
         :class:`PairFrame` of ``(B, N, N)`` tensors.
     """
+    ts = (state.xy, state.heading, state.speed, state.valid)
+    key = tuple(v for t in ts for v in (id(t), t._version))
+    kept = state.__dict__.get("_pair_frame")
+    if kept is not None and kept[0] == key:  # the key's tensors are the state's fields
+        return kept[1]
+    pf = _pairwise_frame(state)
+    object.__setattr__(state, "_pair_frame", (key, pf))
+    return pf
+
+
+def _pairwise_frame(state: SimState) -> PairFrame:
+    """:func:`pairwise_frame`, computed."""
     d = state.xy[:, None, :, :] - state.xy[:, :, None, :]  # [i, j] = p_j - p_i
     local = rotate(d, -state.heading[:, :, None])
     dpsi = state.heading[:, None, :] - state.heading[:, :, None]
