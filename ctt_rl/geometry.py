@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numba
+import numpy as np
 import torch
 
 __all__ = [
@@ -251,6 +253,23 @@ def collisions(
     valid = valid.expand(heading.shape).reshape(-1, n, tf)  # (L, N, Tf)
     xy, heading = xy.reshape(-1, n, tf, 2), heading.reshape(-1, n, tf)
     half = torch.stack([length, width], -1).expand(*lead, n, 2).reshape(-1, n, 2) / 2
+    if broad_phase:
+        # one compiled loop over the pairs, with the same float32 arithmetic as the
+        # reference below (the box axes from the same per-frame cos / sin)
+        frames = [heading[:, :, t] for t in range(tf)]
+        cos = torch.stack([torch.cos(h) for h in frames], -1) if tf else heading
+        sin = torch.stack([torch.sin(h) for h in frames], -1) if tf else heading
+        hit = torch.zeros(valid.shape[0], n, dtype=torch.bool)
+        if hit.numel() > 0 and tf > 0:
+            _collisions_kernel(
+                *(
+                    t.detach().to("cpu", torch.float32).contiguous().numpy()
+                    for t in (xy, cos, sin, half)
+                ),
+                valid.to("cpu").contiguous().numpy(),
+                hit.numpy(),
+            )
+        return hit.to(xy.device).view(*lead, n)
     off_diag = ~torch.eye(n, dtype=torch.bool, device=xy.device)
     hit = torch.zeros(valid.shape[0], n, dtype=torch.bool, device=xy.device)
     reach = half.norm(dim=-1)  # (L, N) circumscribed radius
@@ -272,6 +291,66 @@ def collisions(
         overlap = _sat_overlap(d[li, i, j], frame[li, i], frame[li, j], half[li, i], half[li, j])
         hit[li[overlap], i[overlap]] = True
     return hit.view(*lead, n)
+
+
+@numba.njit(cache=True, nogil=True)
+def _radius(ax: float, ay: float, cos: float, sin: float, hl: float, hw: float) -> float:
+    """Half extent along axis ``(ax, ay)`` of a box (``_sat_overlap``'s ``r``)."""
+    return abs(ax * cos + ay * sin) * hl + abs(ax * -sin + ay * cos) * hw
+
+
+@numba.njit(cache=True, nogil=True)
+def _collisions_kernel(
+    xy: np.ndarray,
+    cos: np.ndarray,
+    sin: np.ndarray,
+    half: np.ndarray,
+    valid: np.ndarray,
+    hit: np.ndarray,
+) -> None:  # pragma: no cover - compiled; tested through collisions
+    """:func:`collisions` with the broad phase, into ``hit``.
+
+    Pairs whose centres are at least the sum of the circumscribed radii (+ 1 mm) apart
+    are skipped; the others get :func:`_sat_overlap`'s test with the same float32
+    operations (a box's axes ``(cos, sin)``, ``(-sin, cos)``).
+
+    Args:
+        xy: ``(L, N, Tf, 2)`` float32 box centres [m].
+        cos: ``(L, N, Tf)`` float32 cosine of the headings.
+        sin: ``(L, N, Tf)`` float32 sine of the headings.
+        half: ``(L, N, 2)`` float32 half length and half width [m].
+        valid: ``(L, N, Tf)`` bool.
+        hit: ``(L, N)`` bool output, the agent overlaps another valid one at some frame.
+    """
+    nl, n, tf = valid.shape
+    for li in range(nl):
+        for t in range(tf):
+            for i in range(n):
+                if not valid[li, i, t]:
+                    continue
+                hl_i, hw_i = half[li, i, 0], half[li, i, 1]
+                reach_i = np.sqrt(hl_i * hl_i + hw_i * hw_i)
+                for j in range(n):
+                    if j == i or not valid[li, j, t]:
+                        continue
+                    hl_j, hw_j = half[li, j, 0], half[li, j, 1]
+                    reach = reach_i + np.sqrt(hl_j * hl_j + hw_j * hw_j) + np.float32(1e-3)
+                    dx = xy[li, j, t, 0] - xy[li, i, t, 0]
+                    dy = xy[li, j, t, 1] - xy[li, i, t, 1]
+                    if dx * dx + dy * dy >= reach * reach:
+                        continue
+                    ci, si = cos[li, i, t], sin[li, i, t]
+                    cj, sj = cos[li, j, t], sin[li, j, t]
+                    apart = False
+                    for ax, ay in ((ci, si), (-si, ci), (cj, sj), (-sj, cj)):
+                        dist = abs(ax * dx + ay * dy)
+                        r = _radius(ax, ay, ci, si, hl_i, hw_i)
+                        r = r + _radius(ax, ay, cj, sj, hl_j, hw_j)
+                        if dist >= r:
+                            apart = True
+                            break
+                    if not apart:
+                        hit[li, i] = True
 
 
 def pair_frame_collisions(
