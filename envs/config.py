@@ -41,9 +41,11 @@ ENV_REVISIONS: dict[str, int] = {"mode": 3, "trajectory": 1, "control": 2, "meta
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it. Revision 2 of ``mode``:
 decoded ego plans are pulled back onto the road (:attr:`EnvConfig.plan_on_road`).
-Revision 3 of ``mode``: an autoreset prepares the decision of the reset scenes only
-(before, of the whole batch, which under ``mode_mask="decoded"`` drew every scene's
-executed decodes again).
+Revision 3 of ``mode``: the learned mask is the default (``mode_mask="learned"``; it was
+``"decoded"``), a masked action is replaced by default (``infeasible="replace"``; it
+raised), and an autoreset prepares the decision of the reset scenes only (before, of
+the whole batch, which under ``mode_mask="decoded"`` drew every scene's executed decodes
+again).
 Revision 2 of ``control``: CTT-driven cars track their plan from the pose it was made at
 (``EpisodeState.plan_origin_xy``, :mod:`ctt_rl.envs.episode`), as under the other action
 types; before, every ``control`` step restarted the tracked path at the car's current
@@ -207,9 +209,10 @@ class EnvConfig:
             seeded episodes drift apart from those with ``False`` after a while: off
             by default, so episodes stay those of today's revisions
             (:data:`ENV_REVISIONS`).
-        infeasible: a masked mode action ``"raise"`` s :class:`InvalidActionError`, or is
-            ``"replace"`` d by the feasible mode with the highest prior (counted in the
-            ``replaced_actions`` metric; for generic tools that sample unmasked actions).
+        infeasible: a masked mode action is ``"replace"`` d by the feasible mode with the
+            highest prior (the default: every action of the space is accepted, so an
+            unmasked ``action_space.sample()`` is too; counted in the
+            ``replaced_actions`` metric), or ``"raise"`` s :class:`InvalidActionError`.
         episode_sec: time limit [s] (``None``: the scenario's).
         checkpoint: CTT checkpoint (``None``: the shipped one).
         realisability_head: the realisability head of ``mode_mask="learned"`` (``None``:
@@ -240,13 +243,13 @@ class EnvConfig:
     obs_lane_points: int = 8
     obs_range: float = 50.0
     consistency_tol: float = 1.5
-    mode_mask: str = "decoded"
+    mode_mask: str = "learned"
     plan_on_road: bool = True
     follow_guard: str = "off"
     plan_prior: bool = False
     crop_agents: bool = False
     guard_params: IDMParams = GUARD_PARAMS
-    infeasible: str = "raise"
+    infeasible: str = "replace"
     episode_sec: float | None = None
     checkpoint: str | None = None
     realisability_head: str | None = None

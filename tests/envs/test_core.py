@@ -372,13 +372,14 @@ def test_follow_guard_all_brakes_the_ego_before_a_stopped_car() -> None:
 
 
 def test_mode_actions_are_executed_consistently() -> None:
-    """A chosen (feasible) mode gives an ego trajectory with its factors in >= 95 % of
-    decisions, on a fixed seed set with the shipped checkpoint."""
+    """Under the exact reference mask (``mode_mask="decoded"``) a chosen (feasible) mode
+    gives an ego trajectory with its factors in >= 95 % of decisions, on a fixed seed
+    set with the shipped checkpoint."""
     rng = np.random.default_rng(0)
     total = consistent = 0
     for scenario in ("highway", "merge", "roundabout", "intersection"):
         core = DrivingCore(
-            EnvConfig(scenario=scenario, action_type="mode", num_modes=2),
+            EnvConfig(scenario=scenario, action_type="mode", num_modes=2, mode_mask="decoded"),
             3,
             model=shared_model(None),
         )

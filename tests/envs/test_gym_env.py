@@ -45,8 +45,9 @@ def _random_action(env, obs, rng: np.random.Generator):
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
 def test_check_env_every_id_and_action_type(env_id: str, action_type: str) -> None:
     # check_env samples its step action before a reset, so a mode that is feasible in the
-    # previous scene may be masked in the next: mode envs replace it (and count it)
-    kw = {"infeasible": "replace"} if action_type == "mode" else {}
+    # previous scene may be masked in the next: the default infeasible="replace" replaces
+    # it (and counts it); no keyword is needed for check_env to pass
+    kw: dict = {}
     # the API does not depend on the traffic: CTT traffic on merge, IDM elsewhere (mode
     # actions run the CTT for the decision either way)
     kw["traffic"] = "ctt" if env_id == "ctt_rl/Merge-v0" else "idm"
@@ -72,7 +73,7 @@ def test_unknown_keyword_lists_the_valid_ones() -> None:
 
 
 def test_masked_mode_action_is_rejected_with_a_clear_error() -> None:
-    env = gym.make("ctt_rl/Merge-v0", traffic="idm", **FAST)
+    env = gym.make("ctt_rl/Merge-v0", traffic="idm", infeasible="raise", **FAST)
     env.reset(seed=0)
     mask = env.unwrapped.action_masks()
     assert mask.any() and not mask.all()  # some modes are infeasible
