@@ -19,6 +19,10 @@ class CTTConfig:
         d_edge: edge token width.
         heads: attention heads.
         enc_blocks: encoder blocks (each: T, A, L, A-L attention + GNN edge update).
+        a2l_history: the encoder's agent-lane edges (A→L attention, edge update and
+            pooling) on every history frame; ``False``: on the current frame only (the
+            history tokens then learn of the lanes through time attention). Same
+            parameters either way.
         scorer_rounds: GNN rounds of the joint scene-mode scorer.
         dec_layers: decoder layers per refinement round.
         refine_rounds: one-shot refinement rounds ``R`` (reference 5).
@@ -48,6 +52,7 @@ class CTTConfig:
     d_edge: int = 32
     heads: int = 4
     enc_blocks: int = 2
+    a2l_history: bool = True
     scorer_rounds: int = 2
     dec_layers: int = 1
     refine_rounds: int = 3
@@ -101,8 +106,17 @@ class CTTConfig:
             raise ValueError("values_per_factor >= 1 and free_factors >= 0")
 
     def to_dict(self) -> dict:
-        """Plain dict (stored in checkpoints)."""
-        return dataclasses.asdict(self)
+        """Plain dict (stored in checkpoints).
+
+        The fields of :data:`_LATER_FIELDS` appear only when they differ from their
+        default, so a default config's dict (and every earlier checkpoint's, which lacks
+        them) stays as it was: checkpoints, ``--init`` and ``--resume`` compare equal.
+        """
+        d = dataclasses.asdict(self)
+        for name in _LATER_FIELDS:
+            if d[name] == _FIELD_DEFAULTS[name]:
+                del d[name]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> CTTConfig:
@@ -112,3 +126,8 @@ class CTTConfig:
         if unknown:
             raise ValueError(f"unknown CTTConfig keys: {sorted(unknown)}")
         return cls(**d)
+
+
+# fields added after the v1 checkpoint, stored only when not at their default (to_dict)
+_LATER_FIELDS = ("a2l_history",)
+_FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(CTTConfig)}

@@ -47,7 +47,8 @@ class Encoded:
         x_l: ``(B, M, D)`` lane tokens.
         e_aa: ``(B, Th, N, N, E)`` a2a edges; ``m_aa`` their mask.
         e_al: ``(B, Th, N, M, E)`` a2l edges (zero in the rows of invalid agent
-            frames, which the encoder skips); ``m_al`` their mask.
+            frames, which the encoder skips; ``(B, 1, N, M, E)``, the current frame
+            only, with ``cfg.a2l_history=False``); ``m_al`` their mask.
         valid_now: ``(B, N)`` agents valid at the current frame.
         a2l_logits: ``(B, N, M + 1)`` marginal final-lane logits (null last, fixed 0;
             uniform in the no-mode baseline).
@@ -155,6 +156,8 @@ class _Block(nn.Module):
         per-edge work of the A→L update and pooling skips the padded agent slots and
         frames. Those rows cannot reach a valid output (every attention over agents or
         frames masks them), so packing changes no output of a valid row, bit for bit.
+        With ``cfg.a2l_history=False`` the rows and ``masks["al"]`` cover the current
+        frame only, and the A→L attention, edge update and pooling run there only.
         """
         x_a, x_l, e_aa, e_al, e_ll = enc["x_a"], enc["x_l"], enc["e_aa"], enc["e_al"], enc["e_ll"]
         rows: Rows = masks["rows"]
@@ -162,16 +165,27 @@ class _Block(nn.Module):
         xt = x_a.transpose(1, 2)  # (B, Th, N, D)
         xt = self.aa_att(xt, xt, masks["aa"], e_aa)
         x_l = self.ll_att(x_l, x_l, masks["ll"], e_ll)
-        xt = self.al_att(xt, x_l[:, None], masks["al"], rows.unpack(e_al))
+        # agent-lane edges on every history frame, or on the current one only (Th_al = 1)
+        history = masks["al"].shape[1] == xt.shape[1]
+        e_al_t = rows.unpack(e_al)  # (B, Th_al, N, M, E)
+        if history:
+            xt = self.al_att(xt, x_l[:, None], masks["al"], e_al_t)
+        else:
+            now_x = self.al_att(xt[:, -1:], x_l[:, None], masks["al"], e_al_t)
+            xt = torch.cat([xt[:, :-1], now_x], 1)
         now = rows.unpack(e_al, frame=-1)  # (B, N, M, E)
         x_l = self.la_att(x_l, xt[:, -1], masks["al"][:, -1].transpose(1, 2), now.transpose(1, 2))
         if self.aa_upd is not None:
             e_aa = self.aa_upd(xt, xt, e_aa)
-        x_r = rows.pack(xt)  # (R, D)
+        xs = xt if history else xt[:, -1:]  # (B, Th_al, N, D)
+        x_r = rows.pack(xs)  # (R, D)
         l_r = x_l[rows.scene]  # (R, M, D), each row's scene's lanes
         e_al = self.al_upd(x_r[:, None], l_r, e_al[:, None])[:, 0]
         x_r = self.al_pool(x_r, e_al, rows.pack(masks["al"]))
-        xt = rows.scatter(xt, x_r)
+        if history:
+            xt = rows.scatter(xt, x_r)
+        else:
+            xt = torch.cat([xt[:, :-1], rows.scatter(xs, x_r)], 1)
         return {"x_a": xt.transpose(1, 2), "x_l": x_l, "e_aa": e_aa, "e_al": e_al, "e_ll": e_ll}
 
 
@@ -240,16 +254,17 @@ class Encoder(nn.Module, abc.ABC):
             batch.agent_length,
             batch.agent_width,
         )
+        t0 = 0 if self.cfg.a2l_history else th - 1  # the frames with agent-lane edges
         e_al, m_al = a2l_edges(
-            batch.agent_xy[..., :th, :],
-            batch.agent_heading[..., :th],
-            valid_h,
+            batch.agent_xy[..., t0:th, :],
+            batch.agent_heading[..., t0:th],
+            valid_h[..., t0:],
             batch.lane_xy,
             batch.lane_valid,
         )
         e_ll, m_ll = l2l_edges(batch)
         tt = valid_h[..., :, None] & valid_h[..., None, :]
-        rows = Rows(valid_h.transpose(1, 2))
+        rows = Rows(valid_h[..., t0:].transpose(1, 2))
         masks = {"tt": tt, "aa": m_aa, "al": m_al, "ll": m_ll, "rows": rows}
         enc = {
             "x_a": x_a,
