@@ -10,10 +10,15 @@ feasible mode actions. ``render_mode="rgb_array"``: :meth:`get_images` draws eve
 The scenes share one adapter: :meth:`get_attr` reads its attributes (the same value for
 every index), :meth:`set_attr` and :meth:`env_method` (but for the per-scene
 ``action_masks``) act on all scenes at once and refuse a subset of them.
+
+:class:`~ctt_rl.envs.procs.ProcVecEnv` splits the scenes over worker processes, each a
+``CTTVecEnv`` of its share (:meth:`CTTVecEnv.seed_scenes`, :meth:`CTTVecEnv.reset_scenes`
+and ``step_wait(autoreset=False)`` are its hooks).
 """
 
 from __future__ import annotations
 
+import copy
 import numbers
 import warnings
 from collections.abc import Iterable, Sequence
@@ -23,6 +28,7 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from ctt_rl.envs.core import DrivingCore
+from ctt_rl.envs.episode import draw_starts
 from ctt_rl.envs.gym_env import (
     action_space,
     check_render_mode,
@@ -42,10 +48,16 @@ class CTTVecEnv(VecEnv):
         num_envs: ``B``.
         seed: base seed (scene ``i``'s episodes come from ``SeedSequence(seed).spawn``).
         render_mode: ``None`` or ``"rgb_array"`` (:meth:`get_images`).
+        scene_seeds: one seed sequence per scene instead of ``seed`` (scene ``i``'s
+            episodes come from ``scene_seeds[i]``; :meth:`seed_scenes`): a
+            :class:`~ctt_rl.envs.procs.ProcVecEnv` worker gets its slice of
+            ``SeedSequence(seed).spawn(B)`` this way, so that its scenes draw what they
+            would in one ``CTTVecEnv`` of all ``B`` scenes.
         **kwargs: :class:`~ctt_rl.envs.config.EnvConfig` fields.
 
     Raises:
-        ValueError: an unknown ``render_mode``.
+        ValueError: an unknown ``render_mode``; ``scene_seeds`` and ``seed`` both given,
+            or ``scene_seeds`` not one per scene.
     """
 
     def __init__(
@@ -53,8 +65,11 @@ class CTTVecEnv(VecEnv):
         num_envs: int = 1,
         seed: int | None = None,
         render_mode: str | None = None,
+        scene_seeds: Sequence[np.random.SeedSequence] | None = None,
         **kwargs: Any,
     ) -> None:
+        if scene_seeds is not None and seed is not None:
+            raise ValueError("CTTVecEnv: give seed or scene_seeds, not both")
         self.cfg = make_config(**kwargs)
         check_single_agent(self.cfg, "CTTVecEnv")
         check_render_mode(render_mode, ["rgb_array"], "CTTVecEnv")
@@ -64,6 +79,8 @@ class CTTVecEnv(VecEnv):
         self.metadata["render_fps"] = render_fps(self.cfg)
         self._seed = seed
         self._rngs = self._make_rngs(seed)
+        if scene_seeds is not None:
+            self.seed_scenes(scene_seeds)
         self._actions: np.ndarray | None = None
 
     def _make_rngs(self, seed: int | None) -> list[np.random.Generator]:
@@ -92,6 +109,23 @@ class CTTVecEnv(VecEnv):
         self._rngs = self._make_rngs(self._seed)
         return [self._seed] * self.num_envs
 
+    def seed_scenes(self, seeds: Sequence[np.random.SeedSequence]) -> None:
+        """Seed the next :meth:`reset` with one seed sequence per scene.
+
+        Scene ``i`` draws its episodes from ``default_rng(seeds[i])``; ``seed(s)`` is
+        ``seed_scenes(SeedSequence(s).spawn(num_envs))``.
+
+        Args:
+            seeds: ``B`` seed sequences (e.g. a slice of a ``spawn`` of more scenes).
+
+        Raises:
+            ValueError: not one per scene.
+        """
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"{len(seeds)} seed sequences for {self.num_envs} scenes")
+        self._seed = None
+        self._rngs = [np.random.default_rng(s) for s in seeds]
+
     def rng_state(self) -> list[dict[str, Any]]:
         """The state of every scene's episode-start generator (for checkpoints)."""
         return [g.bit_generator.state for g in self._rngs]
@@ -112,12 +146,52 @@ class CTTVecEnv(VecEnv):
         obs = self.core.reset(list(self._rngs))
         return self._obs(obs)
 
+    def reset_scenes(
+        self, indices: Sequence[int], draw_ctt_seed: bool = True
+    ) -> dict[str, np.ndarray]:
+        """Start new episodes in the scenes ``indices`` (the autoreset of :meth:`step_wait`).
+
+        Every reset scene draws its start from its own generator; the core's CTT generator
+        is then seeded by a draw from the first reset scene's generator, as
+        :meth:`reset` and the autoresets do.
+
+        Args:
+            indices: the scenes to reset (ascending, as the autoresets pass them).
+            draw_ctt_seed: ``False``: draw the CTT seed from a *copy* of the first reset
+                scene's generator, leaving every generator where its start draw left it.
+                A :class:`~ctt_rl.envs.procs.ProcVecEnv` worker whose reset scenes do
+                not include the first one reset across all workers passes it, so that
+                every scene's generator advances as in one env of all the scenes.
+
+        Returns:
+            ``{key: (B, ...)}`` observations of every scene.
+        """
+        idx = [int(i) for i in indices]
+        if not idx:
+            return self._obs(self.core.observe())
+        rngs = [self._rngs[i] for i in idx]
+        starts = draw_starts(self.cfg, rngs)
+        if not draw_ctt_seed:
+            rngs = [copy.deepcopy(rngs[0]), *rngs[1:]]
+        return self._obs(self.core.reset(rngs, idx, starts=starts))
+
     def step_async(self, actions: np.ndarray) -> None:
         """Store the actions of the next :meth:`step_wait`."""
         self._actions = np.asarray(actions)
 
-    def step_wait(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict]]:
-        """Step every scene; reset finished ones (same-step autoreset)."""
+    def step_wait(
+        self, autoreset: bool = True
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict]]:
+        """Step every scene; reset finished ones (same-step autoreset).
+
+        Args:
+            autoreset: ``False``: leave the finished scenes finished, their
+                observations the terminal ones (the caller resets them with
+                :meth:`reset_scenes`; :class:`~ctt_rl.envs.procs.ProcVecEnv` does).
+
+        Returns:
+            ``(obs {key: (B, ...)}, rewards (B,) float32, dones (B,) bool, infos)``.
+        """
         if self._actions is None:
             raise RuntimeError("step_async first")
         b = self.num_envs
@@ -140,8 +214,8 @@ class CTTVecEnv(VecEnv):
                 d["episode_metrics"] = d["metrics"]
             infos.append(d)
         todo = np.flatnonzero(done)
-        if todo.size:
-            fresh = self._obs(self.core.reset([self._rngs[i] for i in todo], list(todo)))
+        if todo.size and autoreset:
+            fresh = self.reset_scenes(list(todo))
             for k in out:
                 out[k][todo] = fresh[k][todo]
         return out, reward[:, 0].astype(np.float32), done, infos

@@ -2,11 +2,13 @@
 
 ``ctt-rl train-rl --env ctt_rl/Merge-v0 --action-type mode --algo MaskablePPO --steps
 20000 --out runs/rl/merge_mode`` trains on ``--num-envs`` scenes batched in one process
-(:class:`~ctt_rl.envs.sb3.CTTVecEnv`), logs to TensorBoard (``OUT/tb``), evaluates every
-``--eval-every`` decisions on held-out seeds (``OUT/eval.jsonl``: success, collision,
-progress ... against decisions), checkpoints to ``OUT/model.zip`` (plus the replay
-buffer of SAC / DQN) every ``--ckpt-every`` decisions and at the end, and ``--resume``
-continues from the checkpoint. One environment step is one decision of the ego.
+(:class:`~ctt_rl.envs.sb3.CTTVecEnv`; ``--num-procs W`` splits them over ``W`` worker
+processes, :class:`~ctt_rl.envs.procs.ProcVecEnv`), logs to TensorBoard (``OUT/tb``),
+evaluates every ``--eval-every`` decisions on held-out seeds (``OUT/eval.jsonl``: success,
+collision, progress ... against decisions), checkpoints to ``OUT/model.zip`` (plus the
+replay buffer of SAC / DQN) every ``--ckpt-every`` decisions and at the end, and
+``--resume`` continues from the checkpoint. One environment step is one decision of the
+ego.
 
 What defines what a run trains (:data:`SETTINGS`: env, action type, algorithm, traffic,
 ...) is recorded in ``run.json`` and with every checkpoint in ``progress.json``; a
@@ -40,8 +42,8 @@ from ctt_rl.agents.factory import algo_class, make_model
 from ctt_rl.agents.prior import PRIOR_ENV, is_prior_policy
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.config import EnvConfig, revision_record
+from ctt_rl.envs.procs import make_sb3_vec
 from ctt_rl.envs.registration import ENV_IDS
-from ctt_rl.envs.sb3 import CTTVecEnv
 from ctt_rl.jsonio import strict_json
 from ctt_rl.train.options import module_main
 from ctt_rl.train.train_rl_config import add_arguments, config_from_args
@@ -353,8 +355,14 @@ def train_rl(
     env_kwargs: dict[str, Any] | None = None,
     algo_kwargs: dict[str, Any] | None = None,
     prior_logits: bool = False,
+    num_procs: int = 1,
 ) -> dict[str, Any]:
     """Train (or resume) one run; returns its last evaluation and timings.
+
+    ``num_procs`` > 1 steps the ``num_envs`` scenes in that many worker processes of one
+    torch thread each (:class:`~ctt_rl.envs.procs.ProcVecEnv`; the held-out
+    evaluations stay in this process). It is not a setting: a resume may use another
+    (the scenes' episode starts go on either way), and ``run.json`` records it.
 
     Algorithms without action masks (``PPO``, ``DQN``) on ``mode`` actions train on
     an env with ``infeasible="replace"`` unless ``env_kwargs`` says otherwise: a masked
@@ -384,9 +392,11 @@ def train_rl(
         "eval_episodes": eval_episodes,
         "ckpt_every": ckpt_every,
     }
-    for name, value in counts.items():
+    for name, value in {**counts, "num_procs": num_procs}.items():
         if value < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
+    if num_procs > num_envs:
+        raise ValueError(f"num_procs={num_procs} exceeds num_envs={num_envs} (scenes per worker)")
     algo_class(algo)  # an unknown algorithm fails before anything is written
     out = Path(out)
     ckpt = out / MODEL
@@ -421,92 +431,96 @@ def train_rl(
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
         _start_fresh(out)
-    venv = CTTVecEnv(num_envs=num_envs, seed=seed, scenario=cfg.scenario, **kw)
-    meta_path = out / "run.json"
-    wall_before = eval_wall_before = 0.0
-    if resume:
-        model = algo_class(algo).load(str(ckpt), env=venv, device="cpu")
-        if (out / BUFFER).exists() and hasattr(model, "load_replay_buffer"):
-            model.load_replay_buffer(str(out / BUFFER))
-        wall_before, eval_wall_before = _wall_so_far(out)
-        if (out / RNG).is_file():  # runs from before rng.pt restart the random streams
-            state = torch.load(out / RNG, weights_only=False)
-            had = state.get("revisions", _revisions(cfg))  # older files: not recorded
-            if had != _revisions(cfg):
-                raise ValueError(
-                    f"{ckpt} was trained on environment revisions {had}, this is "
-                    f"{_revisions(cfg)}; choose another --out"
-                )
-            if state["scenes"] is not None:
-                venv.set_rng_state(state["scenes"])
-            torch.set_rng_state(state["torch"])
-            np.random.set_state(state["numpy"])
-            random.setstate(state["random"])
+    venv = make_sb3_vec(num_envs, num_procs, seed=seed, scenario=cfg.scenario, **kw)
+    try:
+        meta_path = out / "run.json"
+        wall_before = eval_wall_before = 0.0
+        if resume:
+            model = algo_class(algo).load(str(ckpt), env=venv, device="cpu")
+            if (out / BUFFER).exists() and hasattr(model, "load_replay_buffer"):
+                model.load_replay_buffer(str(out / BUFFER))
+            wall_before, eval_wall_before = _wall_so_far(out)
+            if (out / RNG).is_file():  # runs from before rng.pt restart the random streams
+                state = torch.load(out / RNG, weights_only=False)
+                had = state.get("revisions", _revisions(cfg))  # older files: not recorded
+                if had != _revisions(cfg):
+                    raise ValueError(
+                        f"{ckpt} was trained on environment revisions {had}, this is "
+                        f"{_revisions(cfg)}; choose another --out"
+                    )
+                if state["scenes"] is not None:
+                    venv.set_rng_state(state["scenes"])
+                torch.set_rng_state(state["torch"])
+                np.random.set_state(state["numpy"])
+                random.setstate(state["random"])
 
-        if is_prior_policy(model.policy) != prior_logits:
-            raise ValueError(
-                f"{ckpt} was trained with prior_logits={not prior_logits}; resume it the "
-                "same way (--prior-logits) or choose another --out"
+            if is_prior_policy(model.policy) != prior_logits:
+                raise ValueError(
+                    f"{ckpt} was trained with prior_logits={not prior_logits}; resume it the "
+                    "same way (--prior-logits) or choose another --out"
+                )
+            # a resumed run keeps the checkpoint's settings: asking for others is an error
+            asked = {"seed": seed, **given_algo_kwargs}
+            bad = {k: (getattr(model, k, None), v) for k, v in asked.items()}
+            bad = {k: hv for k, hv in bad.items() if hv[0] != hv[1]}
+            if bad:
+                raise ValueError(f"{ckpt} was trained with {_said(bad)}; resume it with those")
+            _drop_rows_after(out / EVAL_LOG, model.num_timesteps)
+        else:
+            model = make_model(
+                algo,
+                venv,
+                action_type,
+                seed=seed,
+                tensorboard_log=str(out / TB_DIR),
+                prior_logits=prior_logits,
+                **algo_kwargs,
             )
-        # a resumed run keeps the checkpoint's settings: asking for others is an error
-        asked = {"seed": seed, **given_algo_kwargs}
-        bad = {k: (getattr(model, k, None), v) for k, v in asked.items()}
-        bad = {k: hv for k, hv in bad.items() if hv[0] != hv[1]}
-        if bad:
-            raise ValueError(f"{ckpt} was trained with {_said(bad)}; resume it with those")
-        _drop_rows_after(out / EVAL_LOG, model.num_timesteps)
-    else:
-        model = make_model(
-            algo,
-            venv,
-            action_type,
-            seed=seed,
-            tensorboard_log=str(out / TB_DIR),
-            prior_logits=prior_logits,
-            **algo_kwargs,
-        )
-    args = {
-        "eval_every": eval_every,
-        "eval_episodes": eval_episodes,
-        "ckpt_every": ckpt_every,
-        "quiet": quiet,
-        "wall_before": wall_before,
-        "eval_wall_before": eval_wall_before,
-        "settings": _plain(settings),
-    }
-    loop = _Loop(out, cfg, steps, args)
-    t0 = time.perf_counter()
-    remaining = max(0, steps - model.num_timesteps)
-    if remaining:
-        model.learn(remaining, callback=loop, reset_num_timesteps=not resume, tb_log_name="run")
-    wall = wall_before + time.perf_counter() - t0
-    save(model, out, cfg)
-    # the saved model's row replaces any at its decision count (a periodic evaluation
-    # of the policy before its last update, the final one of an earlier resume)
-    _drop_rows_after(out / EVAL_LOG, model.num_timesteps - 1)
-    last = loop.evaluate() if remaining else loop.evaluate(model)
-    meta = {
-        "env": env_id,
-        "action_type": action_type,
-        "algo": algo,
-        "prior_logits": prior_logits,
-        "plan_prior": cfg.plan_prior,
-        "traffic": traffic,
-        "steps": steps,
-        "num_envs": num_envs,
-        "eval_every": eval_every,
-        "eval_episodes": eval_episodes,
-        "env_kwargs": _plain(env_kwargs),
-        "algo_kwargs": _plain(algo_kwargs),
-        "seed": seed,
-        "decisions": model.num_timesteps,
-        "train_wall_s": wall,  # periodic held-out evaluations included
-        "eval_wall_s": loop.eval_wall,  # ... which took this much of it
-        "torch_threads": torch.get_num_threads(),
-        **revision_record(cfg.scenario, cfg.action_type),
-    }
-    _write_json(meta_path, meta)
-    return {**meta, "eval": last}
+        args = {
+            "eval_every": eval_every,
+            "eval_episodes": eval_episodes,
+            "ckpt_every": ckpt_every,
+            "quiet": quiet,
+            "wall_before": wall_before,
+            "eval_wall_before": eval_wall_before,
+            "settings": _plain(settings),
+        }
+        loop = _Loop(out, cfg, steps, args)
+        t0 = time.perf_counter()
+        remaining = max(0, steps - model.num_timesteps)
+        if remaining:
+            model.learn(remaining, callback=loop, reset_num_timesteps=not resume, tb_log_name="run")
+        wall = wall_before + time.perf_counter() - t0
+        save(model, out, cfg)
+        # the saved model's row replaces any at its decision count (a periodic evaluation
+        # of the policy before its last update, the final one of an earlier resume)
+        _drop_rows_after(out / EVAL_LOG, model.num_timesteps - 1)
+        last = loop.evaluate() if remaining else loop.evaluate(model)
+        meta = {
+            "env": env_id,
+            "action_type": action_type,
+            "algo": algo,
+            "prior_logits": prior_logits,
+            "plan_prior": cfg.plan_prior,
+            "traffic": traffic,
+            "steps": steps,
+            "num_envs": num_envs,
+            "num_procs": num_procs,
+            "eval_every": eval_every,
+            "eval_episodes": eval_episodes,
+            "env_kwargs": _plain(env_kwargs),
+            "algo_kwargs": _plain(algo_kwargs),
+            "seed": seed,
+            "decisions": model.num_timesteps,
+            "train_wall_s": wall,  # periodic held-out evaluations included
+            "eval_wall_s": loop.eval_wall,  # ... which took this much of it
+            "torch_threads": torch.get_num_threads(),
+            **revision_record(cfg.scenario, cfg.action_type),
+        }
+        _write_json(meta_path, meta)
+        return {**meta, "eval": last}
+    finally:
+        venv.close()  # ends the workers of num_procs > 1
 
 
 def ppo_kwargs(algo: str, n_steps: int | None, num_envs: int) -> dict[str, Any]:

@@ -29,6 +29,8 @@ class TrainRLConfig:
         out: run directory.
         traffic: traffic policy of the environment.
         num_envs: scenes per batch.
+        num_procs: worker processes the scenes are split over, one torch thread each
+            (1: all in this process; at most num_envs).
         seed: training seed.
         eval_every: decisions between held-out evaluations.
         eval_episodes: episodes per held-out evaluation.
@@ -48,6 +50,7 @@ class TrainRLConfig:
     out: str = option(type=Path)
     traffic: str = option("ctt", choices=TRAFFIC_POLICIES)
     num_envs: int = option(4, type=positive_int)
+    num_procs: int = option(1, type=positive_int)
     seed: int = 0
     eval_every: int = option(2000, type=positive_int)
     eval_episodes: int = option(20, type=positive_int)
@@ -60,8 +63,11 @@ class TrainRLConfig:
 
     def train_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :func:`~ctt_rl.train.train_rl.train_rl` it sets."""
-        keys = ("traffic", "num_envs", "seed", "eval_every", "eval_episodes", "ckpt_every")
-        return {k: getattr(self, k) for k in (*keys, "resume", "quiet", "prior_logits")}
+        keys = (
+            *("traffic", "num_envs", "num_procs", "seed"),
+            *("eval_every", "eval_episodes", "ckpt_every", "resume", "quiet", "prior_logits"),
+        )
+        return {k: getattr(self, k) for k in keys}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
