@@ -68,6 +68,7 @@ from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.scenarios import SCENARIO_SPECS
 from ctt_rl.train.mode_consistency import mode_consistency
 from ctt_rl.train.options import module_main
+from ctt_rl.train.train_rl import ppo_kwargs, train_rl
 
 __all__ = [
     "CROP_SETTINGS",
@@ -301,8 +302,6 @@ def mode_ppo_rate(
         ``{"decisions_per_s", "decisions", "wall_s", "algo", "mode_mask", "num_envs",
         "n_steps"}``; ``wall_s`` [s].
     """
-    from ctt_rl.train.train_rl import ppo_kwargs, train_rl
-
     algo = "MaskablePPO"
     steps_per = 128 if n_steps is None else n_steps
     total = rollouts * steps_per * num_envs
