@@ -36,7 +36,7 @@ __all__ = [
     "revision_tag",
 ]
 
-ENV_REVISIONS: dict[str, int] = {"mode": 3, "trajectory": 1, "control": 2, "meta": 1}
+ENV_REVISIONS: dict[str, int] = {"mode": 3, "trajectory": 2, "control": 3, "meta": 2}
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it. Revision 2 of ``mode``:
@@ -46,6 +46,11 @@ Revision 3 of ``mode``: the learned mask is the default (``mode_mask="learned"``
 raised), and an autoreset prepares the decision of the reset scenes only (before, of
 the whole batch, which under ``mode_mask="decoded"`` drew every scene's executed decodes
 again).
+Revision 2 of ``trajectory`` and ``meta``, 3 of ``control`` (and part of 3 of ``mode``):
+an agent's candidate lanes are ordered by exact squared distance with ties to the lower
+lane index (:mod:`ctt_rl.envs.lanes`; before, ``cdist``'s rounding and ``topk``'s order
+broke exact ties arbitrarily), which changes roundabout episodes, whose window holds two
+lanes of identical geometry.
 Revision 2 of ``control``: CTT-driven cars track their plan from the pose it was made at
 (``EpisodeState.plan_origin_xy``, :mod:`ctt_rl.envs.episode`), as under the other action
 types; before, every ``control`` step restarted the tracked path at the car's current
