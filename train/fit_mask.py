@@ -69,7 +69,7 @@ class FitMaskConfig:
     out: Path = option(Path("realisability.pt"), type=Path)
     ckpt: str | None = option(None)
     scenarios: tuple[str, ...] = option(SCENARIOS, choices=SCENARIOS)
-    decisions: int = option(960, type=positive_int)
+    decisions: int = option(480, type=positive_int)
     scenes: int = option(8, type=positive_int)
     seed: int = option(0, type=nonnegative_int)
     precision: float = option(0.95, type=probability)
