@@ -157,3 +157,13 @@ def test_an_autoreset_prepares_only_the_reset_scenes() -> None:
     full = core.decision
     assert torch.equal(full.mask[1], after.mask[1])
     assert torch.allclose(full.prior[1], after.prior[1], atol=1e-4)
+
+
+def test_the_default_mask_loads_the_shipped_head_and_refuses_another_ctt(ckpts) -> None:
+    core = DrivingCore(EnvConfig(scenario="merge", num_agents=4), 1)
+    assert core.cfg.mode_mask == "learned"
+    assert core.head is not None and core.head.fingerprint == model_fingerprint(core.model)
+    with pytest.raises(ValueError, match="fitted to another CTT.*fit-mask"):
+        DrivingCore(EnvConfig(scenario="merge", num_agents=4, checkpoint=str(ckpts[0])), 1)
+    # the other masks need no head
+    assert DrivingCore(EnvConfig(checkpoint=str(ckpts[0]), mode_mask="prior"), 1).head is None
