@@ -107,7 +107,8 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     assert meta["algo"] == "PPO" and meta["decisions"] >= 32 and meta["command"]
     # merge starts are at revision 2: the index and the card say so
     assert meta["scenario_revision"] == 2
-    assert "| merge/trajectory_ppo | PPO | 1 s2 |" in (dest / "POLICY_CARD.md").read_text()
+    row = f"| merge/trajectory_ppo | PPO | {ENV_REVISIONS['trajectory']} s2 |"
+    assert row in (dest / "POLICY_CARD.md").read_text()
     assert meta["held_out"]["success_rate"] == trained["success_rate"]
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # today's revisions: no warning
@@ -140,7 +141,8 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     (stale_dir / "policies.json").write_text(json.dumps(stale))
     name = Path(meta["file"]).name
     shutil.copy(dest / name, stale_dir / name)
-    with pytest.warns(UserWarning, match="revision 1 of the merge starts.*at 2 and 1"):
+    at = f"at 2 and {ENV_REVISIONS['trajectory']}"
+    with pytest.warns(UserWarning, match=f"revision 1 of the merge starts.*{at}"):
         load_policy("merge", "trajectory_ppo", stale_dir)
 
     # --quick's path: the shipped policy is evaluated, nothing is trained

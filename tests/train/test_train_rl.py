@@ -14,6 +14,7 @@ import torch
 from helpers import TINY_RL_ENV, tiny_rl_options
 
 from ctt_rl.agents.shipped import POLICIES_DIR
+from ctt_rl.envs.config import ENV_REVISIONS
 from ctt_rl.train.cli import build_parser, main
 from ctt_rl.train.render_env import policy_info
 from ctt_rl.train.train_rl import PROGRESS, checkpoint_info, train_rl
@@ -95,8 +96,8 @@ def test_resumed_run_goes_on_with_new_training_episodes(tmp_path: Path, monkeypa
         train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, resume=True, seed=1, **kw)
     # a checkpoint of other episode starts (an older scenario revision) is not resumed
     state = torch.load(out / RNG, weights_only=False)
-    assert state["revisions"] == {"env": 1, "scenario": 2}
-    torch.save({**state, "revisions": {"env": 1, "scenario": 1}}, out / RNG)
+    assert state["revisions"] == {"env": ENV_REVISIONS["meta"], "scenario": 2}
+    torch.save({**state, "revisions": {"env": ENV_REVISIONS["meta"], "scenario": 1}}, out / RNG)
     with pytest.raises(ValueError, match="trained on environment revisions"):
         train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, resume=True, **kw)
 
