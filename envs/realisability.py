@@ -5,9 +5,9 @@ times each, only to learn which ones the decoder realises. :class:`Realisability
 predicts it instead from cheap per-action features (:func:`action_features`: the CTT's
 marginals of the action's factors, the ego's state, the relevant agent's relative
 motion and the target lane's geometry, all in the ego's frame), trained on the
-decoder's own outcomes (``experiments/realisability.py`` collects them,
-``experiments/fit_realisability.py`` fits the head). ``mode_mask="learned"`` keeps the
-actions whose predicted probability of being carried out reaches the head's threshold.
+decoder's own outcomes (``ctt-rl fit-mask``, :mod:`ctt_rl.train.fit_mask`, collects them
+and fits the head). ``mode_mask="learned"`` keeps the actions whose predicted
+probability of being carried out reaches the head's threshold.
 """
 
 from __future__ import annotations
