@@ -23,6 +23,7 @@ SIM = {
     "ctt_rl.envs.state",
     "ctt_rl.envs.sim",
     "ctt_rl.envs.lanes",
+    "ctt_rl.envs.lane_kernels",
     "ctt_rl.envs.tracking",
     "ctt_rl.envs.idm",
 }
