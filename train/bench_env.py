@@ -17,18 +17,19 @@ traffic on the env defaults otherwise (12 agents, 3 modes), ``B = 8`` and ``B = 
 (whatever ``EnvConfig().mode_mask`` is when the bench runs; its name is
 ``"default_mask"``). ``"speedup_b8"`` / ``"speedup_b64"`` are ``default / decoded``;
 ``"timed_steps"`` counts the timed steps of each (at least one each, whatever
-``--seconds``) (:func:`mode_decision_rates`).
+``--seconds``) (:func:`~ctt_rl.train.bench_rl.mode_decision_rates`).
 
 RL (``rl``; ``--no-rl`` skips it): training throughput with updates included, one
 process. ``"mode_ppo"``: scene-decisions per wall second of ``MaskablePPO`` on ``mode``
 actions through ``train-rl``'s own :func:`~ctt_rl.train.train_rl.train_rl` (its defaults:
 4 scenes, ``n_steps`` 128; ``--rl-rollouts`` rollouts, the wall of ``learn``)
-(:func:`mode_ppo_rate`); ``"highway_env_dqn"``: environment steps per wall second of
-highway-env's documented SB3 DQN recipe on ``highway-fast-v0``
-(:data:`HIGHWAY_DQN_KWARGS`; ``--rl-dqn-steps`` steps past ``learning_starts``)
-(:func:`highway_env_dqn_rate`); ``"mode_ppo_run"`` / ``"highway_env_dqn_run"`` the
-details. ``"rl_mode_ppo_vs_highway_dqn"`` is ``mode_ppo / highway_env_dqn``. Set
-``--threads 1`` for one torch thread.
+(:func:`~ctt_rl.train.bench_rl.mode_ppo_rate`); ``"highway_env_dqn"``: environment
+steps per wall second of highway-env's documented SB3 DQN recipe on ``highway-fast-v0``
+(:data:`~ctt_rl.train.bench_rl.HIGHWAY_DQN_KWARGS`; ``--rl-dqn-steps`` steps past
+``learning_starts``) (:func:`~ctt_rl.train.bench_rl.highway_env_dqn_rate`);
+``"mode_ppo_run"`` / ``"highway_env_dqn_run"`` the details.
+``"rl_mode_ppo_vs_highway_dqn"`` is ``mode_ppo / highway_env_dqn``. Set ``--threads 1``
+for one torch thread.
 
 Crop (``--crop``): the same CTT throughput with ``EnvConfig.crop_agents`` off and on,
 alternating in one process, per scenario (:func:`crop_speedup`).
@@ -49,7 +50,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -64,23 +64,23 @@ from ctt_rl.envs.config import MODE_MASKS, EnvConfig
 from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.memory import heap_trimming
 from ctt_rl.envs.models import shared_model
-from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.scenarios import SCENARIO_SPECS
+from ctt_rl.train.bench_rl import (
+    highway_env_dqn_rate,
+    mode_decision_rates,
+    mode_ppo_rate,
+    random_actions,
+)
 from ctt_rl.train.mode_consistency import mode_consistency
 from ctt_rl.train.options import module_main
-from ctt_rl.train.train_rl import ppo_kwargs, train_rl
 
 __all__ = [
     "CROP_SETTINGS",
-    "HIGHWAY_DQN_KWARGS",
     "bench",
     "crop_speedup",
     "ctt_call_flops",
-    "highway_env_dqn_rate",
     "highway_env_rate",
     "main",
-    "mode_decision_rates",
-    "mode_ppo_rate",
     "our_rate",
     "soak",
 ]
@@ -95,17 +95,6 @@ def _core(
     cfg = EnvConfig(scenario=scenario, action_type=action_type, traffic=traffic, **fields)
     model = shared_model(None) if traffic == "ctt" or action_type == "mode" else None
     return DrivingCore(cfg, b, model=model)
-
-
-def _actions(core: Any, rng: np.random.Generator) -> np.ndarray:
-    b, k = core.num_envs, core.k
-    at = core.cfg.action_type
-    if at == "mode":
-        m = core.action_masks()
-        return np.array([[rng.choice(np.flatnonzero(m[i, j])) for j in range(k)] for i in range(b)])
-    if at == "meta":
-        return rng.integers(0, 5, size=(b, k))
-    return rng.uniform(-1, 1, size=(b, k, 2)).astype(np.float32)
 
 
 def our_rate(
@@ -140,7 +129,7 @@ def our_rate(
         if done.any():
             idx = list(np.flatnonzero(done))
             core.reset([np.random.default_rng(1000 + decisions + i) for i in idx], idx)
-        a = _actions(core, rng)
+        a = random_actions(core, rng)
         t = time.perf_counter()
         core.step(a)
         wall += time.perf_counter() - t
@@ -169,220 +158,6 @@ def highway_env_rate(env_id: str, seconds: float) -> float:
                 env.reset()
         env.close()
     return sim / wall
-
-
-HIGHWAY_DQN_KWARGS: dict[str, Any] = {
-    "policy_kwargs": {"net_arch": [256, 256]},
-    "learning_rate": 5e-4,
-    "buffer_size": 15_000,
-    "learning_starts": 200,
-    "batch_size": 32,
-    "gamma": 0.8,
-    "train_freq": 1,
-    "gradient_steps": 1,
-    "target_update_interval": 50,
-    "verbose": 0,
-}
-"""highway-env's SB3 DQN recipe for ``highway-fast-v0`` (its README and
-``scripts/sb3_highway_dqn.py``; ``MlpPolicy``), less its TensorBoard log."""
-
-
-def _mode_core(scenario: str, b: int, mode_mask: str) -> Any:
-    """A ``mode``-action core with CTT traffic on the env defaults but ``mode_mask``."""
-    cfg = EnvConfig(scenario=scenario, action_type="mode", traffic="ctt", mode_mask=mode_mask)
-    return DrivingCore(cfg, b, model=shared_model(cfg.checkpoint))
-
-
-def _mode_rates(
-    scenario: str, b: int, seconds: float, masks: dict[str, str], bar: Any
-) -> tuple[dict[str, float], dict[str, int]]:
-    """Decisions per wall second of ``b`` scenes under each of ``masks``, in turns.
-
-    The mask with the least timed wall so far steps next, so a drift of the machine's load
-    falls on every mask alike; each steps until it has ``seconds`` of timed wall and at
-    least once. Only ``core.step`` is timed (resets excluded, as in :func:`our_rate`).
-
-    Returns:
-        ``({name: decisions per second}, {name: timed steps})``.
-    """
-    runs: dict[str, dict[str, Any]] = {}
-    for name, mask in masks.items():
-        core = _mode_core(scenario, b, mask)
-        core.reset([np.random.default_rng(i) for i in range(b)])
-        runs[name] = {"core": core, "rng": np.random.default_rng(0), "wall": 0.0, "steps": 0}
-    while True:
-        due = [n for n, r in runs.items() if r["steps"] == 0 or r["wall"] < seconds]
-        if not due:
-            break
-        r = runs[min(due, key=lambda n: (runs[n]["wall"], runs[n]["steps"]))]
-        core = r["core"]
-        done = core.scene_done.numpy()
-        if done.any():
-            idx = list(np.flatnonzero(done))
-            core.reset([np.random.default_rng(1000 + r["steps"] * b + i) for i in idx], idx)
-        a = _actions(core, r["rng"])
-        t = time.perf_counter()
-        core.step(a)
-        dt = time.perf_counter() - t
-        bar.update(min(dt, max(0.0, seconds - r["wall"])))
-        r["wall"] += dt
-        r["steps"] += 1
-    rates = {n: b * r["steps"] / r["wall"] for n, r in runs.items()}
-    return rates, {n: r["steps"] for n, r in runs.items()}
-
-
-def mode_decision_rates(
-    seconds: float = 10.0,
-    sizes: Sequence[int] = (8, 64),
-    scenario: str = "highway",
-    progress: bool = True,
-) -> dict[str, Any]:
-    """Mode decisions per wall second under the reference mask and the default one.
-
-    ``mode`` actions (random feasible ones) with CTT traffic, every other field the
-    :class:`~ctt_rl.envs.config.EnvConfig` default; ``"decoded"`` is
-    ``mode_mask="decoded"``, ``"default"`` the default ``mode_mask`` at run time. The two
-    step in turns in this process (:func:`_mode_rates`).
-
-    Args:
-        seconds: timed wall per mask and batch size [s] (at least one step is timed
-            each, however long it takes).
-        sizes: batch sizes ``B`` [scenes].
-        scenario: the scenario.
-        progress: show a progress bar (stderr) of the timed seconds.
-
-    Returns:
-        ``{"default_mask": name, "b{B}": {"decoded", "default"}, ..., "speedup_b{B}":
-        default / decoded, ..., "timed_steps": {"b{B}": {"decoded", "default"}}}``;
-        rates in scene-decisions per wall second.
-    """
-    default = EnvConfig().mode_mask
-    masks = {"decoded": "decoded", "default": default}
-    out: dict[str, Any] = {"default_mask": default}
-    steps: dict[str, dict[str, int]] = {}
-    with tqdm(
-        total=seconds * len(masks) * len(sizes),
-        desc="mode decisions",
-        unit="s",
-        disable=not progress,
-        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s timed [{elapsed}<{remaining}]",
-    ) as bar:
-        for b in sizes:
-            rates, steps[f"b{b}"] = _mode_rates(scenario, b, seconds, masks, bar)
-            out[f"b{b}"] = rates
-            out[f"speedup_b{b}"] = rates["default"] / rates["decoded"]
-    out["timed_steps"] = steps
-    return out
-
-
-def mode_ppo_rate(
-    scenario: str = "highway",
-    rollouts: int = 2,
-    num_envs: int = 4,
-    n_steps: int | None = None,
-    progress: bool = True,
-    env_kwargs: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Scene-decisions per wall second of a short ``train-rl`` MaskablePPO run on modes.
-
-    :func:`~ctt_rl.train.train_rl.train_rl` itself (into a temporary directory, no
-    periodic evaluation or checkpoint), CTT traffic and the default ``mode_mask``; the
-    wall is that of ``learn`` (rollouts and updates; building the model and the final
-    evaluation excluded).
-
-    Args:
-        scenario: the scenario.
-        rollouts: PPO rollouts trained (``rollouts × n_steps × num_envs`` decisions).
-        num_envs: scenes per batch.
-        n_steps: rollout length per scene (``None``: ``make_model``'s, 128).
-        progress: show ``train-rl``'s progress bar (stderr).
-        env_kwargs: further :class:`~ctt_rl.envs.config.EnvConfig` fields.
-
-    Returns:
-        ``{"decisions_per_s", "decisions", "wall_s", "algo", "mode_mask", "num_envs",
-        "n_steps"}``; ``wall_s`` [s].
-    """
-    algo = "MaskablePPO"
-    steps_per = 128 if n_steps is None else n_steps
-    total = rollouts * steps_per * num_envs
-    env_id = {sc: eid for eid, sc in ENV_IDS.items()}[scenario]
-    never = 10 * total + 1  # no periodic evaluation or checkpoint within the run
-    with tempfile.TemporaryDirectory(prefix="ctt-rl-bench-") as tmp:
-        res = train_rl(
-            env_id,
-            "mode",
-            algo,
-            total,
-            tmp,
-            num_envs=num_envs,
-            eval_every=never,
-            eval_episodes=1,
-            ckpt_every=never,
-            quiet=not progress,
-            env_kwargs=env_kwargs,
-            algo_kwargs=ppo_kwargs(algo, n_steps, num_envs),
-        )
-    wall = res["train_wall_s"] - res["eval_wall_s"]
-    mask = EnvConfig(**(env_kwargs or {})).mode_mask
-    return {
-        "decisions_per_s": res["decisions"] / wall,
-        "decisions": res["decisions"],
-        "wall_s": wall,
-        "algo": algo,
-        "mode_mask": mask,
-        "num_envs": num_envs,
-        "n_steps": steps_per,
-    }
-
-
-def highway_env_dqn_rate(
-    train_steps: int = 800, progress: bool = True, **overrides: Any
-) -> dict[str, Any]:
-    """Environment steps per wall second of highway-env's SB3 DQN recipe, updates included.
-
-    ``DQN("MlpPolicy", gym.make("highway-fast-v0"), **HIGHWAY_DQN_KWARGS)`` on the CPU,
-    ``learn`` for ``learning_starts + train_steps`` steps; the wall is that of ``learn``.
-
-    Args:
-        train_steps: steps past ``learning_starts`` (each one gradient step).
-        progress: show a progress bar (stderr).
-        **overrides: replace entries of :data:`HIGHWAY_DQN_KWARGS` (tests).
-
-    Returns:
-        ``{"steps_per_s", "steps", "wall_s", "learning_starts"}``; ``wall_s`` [s].
-    """
-    import gymnasium as gym
-    import highway_env  # noqa: F401  (registers its ids)
-    from stable_baselines3 import DQN
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    kw = {**HIGHWAY_DQN_KWARGS, **overrides}
-    total = int(kw["learning_starts"]) + train_steps
-
-    class _Bar(BaseCallback):
-        def __init__(self, bar: Any) -> None:
-            super().__init__()
-            self.bar = bar
-
-        def _on_step(self) -> bool:
-            self.bar.update(self.model.num_timesteps - self.bar.n)
-            return True
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        env = gym.make("highway-fast-v0")
-        model = DQN("MlpPolicy", env, device="cpu", seed=0, **kw)
-        with tqdm(total=total, desc="highway-env DQN", unit="step", disable=not progress) as bar:
-            t = time.perf_counter()
-            model.learn(total, callback=_Bar(bar))
-            wall = time.perf_counter() - t
-        env.close()
-    return {
-        "steps_per_s": model.num_timesteps / wall,
-        "steps": model.num_timesteps,
-        "wall_s": wall,
-        "learning_starts": int(kw["learning_starts"]),
-    }
 
 
 def ctt_call_flops(b: int = 64, repeats: int = 3) -> dict[str, float]:
@@ -436,7 +211,7 @@ def _profile(scenario: str, traffic: str, b: int, decisions: int = 3) -> list[di
     core.reset([np.random.default_rng(i) for i in range(b)])
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(decisions):
-            core.step(_actions(core, rng))
+            core.step(random_actions(core, rng))
     rows = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
     total = sum(e.self_cpu_time_total for e in rows) or 1
     return [
@@ -460,9 +235,9 @@ def bench(
         seconds: wall seconds per measurement [s].
         scenario: our scenario.
         profile: add the ``torch.profiler`` tables.
-        mode_decisions: add ``mode_decisions`` (:func:`mode_decision_rates`).
-        rl: add ``rl`` and ``rl_mode_ppo_vs_highway_dqn`` (:func:`mode_ppo_rate`,
-            :func:`highway_env_dqn_rate`).
+        mode_decisions: add ``mode_decisions`` (:func:`~ctt_rl.train.bench_rl.mode_decision_rates`).
+        rl: add ``rl`` and ``rl_mode_ppo_vs_highway_dqn``
+            (:mod:`~ctt_rl.train.bench_rl`).
         rl_rollouts: PPO rollouts of ``mode_ppo``.
         rl_dqn_steps: DQN steps past ``learning_starts`` of ``highway_env_dqn``.
         progress: progress bars (stderr) of the mode decisions and RL runs.
@@ -579,7 +354,7 @@ def soak(
             idx = list(np.flatnonzero(done))
             core.reset([np.random.default_rng(10_000 + episodes + i) for i in idx], idx)
             episodes += len(idx)
-        obs, reward, _, _, _ = core.step(_actions(core, rng))
+        obs, reward, _, _, _ = core.step(random_actions(core, rng))
         bad += int(sum((~np.isfinite(v)).sum() for v in obs.values()))
         bad += int((~np.isfinite(reward)).sum())
         rss.append(_rss_bytes())

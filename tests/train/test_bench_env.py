@@ -1,5 +1,5 @@
-"""The pieces of ``ctt-rl bench`` (``ctt_rl.train.bench_env``) on tiny settings (the full
-runs are benchmarks)."""
+"""The pieces of ``ctt-rl bench`` (``ctt_rl.train.bench_env``, ``bench_rl``) on tiny
+settings (the full runs are benchmarks)."""
 
 from __future__ import annotations
 
@@ -13,15 +13,17 @@ from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.memory import heap_trimming
 from ctt_rl.train.bench_env import (
     CROP_SETTINGS,
-    HIGHWAY_DQN_KWARGS,
     bench,
     crop_speedup,
     ctt_call_flops,
+    our_rate,
+    soak,
+)
+from ctt_rl.train.bench_rl import (
+    HIGHWAY_DQN_KWARGS,
     highway_env_dqn_rate,
     mode_decision_rates,
     mode_ppo_rate,
-    our_rate,
-    soak,
 )
 
 torch.set_num_threads(1)
