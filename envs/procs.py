@@ -42,15 +42,14 @@ refuses to step until :meth:`~ProcVecEnv.reset`.
 The workers start with ``multiprocessing``'s ``"forkserver"`` method (``"spawn"`` where
 there is none); a script that builds a ``ProcVecEnv`` at import time needs the
 ``if __name__ == "__main__":`` guard, as for SB3's ``SubprocVecEnv``. :meth:`close` ends
-them (also at garbage collection or interpreter exit).
+them (also at garbage collection or interpreter exit). Each worker runs
+:func:`~ctt_rl.envs.proc_worker.worker`.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import numbers
-import signal
-import traceback
 import warnings
 import weakref
 from collections.abc import Iterable, Sequence
@@ -69,75 +68,12 @@ from ctt_rl.envs.gym_env import (
     observation_space,
     render_fps,
 )
+from ctt_rl.envs.proc_worker import worker
 from ctt_rl.envs.sb3 import CTTVecEnv
 
 __all__ = ["ProcVecEnv", "default_start_method", "make_sb3_vec"]
 
 _CLOSE_WAIT_S = 10.0  # [s] a worker gets to finish and exit before it is terminated
-
-
-def _step(env: CTTVecEnv, actions: np.ndarray) -> tuple[Any, ...]:
-    """The worker's step: no autoreset (the parent has the workers reset after it)."""
-    env.step_async(actions)
-    return env.step_wait(autoreset=False)
-
-
-_COMMANDS = {"step": _step}
-"""Worker requests that are not a method of its env: ``name -> f(env, *args)``."""
-
-
-def _worker(
-    conn: Connection,
-    kwargs: dict[str, Any],
-    scene_seeds: Sequence[np.random.SeedSequence],
-    threads: int,
-) -> None:
-    """A worker's loop: build its :class:`CTTVecEnv`, then run the parent's calls.
-
-    Every request is ``(method, args, kwargs, masks)``: call ``method`` of the env and
-    reply ``("ok", result, action_masks() if masks else None)``, or ``("error",
-    exception, traceback text)``. ``"close"`` (or the parent's end closing) ends it.
-    """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    import torch
-
-    torch.set_num_threads(threads)
-    try:
-        torch.set_num_interop_threads(1)
-    except RuntimeError:  # already set in this process (a fork of one that used it)
-        pass
-    env: CTTVecEnv | None = None
-    try:
-        env = CTTVecEnv(scene_seeds=scene_seeds, **kwargs)
-        conn.send(("ok", None, None))
-    except Exception as e:  # the parent re-raises it
-        _send_error(conn, e)
-    while env is not None:
-        try:
-            method, args, kw, masks = conn.recv()
-        except (EOFError, OSError):  # the parent is gone
-            break
-        if method == "close":
-            conn.send(("ok", None, None))
-            break
-        try:
-            if method in _COMMANDS:
-                result = _COMMANDS[method](env, *args, **kw)
-            else:
-                result = getattr(env, method)(*args, **kw)
-            conn.send(("ok", result, env.action_masks() if masks else None))
-        except Exception as e:
-            _send_error(conn, e)
-    conn.close()
-
-
-def _send_error(conn: Connection, e: Exception) -> None:
-    """Send ``e`` (or, if it does not pickle, a ``RuntimeError`` naming it) and its trace."""
-    tb = traceback.format_exc()
-    try:
-        conn.send(("error", e, tb))
-    except Exception:  # e.g. an exception holding an unpicklable object
-        conn.send(("error", RuntimeError(f"{type(e).__name__}: {e}"), tb))
 
 
 def _shutdown(procs: list[Any], conns: list[Connection]) -> None:
@@ -261,7 +197,7 @@ class ProcVecEnv(VecEnv):
             parent, child = ctx.Pipe()
             lo, hi = self.offsets[w], self.offsets[w + 1]
             args = (child, {**kwargs, "num_envs": hi - lo}, seqs[lo:hi], threads)
-            p = ctx.Process(target=_worker, args=args, daemon=True, name=f"ProcVecEnv-{w}")
+            p = ctx.Process(target=worker, args=args, daemon=True, name=f"ProcVecEnv-{w}")
             p.start()
             child.close()  # the worker's end: a dead worker reads as EOF here
             self._procs.append(p)
