@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from ctt_rl.agents.baselines import ctt_greedy, random_mode
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.models import shared_model
@@ -73,12 +74,7 @@ def mode_consistency(
     wall = 0.0
     bar = tqdm(total=episodes, desc=f"consistency {scenario}", disable=not progress, leave=False)
     while finished < episodes:
-        m = core.action_masks()[:, 0]
-        if policy == "random":
-            a = np.array([rng.choice(np.flatnonzero(row)) for row in m])
-        else:
-            assert core.decision is not None
-            a = core.decision.prior[:, 0].argmax(-1).numpy()
+        a = (random_mode if policy == "random" else ctt_greedy)(core, rng)[:, 0]
         stepped = (~core.scene_done.numpy()) & active & ~core.episode.done[:, 0].numpy()
         t = time.perf_counter()
         core.step(a[:, None])
