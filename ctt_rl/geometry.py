@@ -21,6 +21,8 @@ __all__ = [
     "polyline_headings",
     "PolylineProjection",
     "project_to_polyline",
+    "polyline_distance",
+    "nearest_point_distance",
     "collisions",
     "pair_frame_collisions",
 ]
@@ -137,15 +139,16 @@ class PolylineProjection(NamedTuple):
     segment: torch.Tensor
 
 
-def project_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> PolylineProjection:
-    """Project points onto polylines.
-
-    Args:
-        points: ``(..., 2)`` [m].
-        polyline: ``(..., P, 2)`` [m], broadcastable with ``points`` on the leading dims.
+def _segment_distances(
+    points: torch.Tensor, polyline: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each point against each segment of its polyline.
 
     Returns:
-        :class:`PolylineProjection`, each field of the broadcast leading shape.
+        ``(u, seg_len, along, across, dist2)``: ``(..., P-1, 2)`` unit directions,
+        ``(..., P-1)`` lengths (clamped to 1e-6 m) [m], and of the broadcast shape
+        ``(..., P-1)``: the point's coordinate along and across each segment's line [m]
+        and its squared distance to the segment [m²].
     """
     a = polyline[..., :-1, :]  # (..., P-1, 2)
     d = polyline[..., 1:, :] - a
@@ -163,6 +166,36 @@ def project_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> Polylin
     point = raw_len <= 1e-6
     if bool(point.any()):
         dist2 = torch.where(point, (rel * rel).sum(-1), dist2)
+    return u, seg_len, along, across, dist2
+
+
+def polyline_distance(points: torch.Tensor, polyline: torch.Tensor) -> torch.Tensor:
+    """Distance of points to polylines: :func:`project_to_polyline`'s ``distance``.
+
+    The same values bit for bit, without the projection's other fields.
+
+    Args:
+        points: ``(..., 2)`` [m].
+        polyline: ``(..., P, 2)`` [m], broadcastable with ``points`` on the leading dims.
+
+    Returns:
+        The broadcast leading shape [m].
+    """
+    dist2 = _segment_distances(points, polyline)[-1]
+    return dist2.amin(-1).clamp_min(1e-12).sqrt()
+
+
+def project_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> PolylineProjection:
+    """Project points onto polylines.
+
+    Args:
+        points: ``(..., 2)`` [m].
+        polyline: ``(..., P, 2)`` [m], broadcastable with ``points`` on the leading dims.
+
+    Returns:
+        :class:`PolylineProjection`, each field of the broadcast leading shape.
+    """
+    u, seg_len, along, across, dist2 = _segment_distances(points, polyline)
     k = dist2.argmin(-1, keepdim=True)  # (..., 1)
     cum = torch.cat([torch.zeros_like(seg_len[..., :1]), seg_len.cumsum(-1)], -1)
 
@@ -394,3 +427,84 @@ def pair_frame_collisions(
         hits.index_add_(0, li[overlap], torch.ones_like(li[overlap], dtype=torch.float64))
     pairs = pair.flatten(1).sum(-1).to(torch.float64) * tf
     return hits.view(lead), pairs.view(lead)
+
+
+def nearest_point_distance(
+    points: torch.Tensor, point_valid: torch.Tensor, polylines: torch.Tensor
+) -> torch.Tensor:
+    """Distance of each polyline to its nearest valid point of the same scene.
+
+    Bit for bit ``where(point_valid, polyline_distance(points, polylines), inf).amin``
+    over the points, in one compiled loop (no ``(B, M, A, P - 1)`` intermediates).
+
+    Args:
+        points: ``(B, A, 2)`` float32 [m].
+        point_valid: ``(B, A)`` bool.
+        polylines: ``(B, M, P, 2)`` float32 [m].
+
+    Returns:
+        ``(B, M)`` float32 [m]; ``inf`` where a scene has no valid point.
+    """
+    if points.dtype != torch.float32 or polylines.dtype != torch.float32:
+        raise TypeError(f"float32 points and polylines, got {points.dtype}, {polylines.dtype}")
+    b, m = polylines.shape[:2]
+    out = torch.empty(b, m, dtype=torch.float32)
+    if polylines.shape[2] < 2:
+        raise ValueError(f"polylines need P >= 2 points, got {tuple(polylines.shape)}")
+    raw_len = (polylines[:, :, 1:] - polylines[:, :, :-1]).norm(dim=-1)  # torch's norm
+    _nearest_point_kernel(
+        points.detach().cpu().contiguous().numpy(),
+        point_valid.cpu().contiguous().numpy(),
+        polylines.detach().cpu().contiguous().numpy(),
+        raw_len.detach().cpu().contiguous().numpy(),
+        out.numpy(),
+    )
+    # the square root in torch: its float32 sqrt is not always numpy's (1 ulp on AVX-512)
+    return out.sqrt().to(polylines.device)
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_point_kernel(
+    pts: np.ndarray,
+    ok: np.ndarray,
+    lines: np.ndarray,
+    raw_len: np.ndarray,
+    out: np.ndarray,
+) -> None:  # pragma: no cover - compiled; tested through nearest_point_distance
+    """:func:`nearest_point_distance`'s squared distances into ``out``.
+
+    With :func:`_segment_distances`'s float32 operations (segment lengths ``raw_len``
+    from ``torch.norm``).
+    """
+    b, a = ok.shape
+    m, p = lines.shape[1], lines.shape[2]
+    for bi in range(b):
+        for mi in range(m):
+            best = np.float32(np.inf)
+            for ai in range(a):
+                if not ok[bi, ai]:
+                    continue
+                qx, qy = pts[bi, ai, 0], pts[bi, ai, 1]
+                d2min = np.float32(np.inf)
+                for si in range(p - 1):
+                    ax, ay = lines[bi, mi, si, 0], lines[bi, mi, si, 1]
+                    rx, ry = qx - ax, qy - ay
+                    raw = raw_len[bi, mi, si]
+                    if raw <= np.float32(1e-6):
+                        d2 = rx * rx + ry * ry
+                    else:
+                        ux = (lines[bi, mi, si + 1, 0] - ax) / raw
+                        uy = (lines[bi, mi, si + 1, 1] - ay) / raw
+                        along = rx * ux + ry * uy
+                        across = ux * ry - uy * rx
+                        c = along if along > np.float32(0.0) else np.float32(0.0)
+                        c = c if c < raw else raw
+                        e = along - c
+                        d2 = e * e + across * across
+                    if d2 < d2min or d2 != d2:  # NaN propagates, as torch's amin
+                        d2min = d2
+                if d2min < np.float32(1e-12):  # clamp_min, NaN kept
+                    d2min = np.float32(1e-12)
+                if d2min < best or d2min != d2min:  # sqrt is monotonic: min of squares
+                    best = d2min
+            out[bi, mi] = best

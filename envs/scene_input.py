@@ -10,7 +10,7 @@ from ctt_rl.envs.config import NUM_HIST
 from ctt_rl.envs.episode import EpisodeState
 from ctt_rl.envs.lane_window import LaneWindow
 from ctt_rl.envs.state import SimState
-from ctt_rl.geometry import project_to_polyline
+from ctt_rl.geometry import nearest_point_distance
 from ctt_rl.scene import AgentType, SceneBatch
 
 __all__ = ["crop_to_used", "scene_batch"]
@@ -52,8 +52,7 @@ def scene_batch(
     horizon = tf * dt
     anchors = torch.cat([cur, cur + vel * horizon / 2, cur + vel * horizon], 1)  # (B, 3N, 2)
     a_ok = valid_now.repeat(1, 3)
-    d = project_to_polyline(anchors[:, None], st.lane_xy[:, :, None]).distance  # (B, M, 3N)
-    d = torch.where(a_ok[:, None], d, math.inf).amin(-1)
+    d = nearest_point_distance(anchors, a_ok, st.lane_xy)  # (B, M)
     d = torch.where(st.lane_valid, d, math.inf)
     idx = torch.argsort(d, dim=-1, stable=True)[:, :lm]  # (B, L)
     rows = torch.arange(b)[:, None]

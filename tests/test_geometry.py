@@ -4,6 +4,8 @@ import pytest
 import torch
 
 from ctt_rl.geometry import (
+    nearest_point_distance,
+    polyline_distance,
     polyline_headings,
     project_to_polyline,
     relative_pose,
@@ -80,6 +82,17 @@ def test_projection_on_a_circle_and_broadcasting():
     assert out.s.shape == (7, 3) and out.length.shape == (7, 3)
 
 
+def test_polyline_distance_is_the_projections_distance_bit_for_bit():
+    g = torch.Generator().manual_seed(0)
+    lines = torch.randn(5, 8, 2, generator=g).cumsum(-2) * 4
+    lines[1, 3] = lines[1, 2]  # a repeated point (zero-length segment)
+    pts = torch.randn(9, 1, 2, generator=g) * 10
+    want = project_to_polyline(pts, lines[None]).distance
+    got = polyline_distance(pts, lines[None])
+    assert got.shape == (9, 5) and torch.equal(got, want)
+    assert float(polyline_distance(torch.tensor([5.0, 2.0]), torch.tensor([[0.0, 0], [9, 0]]))) == 2
+
+
 def test_resample_polyline_equal_spacing():
     line = torch.tensor([[0.0, 0.0], [3.0, 0.0], [3.0, 0.0], [3.0, 4.0]])
     r = resample_polyline(line, 8)
@@ -107,3 +120,18 @@ def test_a_repeated_point_is_a_point_not_a_magnet():
     # a polyline that is one point repeated: the distance to that point
     one = project_to_polyline(torch.tensor([33.0, 43.0]), torch.full((5, 2), 3.0))
     assert torch.allclose(one.distance, torch.tensor(50.0))
+
+
+def test_nearest_point_distance_is_the_torch_formulation_bit_for_bit():
+    g = torch.Generator().manual_seed(1)
+    lines = torch.randn(3, 6, 7, 2, generator=g).cumsum(-2) * 5
+    lines[0, 2, 4] = lines[0, 2, 3]  # a zero-length segment
+    pts = torch.randn(3, 11, 2, generator=g) * 15
+    ok = torch.rand(3, 11, generator=g) < 0.6
+    ok[2] = False  # a scene with no valid point: inf
+    want = polyline_distance(pts[:, None], lines[:, :, None])  # (B, M, A)
+    want = torch.where(ok[:, None], want, math.inf).amin(-1)
+    got = nearest_point_distance(pts, ok, lines)
+    assert torch.equal(got, want) and torch.isinf(got[2]).all()
+    with pytest.raises(TypeError, match="float32"):
+        nearest_point_distance(pts.double(), ok, lines)

@@ -5,7 +5,10 @@ Throughput: simulated seconds per wall-clock second of our batched environments
 actions at one decision per simulated second, the CTT re-planning once per simulated
 second) and, in the same process, of highway-env's own environments with random
 actions, plus the ratios. ``ctt_crop_b64`` is ``ctt_b64`` with the CTT input cropped to
-the agent slots in use (``EnvConfig.crop_agents``, opt-in). The CTT call is also measured in FLOPs
+the agent slots in use (``EnvConfig.crop_agents``, opt-in); ``ctt_lean_b64`` is ``ctt_b64``
+with a freshly initialised network of ``LEAN_CTT_CONFIG`` (the lean config chosen for
+speed, docs/LEAN_CTT.md, not yet trained: its traffic is not meaningful, its time is).
+The CTT call is also measured in FLOPs
 (``torch.utils.flop_counter``) and achieved GFLOP/s against a dense float32 matmul timed
 here, so the numbers say how close to the machine's limit the model runs.
 
@@ -65,6 +68,8 @@ from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.memory import heap_trimming
 from ctt_rl.envs.models import shared_model
 from ctt_rl.envs.scenarios import SCENARIO_SPECS
+from ctt_rl.model.config import LEAN_CTT_CONFIG
+from ctt_rl.model.ctt import build_model
 from ctt_rl.train.bench_rl import (
     highway_env_dqn_rate,
     mode_decision_rates,
@@ -80,6 +85,7 @@ __all__ = [
     "crop_speedup",
     "ctt_call_flops",
     "highway_env_rate",
+    "lean_model",
     "main",
     "our_rate",
     "soak",
@@ -89,12 +95,29 @@ HIGHWAY_ENV_IDS = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection
 
 
 def _core(
-    scenario: str, traffic: str, b: int, action_type: str = "trajectory", **overrides: Any
+    scenario: str,
+    traffic: str,
+    b: int,
+    action_type: str = "trajectory",
+    model: Any = None,
+    **overrides: Any,
 ) -> Any:
     fields = {"num_agents": 16, "num_modes": 3, **overrides}
     cfg = EnvConfig(scenario=scenario, action_type=action_type, traffic=traffic, **fields)
-    model = shared_model(None) if traffic == "ctt" or action_type == "mode" else None
+    if model is None and (traffic == "ctt" or action_type == "mode"):
+        model = shared_model(None)
     return DrivingCore(cfg, b, model=model)
+
+
+def lean_model() -> Any:
+    """The lean network, freshly initialised, in eval mode.
+
+    Of :data:`~ctt_rl.model.config.LEAN_CTT_CONFIG`, shaped like the shipped checkpoint
+    (lanes, history, future, ``dt``); its speed does not depend on its weights.
+    """
+    ship = shared_model(None)
+    net = build_model(LEAN_CTT_CONFIG, ship.lane_points, ship.num_hist, ship.num_fut, ship.dt)
+    return net.eval()
 
 
 def our_rate(
@@ -103,6 +126,7 @@ def our_rate(
     b: int,
     seconds: float,
     action_type: str = "trajectory",
+    model: Any = None,
     **overrides: Any,
 ) -> dict[str, float]:
     """Simulated seconds per wall second of ``b`` scenes (resets excluded from timing).
@@ -113,12 +137,13 @@ def our_rate(
         b: scenes.
         seconds: timed wall time [s].
         action_type: the ego's action type.
+        model: the CTT to run (``None``: the shipped one).
         **overrides: further :class:`~ctt_rl.envs.config.EnvConfig` fields.
 
     Returns:
         ``{"sim_s_per_s", "decisions", "wall_s"}``.
     """
-    core = _core(scenario, traffic, b, action_type, **overrides)
+    core = _core(scenario, traffic, b, action_type, model, **overrides)
     rng = np.random.default_rng(0)
     core.reset([np.random.default_rng(i) for i in range(b)])
     sim = wall = 0.0
@@ -248,6 +273,8 @@ def bench(
             ours[f"{traffic}_b{b}"] = our_rate(scenario, traffic, b, seconds)["sim_s_per_s"]
     # the opt-in crop of the CTT input to the agent slots in use (EnvConfig.crop_agents)
     ours["ctt_crop_b64"] = our_rate(scenario, "ctt", 64, seconds, crop_agents=True)["sim_s_per_s"]
+    # the lean network's speed, before it is trained and shipped (untrained weights)
+    ours["ctt_lean_b64"] = our_rate(scenario, "ctt", 64, seconds, model=lean_model())["sim_s_per_s"]
     hwy = {eid: highway_env_rate(eid, seconds) for eid in HIGHWAY_ENV_IDS}
     base = hwy["highway-fast-v0"]
     out: dict[str, Any] = {

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from ctt_rl.data.recording import Recording, RecordingError
-from ctt_rl.geometry import project_to_polyline
+from ctt_rl.geometry import polyline_distance
 from ctt_rl.scene import Scene
 
 __all__ = ["WindowConfig", "cut_windows", "select_lanes"]
@@ -89,7 +89,7 @@ def select_lanes(lane_points: torch.Tensor, anchors: torch.Tensor, max_lanes: in
     """
     if lane_points.shape[0] == 0 or max_lanes == 0:
         return torch.zeros(0, dtype=torch.int64)
-    d = project_to_polyline(anchors[None, :, :], lane_points[:, None]).distance  # (L, K)
+    d = polyline_distance(anchors[None, :, :], lane_points[:, None])  # (L, K)
     score = d.amin(-1)
     return torch.argsort(score, stable=True)[:max_lanes]
 

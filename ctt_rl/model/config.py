@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-__all__ = ["CTTConfig"]
+__all__ = ["LEAN_CTT_CONFIG", "CTTConfig"]
 
 
 @dataclass(frozen=True)
@@ -131,3 +131,9 @@ class CTTConfig:
 # fields added after the v1 checkpoint, stored only when not at their default (to_dict)
 _LATER_FIELDS = ("a2l_history",)
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(CTTConfig)}
+
+
+LEAN_CTT_CONFIG = CTTConfig(d_model=32, d_edge=16, enc_blocks=1, refine_rounds=1, a2l_history=False)
+"""The lean traffic network chosen by measured speed and held-out accuracy of equal-length
+training runs (docs/LEAN_CTT.md): about 5x less time per call than the default, 136 k
+parameters against 729 k. Not yet the shipped checkpoint's config."""

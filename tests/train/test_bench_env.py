@@ -11,11 +11,13 @@ import torch
 
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.memory import heap_trimming
+from ctt_rl.model.config import LEAN_CTT_CONFIG
 from ctt_rl.train.bench_env import (
     CROP_SETTINGS,
     bench,
     crop_speedup,
     ctt_call_flops,
+    lean_model,
     our_rate,
     soak,
 )
@@ -34,6 +36,13 @@ def test_bench_pieces_measure_something() -> None:
     assert r["sim_s_per_s"] > 0 and r["decisions"] >= 2
     f = ctt_call_flops(b=2, repeats=1)
     assert f["gflop"] > 0 and f["achieved_gflops"] > 0 and f["matmul_gflops"] > 0
+
+
+def test_lean_network_runs_as_the_environments_traffic() -> None:
+    net = lean_model()
+    assert net.cfg == LEAN_CTT_CONFIG and not net.training
+    r = our_rate("highway", "ctt", 2, seconds=0.2, model=net)
+    assert r["sim_s_per_s"] > 0 and r["decisions"] >= 2
 
 
 def test_soak_counts_non_finite_values_and_memory() -> None:
@@ -112,5 +121,6 @@ def test_bench_adds_mode_decisions_and_rl_and_their_ratios(monkeypatch) -> None:
     assert res["mode_decisions"] == modes
     assert res["rl"]["mode_ppo"] == 3.0 and res["rl"]["highway_env_dqn"] == 6.0
     assert res["rl_mode_ppo_vs_highway_dqn"] == 0.5
+    assert res["ratios_vs_highway_fast"]["ctt_lean_b64"] == 2.0
     res = bench(seconds=0.1, profile=False, mode_decisions=False, rl=False, progress=False)
     assert not {"mode_decisions", "rl", "rl_mode_ppo_vs_highway_dqn"} & set(res)
