@@ -11,6 +11,8 @@ controlled agents of a :class:`~ctt_rl.envs.core.DrivingCore` (``(B, k)`` ints o
   trajectory-level counterpart of ``ctt_greedy``;
 * ``constant_speed`` (``trajectory``): keep the lane at the speed the episode started
   with;
+* ``brake`` (``trajectory``): stop in the lane (on the trajectory actions' 2 m/s² speed
+  ramp) and stay stopped: a sanity check of the traffic, which must not hit a stopped car;
 * ``idm`` (``control``): the ego drives by IDM (desired speed: the scenario's reference
   speed) with pure-pursuit lane keeping, like ``traffic="idm"`` cars.
 """
@@ -68,6 +70,15 @@ def constant_speed(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
     return torch.stack([a0, torch.zeros_like(a0)], -1).numpy().astype(np.float32)
 
 
+def brake(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
+    """Stop in the lane: ``trajectory`` action ``[-1, 0]`` (speed 0, no lateral offset)."""
+    if core.cfg.action_type != "trajectory":
+        raise ValueError("brake needs action_type='trajectory'")
+    out = np.zeros((core.num_envs, core.k, 2), dtype=np.float32)
+    out[..., 0] = -1.0
+    return out
+
+
 def idm(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
     """IDM + lane keeping for the controlled agents, as normalised ``control`` actions."""
     if core.cfg.action_type != "control":
@@ -91,6 +102,7 @@ BASELINES: dict[str, tuple[Baseline, str]] = {
     "random_mode": (random_mode, "mode"),
     "ctt_plan": (ctt_plan, "trajectory"),
     "constant_speed": (constant_speed, "trajectory"),
+    "brake": (brake, "trajectory"),
     "idm": (idm, "control"),
 }
 """name -> (policy, action type it needs)."""

@@ -10,6 +10,7 @@ left. ``policy`` is a rule baseline (``policy(core, rng) -> actions``) or an SB3
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -19,17 +20,42 @@ from tqdm.auto import tqdm
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
 
-__all__ = ["EVAL_KEYS", "evaluate", "sb3_policy"]
+__all__ = ["EVAL_KEYS", "evaluate", "sb3_policy", "wilson_interval"]
 
 EVAL_KEYS = (
     "success_rate",
     "collision_rate",
+    "at_fault_collision_rate",
     "offroad_rate",
     "progress_m",
     "mean_speed",
     "jerk",
     "mode_consistency",
+    "traffic_collision_rate",
+    "traffic_collisions_per_1000_vs",
+    "guard_rate",
 )
+
+
+def wilson_interval(rate: float, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a rate observed in ``n`` trials (default: 95 %).
+
+    Args:
+        rate: the observed fraction in ``[0, 1]``.
+        n: trials (``0``: the whole ``[0, 1]``).
+        z: the normal quantile (1.96: 95 %).
+
+    Returns:
+        ``(low, high)``.
+    """
+    if not 0.0 <= rate <= 1.0:
+        raise ValueError(f"rate {rate} is not in [0, 1]")
+    if n <= 0:
+        return 0.0, 1.0
+    z2 = z * z
+    centre = (rate + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(rate * (1 - rate) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def sb3_policy(model: Any, deterministic: bool = True) -> Callable:
@@ -65,9 +91,13 @@ def evaluate(
     progress bar of the finished episodes on stderr (a string: its label).
 
     Returns:
-        :data:`EVAL_KEYS` plus ``episodes`` and ``eval_decisions``: rates in ``[0, 1]``,
+        :data:`EVAL_KEYS` plus ``episodes`` and ``eval_decisions``: rates in ``[0, 1]``
+        (``at_fault_collision_rate``: :mod:`ctt_rl.envs.fault`),
         ``progress_m`` [m], ``mean_speed`` progress / episode time [m/s], ``jerk`` mean
-        ``|jerk|`` [m/s³], ``mode_consistency`` (NaN for other action types).
+        ``|jerk|`` [m/s³], ``mode_consistency`` (NaN for other action types),
+        ``traffic_collision_rate`` the episodes in which traffic crashed into traffic,
+        ``traffic_collisions_per_1000_vs`` such crashes per 1 000 traffic vehicle-seconds,
+        ``guard_rate`` the follow guard's interventions per traffic car-step.
     """
     if cfg.num_controlled != 1:
         raise ValueError("evaluate() scores single-ego environments")
@@ -121,11 +151,17 @@ def evaluate(
     return {
         "success_rate": mean("success"),
         "collision_rate": mean("collision"),
+        "at_fault_collision_rate": mean("at_fault_collision"),
         "offroad_rate": mean("off_road"),
         "progress_m": mean("progress_m"),
         "mean_speed": mean("mean_speed"),
         "jerk": mean("jerk"),
         "mode_consistency": mean("mode_consistency"),
+        "traffic_collision_rate": float(np.mean([r["traffic_collisions"] > 0 for r in rows])),
+        "traffic_collisions_per_1000_vs": 1000.0
+        * sum(r["traffic_collisions"] for r in rows)
+        / max(sum(r["traffic_vehicle_s"] for r in rows), 1e-9),
+        "guard_rate": mean("guard_rate"),
         "episodes": float(len(rows)),
         "eval_decisions": float(decisions),
     }

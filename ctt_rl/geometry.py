@@ -23,6 +23,9 @@ __all__ = [
     "project_to_polyline",
     "polyline_distance",
     "nearest_point_distance",
+    "box_corners",
+    "box_overlaps",
+    "segment_hits_box",
     "collisions",
     "pair_frame_collisions",
 ]
@@ -215,6 +218,88 @@ def project_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> Polylin
         length=cum[..., -1:].expand(shape)[..., 0],
         segment=k.squeeze(-1),
     )
+
+
+def box_corners(
+    xy: torch.Tensor, heading: torch.Tensor, length: torch.Tensor, width: torch.Tensor
+) -> torch.Tensor:
+    """The four corners of oriented boxes: front left, front right, rear right, rear left.
+
+    Args:
+        xy: ``(..., 2)`` box centres [m].
+        heading: ``(...)`` [rad].
+        length: ``(...)`` along the heading [m].
+        width: ``(...)`` [m].
+
+    Returns:
+        ``(..., 4, 2)`` [m].
+    """
+    f = torch.stack([torch.cos(heading), torch.sin(heading)], -1) * (length / 2)[..., None]
+    left = torch.stack([-torch.sin(heading), torch.cos(heading)], -1) * (width / 2)[..., None]
+    return xy[..., None, :] + torch.stack([f + left, f - left, -f - left, -f + left], -2)
+
+
+def segment_hits_box(
+    p0: torch.Tensor,
+    p1: torch.Tensor,
+    centre: torch.Tensor,
+    heading: torch.Tensor,
+    length: torch.Tensor,
+    width: torch.Tensor,
+) -> torch.Tensor:
+    """Whether segments meet oriented boxes (Liang-Barsky clipping in the box's frame).
+
+    Args:
+        p0: ``(..., 2)`` segment starts [m].
+        p1: ``(..., 2)`` segment ends [m].
+        centre: ``(..., 2)`` box centres [m].
+        heading: ``(...)`` [rad].
+        length: ``(...)`` [m].
+        width: ``(...)`` [m].
+
+    Returns:
+        ``(...)`` bool, some point of the segment is inside or on the box.
+    """
+    a = rotate(p0 - centre, -heading)
+    d = rotate(p1 - centre, -heading) - a
+    hl, hw = length / 2, width / 2
+    t0 = torch.zeros_like(hl + a[..., 0])
+    t1 = torch.ones_like(t0)
+    ok = torch.ones_like(t0, dtype=torch.bool)
+    for p, q in (
+        (-d[..., 0], a[..., 0] + hl),
+        (d[..., 0], hl - a[..., 0]),
+        (-d[..., 1], a[..., 1] + hw),
+        (d[..., 1], hw - a[..., 1]),
+    ):
+        parallel = p == 0
+        ok &= ~(parallel & (q < 0))
+        r = q / torch.where(parallel, torch.ones_like(p), p)
+        t0 = torch.where(~parallel & (p < 0), torch.maximum(t0, r), t0)
+        t1 = torch.where(~parallel & (p > 0), torch.minimum(t1, r), t1)
+    return ok & (t0 <= t1)
+
+
+def box_overlaps(
+    xy: torch.Tensor, heading: torch.Tensor, length: torch.Tensor, width: torch.Tensor, i: int
+) -> torch.Tensor:
+    """Which boxes overlap box ``i`` (separating axes, as :func:`collisions`).
+
+    Args:
+        xy: ``(N, 2)`` centres [m].
+        heading: ``(N,)`` [rad].
+        length: ``(N,)`` [m].
+        width: ``(N,)`` [m].
+        i: the box the others are tested against.
+
+    Returns:
+        ``(N,)`` bool (``i`` itself: ``False``).
+    """
+    frames = _box_frames(heading)
+    half = torch.stack([length, width], -1) / 2
+    hit = _sat_overlap(xy - xy[i], frames[i], frames, half[i], half)
+    hit[i] = False
+    return hit
 
 
 def _box_frames(heading: torch.Tensor) -> torch.Tensor:

@@ -36,10 +36,18 @@ __all__ = [
     "revision_tag",
 ]
 
-ENV_REVISIONS: dict[str, int] = {"mode": 3, "trajectory": 2, "control": 3, "meta": 2}
+ENV_REVISIONS: dict[str, int] = {"mode": 4, "trajectory": 3, "control": 4, "meta": 3}
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
-and cached benchmark runs and evaluations are keyed by it. Revision 2 of ``mode``:
+and cached benchmark runs and evaluations are keyed by it.
+Revision 4 of ``mode`` and ``control``, 3 of ``trajectory`` and ``meta``: CTT traffic
+is guarded by default (``follow_guard="traffic"``; it was ``"off"``), the guard brakes
+behind the car ahead on the planned path as well as in the straight corridor, plan
+trackers never reverse (braking is floored at ``-max(v, 0) / dt``), and a controlled
+agent leaves the road when a corner of its box is off the drivable area
+(:mod:`ctt_rl.envs.drivable`; before, when its centre was more than half a lane + 1 m
+from every centreline).
+Revision 2 of ``mode``:
 decoded ego plans are pulled back onto the road (:attr:`EnvConfig.plan_on_road`).
 Revision 3 of ``mode``: the learned mask is the default (``mode_mask="learned"``; it was
 ``"decoded"``), a masked action is replaced by default (``infeasible="replace"``; it
@@ -120,7 +128,8 @@ class RewardWeights:
         speed: ``clip(v / ref_speed, 0, 1)`` × ``dt / decision_sec`` per step (its mean
             over a ``decision_sec`` period).
         collision: 1 at the step the agent collides.
-        off_road: 1 at the step the agent leaves the road.
+        off_road: 1 at the step the agent leaves the drivable area (a corner of its box
+            off every lane, ``drivable_tolerance``).
         comfort: ``|jerk|`` / 10 m/s³ × ``dt / decision_sec`` per step.
         lane_change: 1 per change to a LEFT / RIGHT neighbour lane.
         success: 1 when the scenario's goal is reached.
@@ -169,6 +178,9 @@ class EnvConfig:
         obs_range: position normaliser and agent cut-off of the observation [m].
         consistency_tol: a mode decision counts as consistent when the decoded plan
             has the chosen factors and the executed path stays within this of it [m].
+        drivable_tolerance: a controlled agent leaves the road (the ``off_road``
+            outcome) when a corner of its box is farther than ``lane_width / 2 +``
+            this from every lane centreline (:mod:`ctt_rl.envs.drivable`) [m].
         mode_mask: which mode actions are feasible. ``"decoded"``: those with at least
             one of their ``num_modes`` conditioned CTT decodes carrying the chosen
             factors (every action is decoded at the decision, one batched prediction of
@@ -187,14 +199,17 @@ class EnvConfig:
             before they are executed (docs/PERFORMANCE.md, "Measurements behind the
             environment's defaults"). Traffic plans are left as decoded.
         follow_guard: cap the acceleration of agents that track a plan by IDM's
-            interaction term behind their leader (:func:`~ctt_rl.envs.idm.guard_accel`,
-            ``guard_params``), so a plan that drives into the car ahead brakes instead.
+            interaction term behind their leaders (:func:`~ctt_rl.envs.idm.guard_accel`,
+            ``guard_params``): the car ahead in their corridor and the car ahead on their
+            planned path (:func:`~ctt_rl.envs.traffic.traffic_controls`), so a plan that
+            drives into a car brakes instead.
             ``"off"``; ``"traffic"``: CTT-driven traffic (the CTT re-plans once a second
             and its plans do not slow in time behind a car that brakes hard); ``"all"``:
             the controlled agents under ``mode`` / ``trajectory`` / ``meta`` actions too
             (an automatic brake under the planner: collisions then measure the planner
             and the guard together). IDM and replay traffic and ``control`` actions are
-            never guarded. Off by default.
+            never guarded. Default ``"traffic"``: without it CTT traffic drives into a
+            stopped car.
         guard_params: IDM parameters of the follow guard.
         plan_prior: ``trajectory`` actions with ``ctt`` traffic only: the CTT re-plans at
             the observation (the same state as at the start of the next decision) and
@@ -248,9 +263,10 @@ class EnvConfig:
     obs_lane_points: int = 8
     obs_range: float = 50.0
     consistency_tol: float = 1.5
+    drivable_tolerance: float = 0.3
     mode_mask: str = "learned"
     plan_on_road: bool = True
-    follow_guard: str = "off"
+    follow_guard: str = "traffic"
     plan_prior: bool = False
     crop_agents: bool = False
     guard_params: IDMParams = GUARD_PARAMS
@@ -290,6 +306,10 @@ class EnvConfig:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"EnvConfig.{name} must be >= 1")
+        if not self.drivable_tolerance >= 0:
+            raise ValueError(
+                f"EnvConfig.drivable_tolerance must be >= 0, got {self.drivable_tolerance}"
+            )
         if self.episode_sec is not None and not self.episode_sec > 0:
             raise ValueError(f"EnvConfig.episode_sec must be positive, got {self.episode_sec}")
         if self.infeasible not in ("raise", "replace"):

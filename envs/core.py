@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from ctt_rl.envs.config import REWARD_TERMS, EnvConfig, check_actions
+from ctt_rl.envs.drivable import outside_drivable_area
 from ctt_rl.envs.episode import EpisodeState, draw_starts, push_history, start_episodes
 from ctt_rl.envs.idm import IDMPolicy
 from ctt_rl.envs.lane_plans import (
@@ -243,7 +244,8 @@ class DrivingCore:
         st = self.state
         lane, _ = aligned_lane(st, self.k)
         kw = {"k": self.k, "num_fut": self.num_fut, "replan_steps": cfg.replan_steps}
-        new = start_episodes(starts, st, lane, which=indices, **kw)
+        outside = outside_drivable_area(st, self.k, cfg.drivable_tolerance)
+        new = start_episodes(starts, st, lane, outside, which=indices, **kw)
         if self.episode is not None:
             keep = ("ml_plan_xy", "ml_plan_speed", "plan_prior", "plan_fit_error")
             new = new.replace(**{name: getattr(self.episode, name) for name in keep})
@@ -417,7 +419,7 @@ class DrivingCore:
             if cfg.action_type == "control" and cfg.traffic == "ctt":
                 self.replan_traffic(self._ep().since_replan >= cfg.replan_steps)
             ep = self._ep()
-            accel, yaw, scripted = traffic_controls(st, ep, cfg, self.idm)
+            accel, yaw, scripted, guarded = traffic_controls(st, ep, cfg, self.idm)
             if cfg.action_type == "control":
                 accel, yaw = control_actions(st, ep, actions, accel, yaw, cfg.dt, self.sim_cfg)
             nxt = step(st, accel, yaw, cfg.dt, self.sim_cfg, scripted)
@@ -429,6 +431,7 @@ class DrivingCore:
             ep = ep.replace(
                 ep_t=torch.where(live, ep.ep_t + 1, ep.ep_t),
                 since_replan=ep.since_replan + live.long(),
+                guard_steps=ep.guard_steps + torch.where(live, guarded.sum(-1).float(), 0.0),
             )
             ep, step_terms = account(st, nxt, ep, live, cfg)
             terms = {t: terms[t] + step_terms[t] for t in REWARD_TERMS}

@@ -39,9 +39,12 @@ _BOOL = frozenset(
         "collided",
         "left_road",
         "last_consistent",
+        "at_fault",
     }
 )
-_INT = frozenset({"ep_t", "since_replan", "window_age", "cur_lane", "meta_lane", "last_mode"})
+_INT = frozenset(
+    {"ep_t", "since_replan", "window_age", "cur_lane", "meta_lane", "last_mode", "collision_class"}
+)
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,8 @@ class EpisodeState:
         goal: ``(B,)`` route progress to reach [m].
         since_replan: ``(B,)`` int64 steps since the scene's last plan.
         window_age: ``(B,)`` int64 steps since the lane window was chosen.
-        start_off_road: ``(B, k)`` bool, the agent started off the road.
+        start_off_road: ``(B, k)`` bool, the agent started with a corner off the drivable
+            area.
         success, collided, left_road: ``(B, k)`` bool episode outcomes so far.
         jerk_sum: ``(B, k)`` summed ``|jerk|`` [m/s³].
         min_ttc: ``(B, k)`` smallest time to collision [s] (``inf``: never closing in).
@@ -89,6 +93,14 @@ class EpisodeState:
         idm_speed: ``(B, N)`` IDM desired speeds [m/s].
         last_consistent: ``(B, k)`` bool, the agent's last mode decision was consistent.
         last_mode: ``(B, k)`` int64 the agent's last mode action (-1 before one).
+        traffic_crashes: ``(B,)`` traffic cars (agents ``k ..``) that crashed into
+            traffic so far: newly crashed while overlapping another traffic car.
+        traffic_steps: ``(B,)`` valid traffic car-steps so far (``× dt``: vehicle-seconds).
+        guard_steps: ``(B,)`` car-steps in which the follow guard lowered a plan
+            tracker's acceleration.
+        collision_class: ``(B, k)`` int64 the class of the agent's collision
+            (:data:`~ctt_rl.envs.fault.COLLISION_CLASSES`; -1 without one).
+        at_fault: ``(B, k)`` bool, the agent was at fault in its collision.
     """
 
     hist_xy: torch.Tensor
@@ -130,6 +142,11 @@ class EpisodeState:
     idm_speed: torch.Tensor
     last_consistent: torch.Tensor
     last_mode: torch.Tensor
+    traffic_crashes: torch.Tensor
+    traffic_steps: torch.Tensor
+    guard_steps: torch.Tensor
+    collision_class: torch.Tensor
+    at_fault: torch.Tensor
 
     def __post_init__(self) -> None:
         b = self.scene_done.shape[0]
@@ -189,7 +206,17 @@ _PER_CONTROLLED = frozenset(
     f.name
     for f in dataclasses.fields(EpisodeState)
     if f.name not in _PER_AGENT
-    and f.name not in ("ep_t", "scene_done", "goal", "since_replan", "window_age")
+    and f.name
+    not in (
+        "ep_t",
+        "scene_done",
+        "goal",
+        "since_replan",
+        "window_age",
+        "traffic_crashes",
+        "traffic_steps",
+        "guard_steps",
+    )
 )
 
 
@@ -232,6 +259,7 @@ def start_episodes(
     starts: Sequence[Start],
     st: SimState,
     lane: torch.Tensor,
+    start_outside: torch.Tensor,
     *,
     k: int,
     num_fut: int,
@@ -245,6 +273,9 @@ def start_episodes(
         st: the simulator state at the start.
         lane: ``(B, k)`` each controlled agent's lane in ``st``
             (:func:`~ctt_rl.envs.lane_window.aligned_lane`).
+        start_outside: ``(B, k)`` bool, the controlled agent starts with a corner off the
+            drivable area (:func:`~ctt_rl.envs.drivable.outside_drivable_area`): it is not
+            penalised for leaving a road it is not on.
         k: controlled agents per scene.
         num_fut: ``Tf``, points per plan.
         replan_steps: steps between re-plans (a fresh episode re-plans at its first step).
@@ -289,7 +320,7 @@ def start_episodes(
         goal=goal,
         since_replan=torch.full((b,), replan_steps, dtype=torch.int64),
         window_age=z(b, dtype=torch.int64),
-        start_off_road=st.off_road[:, ctl].clone(),
+        start_off_road=start_outside.clone(),
         success=z(b, k, dtype=torch.bool),
         collided=z(b, k, dtype=torch.bool),
         left_road=z(b, k, dtype=torch.bool),
@@ -306,6 +337,11 @@ def start_episodes(
         idm_speed=st.speed.clamp_min(5.0),
         last_consistent=z(b, k, dtype=torch.bool),
         last_mode=torch.full((b, k), -1, dtype=torch.int64),
+        traffic_crashes=z(b),
+        traffic_steps=z(b),
+        guard_steps=z(b),
+        collision_class=torch.full((b, k), -1, dtype=torch.int64),
+        at_fault=z(b, k, dtype=torch.bool),
     )
 
 

@@ -24,7 +24,7 @@ import torch
 from ctt_rl.envs.lanes import aim_along_lanes, lane_links
 from ctt_rl.envs.state import SimState, lane_candidates
 from ctt_rl.envs.tracking import pairwise_frame, pure_pursuit_yaw_rate
-from ctt_rl.geometry import wrap_angle
+from ctt_rl.geometry import project_to_polyline, wrap_angle
 
 __all__ = [
     "GUARD_PARAMS",
@@ -32,6 +32,7 @@ __all__ = [
     "IDMPolicy",
     "Leader",
     "find_leader",
+    "find_path_leader",
     "guard_accel",
     "idm_accel",
     "idm_equilibrium_gap",
@@ -116,6 +117,53 @@ def find_leader(state: SimState, lateral_margin: float = 0.5) -> Leader:
     lj = torch.gather(state.length, 1, index)
     gap = torch.where(exists, best - (state.length + lj) / 2, math.inf)
     speed = torch.where(exists, torch.gather(pf.speed_along, 2, index[..., None])[..., 0], 0.0)
+    return Leader(torch.where(exists, index, -1), gap, speed, exists)
+
+
+def find_path_leader(state: SimState, path_xy: torch.Tensor, lateral_margin: float = 0.5) -> Leader:
+    """The nearest valid agent ahead on each agent's own planned path.
+
+    Every agent ``j`` is projected onto the path of every agent ``i``
+    (:func:`~ctt_rl.geometry.project_to_polyline`), and so is ``i`` itself. Candidates:
+    valid, ``j != i``, within ``(w_i + w_j) / 2 + lateral_margin`` of the path, ahead of
+    ``i`` along it and not past its end by more than ``l_j``. Unlike
+    :func:`find_leader`'s straight corridor this follows a path that turns (a roundabout,
+    a junction) and sees a car that has entered the path from the side (a merge, a
+    crossing). The leader's speed is its velocity along the path at its projection
+    (about 0 for a car crossing it).
+
+    Args:
+        state: the state.
+        path_xy: ``(B, N, P, 2)`` each agent's path from its plan's origin [m], ``P >= 2``.
+        lateral_margin: corridor margin [m].
+
+    Returns:
+        :class:`Leader` (``gap`` along the path, bumper to bumper); invalid agents have
+        no leader.
+    """
+    b, n = state.valid.shape
+    if n == 0:
+        empty = torch.zeros_like(state.speed)
+        return Leader(empty.long(), empty, empty, empty.bool())
+    proj = project_to_polyline(state.xy[:, None, :, :], path_xy[:, :, None])  # [i, j]: (B, N, N)
+    eye = torch.eye(n, dtype=torch.bool, device=state.xy.device)
+    s_self = proj.s.diagonal(dim1=1, dim2=2)  # (B, N): i on its own path
+    wi, wj = state.width[:, :, None], state.width[:, None, :]
+    li, lj = state.length[:, :, None], state.length[:, None, :]
+    mask = state.valid[:, :, None] & state.valid[:, None, :] & ~eye
+    ahead = proj.s - s_self[:, :, None]
+    cand = (
+        mask
+        & (ahead > 0)
+        & (proj.lateral.abs() < (wi + wj) / 2 + lateral_margin)
+        & (proj.s <= proj.length + lj)
+    )
+    gap_all = torch.where(cand, ahead - (li + lj) / 2, math.inf)
+    gap, index = gap_all.min(-1)
+    exists = cand.any(-1)
+    dpsi = state.heading[:, None, :] - proj.heading  # j's heading against the path at j
+    along = state.speed[:, None, :] * torch.cos(dpsi)
+    speed = torch.where(exists, torch.gather(along, 2, index[..., None])[..., 0], 0.0)
     return Leader(torch.where(exists, index, -1), gap, speed, exists)
 
 

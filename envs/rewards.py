@@ -9,13 +9,16 @@ import numpy as np
 import torch
 
 from ctt_rl.envs.config import REWARD_TERMS, EnvConfig
+from ctt_rl.envs.drivable import outside_drivable_area
 from ctt_rl.envs.episode import EpisodeState
+from ctt_rl.envs.fault import classify_collisions
 from ctt_rl.envs.lane_window import aligned_lane
 from ctt_rl.envs.state import SimState
 from ctt_rl.envs.tracking import ttc
+from ctt_rl.geometry import collisions
 from ctt_rl.scene import LaneRelation
 
-__all__ = ["account", "metrics"]
+__all__ = ["account", "metrics", "traffic_collisions"]
 
 
 def account(
@@ -50,8 +53,14 @@ def account(
     terms["comfort"] = torch.where(active, jerk / 10.0 * frac, 0.0)
     jerk_sum = ep.jerk_sum + torch.where(active, jerk, 0.0)
     hit = active & st.crashed[:, ctl] & ~ep.collided
-    away = active & st.off_road[:, ctl] & ~ep.start_off_road & ~ep.left_road
+    outside = outside_drivable_area(st, k, cfg.drivable_tolerance)
+    away = active & outside & ~ep.start_off_road & ~ep.left_road
     collided = ep.collided | hit
+    collision_class, at_fault = ep.collision_class, ep.at_fault
+    if bool(hit.any()):
+        cls, fault = classify_collisions(st, hit)
+        collision_class = torch.where(hit, cls, collision_class)
+        at_fault = at_fault | fault
     left_road = ep.left_road | away
     terms["collision"] = hit.float()
     terms["off_road"] = away.float()
@@ -63,6 +72,9 @@ def account(
     lane_changes = ep.lane_changes + changed.float()
     cur_lane = torch.where(active & has, lane, ep.cur_lane)
     min_ttc = torch.where(active, torch.minimum(ep.min_ttc, ttc(st)[:, ctl]), ep.min_ttc)
+    crashes, steps = traffic_collisions(prev, st, k)
+    traffic_crashes = ep.traffic_crashes + torch.where(live, crashes, 0.0)
+    traffic_steps = ep.traffic_steps + torch.where(live, steps, 0.0)
     prog = st.progress[:, ctl]
     t_ok = (ep.ep_t <= cfg.max_steps)[:, None]
     fails = collided | left_road
@@ -91,23 +103,70 @@ def account(
         success=success,
         done=done,
         scene_done=ep.scene_done | done.all(-1),
+        traffic_crashes=traffic_crashes,
+        traffic_steps=traffic_steps,
+        collision_class=collision_class,
+        at_fault=at_fault,
     )
     return ep, terms
+
+
+def traffic_collisions(prev: SimState, st: SimState, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Traffic-traffic crashes of one step ``prev -> st`` and the traffic on the road.
+
+    A traffic car (an agent ``k ..``) crashes into traffic when it becomes crashed in
+    this step while its box overlaps another valid traffic car's: a car hit only by a
+    controlled agent is that agent's collision, not the traffic's.
+
+    Args:
+        prev: the state before the step.
+        st: the state after it.
+        k: controlled agents (the first ``k``).
+
+    Returns:
+        ``(crashes, car_steps)``: ``(B,)`` float, traffic cars that crashed into traffic
+        in this step, and valid traffic cars after it.
+    """
+    traffic = st.valid.clone()
+    traffic[:, :k] = False
+    car_steps = traffic.sum(-1).float()
+    new = st.crashed & ~prev.crashed & traffic
+    crashes = torch.zeros_like(car_steps)
+    if bool(new.any()):  # rare: the pairwise check runs only then
+        rows = new.any(-1)
+        hit = collisions(
+            st.xy[rows, :, None],
+            st.heading[rows, :, None],
+            st.length[rows],
+            st.width[rows],
+            traffic[rows],
+        )
+        crashes[rows] = (hit & new[rows]).sum(-1).float()
+    return crashes, car_steps
 
 
 def metrics(ep: EpisodeState, st: SimState, cfg: EnvConfig) -> dict[str, np.ndarray]:
     """Episode-so-far metrics of every controlled agent, ``{name: (B, k)}``.
 
-    ``collision``, ``off_road``, ``success`` (bool); ``progress_m`` [m]; ``jerk`` mean
-    ``|jerk|`` [m/s³]; ``min_ttc`` [s] (``inf``: never closing in); ``decisions``;
+    ``collision``, ``at_fault_collision`` (:mod:`ctt_rl.envs.fault`), ``off_road``,
+    ``success`` (bool); ``collision_class`` (an index into
+    :data:`~ctt_rl.envs.fault.COLLISION_CLASSES`, -1 without a collision);
+    ``progress_m`` [m]; ``jerk`` mean ``|jerk|`` [m/s³]; ``min_ttc`` [s] (``inf``: never
+    closing in); ``decisions``;
     ``lane_changes``; for ``mode`` also ``mode_consistency`` (fraction of consistent mode
     decisions), ``replaced_actions``, ``mode_consistent`` (the last decision) and
-    ``chosen_mode`` (its action index, -1 before the first).
+    ``chosen_mode`` (its action index, -1 before the first). Of the agent's scene:
+    ``traffic_collisions`` traffic cars that crashed into traffic and
+    ``traffic_vehicle_s`` traffic vehicle-seconds so far [s]
+    (:func:`traffic_collisions`), ``guard_rate`` the follow guard's interventions per
+    traffic car-step.
     """
     k = ep.done.shape[1]
     steps = ep.ep_t[:, None].clamp_min(1).float()
     out = {
         "collision": ep.collided.numpy().copy(),
+        "at_fault_collision": ep.at_fault.numpy().copy(),
+        "collision_class": ep.collision_class.numpy().copy(),
         "off_road": ep.left_road.numpy().copy(),
         "success": ep.success.numpy().copy(),
         "progress_m": st.progress[:, :k].numpy().copy(),
@@ -115,6 +174,12 @@ def metrics(ep: EpisodeState, st: SimState, cfg: EnvConfig) -> dict[str, np.ndar
         "min_ttc": ep.min_ttc.numpy().copy(),
         "decisions": ep.decisions.numpy().copy(),
         "lane_changes": ep.lane_changes.numpy().copy(),
+        "traffic_collisions": ep.traffic_crashes[:, None].expand(-1, k).numpy().copy(),
+        "traffic_vehicle_s": (ep.traffic_steps * cfg.dt)[:, None].expand(-1, k).numpy().copy(),
+        "guard_rate": (ep.guard_steps / ep.traffic_steps.clamp_min(1))[:, None]
+        .expand(-1, k)
+        .numpy()
+        .copy(),
     }
     if cfg.action_type == "mode":
         out["mode_consistency"] = (ep.consistent / ep.decisions.clamp_min(1)).numpy()

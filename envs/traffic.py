@@ -16,7 +16,7 @@ import torch
 
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.episode import EpisodeState
-from ctt_rl.envs.idm import IDMPolicy, find_leader, guard_accel, idm_accel
+from ctt_rl.envs.idm import IDMPolicy, find_leader, find_path_leader, guard_accel, idm_accel
 from ctt_rl.envs.lanes import onto_road
 from ctt_rl.envs.mode_actions import ModeChoice, ModeDecision, sample_mode
 from ctt_rl.envs.sim import Scripted
@@ -207,17 +207,27 @@ def replan_traffic(
 
 def traffic_controls(
     st: SimState, ep: EpisodeState, cfg: EnvConfig, idm: IDMPolicy
-) -> tuple[torch.Tensor, torch.Tensor, Scripted | None]:
+) -> tuple[torch.Tensor, torch.Tensor, Scripted | None, torch.Tensor]:
     """Controls of every agent from its plan or traffic policy (controlled agents: plan).
 
+    Plan trackers never reverse: their braking is floored at ``-max(v, 0) / dt``. The
+    follow guard (``cfg.follow_guard``) caps a guarded plan tracker's acceleration
+    by :func:`~ctt_rl.envs.idm.guard_accel` behind two leaders: the nearest car in its
+    straight corridor (:func:`~ctt_rl.envs.idm.find_leader`) and the nearest car on its
+    planned path (:func:`~ctt_rl.envs.idm.find_path_leader`), whichever brakes harder.
+
     Returns:
-        ``(accel (B, N) [m/s²], yaw rate (B, N) [rad/s], scripted)``; ``scripted``: the
-        logged poses replay traffic is set to, else ``None``.
+        ``(accel (B, N) [m/s²], yaw rate (B, N) [rad/s], scripted, guarded)``;
+        ``scripted``: the logged poses replay traffic is set to, else ``None``;
+        ``guarded``: ``(B, N)`` bool, the guard lowered the agent's acceleration.
     """
     k = ep.done.shape[1]
     target = torch.cat([ep.plan_origin_xy[:, :, None], ep.plan_xy], 2)
     tspeed = torch.cat([ep.plan_origin_speed[..., None], ep.plan_speed], 2)
     accel, yaw = track_trajectory(st, target, tspeed, cfg.dt)
+    # plan trackers drive forwards: braking stops the car, it does not reverse it (a
+    # stopped ego that rolled back into the car stopped behind it was counted as hit)
+    accel = torch.maximum(accel, -st.speed.clamp_min(0) / cfg.dt)
     scripted = None
     others = torch.ones_like(st.valid)
     others[:, :k] = False
@@ -250,8 +260,12 @@ def traffic_controls(
             guarded = guarded | ~others
         same = cfg.guard_params.lateral_margin == cfg.idm_params.lateral_margin
         cap = guard_accel(st, cfg.guard_params, cfg.dt, lead if same else None)
+        on_path = find_path_leader(st, target, cfg.guard_params.lateral_margin)
+        cap = torch.minimum(cap, guard_accel(st, cfg.guard_params, cfg.dt, on_path))
+        lowered = guarded & st.active & (cap < accel)
         accel = torch.where(guarded, torch.minimum(accel, cap), accel)
-    return accel, yaw, scripted
+        return accel, yaw, scripted, lowered
+    return accel, yaw, scripted, torch.zeros_like(st.valid)
 
 
 def control_actions(

@@ -76,8 +76,10 @@ from ctt_rl.train.bench_rl import (
     mode_ppo_rate,
     random_actions,
 )
+from ctt_rl.train.benchmark_config import parse_env_fields
 from ctt_rl.train.mode_consistency import mode_consistency
 from ctt_rl.train.options import module_main
+from ctt_rl.train.sanity import sanity_gates
 
 __all__ = [
     "CROP_SETTINGS",
@@ -454,11 +456,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="instead: how often the chosen, unmasked mode action is carried out, on "
         "--episodes held-out episodes per scenario (ctt_rl.train.mode_consistency)",
     )
+    which.add_argument(
+        "--sanity",
+        action="store_true",
+        help="instead: the traffic and score sanity gates (a braking ego is not hit, traffic "
+        "does not crash into traffic, ...) on --episodes held-out episodes per scenario "
+        "(ctt_rl.train.sanity); exits 1 when a gate fails",
+    )
     p.add_argument(
         "--episodes",
         type=positive_int,
         default=100,
-        help="held-out episodes per scenario of --consistency (default: 100)",
+        help="held-out episodes per scenario of --consistency and --sanity (default: 100)",
+    )
+    p.add_argument(
+        "--env",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="EnvConfig fields of every --sanity run (values parsed as JSON, else text)",
     )
     p.add_argument(
         "--mode-mask",
@@ -491,6 +507,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         res = soak(args.soak_steps, args.soak_envs, args.scenario)  # the bar: stderr
     elif args.crop:
         res = crop_speedup(args.seconds)
+    elif args.sanity:
+        res = sanity_gates(args.episodes, **parse_env_fields(args.env))
     elif args.consistency:
         res = {
             s: mode_consistency(s, args.episodes, args.mode_mask)
@@ -511,6 +529,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     else:
         print(json.dumps(res, indent=2))
     if args.soak and (res["non_finite"] or res["rss_growth"] >= 0.05):
+        return 1
+    if args.sanity and not res["passed"]:
         return 1
     return 0
 

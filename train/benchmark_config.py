@@ -61,6 +61,7 @@ PLANNERS: dict[str, tuple[str, str, str]] = {
     "random_mode": ("rule", "mode", ""),
     "ctt_plan": ("rule", "trajectory", ""),
     "constant_speed": ("rule", "trajectory", ""),
+    "brake": ("rule", "trajectory", ""),
     "highway_env_dqn": ("anchor", "meta", "DQN"),
 }
 """planner -> (kind, action type, algorithm)."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from helpers import FAST_ENV
 
 from ctt_rl.agents.baselines import BASELINE_ENV, BASELINES, baseline
@@ -24,6 +25,7 @@ def test_baselines_act_within_their_action_space(name: str) -> None:
     core = DrivingCore(cfg, 2, model=shared_model(None))
     core.reset([np.random.default_rng(i) for i in range(2)])
     rng = np.random.default_rng(0)
+    v0 = core.state.speed[:, 0].clone()
     for _ in range(3 * (5 if action_type == "control" else 1)):  # 3 s
         a = policy(core, rng)
         if action_type == "mode":
@@ -31,7 +33,10 @@ def test_baselines_act_within_their_action_space(name: str) -> None:
         else:
             assert a.shape == (2, 1, 2) and np.all(np.abs(a) <= 1)
         core.step(a)
-    assert core.metrics()["progress_m"].min() > 15.0  # everyone drove on
+    if name == "brake":  # slowing on the trajectory actions' 2 m/s² ramp
+        assert torch.all(core.state.speed[:, 0] <= (v0 - 5.0).clamp_min(0.5))
+    else:
+        assert core.metrics()["progress_m"].min() > 15.0  # everyone drove on
 
 
 def test_unknown_baseline_and_wrong_action_type_are_errors() -> None:

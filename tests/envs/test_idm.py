@@ -10,6 +10,7 @@ from ctt_rl.envs.idm import (  # noqa: E402
     IDMParams,
     IDMPolicy,
     find_leader,
+    find_path_leader,
     guard_accel,
     idm_accel,
     idm_equilibrium_gap,
@@ -99,6 +100,42 @@ def test_leader_corridor_and_direction():
     assert int(find_leader(s).index[0, 0]) == 2
     p = IDMParams(desired_speed=10.0)
     assert float(idm_accel(s, p)[0, 3]) == 0.0  # invalid agents get no control
+
+
+def test_path_leader_follows_a_turning_path_and_sees_cars_that_entered_it():
+    # agent 0 at the origin heading east plans a left quarter circle of radius 20 m
+    ang = torch.linspace(-math.pi / 2, 0.0, 21)
+    arc = torch.stack([20 * torch.cos(ang), 20 + 20 * torch.sin(ang)], -1)  # (0,0) -> (20,20)
+    on_arc = [20 * math.cos(-math.pi / 4), 20 + 20 * math.sin(-math.pi / 4)]  # 45 deg round
+    s = make([[0.0, 0.0], on_arc, [30.0, 0.0], [-8.0, 0.0]], [10.0, 4.0, 10.0, 10.0])
+    n = 4
+    paths = torch.zeros(1, n, 21, 2)
+    paths[0, 0] = arc
+    for j in range(1, n):  # the others drive straight east
+        paths[0, j] = s.xy[0, j] + torch.stack([torch.linspace(0, 40, 21), torch.zeros(21)], -1)
+    lead = find_path_leader(s, paths)
+    # the car on the bend is agent 0's leader, 5 * pi m along the arc, bumper to bumper;
+    # the car straight ahead is off the path; the straight corridor sees only it
+    assert int(lead.index[0, 0]) == 1
+    assert float(lead.gap[0, 0]) == pytest.approx(20 * math.pi / 4 - 4.5, abs=0.1)
+    # agent 1 heads east where the path points north-east: its speed along the path
+    # (the nearest of 20 segments: within 2.25 deg of 45 deg)
+    assert float(lead.speed[0, 0]) == pytest.approx(4.0 * math.cos(math.pi / 4), abs=0.12)
+    assert int(find_leader(s).index[0, 0]) == 2
+    # agent 3, behind agent 0 on its straight path, has agent 0 as leader; 2 has none
+    assert int(lead.index[0, 3]) == 0 and float(lead.gap[0, 3]) == pytest.approx(8.0 - 4.5)
+    assert not bool(lead.exists[0, 2]) and float(lead.gap[0, 2]) == math.inf
+    # a car that has entered the path from the side (a merge) is a leader once inside
+    # the corridor ((1.8 + 1.8) / 2 + 0.5 = 2.3 m of the path), not before
+    straight_path = torch.stack([torch.linspace(0, 60, 21), torch.zeros(21)], -1)
+    for dy, seen in ((2.0, True), (2.6, False)):
+        m = make([[0.0, 0.0], [25.0, dy]], 10.0, heading=[0.0, -0.3])
+        both = torch.stack([straight_path, straight_path + torch.tensor([25.0, dy])])[None]
+        assert bool(find_path_leader(m, both).exists[0, 0]) == seen
+    # past the path's end by more than the car's length: not on the path
+    m = make([[0.0, 0.0], [66.0, 0.0]], 10.0)
+    both = torch.stack([straight_path, straight_path + 66.0])[None]
+    assert not bool(find_path_leader(m, both).exists[0, 0])
 
 
 def test_params_validated():

@@ -12,7 +12,7 @@ from helpers import straight_road_start
 
 from ctt_rl.envs.config import REWARD_TERMS, EnvConfig
 from ctt_rl.envs.core import DrivingCore
-from ctt_rl.envs.rewards import account, metrics
+from ctt_rl.envs.rewards import account, metrics, traffic_collisions
 
 torch.set_num_threads(1)
 
@@ -74,9 +74,23 @@ def test_a_collision_counts_once_and_ends_the_agents_episode() -> None:
     assert metrics(ep2, st2, cfg)["collision"][0, 0]
 
 
+def test_running_into_the_car_ahead_is_an_at_fault_collision() -> None:
+    from ctt_rl.envs.fault import COLLISION_CLASSES
+
+    prev, ep, cfg = _start()
+    # the ego's front (36 + 2.25 m) is past the rear of the car at 40 m (37.75 m)
+    crashed = torch.ones_like(prev.crashed)
+    st = _after(prev, xy=[36.0, 0.0]).replace(crashed=crashed)
+    ep, _ = account(prev, st, ep, torch.tensor([True]), cfg)
+    m = metrics(ep, st, cfg)
+    assert m["collision"][0, 0] and m["at_fault_collision"][0, 0]
+    assert COLLISION_CLASSES[m["collision_class"][0, 0]] == "active_front"
+
+
 def test_leaving_the_road_counts_unless_the_agent_started_off_it() -> None:
     prev, ep, cfg = _start()
-    st = _after(prev, off_road=True)
+    # lanes at y = 0 and 3.5 m, 3.5 m wide: at y = -3 every corner is off the road
+    st = _after(prev, xy=[5.0, -3.0])
     new, terms = account(prev, st, ep, torch.tensor([True]), cfg)
     assert float(terms["off_road"][0, 0]) == 1.0 and new.left_road[0, 0] and new.done[0, 0]
     started_off = ep.replace(start_off_road=torch.ones_like(ep.start_off_road))
@@ -118,3 +132,26 @@ def test_a_frozen_scene_earns_nothing_and_keeps_its_episode() -> None:
         assert float(v[1].abs().sum()) == 0.0, t
     assert float(terms["collision"][0, 0]) == 1.0
     assert new.collided.tolist() == [[True], [False]] and new.done.tolist() == [[True], [False]]
+
+
+def test_traffic_collisions_count_traffic_hitting_traffic_not_the_ego() -> None:
+    from ctt_rl.envs.state import SimState
+
+    def state(xy, crashed):
+        xy = torch.tensor([xy], dtype=torch.float32)
+        n = xy.shape[1]
+        st = SimState.create(xy, torch.zeros(1, n), torch.full((1, n), 10.0))
+        return st.replace(crashed=torch.tensor([crashed]))
+
+    # ego (0) hits car 1; cars 2 and 3 hit each other; car 4 is clear
+    xy = [[0.0, 0.0], [4.0, 0.0], [50.0, 0.0], [53.0, 0.5], [90.0, 0.0]]
+    prev = state(xy, [False] * 5)
+    now = state(xy, [True, True, True, True, False])
+    crashes, car_steps = traffic_collisions(prev, now, k=1)
+    assert float(crashes[0]) == 2.0 and float(car_steps[0]) == 4.0
+    # already crashed before the step: not counted again
+    assert float(traffic_collisions(now, now, k=1)[0][0]) == 0.0
+    # a car hit by a controlled agent only is the controlled agent's collision
+    apart = xy[:2] + [[50.0, 9.0], [53.0, 20.0], [90.0, 0.0]]
+    crashes, _ = traffic_collisions(prev, state(apart, [True, True, False, False, False]), 1)
+    assert float(crashes[0]) == 0.0
