@@ -75,3 +75,31 @@ def test_a_car_across_the_road_has_corners_off_it() -> None:
     st = _road([4.5], heading=math.pi / 2)
     assert bool(outside_drivable_area(st, 1)[0, 0])
     assert not bool(outside_drivable_area(_road([1.75], heading=math.pi / 2), 1)[0, 0])
+
+
+def test_the_shoulder_policy_leaves_the_drivable_area() -> None:
+    """The blind policy that games the centre test (30 m/s, -0.72 lane offset, from the
+    right lane) ends its episode off the road; with a tolerance as wide as a lane it
+    would drive on."""
+    import numpy as np
+    from helpers import straight_road_start
+
+    from ctt_rl.envs.config import EnvConfig
+    from ctt_rl.envs.core import DrivingCore
+
+    start = straight_road_start([(0.0, 0.0, 20.0), (-60.0, 3.5, 20.0)])
+    out = {}
+    for tol in (0.3, 3.5):
+        cfg = EnvConfig(
+            action_type="trajectory", traffic="replay", num_agents=2, drivable_tolerance=tol
+        )
+        core = DrivingCore(cfg, 1)
+        core.reset([np.random.default_rng(0)], starts=[start])
+        shoulder = np.array([[[1.0, -0.72]]], dtype=np.float32)
+        for _ in range(5):
+            core.step(shoulder)
+        out[tol] = (core.metrics(), float(core.state.xy[0, 0, 1]))
+    assert out[3.5][1] < -2.0  # it drives with its centre on the shoulder ...
+    assert not out[3.5][0]["off_road"][0, 0]
+    assert out[0.3][0]["off_road"][0, 0]  # ... which the corner test ends
+    assert not out[0.3][0]["collision"][0, 0]
