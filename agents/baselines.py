@@ -13,6 +13,9 @@ controlled agents of a :class:`~ctt_rl.envs.core.DrivingCore` (``(B, k)`` ints o
   with;
 * ``brake`` (``trajectory``): stop in the lane (on the trajectory actions' 2 m/s² speed
   ramp) and stay stopped: a sanity check of the traffic, which must not hit a stopped car;
+* ``oracle`` (``trajectory``): the privileged look-ahead planner
+  (:mod:`ctt_rl.agents.oracle`: candidate actions tried in copies of the simulator), an
+  upper bound;
 * ``idm`` (``control``): the ego drives by IDM (desired speed: the scenario's reference
   speed) with pure-pursuit lane keeping, like ``traffic="idm"`` cars.
 """
@@ -25,6 +28,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from ctt_rl.agents.oracle import oracle
 from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.idm import idm_accel
 from ctt_rl.model.dynamics import yaw_rate_limit
@@ -103,6 +107,7 @@ BASELINES: dict[str, tuple[Baseline, str]] = {
     "ctt_plan": (ctt_plan, "trajectory"),
     "constant_speed": (constant_speed, "trajectory"),
     "brake": (brake, "trajectory"),
+    "oracle": (oracle, "trajectory"),
     "idm": (idm, "control"),
 }
 """name -> (policy, action type it needs)."""

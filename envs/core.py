@@ -30,6 +30,8 @@ Everything goes through :func:`ctt_rl.envs.sim.step`, one simulation step of ``d
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -254,6 +256,40 @@ class DrivingCore:
         self.render_info = None
         self._prepare_decision(None if len(indices) == self.num_envs else indices)
         return self.observe()
+
+    def fork(self, indices: Sequence[int]) -> DrivingCore:
+        """A new core whose scene ``j`` continues scene ``indices[j]`` of this one.
+
+        Every state of those scenes is copied (simulator, episode, maps, lane window,
+        starts) and the CTT's generator continues from this core's state, so stepping
+        the fork leaves this core as it was: look-ahead planners try actions in forks.
+        The fork shares the model and the realisability head; its decision is prepared
+        afresh.
+
+        Args:
+            indices: scenes of this core, one per scene of the fork (repeats allowed).
+
+        Raises:
+            RuntimeError: before :meth:`reset`.
+            ValueError: no indices.
+        """
+        st, ep, lanes, window = self.state, self.episode, self.lanes, self.window
+        if st is None or ep is None or lanes is None or window is None:
+            raise RuntimeError("reset() first")
+        idx = torch.as_tensor(list(indices), dtype=torch.int64)
+        if idx.numel() == 0:
+            raise ValueError("fork needs at least one scene")
+        new = DrivingCore(self.cfg, int(idx.numel()), model=self.model, head=self.head)
+        new.starts = [self.starts[i] for i in idx.tolist()]
+        new.state = st.index(idx)
+        new.episode = EpisodeState(
+            **{f.name: getattr(ep, f.name)[idx].clone() for f in dataclasses.fields(ep)}
+        )
+        new.lanes = LaneMap(*(getattr(lanes, f.name)[idx] for f in dataclasses.fields(lanes)))
+        new.window = LaneWindow(*(getattr(window, f.name)[idx] for f in dataclasses.fields(window)))
+        new.set_rng_state(self.rng_state)
+        new._prepare_decision()
+        return new
 
     def _refresh_window(self) -> None:
         """Re-choose every scene's lane window; carry lane indices over (module doc)."""

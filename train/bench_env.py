@@ -470,6 +470,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="held-out episodes per scenario of --consistency and --sanity (default: 100)",
     )
     p.add_argument(
+        "--no-oracle",
+        action="store_true",
+        help="--sanity without the oracle's gates (the slow look-ahead planner)",
+    )
+    p.add_argument(
         "--env",
         nargs="*",
         default=[],
@@ -508,7 +513,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     elif args.crop:
         res = crop_speedup(args.seconds)
     elif args.sanity:
-        res = sanity_gates(args.episodes, **parse_env_fields(args.env))
+        res = sanity_gates(args.episodes, oracle=not args.no_oracle, **parse_env_fields(args.env))
     elif args.consistency:
         res = {
             s: mode_consistency(s, args.episodes, args.mode_mask)

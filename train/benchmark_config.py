@@ -62,6 +62,7 @@ PLANNERS: dict[str, tuple[str, str, str]] = {
     "ctt_plan": ("rule", "trajectory", ""),
     "constant_speed": ("rule", "trajectory", ""),
     "brake": ("rule", "trajectory", ""),
+    "oracle": ("rule", "trajectory", ""),
     "highway_env_dqn": ("anchor", "meta", "DQN"),
 }
 """planner -> (kind, action type, algorithm)."""

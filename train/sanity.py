@@ -9,7 +9,10 @@ is known, on ``episodes`` held-out episodes per scenario with CTT traffic
 * ``idm_traffic_collisions``: with an IDM ego, traffic crashes into traffic in at most
   1 % of the episodes;
 * ``constant_speed_success`` and ``random_mode_success``: below 90 % (the scenario is
-  not solved without planning).
+  not solved without planning);
+* ``oracle_success`` at least 95 % and ``oracle_at_fault`` at most 1 %: the privileged
+  look-ahead planner (:mod:`ctt_rl.agents.oracle`) solves the scenario (it is slow:
+  about 12 simulator copies per decision; ``oracle=False`` leaves it out).
 
 Every rate comes with its 95 % Wilson interval. A gate passes on its observed rate.
 """
@@ -32,8 +35,17 @@ GATES: dict[str, tuple[str, str, str, float]] = {
     "idm_traffic_collisions": ("idm", "traffic_collision_rate", "<=", 0.01),
     "constant_speed_success": ("constant_speed", "success_rate", "<", 0.90),
     "random_mode_success": ("random_mode", "success_rate", "<", 0.90),
+    "oracle_success": ("oracle", "success_rate", ">=", 0.95),
+    "oracle_at_fault": ("oracle", "at_fault_collision_rate", "<=", 0.01),
 }
 """gate -> (baseline, the evaluate() rate, comparison, threshold)."""
+
+
+_OPS = {
+    "<=": lambda v, t: v <= t,
+    "<": lambda v, t: v < t,
+    ">=": lambda v, t: v >= t,
+}
 
 
 def sanity_gates(
@@ -42,6 +54,7 @@ def sanity_gates(
     seed: int = 10_000,
     num_envs: int = 8,
     progress: bool = True,
+    oracle: bool = True,
     **overrides: Any,
 ) -> dict[str, Any]:
     """Every gate of every scenario (module doc).
@@ -52,6 +65,7 @@ def sanity_gates(
         seed: the held-out seed of :func:`~ctt_rl.agents.evaluate.evaluate`.
         num_envs: scenes per batch.
         progress: progress bars (stderr).
+        oracle: include the oracle's gates.
         **overrides: further :class:`~ctt_rl.envs.config.EnvConfig` fields (e.g.
             ``follow_guard``), applied to every run.
 
@@ -66,6 +80,8 @@ def sanity_gates(
         runs: dict[str, dict[str, float]] = {}
         gates: dict[str, Any] = {}
         for gate, (name, key, op, threshold) in GATES.items():
+            if name == "oracle" and not oracle:
+                continue
             if name not in runs:
                 policy, action_type = baseline(name)
                 fields = {**BASELINE_ENV.get(name, {}), **overrides}
@@ -75,7 +91,7 @@ def sanity_gates(
                     policy, cfg, episodes=episodes, seed=seed, num_envs=num_envs, progress=label
                 )
             value = runs[name][key]
-            passed = value <= threshold if op == "<=" else value < threshold
+            passed = _OPS[op](value, threshold)
             ok &= passed
             gates[gate] = {
                 "value": value,

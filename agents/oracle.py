@@ -1,0 +1,74 @@
+"""A privileged look-ahead planner: the upper bound of the benchmark's table.
+
+At every decision, ``oracle`` tries each action of a grid of ``trajectory`` actions
+(target speeds × lateral offsets, :data:`ORACLE_ACTIONS`) in copies of the real
+simulator (:meth:`~ctt_rl.envs.core.DrivingCore.fork`: the same state, traffic model
+and generator), holds it for :data:`ORACLE_HORIZON` decisions, and takes the one whose
+copy scores best (:func:`oracle_score`). It sees the simulator's own traffic react, which
+no planner in the benchmark can: what it cannot reach, the scenario does not allow at
+this traffic. The copies' CTT draws are not the real ones (the traffic is stochastic),
+so it can still be surprised.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ctt_rl.envs.core import DrivingCore
+
+__all__ = ["ORACLE_ACTIONS", "ORACLE_HORIZON", "oracle", "oracle_score"]
+
+_SPEEDS = (0.0, 0.35, 0.7, 1.0)  # fractions of the action space's top speed
+_LATERALS = (0.0, -1.0, 1.0)  # lane widths; keeping the lane first (it wins ties)
+ORACLE_ACTIONS = np.array(
+    [[2 * v - 1, lat] for lat in _LATERALS for v in _SPEEDS], dtype=np.float32
+)
+"""``(C, 2)`` the candidate ``trajectory`` actions: 4 target speeds (0, 35, 70 and 100 %
+of ``1.2 ref_speed``) × keep the lane, one lane right, one lane left."""
+
+ORACLE_HORIZON = 3
+"""Decisions each candidate is held for in its copy."""
+
+
+def oracle_score(metrics: dict[str, np.ndarray]) -> np.ndarray:
+    """How good a copy's outcome is: ``(B,)`` from its ``(B, 1)`` metrics.
+
+    ``progress_m`` [m], + 200 for success, - 500 for a collision (- 1 000 at fault),
+    - 1 000 for leaving the drivable area.
+    """
+    m = {k: np.asarray(v[:, 0], dtype=np.float64) for k, v in metrics.items()}
+    return (
+        m["progress_m"]
+        + 200.0 * m["success"]
+        - 500.0 * m["collision"]
+        - 500.0 * m["at_fault_collision"]
+        - 1000.0 * m["off_road"]
+    )
+
+
+def oracle(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
+    """The best of :data:`ORACLE_ACTIONS` in copies of the simulator (module doc).
+
+    Raises:
+        ValueError: not ``trajectory`` actions, or more than one controlled agent.
+    """
+    if core.cfg.action_type != "trajectory":
+        raise ValueError("oracle needs action_type='trajectory'")
+    if core.k != 1:
+        raise ValueError("oracle plans for one controlled agent")
+    ep = core.episode
+    assert ep is not None
+    out = np.tile(ORACLE_ACTIONS[0], (core.num_envs, 1, 1))
+    live = np.flatnonzero(~(ep.scene_done | ep.done[:, 0]).numpy())
+    if live.size == 0:
+        return out
+    c = len(ORACLE_ACTIONS)
+    fork = core.fork(np.repeat(live, c).tolist())
+    acts = np.tile(ORACLE_ACTIONS, (live.size, 1))[:, None, :]
+    with torch.no_grad():
+        for _ in range(ORACLE_HORIZON):
+            fork.step(acts)
+    score = oracle_score(fork.metrics()).reshape(live.size, c)
+    out[live, 0] = ORACLE_ACTIONS[score.argmax(-1)]
+    return out
