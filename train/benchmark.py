@@ -55,13 +55,14 @@ from typing import Any
 import numpy as np
 
 from ctt_rl.agents.baselines import BASELINES
-from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy
+from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy, wilson_interval
 from ctt_rl.agents.factory import algo_class
 from ctt_rl.agents.shipped import load_policy, shipped_policies
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.config import EnvConfig, revision_record
 from ctt_rl.jsonio import strict_json
 from ctt_rl.train.benchmark_config import (
+    CI_RATES,
     PLANNERS,
     PRIOR_PLANNERS,
     SCENARIO_IDS,
@@ -352,6 +353,11 @@ def _mean_rows(scenario: str, planner: str, runs: list[dict[str, Any]]) -> dict[
     for key in (*EVAL_KEYS, "train_wall_s", "episodes"):
         vals = [r[key] for r in runs if r.get(key) is not None and np.isfinite(r[key])]
         row[key] = float(np.mean(vals)) if vals else None
+    # 95 % Wilson intervals of the rates, over the episodes of every seed pooled
+    n = int(sum(r.get("episodes") or 0 for r in runs))
+    for key in CI_RATES:
+        rate = row.get(key)
+        row[f"{key}_ci95"] = None if rate is None else list(wilson_interval(rate, n))
     for key in ("decisions_to_80", "decisions_to_90"):
         vals = [r[key] for r in runs]
         # a seed that never reaches the level makes the planner's value unknown (None)

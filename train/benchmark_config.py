@@ -25,6 +25,7 @@ from ctt_rl.envs.config import TRAFFIC_POLICIES, EnvConfig, revision_tag
 from ctt_rl.train.options import option
 
 __all__ = [
+    "CI_RATES",
     "PLANNERS",
     "PLANNER_ENV",
     "PRIOR_PLANNERS",
@@ -84,10 +85,14 @@ def planner_env(cfg: BenchmarkConfig, planner: str) -> dict[str, Any]:
     return {**dict(cfg.env_kwargs), **PLANNER_ENV.get(planner, {})}
 
 
+CI_RATES = ("success_rate", "collision_rate", "at_fault_collision_rate")
+"""The row rates that carry a 95 % Wilson interval (``KEY_ci95``, over the pooled episodes)."""
+
 ROW_KEYS = (
     "scenario",
     "planner",
     *EVAL_KEYS,
+    *(f"{k}_ci95" for k in CI_RATES),
     "decisions_to_80",
     "decisions_to_90",
     "train_wall_s",

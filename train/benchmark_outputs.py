@@ -61,6 +61,8 @@ def write_outputs(
             return "–"
         if isinstance(v, float):
             return f"{v:.3g}"
+        if isinstance(v, list):  # an interval
+            return "[" + ", ".join(f"{x:.2f}" for x in v) + "]"
         return str(v)
 
     md = ["| " + " | ".join(ROW_KEYS) + " |", "|" + "---|" * len(ROW_KEYS)]

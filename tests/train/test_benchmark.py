@@ -52,6 +52,8 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
         assert 0 <= r["success_rate"] <= 1 and 0 <= r["collision_rate"] <= 1
         assert r["episodes"] == 2
     assert rows["meta_dqn"]["train_wall_s"] > 0 and rows["constant_speed"]["train_wall_s"] == 0
+    lo, hi = rows["constant_speed"]["success_rate_ci95"]  # Wilson, over 2 episodes: wide
+    assert lo <= rows["constant_speed"]["success_rate"] <= hi and hi - lo > 0.5
     out = Path(cfg.out)
     assert (out / "benchmark.csv").read_text().startswith("scenario,planner,success_rate")
     assert "| highway | meta_dqn |" in (out / "benchmark.md").read_text()

@@ -57,7 +57,6 @@ def test_the_command_exits_1_when_a_gate_fails(capsys) -> None:
     }
 
 
-
 def test_wilson_interval_known_values() -> None:
     lo, hi = wilson_interval(0.0, 100)
     assert lo == 0.0 and hi == pytest.approx(0.0370, abs=1e-4)
