@@ -8,8 +8,9 @@ likely feasible mode under the CTT prior — the CTT-greedy baseline), ``idle`` 
 and speed: ``meta`` IDLE, ``trajectory`` ``[current speed, 0]``, ``control`` zero; for
 ``mode`` the most likely lane with free homotopy), a rule baseline of
 :mod:`ctt_rl.agents.baselines` (``ctt_greedy``, ``random_mode``, ``constant_speed``,
-``idm``), or the path of a stable-baselines3 ``.zip``. A ``.zip`` is played with the
-algorithm and action type it was trained with (:func:`policy_info`: the shipped
+``brake``, ``oracle``, ``idm``; played in its own action type), or the path of a
+stable-baselines3 ``.zip``. A ``.zip`` is played with the algorithm and action type it
+was trained with (:func:`policy_info`: the shipped
 policies' index, a train-rl run's ``run.json``, the zip itself); ``--algo`` /
 ``--action-type`` that contradict them are an error.
 """
@@ -211,6 +212,8 @@ def render_episode(
         raise ValueError(f"max_decisions must be >= 1, got {max_decisions}")
 
     env_kwargs = {**BASELINE_ENV.get(policy, {}), **env_kwargs}
+    if policy in BASELINES and env_kwargs.get("action_type") is None:
+        env_kwargs["action_type"] = BASELINES[policy][1]  # a baseline acts in its own type
     if Path(policy).suffix == ".zip" and Path(policy).is_file():
         info = policy_info(policy)
         algo = _agree(policy, "--algo", algo, info.get("algo"))
@@ -259,7 +262,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--action-type",
         default=None,
         choices=ACTION_TYPES,
-        help="(default: a .zip policy's own, else mode)",
+        help="(default: a .zip policy's or a rule baseline's own, else mode)",
     )
     p.add_argument("--traffic", default="ctt", choices=TRAFFIC_POLICIES, help="(default: ctt)")
     p.add_argument("--seed", type=int, default=0, help="episode seed (default: 0)")
