@@ -6,6 +6,19 @@ the same seed gives the same held-out starts for every planner. Exactly the epis
 ``0 .. episodes - 1`` are scored: a finished scene starts the next episode while any are
 left. ``policy`` is a rule baseline (``policy(core, rng) -> actions``) or an SB3 model
 (:func:`sb3_policy`).
+
+The closed-loop score ``cls`` of an episode follows nuPlan's CLS (Dauner et al. 2023,
+the nuPlan challenge's closed-loop score) on the metrics this simulator has::
+
+    cls = [no at-fault collision] × [drivable-area compliant] × ddc × [progress_ratio >= 0.2]
+          × (5 ttc_ok + 5 progress_ratio + 2 comfortable) / 12
+
+with ``ddc`` the driving-direction compliance (1 below 2 m driven against the lane's
+direction, 0.5 below 6 m, else 0), ``ttc_ok`` the time to collision never below 0.95 s,
+``progress_ratio`` the route progress over the scenario's goal distance (at most 1; nuPlan
+divides by the logged expert's), ``comfortable`` the episode's mean ``|jerk|`` at most
+4.13 m/s³ (nuPlan's bound on the largest). nuPlan's speed-limit term is left out: the
+maps have no limits.
 """
 
 from __future__ import annotations
@@ -20,7 +33,15 @@ from tqdm.auto import tqdm
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
 
-__all__ = ["EVAL_KEYS", "evaluate", "sb3_policy", "wilson_interval"]
+__all__ = [
+    "EVAL_KEYS",
+    "JERK_BOUND",
+    "TTC_THRESHOLD",
+    "closed_loop_score",
+    "evaluate",
+    "sb3_policy",
+    "wilson_interval",
+]
 
 EVAL_KEYS = (
     "success_rate",
@@ -34,7 +55,36 @@ EVAL_KEYS = (
     "traffic_collision_rate",
     "traffic_collisions_per_1000_vs",
     "guard_rate",
+    "progress_ratio",
+    "driving_direction_compliance",
+    "ttc_compliance",
+    "cls",
 )
+
+
+TTC_THRESHOLD = 0.95
+"""nuPlan's least acceptable time to collision [s]."""
+JERK_BOUND = 4.13
+"""nuPlan's comfort bound on ``|jerk|`` [m/s³]."""
+
+
+def closed_loop_score(m: dict[str, float]) -> dict[str, float]:
+    """The driving-direction compliance, TTC compliance and ``cls`` of one episode.
+
+    Args:
+        m: the episode's metrics (:func:`~ctt_rl.envs.rewards.metrics` of its agent).
+
+    Returns:
+        ``{"driving_direction_compliance", "ttc_compliance", "cls"}`` (module doc).
+    """
+    wrong = m["wrong_way_m"]
+    ddc = 1.0 if wrong < 2.0 else 0.5 if wrong < 6.0 else 0.0
+    ttc_ok = float(m["min_ttc"] >= TTC_THRESHOLD)
+    ratio = m["progress_ratio"]
+    comfortable = float(m["jerk"] <= JERK_BOUND)
+    gate = (1.0 - m["at_fault_collision"]) * (1.0 - m["off_road"]) * ddc * float(ratio >= 0.2)
+    score = gate * (5 * ttc_ok + 5 * ratio + 2 * comfortable) / 12
+    return {"driving_direction_compliance": ddc, "ttc_compliance": ttc_ok, "cls": score}
 
 
 def wilson_interval(rate: float, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -97,7 +147,9 @@ def evaluate(
         ``|jerk|`` [m/s³], ``mode_consistency`` (NaN for other action types),
         ``traffic_collision_rate`` the episodes in which traffic crashed into traffic,
         ``traffic_collisions_per_1000_vs`` such crashes per 1 000 traffic vehicle-seconds,
-        ``guard_rate`` the follow guard's interventions per traffic car-step.
+        ``guard_rate`` the follow guard's interventions per traffic car-step;
+        ``progress_ratio``, ``driving_direction_compliance``, ``ttc_compliance`` and
+        ``cls``: means over the episodes (:func:`closed_loop_score`).
     """
     if cfg.num_controlled != 1:
         raise ValueError("evaluate() scores single-ego environments")
@@ -130,7 +182,11 @@ def evaluate(
         for i in done:
             m = {k: float(v[i, 0]) for k, v in info["metrics"].items()}
             t = max(float(core.ep_t[i]) * cfg.dt, cfg.dt)
-            rows[int(episode[i])] = {**m, "mean_speed": m["progress_m"] / t}
+            rows[int(episode[i])] = {
+                **m,
+                **closed_loop_score(m),
+                "mean_speed": m["progress_m"] / t,
+            }
         bar.update(len(done))
         # exactly `episodes` episodes: finished scenes take the next ones while any are
         # left, the rest stop (done scenes are not stepped)
@@ -162,6 +218,10 @@ def evaluate(
         * sum(r["traffic_collisions"] for r in rows)
         / max(sum(r["traffic_vehicle_s"] for r in rows), 1e-9),
         "guard_rate": mean("guard_rate"),
+        "progress_ratio": mean("progress_ratio"),
+        "driving_direction_compliance": mean("driving_direction_compliance"),
+        "ttc_compliance": mean("ttc_compliance"),
+        "cls": mean("cls"),
         "episodes": float(len(rows)),
         "eval_decisions": float(decisions),
     }

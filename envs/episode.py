@@ -101,6 +101,8 @@ class EpisodeState:
         collision_class: ``(B, k)`` int64 the class of the agent's collision
             (:data:`~ctt_rl.envs.fault.COLLISION_CLASSES`; -1 without one).
         at_fault: ``(B, k)`` bool, the agent was at fault in its collision.
+        wrong_way: ``(B, k)`` distance driven against the direction of the nearest lane
+            (heading more than 90° off it) [m].
     """
 
     hist_xy: torch.Tensor
@@ -147,6 +149,7 @@ class EpisodeState:
     guard_steps: torch.Tensor
     collision_class: torch.Tensor
     at_fault: torch.Tensor
+    wrong_way: torch.Tensor
 
     def __post_init__(self) -> None:
         b = self.scene_done.shape[0]
@@ -342,6 +345,7 @@ def start_episodes(
         guard_steps=z(b),
         collision_class=torch.full((b, k), -1, dtype=torch.int64),
         at_fault=z(b, k, dtype=torch.bool),
+        wrong_way=z(b, k),
     )
 
 

@@ -5,6 +5,8 @@ Terms and their scaling: :class:`~ctt_rl.envs.config.RewardWeights`.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -13,12 +15,12 @@ from ctt_rl.envs.drivable import outside_drivable_area
 from ctt_rl.envs.episode import EpisodeState
 from ctt_rl.envs.fault import classify_collisions
 from ctt_rl.envs.lane_window import aligned_lane
-from ctt_rl.envs.state import SimState
+from ctt_rl.envs.state import SimState, lane_candidates
 from ctt_rl.envs.tracking import ttc
-from ctt_rl.geometry import collisions
+from ctt_rl.geometry import collisions, wrap_angle
 from ctt_rl.scene import LaneRelation
 
-__all__ = ["account", "metrics", "traffic_collisions"]
+__all__ = ["account", "against_lane", "metrics", "traffic_collisions"]
 
 
 def account(
@@ -72,6 +74,8 @@ def account(
     lane_changes = ep.lane_changes + changed.float()
     cur_lane = torch.where(active & has, lane, ep.cur_lane)
     min_ttc = torch.where(active, torch.minimum(ep.min_ttc, ttc(st)[:, ctl]), ep.min_ttc)
+    wrong = against_lane(st, k)
+    wrong_way = ep.wrong_way + torch.where(active & wrong, dprog.abs(), 0.0)
     crashes, steps = traffic_collisions(prev, st, k)
     traffic_crashes = ep.traffic_crashes + torch.where(live, crashes, 0.0)
     traffic_steps = ep.traffic_steps + torch.where(live, steps, 0.0)
@@ -107,8 +111,21 @@ def account(
         traffic_steps=traffic_steps,
         collision_class=collision_class,
         at_fault=at_fault,
+        wrong_way=wrong_way,
     )
     return ep, terms
+
+
+def against_lane(st: SimState, k: int) -> torch.Tensor:
+    """``(B, k)`` bool: the agent heads more than 90° off its nearest lane's direction."""
+    if st.num_lanes == 0:
+        return torch.zeros(st.batch_size, k, dtype=torch.bool)
+    proj, _, ok = lane_candidates(st)
+    dist = torch.where(ok[:, :k], proj.distance[:, :k], math.inf)
+    near = dist.argmin(-1, keepdim=True)
+    heading = torch.gather(proj.heading[:, :k], 2, near)[..., 0]
+    off = wrap_angle(heading - st.heading[:, :k]).abs() > math.pi / 2
+    return off & ok[:, :k].any(-1) & st.valid[:, :k]
 
 
 def traffic_collisions(prev: SimState, st: SimState, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -151,7 +168,9 @@ def metrics(ep: EpisodeState, st: SimState, cfg: EnvConfig) -> dict[str, np.ndar
     ``collision``, ``at_fault_collision`` (:mod:`ctt_rl.envs.fault`), ``off_road``,
     ``success`` (bool); ``collision_class`` (an index into
     :data:`~ctt_rl.envs.fault.COLLISION_CLASSES`, -1 without a collision);
-    ``progress_m`` [m]; ``jerk`` mean ``|jerk|`` [m/s³]; ``min_ttc`` [s] (``inf``: never
+    ``progress_m`` [m] and ``progress_ratio`` (of the scenario's goal distance, at most 1);
+    ``wrong_way_m`` driven against the nearest lane's direction [m]; ``jerk`` mean
+    ``|jerk|`` [m/s³]; ``min_ttc`` [s] (``inf``: never
     closing in); ``decisions``;
     ``lane_changes``; for ``mode`` also ``mode_consistency`` (fraction of consistent mode
     decisions), ``replaced_actions``, ``mode_consistent`` (the last decision) and
@@ -166,6 +185,10 @@ def metrics(ep: EpisodeState, st: SimState, cfg: EnvConfig) -> dict[str, np.ndar
     out = {
         "collision": ep.collided.numpy().copy(),
         "at_fault_collision": ep.at_fault.numpy().copy(),
+        "wrong_way_m": ep.wrong_way.numpy().copy(),
+        "progress_ratio": (st.progress[:, :k] / ep.goal[:, None].clamp_min(1e-6))
+        .clamp(0, 1)
+        .numpy(),
         "collision_class": ep.collision_class.numpy().copy(),
         "off_road": ep.left_road.numpy().copy(),
         "success": ep.success.numpy().copy(),

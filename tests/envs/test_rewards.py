@@ -155,3 +155,16 @@ def test_traffic_collisions_count_traffic_hitting_traffic_not_the_ego() -> None:
     apart = xy[:2] + [[50.0, 9.0], [53.0, 20.0], [90.0, 0.0]]
     crashes, _ = traffic_collisions(prev, state(apart, [True, True, False, False, False]), 1)
     assert float(crashes[0]) == 0.0
+
+
+def test_driving_against_the_lane_counts_the_wrong_way_distance() -> None:
+    from ctt_rl.envs.rewards import against_lane
+
+    prev, ep, cfg = _start()
+    assert not against_lane(prev, 1)[0, 0]
+    st = _after(prev, heading=3.0, progress=4.0, xy=[-4.0, 0.0])  # turned round, 4 m
+    assert against_lane(st, 1)[0, 0]
+    ep, _ = account(prev, st, ep, torch.tensor([True]), cfg)
+    m = metrics(ep, st, cfg)
+    assert m["wrong_way_m"][0, 0] == pytest.approx(4.0)
+    assert 0.0 <= m["progress_ratio"][0, 0] <= 1.0
