@@ -17,7 +17,7 @@ import torch
 from ctt_rl.envs.config import META_SPEED_STEP, EnvConfig
 from ctt_rl.envs.episode import EpisodeState
 from ctt_rl.envs.lane_window import aligned_lane
-from ctt_rl.envs.lanes import onto_road, point_along_polyline
+from ctt_rl.envs.lanes import path_onto_road, point_along_polyline
 from ctt_rl.envs.state import SimState
 from ctt_rl.geometry import project_to_polyline
 from ctt_rl.scene import LaneRelation
@@ -124,7 +124,8 @@ def plan_action(
         [m] says how well the action space expresses the plan.
     """
     if cfg.plan_on_road:  # as mode plans are before they are executed
-        xy = onto_road(xy.flatten(1, 2), st.lane_xy, st.lane_width, st.lane_valid).view_as(xy)
+        half = float(st.width[:, : xy.shape[1]].max()) / 2
+        xy = path_onto_road(xy, st.lane_xy, st.lane_width, st.lane_valid, half)
     k = xy.shape[1]
     rows = torch.arange(st.batch_size)[:, None]
     lane, _ = aligned_lane(st, k)

@@ -327,6 +327,54 @@ def onto_road(
     return torch.where(move[..., None], foot + (xy - foot) * scale[..., None], xy)
 
 
+def path_onto_road(
+    xy: torch.Tensor,
+    lane_xy: torch.Tensor,
+    lane_width: torch.Tensor,
+    lane_valid: torch.Tensor,
+    half_width: float,
+) -> torch.Tensor:
+    """Bend paths so that a car of half width ``half_width`` driving them stays on the road.
+
+    The two side lines of each path (``half_width`` left and right of it, across its
+    direction) are pulled onto the road by :func:`onto_road` (to the lane edge, no inset);
+    the path moves by what its sides moved. A side between two adjacent lanes is on the
+    road, so a lane change is left as it is; where a path cuts a curve or a junction so
+    close to the road's edge that the car's corners would leave it, it is moved inwards.
+
+    Args:
+        xy: ``(B, K, T, 2)`` paths [m], ``T >= 2``.
+        lane_xy: ``(B, M, P, 2)`` [m].
+        lane_width: ``(B, M)`` [m].
+        lane_valid: ``(B, M)`` bool.
+        half_width: half the car's width (less a tolerance) [m].
+
+    Returns:
+        ``(B, K, T, 2)`` [m].
+    """
+    if lane_xy.shape[1] == 0 or xy.shape[2] < 2:
+        return xy
+    d = torch.cat(
+        [
+            xy[:, :, 1:2] - xy[:, :, :1],
+            xy[:, :, 2:] - xy[:, :, :-2],
+            xy[:, :, -1:] - xy[:, :, -2:-1],
+        ],
+        2,
+    )  # central differences
+    norm = d.norm(dim=-1, keepdim=True)
+    left = torch.where(
+        norm > 1e-6, torch.stack([-d[..., 1], d[..., 0]], -1) / norm.clamp_min(1e-6), 0.0
+    )
+    b, k, t, _ = xy.shape
+    shift = torch.zeros_like(xy)
+    for side in (1.0, -1.0):
+        pts = (xy + side * half_width * left).reshape(b, k * t, 2)
+        moved = onto_road(pts, lane_xy, lane_width, lane_valid, inset=0.0)
+        shift = shift + (moved - pts).view(b, k, t, 2)
+    return xy + shift
+
+
 def _locate(
     polyline: torch.Tensor, s: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -117,15 +117,21 @@ def account(
 
 
 def against_lane(st: SimState, k: int) -> torch.Tensor:
-    """``(B, k)`` bool: the agent heads more than 90° off its nearest lane's direction."""
+    """``(B, k)`` bool: the agent is on lanes that all run against its heading.
+
+    Of the agent's candidate lanes whose band (half a lane width) holds its centre, none
+    is within 90° of its heading (an agent on no lane is off the road, not wrong-way; one
+    between an exit and an entry counts as on the one it follows).
+    """
     if st.num_lanes == 0:
         return torch.zeros(st.batch_size, k, dtype=torch.bool)
-    proj, _, ok = lane_candidates(st)
-    dist = torch.where(ok[:, :k], proj.distance[:, :k], math.inf)
-    near = dist.argmin(-1, keepdim=True)
-    heading = torch.gather(proj.heading[:, :k], 2, near)[..., 0]
-    off = wrap_angle(heading - st.heading[:, :k]).abs() > math.pi / 2
-    return off & ok[:, :k].any(-1) & st.valid[:, :k]
+    proj, lane, ok = lane_candidates(st)
+    proj_k = type(proj)(*(f[:, :k] for f in proj))
+    rows = torch.arange(st.batch_size)[:, None, None]
+    width = st.lane_width[rows, lane[:, :k]]
+    on = ok[:, :k] & (proj_k.distance <= width / 2)
+    aligned = wrap_angle(proj_k.heading - st.heading[:, :k, None]).abs() <= math.pi / 2
+    return on.any(-1) & ~(on & aligned).any(-1) & st.valid[:, :k]
 
 
 def traffic_collisions(prev: SimState, st: SimState, k: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -17,7 +17,7 @@ import torch
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.episode import EpisodeState
 from ctt_rl.envs.idm import IDMPolicy, find_leader, find_path_leader, guard_accel, idm_accel
-from ctt_rl.envs.lanes import onto_road
+from ctt_rl.envs.lanes import path_onto_road
 from ctt_rl.envs.mode_actions import ModeChoice, ModeDecision, sample_mode
 from ctt_rl.envs.sim import Scripted
 from ctt_rl.envs.state import SimConfig, SimState
@@ -126,11 +126,10 @@ def mode_plans(
         xy, hd, sp = (p[rows, a] for p in dec.plans)
     else:
         xy, hd, sp = replan_mode(model, dec, choice.condition, cfg, generator)
-    if cfg.plan_on_road:
+    if cfg.plan_on_road:  # the car's sides, not only its centre, stay on the road
         xy = xy.clone()
-        xy[:, :k] = onto_road(
-            xy[:, :k].flatten(1, 2), st.lane_xy, st.lane_width, st.lane_valid
-        ).view_as(xy[:, :k])
+        half = float(st.width[:, :k].max()) / 2
+        xy[:, :k] = path_onto_road(xy[:, :k], st.lane_xy, st.lane_width, st.lane_valid, half)
     return xy, hd, sp
 
 

@@ -103,3 +103,47 @@ def test_the_shoulder_policy_leaves_the_drivable_area() -> None:
     assert not out[3.5][0]["off_road"][0, 0]
     assert out[0.3][0]["off_road"][0, 0]  # ... which the corner test ends
     assert not out[0.3][0]["collision"][0, 0]
+
+
+def test_at_a_junction_the_tolerance_grows() -> None:
+    # one lane in two linked segments meeting at x = 100; right corners 0.6 m past the
+    # right edge. Where the second segment turns (10 deg, a junction) the corners within
+    # one lane width (3.5 m) of the joint get the 1.5 m junction allowance; mid-segment,
+    # and at the joint of two straight segments (a highway's), they do not.
+    from ctt_rl.envs.drivable import junction_ends
+    from ctt_rl.scene import LaneRelation
+
+    def lanes(turn_deg: float) -> tuple[torch.Tensor, torch.Tensor]:
+        x1 = torch.linspace(-50.0, 100.0, 20)
+        first = torch.stack([x1, torch.zeros_like(x1)], -1)
+        t = torch.linspace(0.0, 150.0, 20)
+        a = math.radians(turn_deg)
+        second = torch.stack([100.0 + t * math.cos(a), t * math.sin(a)], -1)
+        rel = torch.zeros(1, 2, 2, dtype=torch.int64)
+        rel[0, 0, 1], rel[0, 1, 0] = LaneRelation.NEXT, LaneRelation.PREVIOUS
+        return torch.stack([first, second])[None], rel
+
+    def outside(x: float, turn_deg: float) -> bool:
+        lane_xy, rel = lanes(turn_deg)
+        st = SimState.create(
+            torch.tensor([[[x, -1.45]]]),
+            torch.zeros(1, 1),
+            torch.ones(1, 1),
+            lane_xy=lane_xy,
+            lane_relation=rel,
+        )
+        return bool(outside_drivable_area(st, 1)[0, 0])
+
+    assert outside(50.0, 10.0) and not outside(99.0, 10.0)
+    assert outside(99.0, 0.0)  # straight segments: no junction
+    lane_xy, rel = lanes(10.0)
+    start, end = junction_ends(
+        SimState.create(
+            torch.zeros(1, 1, 2),
+            torch.zeros(1, 1),
+            torch.zeros(1, 1),
+            lane_xy=lane_xy,
+            lane_relation=rel,
+        )
+    )
+    assert end[0].tolist() == [True, False] and start[0].tolist() == [False, True]

@@ -14,6 +14,7 @@ from ctt_rl.envs.lanes import (
     lane_links,
     near_lane_projection,
     onto_road,
+    path_onto_road,
     point_along_polyline,
     value_along,
 )
@@ -26,6 +27,31 @@ def test_point_along_polyline_interpolates_and_extrapolates():
     s = torch.tensor([-1.0, 0.5, 2.0, 4.0])
     want = torch.tensor([[-1.0, 0.0], [0.5, 0.0], [1.0, 1.0], [1.0, 3.0]])
     assert torch.allclose(point_along_polyline(line, s), want)
+
+
+def test_path_onto_road_keeps_the_cars_sides_on_the_road():
+    # lanes at y = 0, 3.5, 7 (3.5 m wide: the road spans y in [-1.75, 8.75]); a car of
+    # half width 0.9 m
+    width = torch.full((1, 3), 3.5)
+    valid = torch.ones(1, 3, dtype=torch.bool)
+    x = torch.linspace(20.0, 60.0, 9)
+
+    def path(y: float) -> torch.Tensor:
+        return torch.stack([x, torch.full_like(x, y)], -1)[None, None]  # (1, 1, 9, 2)
+
+    # 1.2 m right of the right lane's centre: its right side (-2.1) is off the road, so
+    # the path moves to where that side is on the edge (-1.75 + 0.9 = -0.85)
+    out = path_onto_road(path(-1.2), SIM_LANES, width, valid, 0.9)
+    assert torch.allclose(out[..., 1], torch.full((1, 1, 9), -0.85), atol=1e-4)
+    assert torch.allclose(out[..., 0], x)
+    # on a lane, and on the line between two lanes (a lane change): unchanged
+    for y in (0.0, 1.75, 5.0):
+        assert torch.equal(path_onto_road(path(y), SIM_LANES, width, valid, 0.9), path(y))
+    # no map: unchanged
+    assert torch.equal(
+        path_onto_road(path(-3.0), SIM_LANES[:, :0], width[:, :0], valid[:, :0], 0.9),
+        path(-3.0),
+    )
 
 
 def test_onto_road_pulls_points_beside_the_road_back_and_leaves_the_rest():
