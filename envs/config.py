@@ -211,6 +211,9 @@ class EnvConfig:
             never guarded. Default ``"traffic"``: without it CTT traffic drives into a
             stopped car.
         guard_params: IDM parameters of the follow guard.
+        guard_conflicts: the follow guard also makes a guarded car yield where its plan
+            meets another car's within 3 s and the other gets there first
+            (:func:`~ctt_rl.envs.idm.find_conflict_leader`).
         plan_prior: ``trajectory`` actions with ``ctt`` traffic only: the CTT re-plans at
             the observation (the same state as at the start of the next decision) and
             the observation gains ``plan_prior`` ``(2,)``, the agent's trajectory in the
@@ -270,6 +273,7 @@ class EnvConfig:
     plan_prior: bool = False
     crop_agents: bool = False
     guard_params: IDMParams = GUARD_PARAMS
+    guard_conflicts: bool = True
     infeasible: str = "replace"
     episode_sec: float | None = None
     checkpoint: str | None = None

@@ -31,6 +31,7 @@ __all__ = [
     "IDMParams",
     "IDMPolicy",
     "Leader",
+    "find_conflict_leader",
     "find_leader",
     "find_path_leader",
     "guard_accel",
@@ -165,6 +166,77 @@ def find_path_leader(state: SimState, path_xy: torch.Tensor, lateral_margin: flo
     along = state.speed[:, None, :] * torch.cos(dpsi)
     speed = torch.where(exists, torch.gather(along, 2, index[..., None])[..., 0], 0.0)
     return Leader(torch.where(exists, index, -1), gap, speed, exists)
+
+
+def find_conflict_leader(
+    state: SimState,
+    path_xy: torch.Tensor,
+    plan_xy: torch.Tensor,
+    now: torch.Tensor,
+    horizon: int,
+    lateral_margin: float = 0.5,
+) -> Leader:
+    """A stopped virtual leader where an agent's plan meets another's, for the later one.
+
+    The plans of a scene share their start, so their points are at the same times. For
+    every pair, the first of the next ``horizon`` plan points at which the two planned
+    centres are closer than ``(w_i + w_j) / 2 + lateral_margin`` is their conflict, at
+    the midpoint ``c`` of the two. Of the two, the one that reaches ``c`` later at its
+    current speed (distance over speed; ties: the higher index) yields: it gets a
+    stopped leader at ``c`` on its path (gap: its path's arc length from it to ``c``,
+    less half of each length; a conflict behind it on its path is not its to yield), so
+    the follow guard stops it short of the conflict while the other goes first. This is
+    gap acceptance and yielding between plans that cross (a merge, a junction, a
+    roundabout entry) or run into each other.
+
+    Args:
+        state: the state.
+        path_xy: ``(B, N, P, 2)`` each agent's path from its plan's origin [m].
+        plan_xy: ``(B, N, Tf, 2)`` the plans' points, one per step after their origin [m].
+        now: ``(B,)`` int64 steps since the plans were made.
+        horizon: plan points looked at ahead of ``now``.
+        lateral_margin: added to the half widths [m].
+
+    Returns:
+        :class:`Leader` (speed 0); ``index`` is the agent yielded to.
+    """
+    b, n = state.valid.shape
+    tf = plan_xy.shape[2]
+    if n < 2 or tf == 0:
+        empty = torch.zeros_like(state.speed)
+        return Leader(empty.long() - 1, empty + math.inf, empty, empty.bool())
+    t = (now[:, None] + torch.arange(horizon)[None]).clamp_max(tf - 1)  # (B, H)
+    rows = torch.arange(b)[:, None, None]
+    pts = plan_xy[rows, torch.arange(n)[None, :, None], t[:, None, :]]  # (B, N, H, 2)
+    d = (pts[:, :, None] - pts[:, None]).norm(dim=-1)  # (B, N, N, H)
+    eye = torch.eye(n, dtype=torch.bool)
+    pair = state.active[:, :, None] & state.active[:, None, :] & ~eye
+    thr = (state.width[:, :, None] + state.width[:, None, :]) / 2 + lateral_margin
+    close = (d < thr[..., None]) & pair[..., None]
+    meets = close.any(-1)  # (B, N, N)
+    first = close.float().argmax(-1)  # (B, N, N): the first close point
+    p_i = torch.gather(
+        pts[:, :, None].expand(-1, -1, n, -1, -1),
+        3,
+        first[..., None, None].expand(-1, -1, -1, 1, 2),
+    )[..., 0, :]
+    p_j = p_i.transpose(1, 2)  # [i, j]: j's point at that time (first is symmetric)
+    c = (p_i + p_j) / 2  # (B, N, N, 2)
+    dist = (c - state.xy[:, :, None]).norm(dim=-1)  # i's distance to c
+    eta = dist / state.speed.clamp_min(0.5)[:, :, None]  # (B, N, N) i's time to c
+    eta_j = eta.transpose(1, 2)
+    idx = torch.arange(n)
+    later = (eta > eta_j) | ((eta == eta_j) & (idx[None, :, None] > idx[None, None, :]))
+    proj = project_to_polyline(c, path_xy[:, :, None])  # c on i's path: (B, N, N)
+    s_self = project_to_polyline(state.xy, path_xy).s  # (B, N)
+    yields = meets & later & (proj.s > s_self[:, :, None])  # [i, j]: i yields to j
+    li, lj = state.length[:, :, None], state.length[:, None, :]
+    gap_all = proj.s - s_self[:, :, None] - (li + lj) / 2
+    gap_all = torch.where(yields, gap_all, math.inf)
+    gap, index = gap_all.min(-1)
+    exists = yields.any(-1)
+    zero = torch.zeros_like(state.speed)
+    return Leader(torch.where(exists, index, -1), gap, zero, exists)
 
 
 def _per_agent(value: float | torch.Tensor, like: torch.Tensor) -> torch.Tensor:

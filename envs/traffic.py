@@ -16,7 +16,14 @@ import torch
 
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.episode import EpisodeState
-from ctt_rl.envs.idm import IDMPolicy, find_leader, find_path_leader, guard_accel, idm_accel
+from ctt_rl.envs.idm import (
+    IDMPolicy,
+    find_conflict_leader,
+    find_leader,
+    find_path_leader,
+    guard_accel,
+    idm_accel,
+)
 from ctt_rl.envs.lanes import path_onto_road
 from ctt_rl.envs.mode_actions import ModeChoice, ModeDecision, sample_mode
 from ctt_rl.envs.sim import Scripted
@@ -33,7 +40,11 @@ __all__ = [
     "set_plan",
     "set_traffic_plans",
     "traffic_controls",
+    "YIELD_HORIZON_SEC",
 ]
+
+YIELD_HORIZON_SEC = 3.0
+"""How far ahead the follow guard looks for plans that meet (``guard_conflicts``) [s]."""
 
 
 def set_plan(
@@ -213,7 +224,10 @@ def traffic_controls(
     follow guard (``cfg.follow_guard``) caps a guarded plan tracker's acceleration
     by :func:`~ctt_rl.envs.idm.guard_accel` behind two leaders: the nearest car in its
     straight corridor (:func:`~ctt_rl.envs.idm.find_leader`) and the nearest car on its
-    planned path (:func:`~ctt_rl.envs.idm.find_path_leader`), whichever brakes harder.
+    planned path (:func:`~ctt_rl.envs.idm.find_path_leader`) and, with
+    ``cfg.guard_conflicts``, a stopped virtual leader where its plan meets another car's
+    within :data:`YIELD_HORIZON_SEC` when it would get there later
+    (:func:`~ctt_rl.envs.idm.find_conflict_leader`), whichever brakes hardest.
 
     Returns:
         ``(accel (B, N) [m/s²], yaw rate (B, N) [rad/s], scripted, guarded)``;
@@ -261,6 +275,12 @@ def traffic_controls(
         cap = guard_accel(st, cfg.guard_params, cfg.dt, lead if same else None)
         on_path = find_path_leader(st, target, cfg.guard_params.lateral_margin)
         cap = torch.minimum(cap, guard_accel(st, cfg.guard_params, cfg.dt, on_path))
+        if cfg.guard_conflicts:
+            horizon = max(1, round(YIELD_HORIZON_SEC / cfg.dt))
+            conflict = find_conflict_leader(
+                st, target, ep.plan_xy, ep.since_replan, horizon, cfg.guard_params.lateral_margin
+            )
+            cap = torch.minimum(cap, guard_accel(st, cfg.guard_params, cfg.dt, conflict))
         lowered = guarded & st.active & (cap < accel)
         accel = torch.where(guarded, torch.minimum(accel, cap), accel)
         return accel, yaw, scripted, lowered

@@ -9,6 +9,7 @@ from ctt_rl.envs.idm import (  # noqa: E402
     GUARD_PARAMS,
     IDMParams,
     IDMPolicy,
+    find_conflict_leader,
     find_leader,
     find_path_leader,
     guard_accel,
@@ -136,6 +137,37 @@ def test_path_leader_follows_a_turning_path_and_sees_cars_that_entered_it():
     m = make([[0.0, 0.0], [66.0, 0.0]], 10.0)
     both = torch.stack([straight_path, straight_path + 66.0])[None]
     assert not bool(find_path_leader(m, both).exists[0, 0])
+
+
+def test_conflict_leader_makes_the_later_car_yield_where_plans_cross():
+    # agent 0 heads east from (-20, 0), agent 1 north from (0, -22), both at 10 m/s:
+    # their plans (0.2 s points) cross the origin 0.2 s apart (0 first, at 2 s), where
+    # they would collide
+    t = torch.arange(1, 31, dtype=torch.float32) * 0.2 * 10.0  # 30 points, 6 s
+    p0 = torch.stack([-20.0 + t, torch.zeros_like(t)], -1)
+    p1 = torch.stack([torch.zeros_like(t), -22.0 + t], -1)
+    s = make([[-20.0, 0.0], [0.0, -22.0]], 10.0, heading=[0.0, math.pi / 2])
+    plans = torch.stack([p0, p1])[None]  # (1, 2, 30, 2)
+    origin = s.xy[:, :, None]
+    paths = torch.cat([origin, plans], 2)
+    now = torch.zeros(1, dtype=torch.int64)
+    lead = find_conflict_leader(s, paths, plans, now, horizon=30)
+    assert not bool(lead.exists[0, 0])  # the first to get there goes
+    assert bool(lead.exists[0, 1]) and int(lead.index[0, 1]) == 0
+    # agent 1 stops short of the conflict: about 21 m along its path, less the lengths
+    assert 14.0 < float(lead.gap[0, 1]) < 20.0 and float(lead.speed[0, 1]) == 0.0
+    # a second later the plans pass 10 m apart: no conflict
+    late = torch.stack([p0, torch.stack([torch.zeros_like(t), -32.0 + t], -1)])[None]
+    s2 = make([[-20.0, 0.0], [0.0, -32.0]], 10.0, heading=[0.0, math.pi / 2])
+    paths2 = torch.cat([s2.xy[:, :, None], late], 2)
+    assert not find_conflict_leader(
+        s2, paths2, late, torch.zeros(1, dtype=torch.int64), 30
+    ).exists.any()
+    # beyond the horizon the plans do not meet yet: no one yields
+    assert not find_conflict_leader(s, paths, plans, now, horizon=5).exists.any()
+    # the guard then caps agent 1's acceleration: it brakes
+    cap = guard_accel(s, GUARD_PARAMS, 0.2, lead)
+    assert float(cap[0, 1]) < 0 and float(cap[0, 0]) == math.inf
 
 
 def test_params_validated():
