@@ -47,6 +47,7 @@ EVAL_KEYS = (
     "success_rate",
     "collision_rate",
     "at_fault_collision_rate",
+    "hit_rate",
     "offroad_rate",
     "progress_m",
     "mean_speed",
@@ -142,7 +143,8 @@ def evaluate(
 
     Returns:
         :data:`EVAL_KEYS` plus ``episodes`` and ``eval_decisions``: rates in ``[0, 1]``
-        (``at_fault_collision_rate``: :mod:`ctt_rl.envs.fault`),
+        (``at_fault_collision_rate``: :mod:`ctt_rl.envs.fault`; ``hit_rate``: collisions
+        the ego was not at fault in, it was hit),
         ``progress_m`` [m], ``mean_speed`` progress / episode time [m/s], ``jerk`` mean
         ``|jerk|`` [m/s³], ``mode_consistency`` (NaN for other action types),
         ``traffic_collision_rate`` the episodes in which traffic crashed into traffic,
@@ -208,6 +210,7 @@ def evaluate(
         "success_rate": mean("success"),
         "collision_rate": mean("collision"),
         "at_fault_collision_rate": mean("at_fault_collision"),
+        "hit_rate": float(np.mean([r["collision"] and not r["at_fault_collision"] for r in rows])),
         "offroad_rate": mean("off_road"),
         "progress_m": mean("progress_m"),
         "mean_speed": mean("mean_speed"),

@@ -4,8 +4,11 @@ Before a benchmark number is trusted, the environment must pass checks whose rig
 is known, on ``episodes`` held-out episodes per scenario with CTT traffic
 (:func:`~ctt_rl.agents.evaluate.evaluate`, seeds from ``seed``):
 
-* ``brake_hit``: an ego that stops in its lane (``brake``) is hit in at most 1 % of the
-  episodes (the traffic must not drive into a stopped car);
+* ``brake_hit``: an ego that stops in its lane (``brake``) is hit (a collision it is not
+  at fault in, :mod:`ctt_rl.envs.fault`) in at most 1 % of the episodes: the traffic
+  must not drive into a car that brakes and stands (the ego's own collisions while it
+  slows on the trajectory actions' 2 m/s² ramp, into a junction's crossing traffic, are
+  its fault and counted in its ``collision_rate``);
 * ``idm_traffic_collisions``: with an IDM ego, traffic crashes into traffic in at most
   1 % of the episodes;
 * ``constant_speed_success`` and ``random_mode_success``: below 90 % (the scenario is
@@ -31,7 +34,7 @@ __all__ = ["GATES", "SANITY_SCENARIOS", "sanity_gates"]
 SANITY_SCENARIOS = ("highway", "merge", "roundabout", "intersection")
 
 GATES: dict[str, tuple[str, str, str, float]] = {
-    "brake_hit": ("brake", "collision_rate", "<=", 0.01),
+    "brake_hit": ("brake", "hit_rate", "<=", 0.01),
     "idm_traffic_collisions": ("idm", "traffic_collision_rate", "<=", 0.01),
     "constant_speed_success": ("constant_speed", "success_rate", "<", 0.90),
     "random_mode_success": ("random_mode", "success_rate", "<", 0.90),
