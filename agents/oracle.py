@@ -35,7 +35,8 @@ def oracle_score(metrics: dict[str, np.ndarray]) -> np.ndarray:
     """How good a copy's outcome is: ``(B,)`` from its ``(B, 1)`` metrics.
 
     ``progress_m`` [m], + 200 for success, - 500 for a collision (- 1 000 at fault),
-    - 1 000 for leaving the drivable area.
+    - 1 000 for leaving the drivable area, - 50 per metre driven against the lane's
+    direction (a lateral candidate can put it in the oncoming lane of a two-lane road).
     """
     m = {k: np.asarray(v[:, 0], dtype=np.float64) for k, v in metrics.items()}
     return (
@@ -44,6 +45,7 @@ def oracle_score(metrics: dict[str, np.ndarray]) -> np.ndarray:
         - 500.0 * m["collision"]
         - 500.0 * m["at_fault_collision"]
         - 1000.0 * m["off_road"]
+        - 50.0 * m["wrong_way_m"]
     )
 
 
