@@ -222,8 +222,8 @@ def traffic_controls(
 
     Plan trackers never reverse: their braking is floored at ``-max(v, 0) / dt``. The
     follow guard (``cfg.follow_guard``) caps a guarded plan tracker's acceleration
-    by :func:`~ctt_rl.envs.idm.guard_accel` behind two leaders: the nearest car in its
-    straight corridor (:func:`~ctt_rl.envs.idm.find_leader`) and the nearest car on its
+    by :func:`~ctt_rl.envs.idm.guard_accel` behind its leaders: the nearest car in its
+    straight corridor (:func:`~ctt_rl.envs.idm.find_leader`), the nearest car on its
     planned path (:func:`~ctt_rl.envs.idm.find_path_leader`) and, with
     ``cfg.guard_conflicts``, a stopped virtual leader where its plan meets another car's
     within :data:`YIELD_HORIZON_SEC` when it would get there later
@@ -238,8 +238,7 @@ def traffic_controls(
     target = torch.cat([ep.plan_origin_xy[:, :, None], ep.plan_xy], 2)
     tspeed = torch.cat([ep.plan_origin_speed[..., None], ep.plan_speed], 2)
     accel, yaw = track_trajectory(st, target, tspeed, cfg.dt)
-    # plan trackers drive forwards: braking stops the car, it does not reverse it (a
-    # stopped ego that rolled back into the car stopped behind it was counted as hit)
+    # plan trackers drive forwards: braking stops the car, it does not roll it back
     accel = torch.maximum(accel, -st.speed.clamp_min(0) / cfg.dt)
     scripted = None
     others = torch.ones_like(st.valid)
