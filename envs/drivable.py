@@ -5,7 +5,7 @@ centreline. A car complies when every corner of its box is within
 ``lane_width / 2 + tolerance`` of some valid lane (nuPlan's drivable-area compliance with
 its 0.3 m tolerance). At junctions the tolerance grows by :data:`JUNCTION_ALLOWANCE`: a
 corner within one lane width (along the lane) of a lane's start or end that is a
-junction (:func:`junction_ends`: the lane splits or merges there, or meets its
+junction (:func:`~ctt_rl.envs.lanes.junction_ends`: the lane splits or merges there, or meets its
 neighbour at an angle of more than 5°). nuPlan's drivable area includes the junction
 polygons, wider than the lane bands where a roundabout's entry meets its ring or an exit
 leaves it, and highway-env's lane-following IDM driver cuts those corners by up to 1.4 m
@@ -18,56 +18,19 @@ centreline), a car driving with three quarters of its box on the shoulder fails 
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from ctt_rl.envs.lanes import near_lane_projection
+from ctt_rl.envs.lanes import junction_ends, near_lane_projection
 from ctt_rl.envs.state import SimState
-from ctt_rl.geometry import box_corners, wrap_angle
-from ctt_rl.scene import LaneRelation
+from ctt_rl.geometry import box_corners
 
-__all__ = [
-    "DRIVABLE_TOLERANCE",
-    "JUNCTION_ALLOWANCE",
-    "JUNCTION_ANGLE",
-    "junction_ends",
-    "outside_drivable_area",
-]
+__all__ = ["DRIVABLE_TOLERANCE", "JUNCTION_ALLOWANCE", "outside_drivable_area"]
 
 DRIVABLE_TOLERANCE = 0.3
 """Tolerance beyond a lane's edge [m] (nuPlan's)."""
 
 JUNCTION_ALLOWANCE = 1.5
 """Extra tolerance within one lane width of a lane's junction ends [m]."""
-
-JUNCTION_ANGLE = math.radians(5.0)
-"""Lanes that meet at a larger heading change make a junction [rad]."""
-
-
-def junction_ends(state: SimState) -> tuple[torch.Tensor, torch.Tensor]:
-    """Which lanes start and end at a junction.
-
-    A lane's end is a junction when it has more than one ``NEXT`` lane or a ``NEXT`` lane
-    whose first segment turns more than :data:`JUNCTION_ANGLE` from its last one; its
-    start likewise with its ``PREVIOUS`` lanes.
-
-    Returns:
-        ``(start, end)``: ``(B, M)`` bool each.
-    """
-    xy, rel, ok = state.lane_xy, state.lane_relation, state.lane_valid
-    d_last = xy[:, :, -1] - xy[:, :, -2]
-    d_first = xy[:, :, 1] - xy[:, :, 0]
-    h_last = torch.atan2(d_last[..., 1], d_last[..., 0])  # (B, M)
-    h_first = torch.atan2(d_first[..., 1], d_first[..., 0])
-    link = ok[:, :, None] & ok[:, None, :]
-    nxt = (rel == LaneRelation.NEXT) & link  # [i, j]: j continues i
-    prv = (rel == LaneRelation.PREVIOUS) & link
-    turn_n = wrap_angle(h_first[:, None, :] - h_last[:, :, None]).abs() > JUNCTION_ANGLE
-    turn_p = wrap_angle(h_first[:, :, None] - h_last[:, None, :]).abs() > JUNCTION_ANGLE
-    end = (nxt.sum(-1) > 1) | (nxt & turn_n).any(-1)
-    start = (prv.sum(-1) > 1) | (prv & turn_p).any(-1)
-    return start, end
 
 
 def outside_drivable_area(
@@ -95,7 +58,7 @@ def outside_drivable_area(
         corners.reshape(b, agents * 4, 2), state.lane_xy, state.lane_valid
     )
     width = torch.gather(state.lane_width[:, None].expand(-1, agents * 4, -1), 2, lane)
-    j_start, j_end = junction_ends(state)
+    j_start, j_end = junction_ends(state.lane_xy, state.lane_valid, state.lane_relation)
     j_start = torch.gather(j_start[:, None].expand(-1, agents * 4, -1), 2, lane)
     j_end = torch.gather(j_end[:, None].expand(-1, agents * 4, -1), 2, lane)
     at_junction = (j_start & (proj.s < width)) | (j_end & (proj.s > proj.length - width))

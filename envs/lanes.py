@@ -17,19 +17,22 @@ import numpy as np
 import torch
 
 from ctt_rl.envs.lane_kernels import _aim_kernel, _along_path_kernel, _near_lanes_kernel
-from ctt_rl.geometry import PolylineProjection, project_to_polyline
+from ctt_rl.geometry import PolylineProjection, project_to_polyline, wrap_angle
 from ctt_rl.scene import LaneRelation
 
 __all__ = [
+    "JUNCTION_ANGLE",
     "NEAR_LANES",
     "LaneLinks",
     "aim_along_lanes",
     "along_path",
     "lane_links",
     "lane_projection",
+    "junction_ends",
     "near_lane_projection",
     "off_road_mask",
     "onto_road",
+    "path_onto_road",
     "point_along_polyline",
     "value_along",
 ]
@@ -98,6 +101,46 @@ def lane_links(
         return LaneLinks(seg_len, seg_len.sum(-1), nxt, nxt_mask.any(-1))
 
     return _kept("links", (lane_xy, lane_valid, lane_relation), build)
+
+
+JUNCTION_ANGLE = math.radians(5.0)
+"""Lanes that meet at a larger heading change make a junction [rad]."""
+
+
+def junction_ends(
+    lane_xy: torch.Tensor, lane_valid: torch.Tensor, lane_relation: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which lanes start and end at a junction, computed once per map (as :func:`lane_links`).
+
+    A lane's end is a junction when it has more than one ``NEXT`` lane or a ``NEXT`` lane
+    whose first segment turns more than :data:`JUNCTION_ANGLE` from its last one; its
+    start likewise with its ``PREVIOUS`` lanes.
+
+    Args:
+        lane_xy: ``(B, M, P, 2)`` [m].
+        lane_valid: ``(B, M)`` bool.
+        lane_relation: ``(B, M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
+
+    Returns:
+        ``(start, end)``: ``(B, M)`` bool each. Callers must not modify them.
+    """
+
+    def build() -> tuple[torch.Tensor, torch.Tensor]:
+        xy, rel, ok = lane_xy, lane_relation, lane_valid
+        d_last = xy[:, :, -1] - xy[:, :, -2]
+        d_first = xy[:, :, 1] - xy[:, :, 0]
+        h_last = torch.atan2(d_last[..., 1], d_last[..., 0])  # (B, M)
+        h_first = torch.atan2(d_first[..., 1], d_first[..., 0])
+        link = ok[:, :, None] & ok[:, None, :]
+        nxt = (rel == LaneRelation.NEXT) & link  # [i, j]: j continues i
+        prv = (rel == LaneRelation.PREVIOUS) & link
+        turn_n = wrap_angle(h_first[:, None, :] - h_last[:, :, None]).abs() > JUNCTION_ANGLE
+        turn_p = wrap_angle(h_first[:, :, None] - h_last[:, None, :]).abs() > JUNCTION_ANGLE
+        end = (nxt.sum(-1) > 1) | (nxt & turn_n).any(-1)
+        start = (prv.sum(-1) > 1) | (prv & turn_p).any(-1)
+        return start, end
+
+    return _kept("junctions", (lane_xy, lane_valid, lane_relation), build)
 
 
 def _segment_lengths(lane_xy: torch.Tensor) -> torch.Tensor:

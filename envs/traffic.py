@@ -270,6 +270,9 @@ def traffic_controls(
         guarded = others if cfg.traffic == "ctt" else torch.zeros_like(others)
         if cfg.follow_guard == "all":
             guarded = guarded | ~others
+    else:
+        guarded = torch.zeros_like(others)
+    if bool(guarded.any()):  # IDM traffic with an unguarded ego: nothing to cap
         same = cfg.guard_params.lateral_margin == cfg.idm_params.lateral_margin
         cap = guard_accel(st, cfg.guard_params, cfg.dt, lead if same else None)
         on_path = find_path_leader(st, target, cfg.guard_params.lateral_margin)

@@ -110,7 +110,7 @@ def test_at_a_junction_the_tolerance_grows() -> None:
     # right edge. Where the second segment turns (10 deg, a junction) the corners within
     # one lane width (3.5 m) of the joint get the 1.5 m junction allowance; mid-segment,
     # and at the joint of two straight segments (a highway's), they do not.
-    from ctt_rl.envs.drivable import junction_ends
+    from ctt_rl.envs.lanes import junction_ends
     from ctt_rl.scene import LaneRelation
 
     def lanes(turn_deg: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,13 +137,5 @@ def test_at_a_junction_the_tolerance_grows() -> None:
     assert outside(50.0, 10.0) and not outside(99.0, 10.0)
     assert outside(99.0, 0.0)  # straight segments: no junction
     lane_xy, rel = lanes(10.0)
-    start, end = junction_ends(
-        SimState.create(
-            torch.zeros(1, 1, 2),
-            torch.zeros(1, 1),
-            torch.zeros(1, 1),
-            lane_xy=lane_xy,
-            lane_relation=rel,
-        )
-    )
+    start, end = junction_ends(lane_xy, torch.ones(1, 2, dtype=torch.bool), rel)
     assert end[0].tolist() == [True, False] and start[0].tolist() == [False, True]
