@@ -36,10 +36,16 @@ __all__ = [
     "revision_tag",
 ]
 
-ENV_REVISIONS: dict[str, int] = {"mode": 4, "trajectory": 3, "control": 4, "meta": 3}
+ENV_REVISIONS: dict[str, int] = {"mode": 5, "trajectory": 4, "control": 5, "meta": 4}
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it.
+Revision 5 of ``mode`` and ``control``, 4 of ``trajectory`` and ``meta``: success is
+reaching the end of the agent's route within its time limit (:mod:`ctt_rl.envs.routes`,
+:mod:`ctt_rl.data.routes`; before, covering the scenario's goal distance within the
+episode), with at most 1 m driven against the lanes; the ``progress`` reward and
+``progress_m`` count progress along the route; lane paths take the route's way at a fork;
+the ``ego`` observation carries the route (15 values; it had 8).
 Revision 4 of ``mode`` and ``control``, 3 of ``trajectory`` and ``meta``: CTT traffic
 is guarded by default (``follow_guard="traffic"``; it was ``"off"``), the guard brakes
 behind the car ahead on the planned path as well as in the straight corridor, plan

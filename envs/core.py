@@ -39,7 +39,13 @@ import torch
 
 from ctt_rl.envs.config import REWARD_TERMS, EnvConfig, check_actions
 from ctt_rl.envs.drivable import outside_drivable_area
-from ctt_rl.envs.episode import EpisodeState, draw_starts, push_history, start_episodes
+from ctt_rl.envs.episode import (
+    EpisodeState,
+    draw_starts,
+    push_history,
+    start_episodes,
+    window_route,
+)
 from ctt_rl.envs.idm import IDMPolicy
 from ctt_rl.envs.lane_plans import (
     action_plan,
@@ -245,14 +251,29 @@ class DrivingCore:
             self.state = self.window.apply(self.lanes, self.state.where(mask, fresh))
         st = self.state
         lane, _ = aligned_lane(st, self.k)
-        kw = {"k": self.k, "num_fut": self.num_fut, "replan_steps": cfg.replan_steps}
+        m = self.lanes.xysc.shape[1]
+        kw = {
+            "k": self.k,
+            "num_fut": self.num_fut,
+            "replan_steps": cfg.replan_steps,
+            "max_steps": cfg.max_steps,
+            "dt": cfg.dt,
+            "num_map_lanes": m,
+        }
         outside = outside_drivable_area(st, self.k, cfg.drivable_tolerance)
         new = start_episodes(starts, st, lane, outside, which=indices, **kw)
         if self.episode is not None:
             keep = ("ml_plan_xy", "ml_plan_speed", "plan_prior", "plan_fit_error")
             new = new.replace(**{name: getattr(self.episode, name) for name in keep})
-            new = new.where(mask, self.episode)
-        self.episode = new
+            old = self.episode
+            if old.route_lane.shape[2] != m:  # the padded full map changed size
+                pad = torch.zeros(*old.route_lane.shape[:2], m, dtype=torch.bool)
+                n = min(m, old.route_lane.shape[2])
+                pad[..., :n] = old.route_lane[..., :n]
+                old = old.replace(route_lane=pad)
+            new = new.where(mask, old)
+        assert self.window is not None
+        self.episode = window_route(new, self.window.index, self.window.valid)
         self.render_info = None
         self._prepare_decision(None if len(indices) == self.num_envs else indices)
         return self.observe()
@@ -299,11 +320,12 @@ class DrivingCore:
         self.window = new
         self.state = new.apply(self.lanes, st)
         near, _ = aligned_lane(self.state, self.k)
-        self.episode = ep.replace(
+        ep = ep.replace(
             window_age=torch.zeros_like(ep.window_age),
             cur_lane=carry_lanes(old, new, ep.cur_lane, near),
             meta_lane=carry_lanes(old, new, ep.meta_lane, near),
         )
+        self.episode = window_route(ep, new.index, new.valid)
 
     def scene_batch(self) -> SceneBatch:
         """The CTT input of every scene: the history and the lanes near its agents."""
@@ -488,7 +510,7 @@ class DrivingCore:
                 last_consistent=torch.where(stepped, ok, ep.last_consistent),
                 last_mode=torch.where(stepped, choice.actions, ep.last_mode),
             )
-        truncated = (ep.ep_t >= cfg.max_steps) & ~ep.done.all(-1)
+        truncated = (ep.ep_t >= ep.limit_steps.max(-1).values) & ~ep.done.all(-1)
         ep = ep.replace(
             decisions=decisions,
             scene_done=ep.scene_done | truncated,

@@ -22,11 +22,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ctt_rl.data.routes import ROUTE_POINTS
 from ctt_rl.envs.config import NUM_HIST, EnvConfig
 from ctt_rl.envs.scenarios import Start, sample_start
 from ctt_rl.envs.state import SimState
 
-__all__ = ["EpisodeState", "draw_starts", "push_history", "start_episodes"]
+__all__ = ["EpisodeState", "draw_starts", "push_history", "start_episodes", "window_route"]
 
 _BOOL = frozenset(
     {
@@ -40,10 +41,22 @@ _BOOL = frozenset(
         "left_road",
         "last_consistent",
         "at_fault",
+        "route_ok",
+        "route_lane",
+        "route_here",
     }
 )
 _INT = frozenset(
-    {"ep_t", "since_replan", "window_age", "cur_lane", "meta_lane", "last_mode", "collision_class"}
+    {
+        "ep_t",
+        "since_replan",
+        "window_age",
+        "cur_lane",
+        "meta_lane",
+        "last_mode",
+        "collision_class",
+        "limit_steps",
+    }
 )
 
 
@@ -103,6 +116,18 @@ class EpisodeState:
         at_fault: ``(B, k)`` bool, the agent was at fault in its collision.
         wrong_way: ``(B, k)`` distance driven against the direction of the nearest lane
             (heading more than 90° off it) [m].
+        route_xy: ``(B, k, R, 2)`` the agent's route
+            (:attr:`~ctt_rl.envs.scenarios.Start.route_xy`) [m].
+        route_ok: ``(B, k)`` bool, the agent has a route (else its progress is the
+            distance it drove and its goal ``goal``).
+        route_lane: ``(B, k, M)`` bool, the full-map lane segments on its route's roads.
+        route_here: ``(B, k, L)`` bool, the lanes of the simulator's lane window on its
+            route's roads (``route_lane`` at the window, :func:`window_route`).
+        route_len: ``(B, k)`` the route's length (``goal`` without a route) [m].
+        route_s: ``(B, k)`` how far along its route the agent has come [m]
+            (:func:`~ctt_rl.envs.routes.route_progress`).
+        limit_steps: ``(B, k)`` int64 steps the agent has to finish its route (at most
+            ``max_steps``).
     """
 
     hist_xy: torch.Tensor
@@ -150,6 +175,13 @@ class EpisodeState:
     collision_class: torch.Tensor
     at_fault: torch.Tensor
     wrong_way: torch.Tensor
+    route_xy: torch.Tensor
+    route_ok: torch.Tensor
+    route_lane: torch.Tensor
+    route_here: torch.Tensor
+    route_len: torch.Tensor
+    route_s: torch.Tensor
+    limit_steps: torch.Tensor
 
     def __post_init__(self) -> None:
         b = self.scene_done.shape[0]
@@ -267,6 +299,9 @@ def start_episodes(
     k: int,
     num_fut: int,
     replan_steps: int,
+    max_steps: int,
+    dt: float,
+    num_map_lanes: int,
     which: Sequence[int] | None = None,
 ) -> EpisodeState:
     """The buffers of episodes that start from ``starts`` in state ``st``.
@@ -282,6 +317,9 @@ def start_episodes(
         k: controlled agents per scene.
         num_fut: ``Tf``, points per plan.
         replan_steps: steps between re-plans (a fresh episode re-plans at its first step).
+        max_steps: the episode's longest time limit [steps].
+        dt: the simulation step [s] (route time limits to steps).
+        num_map_lanes: ``M``, lane segments of the (padded) full maps.
         which: scenes whose history and logged future to fill (default all; the others
             are left zero, for :meth:`EpisodeState.where`).
     """
@@ -299,6 +337,11 @@ def start_episodes(
         "fut_valid": z(b, n, f, dtype=torch.bool),
     }
     goal = z(b)
+    rp = ROUTE_POINTS
+    route_xy, route_ok = z(b, k, rp, 2), z(b, k, dtype=torch.bool)
+    route_lane = z(b, k, num_map_lanes, dtype=torch.bool)
+    route_len = z(b, k)
+    limit_steps = torch.full((b, k), max_steps, dtype=torch.int64)
     for i in range(b) if which is None else which:
         s = starts[i]
         na = s.num_agents
@@ -306,6 +349,18 @@ def start_episodes(
             src = getattr(s, name)
             buf[i, :na, : src.shape[1]] = torch.as_tensor(src)
         goal[i] = s.goal_m
+        route_len[i] = s.goal_m
+        if s.route_ok is None or s.route_xy is None or s.route_lane is None:
+            continue
+        j = min(k, na)
+        route_ok[i, :j] = torch.as_tensor(s.route_ok[:j])
+        route_xy[i, :j] = torch.as_tensor(s.route_xy[:j])
+        route_lane[i, :j, : s.route_lane.shape[1]] = torch.as_tensor(s.route_lane[:j])
+        seg = np.linalg.norm(np.diff(s.route_xy[:j], axis=1), axis=-1).sum(-1)
+        route_len[i, :j] = torch.where(route_ok[i, :j], torch.as_tensor(seg), route_len[i, :j])
+        if s.time_limit is not None:
+            lim = np.nan_to_num(np.ceil(s.time_limit[:j] / dt - 1e-6), nan=max_steps)
+            limit_steps[i, :j] = torch.as_tensor(lim).long().clamp(1, max_steps)
     ctl = slice(0, k)
     return EpisodeState(
         **bufs,
@@ -346,6 +401,13 @@ def start_episodes(
         collision_class=torch.full((b, k), -1, dtype=torch.int64),
         at_fault=z(b, k, dtype=torch.bool),
         wrong_way=z(b, k),
+        route_xy=route_xy,
+        route_ok=route_ok,
+        route_lane=route_lane,
+        route_here=z(b, k, st.lane_xy.shape[1], dtype=torch.bool),
+        route_len=route_len,
+        route_s=z(b, k),
+        limit_steps=limit_steps,
     )
 
 
@@ -364,3 +426,17 @@ def push_history(ep: EpisodeState, st: SimState, live: torch.Tensor) -> EpisodeS
         ww = w[..., None] if h.dim() == 4 else w
         out[name] = torch.where(ww, rolled, h)
     return ep.replace(**out)
+
+
+def window_route(ep: EpisodeState, index: torch.Tensor, valid: torch.Tensor) -> EpisodeState:
+    """``ep`` with ``route_here`` for the lane window ``index`` / ``valid`` ``(B, L)``.
+
+    Args:
+        ep: the episode (``route_lane`` over the full map).
+        index: ``(B, L)`` int64 the full-map index of every window lane.
+        valid: ``(B, L)`` bool, real window lanes.
+    """
+    k, m = ep.route_lane.shape[1:]
+    idx = index.clamp(0, m - 1)[:, None].expand(-1, k, -1)
+    here = torch.gather(ep.route_lane, 2, idx) & (valid & (index < m))[:, None]
+    return ep.replace(route_here=here)

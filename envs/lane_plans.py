@@ -24,17 +24,24 @@ from ctt_rl.scene import LaneRelation
 
 __all__ = [
     "PLAN_LATERAL_GRID",
+    "SPEED_RAMP",
     "action_plan",
     "advance_meta_lane",
     "check_ego_plan",
     "fit_plan_prior",
+    "lane_curve",
     "lane_path",
+    "next_lanes",
     "plan_action",
     "set_controlled_plan",
 ]
 
 PLAN_LATERAL_GRID = 21
 """Lateral targets tried by :func:`plan_action` (a step of 0.1 lane widths)."""
+
+SPEED_RAMP = 2.0
+"""The rate a lane path's speed ramps to its target speed at, both ways [m/s²]: the
+most a ``trajectory`` or ``meta`` action can accelerate or brake."""
 
 
 def lane_path(
@@ -45,12 +52,13 @@ def lane_path(
     *,
     num_fut: int,
     dt: float,
+    prefer: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """A trajectory of the first ``k`` agents along ``lane`` and its ``NEXT`` chain.
 
     ``num_fut`` points, one per ``dt``: the speed ramps from the current speed to
-    ``target_speed`` at 2 m/s², the lateral offset blends from the current one to
-    ``lateral_target`` over ``max(15 m, 2 s × v)``.
+    ``target_speed`` at :data:`SPEED_RAMP` (2 m/s²), the lateral offset blends from the
+    current one to ``lateral_target`` over ``max(15 m, 2 s × v)`` (:func:`lane_curve`).
 
     Args:
         st: state.
@@ -60,34 +68,93 @@ def lane_path(
         target_speed: ``(B, k)`` [m/s].
         num_fut: ``Tf``, points of the path.
         dt: time between points [s].
+        prefer: ``(B, k, L)`` bool, lanes each agent takes at a fork
+            (:func:`next_lanes`; its route, ``EpisodeState.route_here``).
 
     Returns:
         ``(xy (*C, B, k, Tf, 2), speed (B, k, Tf))``.
     """
     k, tf = lane.shape[1], num_fut
+    v0 = st.speed[:, :k].clamp_min(0)
+    steps = torch.arange(1, tf + 1, dtype=torch.float32)
+    dv = (target_speed - v0)[..., None]
+    ramp = torch.clamp(SPEED_RAMP * dt * steps, max=dv.abs()) * dv.sign()
+    speed = (v0[..., None] + ramp).clamp_min(0)
+    dist = torch.cumsum(speed * dt, -1) + 1e-3 * steps  # (B, k, Tf), strictly growing
+    return lane_curve(st, lane, lateral_target, dist, prefer), speed
+
+
+def next_lanes(
+    st: SimState, k: int, prefer: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every window lane's successor for each of the first ``k`` agents.
+
+    The lowest-index ``NEXT`` lane of a lane; at a fork, the lowest-index one among those
+    the agent ``prefer`` s (its route's lanes), if any.
+
+    Args:
+        st: state.
+        k: agents.
+        prefer: ``(B, k, L)`` bool or ``None``.
+
+    Returns:
+        ``(has_next (B, L) bool, next (B, k, L) int64)``.
+    """
+    nxt_mask = (st.lane_relation == LaneRelation.NEXT) & st.lane_valid[:, None]  # (B, L, L)
+    has_next = nxt_mask.any(-1)
+    default = nxt_mask.to(torch.float32).argmax(-1)[:, None].expand(-1, k, -1)
+    if prefer is None:
+        return has_next, default
+    pref = nxt_mask[:, None] & prefer[:, :, None, :]  # (B, k, L, L)
+    routed = pref.to(torch.float32).argmax(-1)
+    return has_next, torch.where(pref.any(-1), routed, default)
+
+
+def lane_curve(
+    st: SimState,
+    lane: torch.Tensor,
+    lateral_target: torch.Tensor,
+    dist: torch.Tensor,
+    prefer: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Points of the lane paths of the first ``k`` agents at given distances along them.
+
+    The geometry of :func:`lane_path` alone: the point ``dist`` metres along ``lane``
+    (and its ``NEXT`` chain, :func:`next_lanes`) from the agent's projection on
+    it, offset along the lane's normal by a lateral offset that blends (smoothstep) from
+    the agent's current one to ``lateral_target`` over ``max(15 m, 2 s × v)``. Every
+    speed profile of a lane path traces the same curve (a planner can sample it where
+    it likes, e.g. on a fixed grid of distances).
+
+    Args:
+        st: state.
+        lane: ``(B, k)`` lane index (window-local).
+        lateral_target: ``(*C, B, k)`` [m], positive left.
+        dist: ``(B, k, T)`` distances along the lane from the projection [m].
+        prefer: ``(B, k, L)`` bool, lanes taken at a fork (:func:`next_lanes`).
+
+    Returns:
+        ``(*C, B, k, T, 2)`` [m].
+    """
+    k, tf = lane.shape[1], dist.shape[-1]
     b = st.batch_size
     rows = torch.arange(b)[:, None]
     xy0, v0 = st.xy[:, :k], st.speed[:, :k].clamp_min(0)
     poly = st.lane_xy[rows, lane]  # (B, k, P, 2)
     proj = project_to_polyline(xy0, poly)
-    steps = torch.arange(1, tf + 1, dtype=torch.float32)
-    dv = (target_speed - v0)[..., None]
-    ramp = torch.clamp(2.0 * dt * steps, max=dv.abs()) * dv.sign()
-    speed = (v0[..., None] + ramp).clamp_min(0)
-    dist = torch.cumsum(speed * dt, -1) + 1e-3 * steps  # (B, k, Tf), strictly growing
     s = proj.s[..., None] + dist
-    # NEXT chain: walk to successor segments (lowest index at a fork)
-    nxt_mask = (st.lane_relation == LaneRelation.NEXT) & st.lane_valid[:, None]
-    has_next, nxt = nxt_mask.any(-1), nxt_mask.to(torch.float32).argmax(-1)
+    # NEXT chain: walk to successor segments (next_lanes picks at a fork)
+    has_next, nxt = next_lanes(st, k, prefer)
     seg_len = (st.lane_xy[:, :, 1:] - st.lane_xy[:, :, :-1]).norm(dim=-1).sum(-1)
     cur = lane[..., None].expand(-1, -1, tf).clone()
     r3 = rows[..., None]
+    a3 = torch.arange(k)[None, :, None]
     for _ in range(6):
         length = seg_len[r3, cur]
         move = (s > length) & has_next[r3, cur]
         s = torch.where(move, s - length, s)
-        cur = torch.where(move, nxt[r3, cur], cur)
-    pts = point_along_polyline(st.lane_xy[r3, cur], s)  # (B, k, Tf, 2)
+        cur = torch.where(move, nxt[r3, a3, cur], cur)
+    pts = point_along_polyline(st.lane_xy[r3, cur], s)  # (B, k, T, 2)
     ahead = point_along_polyline(st.lane_xy[r3, cur], s + 0.5)
     tang = ahead - pts
     tang = tang / tang.norm(dim=-1, keepdim=True).clamp_min(1e-6)
@@ -96,7 +163,7 @@ def lane_path(
     w = (dist / blend_len).clamp(0, 1)
     w = w * w * (3 - 2 * w)  # smoothstep
     lat = proj.lateral[..., None] * (1 - w) + lateral_target[..., None] * w
-    return pts + normal * lat[..., None], speed
+    return pts + normal * lat[..., None]
 
 
 def plan_action(
@@ -165,21 +232,24 @@ def fit_plan_prior(
     )
 
 
-def advance_meta_lane(st: SimState, meta_lane: torch.Tensor) -> torch.Tensor:
+def advance_meta_lane(
+    st: SimState, meta_lane: torch.Tensor, prefer: torch.Tensor | None = None
+) -> torch.Tensor:
     """``(B, k)`` meta target lanes moved along ``NEXT`` as the agents pass their ends.
 
-    A target lane more than two lane widths from its agent is replaced by the agent's
-    aligned lane.
+    At a fork the agent takes the lane it ``prefer`` s (:func:`next_lanes`). A target
+    lane more than two lane widths from its agent is replaced by the agent's aligned
+    lane.
     """
     k, b = meta_lane.shape[1], st.batch_size
     rows = torch.arange(b)[:, None]
+    agents = torch.arange(k)[None]
     seg_len = (st.lane_xy[:, :, 1:] - st.lane_xy[:, :, :-1]).norm(dim=-1).sum(-1)
-    nxt_mask = (st.lane_relation == LaneRelation.NEXT) & st.lane_valid[:, None]
-    has_next, nxt = nxt_mask.any(-1), nxt_mask.to(torch.float32).argmax(-1)
+    has_next, nxt = next_lanes(st, k, prefer)
     for _ in range(4):
         proj = project_to_polyline(st.xy[:, :k], st.lane_xy[rows, meta_lane])
         move = (proj.s > seg_len[rows, meta_lane]) & has_next[rows, meta_lane]
-        meta_lane = torch.where(move, nxt[rows, meta_lane], meta_lane)
+        meta_lane = torch.where(move, nxt[rows, agents, meta_lane], meta_lane)
     proj = project_to_polyline(st.xy[:, :k], st.lane_xy[rows, meta_lane])
     near, _ = aligned_lane(st, k)
     lost = proj.distance > 2.0 * st.lane_width[rows, meta_lane]
@@ -205,15 +275,18 @@ def action_plan(
     """
     b, k = ep.done.shape
     rows = torch.arange(b)[:, None]
+    prefer = ep.route_here  # forks: the route's way
     if cfg.action_type == "trajectory":
         lane, _ = aligned_lane(st, k)
         width = st.lane_width[rows, lane]
         a = torch.as_tensor(actions, dtype=torch.float32).reshape(b, k, 2).clamp(-1, 1)
         v_target = (a[..., 0] + 1) / 2 * 1.2 * cfg.spec.ref_speed
-        xy, sp = lane_path(st, lane, a[..., 1] * width, v_target, num_fut=num_fut, dt=cfg.dt)
+        xy, sp = lane_path(
+            st, lane, a[..., 1] * width, v_target, num_fut=num_fut, dt=cfg.dt, prefer=prefer
+        )
         return xy, sp, ep
     a = torch.as_tensor(actions, dtype=torch.int64).reshape(b, k)
-    meta_lane = advance_meta_lane(st, ep.meta_lane)
+    meta_lane = advance_meta_lane(st, ep.meta_lane, prefer)
     ml = meta_lane
     rel = st.lane_relation[rows, ml]  # (B, k, M)
     for code, side in ((0, LaneRelation.LEFT), (2, LaneRelation.RIGHT)):
@@ -226,7 +299,9 @@ def action_plan(
     top = 1.2 * cfg.spec.ref_speed
     speed = ep.meta_speed + META_SPEED_STEP * ((a == 3).float() - (a == 4).float())
     meta_speed = torch.where(live, speed.clamp(0, top), ep.meta_speed)
-    xy, sp = lane_path(st, meta_lane, torch.zeros(b, k), meta_speed, num_fut=num_fut, dt=cfg.dt)
+    xy, sp = lane_path(
+        st, meta_lane, torch.zeros(b, k), meta_speed, num_fut=num_fut, dt=cfg.dt, prefer=prefer
+    )
     return xy, sp, ep.replace(meta_lane=meta_lane, meta_speed=meta_speed)
 
 

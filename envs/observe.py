@@ -11,12 +11,13 @@ from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.episode import EpisodeState
 from ctt_rl.envs.lane_window import LaneWindow, aligned_lane
 from ctt_rl.envs.lanes import lane_projection
+from ctt_rl.envs.routes import route_ahead
 from ctt_rl.envs.state import SimState
 from ctt_rl.geometry import project_to_polyline, rotate, wrap_angle
 
 __all__ = ["AGENT_OBS", "EGO_OBS", "LANE_OBS", "observe"]
 
-EGO_OBS = 8
+EGO_OBS = 15
 """Features of ``obs["ego"]``."""
 AGENT_OBS = 7
 """Features per agent of ``obs["agents"]``."""
@@ -42,9 +43,11 @@ def observe(
 
     Keys (every agent sees the scene in its own frame: x ahead, y left):
 
-    * ``ego`` ``(8,)``: speed / ref_speed, accel / 5 m/s², sin and cos of the heading
-      relative to its lane, lateral offset / lane width, lane width / 4 m, progress /
-      goal, elapsed time / time limit.
+    * ``ego`` ``(15,)``: speed / ref_speed, accel / 5 m/s², sin and cos of the heading
+      relative to its lane, lateral offset / lane width, lane width / 4 m, route progress
+      / route length, elapsed time / the agent's time limit, 1 if it has a route, and
+      the route's points :data:`~ctt_rl.envs.routes.ROUTE_LOOKAHEAD_M` ahead of its
+      progress (``x, y`` in the agent's frame / ``obs_range``; zero without a route).
     * ``agents`` ``(obs_agents, 7)``: the nearest other agents within ``obs_range``
       (nearest first): present, x / range, y / range, relative velocity / ref_speed
       (x, y), sin and cos of the relative heading; absent rows are zero.
@@ -66,6 +69,8 @@ def observe(
     proj = project_to_polyline(me_xy, st.lane_xy[rows, lane])
     width = st.lane_width[rows, lane]
     dpsi = wrap_angle(me_h - proj.heading)
+    ahead = rotate(route_ahead(ep) - me_xy[:, :, None], -me_h[..., None]) / rng_
+    route_obs = torch.where(ep.route_ok[..., None, None], ahead, 0.0)  # (B, k, 3, 2)
     ego = torch.stack(
         [
             st.speed[:, :k] / ref,
@@ -74,11 +79,13 @@ def observe(
             torch.where(has, torch.cos(dpsi), 1.0),
             torch.where(has, proj.lateral / width, 0.0),
             width / 4.0,
-            st.progress[:, :k] / ep.goal[:, None].clamp_min(1.0),
-            (ep.ep_t.float() / cfg.max_steps)[:, None].expand(b, k),
+            ep.route_s / ep.route_len.clamp_min(1.0),
+            ep.ep_t[:, None].float() / ep.limit_steps.float(),
+            ep.route_ok.float(),
         ],
         -1,
     )
+    ego = torch.cat([ego, route_obs.flatten(2)], -1)
     # agents
     rel = rotate(st.xy[:, None] - me_xy[:, :, None], -me_h[..., None])  # (B, k, N, 2)
     vel = st.velocity

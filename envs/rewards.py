@@ -15,18 +15,33 @@ from ctt_rl.envs.drivable import outside_drivable_area
 from ctt_rl.envs.episode import EpisodeState
 from ctt_rl.envs.fault import classify_collisions
 from ctt_rl.envs.lane_window import aligned_lane
+from ctt_rl.envs.routes import route_progress, route_reached
 from ctt_rl.envs.state import SimState, lane_candidates
 from ctt_rl.envs.tracking import ttc
 from ctt_rl.geometry import collisions, wrap_angle
 from ctt_rl.scene import LaneRelation
 
-__all__ = ["account", "against_lane", "metrics", "traffic_collisions"]
+__all__ = ["WRONG_WAY_TOL_M", "account", "against_lane", "metrics", "traffic_collisions"]
+
+WRONG_WAY_TOL_M = 1.0
+"""Distance an agent may drive against the lanes' direction and still succeed [m] (a
+corner cut at a junction; the oncoming lane of a two-lane road is not)."""
 
 
 def account(
-    prev: SimState, st: SimState, ep: EpisodeState, live: torch.Tensor, cfg: EnvConfig
+    prev: SimState,
+    st: SimState,
+    ep: EpisodeState,
+    live: torch.Tensor,
+    cfg: EnvConfig,
 ) -> tuple[EpisodeState, dict[str, torch.Tensor]]:
     """Reward terms and episode bookkeeping of one simulation step ``prev -> st``.
+
+    Success: the agent reaches its route's end (:func:`~ctt_rl.envs.routes.route_reached`)
+    within its time limit (``limit_steps``), without a collision, without leaving the
+    drivable area and with at most :data:`WRONG_WAY_TOL_M` driven against the lanes
+    (``ngsim``: the end of the real log with :data:`GOAL_FRACTION_NGSIM
+    <ctt_rl.envs.scenarios.GOAL_FRACTION_NGSIM>` of the logged progress).
 
     Args:
         prev: the state before the step.
@@ -46,8 +61,12 @@ def account(
     active = live[:, None] & ~ep.done
     ctl = slice(0, k)
     dprog = st.progress[:, ctl] - prev.progress[:, ctl]
+    route_s, on_route = route_progress(st, ep)
+    route_s = torch.where(active, route_s, ep.route_s)
     ref = cfg.spec.ref_speed
-    terms["progress"] = torch.where(active, dprog / (ref * cfg.decision_sec), 0.0)
+    dgain = route_s - ep.route_s
+    terms["progress"] = torch.where(active, dgain / (ref * cfg.decision_sec), 0.0)
+    ep = ep.replace(route_s=route_s)
     speed_term = (st.speed[:, ctl] / ref).clamp(0, 1) * frac
     terms["speed"] = torch.where(active, speed_term, 0.0)
     jerk = (st.accel[:, ctl] - ep.prev_accel).abs() / cfg.dt
@@ -80,7 +99,7 @@ def account(
     traffic_crashes = ep.traffic_crashes + torch.where(live, crashes, 0.0)
     traffic_steps = ep.traffic_steps + torch.where(live, steps, 0.0)
     prog = st.progress[:, ctl]
-    t_ok = (ep.ep_t <= cfg.max_steps)[:, None]
+    t_ok = ep.ep_t[:, None] <= ep.limit_steps
     fails = collided | left_road
     if cfg.scenario == "ngsim":
         log_len = ep.fut_valid[:, :1].sum(-1).clamp_min(1)  # ego's logged steps
@@ -90,7 +109,9 @@ def account(
         )
         win = active & reached & goal_ok & ~collided & ~left_road
     else:
-        win = active & t_ok & (prog >= ep.goal[:, None]) & ~collided & ~left_road
+        reached = route_reached(ep, on_route)
+        clean = ~collided & ~left_road & (wrong_way <= WRONG_WAY_TOL_M)
+        win = active & t_ok & reached & clean
     success = ep.success | win
     terms["success"] = win.float()
     done = ep.done | (active & (fails | success))
@@ -174,7 +195,9 @@ def metrics(ep: EpisodeState, st: SimState, cfg: EnvConfig) -> dict[str, np.ndar
     ``collision``, ``at_fault_collision`` (:mod:`ctt_rl.envs.fault`), ``off_road``,
     ``success`` (bool); ``collision_class`` (an index into
     :data:`~ctt_rl.envs.fault.COLLISION_CLASSES`, -1 without a collision);
-    ``progress_m`` [m] and ``progress_ratio`` (of the scenario's goal distance, at most 1);
+    ``progress_m`` along the agent's route [m] (:mod:`ctt_rl.envs.routes`; without a
+    route the distance driven) and ``progress_ratio`` (of the route's length, at most 1);
+    ``distance_m`` driven [m]; ``time_limit_s`` the agent's time limit [s];
     ``wrong_way_m`` driven against the nearest lane's direction [m]; ``jerk`` mean
     ``|jerk|`` [m/s³]; ``min_ttc`` [s] (``inf``: never
     closing in); ``decisions``;
@@ -192,13 +215,13 @@ def metrics(ep: EpisodeState, st: SimState, cfg: EnvConfig) -> dict[str, np.ndar
         "collision": ep.collided.numpy().copy(),
         "at_fault_collision": ep.at_fault.numpy().copy(),
         "wrong_way_m": ep.wrong_way.numpy().copy(),
-        "progress_ratio": (st.progress[:, :k] / ep.goal[:, None].clamp_min(1e-6))
-        .clamp(0, 1)
-        .numpy(),
+        "progress_ratio": (ep.route_s / ep.route_len.clamp_min(1e-6)).clamp(0, 1).numpy(),
         "collision_class": ep.collision_class.numpy().copy(),
         "off_road": ep.left_road.numpy().copy(),
         "success": ep.success.numpy().copy(),
-        "progress_m": st.progress[:, :k].numpy().copy(),
+        "progress_m": ep.route_s.numpy().copy(),
+        "distance_m": st.progress[:, :k].numpy().copy(),
+        "time_limit_s": (ep.limit_steps * cfg.dt).numpy(),
         "jerk": (ep.jerk_sum / steps).numpy(),
         "min_ttc": ep.min_ttc.numpy().copy(),
         "decisions": ep.decisions.numpy().copy(),

@@ -36,7 +36,8 @@ import numpy as np
 import torch
 
 from ctt_rl.data.highway import SCENARIOS, TrafficConfig, simulate_episode
-from ctt_rl.data.recording import Recording
+from ctt_rl.data.recording import LaneMap, Recording
+from ctt_rl.data.routes import ROUTE_POINTS, Route, route_time_limit
 from ctt_rl.geometry import project_to_polyline
 from ctt_rl.scene import LaneRelation
 
@@ -64,9 +65,12 @@ class ScenarioSpec:
 
     Attributes:
         name: scenario name.
-        episode_sec: time limit [s] (the episode is truncated there).
-        goal_m: route progress that counts as success [m] (NGSIM: the fraction
-            ``goal_fraction`` of the logged ego's progress over the episode instead).
+        episode_sec: the longest time limit [s]: an agent's route sets its own
+            (:func:`~ctt_rl.data.routes.route_time_limit`), capped here; the episode is
+            truncated at the controlled agents' longest.
+        goal_m: the distance that counts as success for an agent without a route (a
+            hand-built start) [m] (NGSIM: the fraction ``goal_fraction`` of the logged
+            ego's progress over the episode instead).
         ref_speed: speed scale [m/s]: the ``speed`` reward is ``v / ref_speed`` and the
             trajectory action's target speed spans ``[0, 1.2 ref_speed]``.
         warmup_sec: simulated seconds before the start (highway-env scenarios).
@@ -83,28 +87,35 @@ class ScenarioSpec:
 
 SCENARIO_SPECS: dict[str, ScenarioSpec] = {
     "highway": ScenarioSpec(
-        "highway", 15.0, 300.0, 25.0, success="cover 300 m of road within 15 s, no crash"
+        "highway",
+        20.0,
+        200.0,
+        25.0,
+        success="drive 200 m along the road within the route's time limit, no crash",
     ),
     "merge": ScenarioSpec(
         "merge",
-        15.0,
+        35.0,
         220.0,
         22.0,
-        success="cover 220 m within 15 s, no crash (from the ramp this means merging)",
+        success="reach 20 m past the merge within the time limit, no crash (from the "
+        "ramp this means merging)",
     ),
     "roundabout": ScenarioSpec(
         "roundabout",
-        20.0,
+        40.0,
         120.0,
         9.0,
-        success="cover 120 m within 20 s, no crash: enter, drive the ring, leave",
+        success="enter, drive the ring and reach 20 m into the route's exit road within "
+        "the time limit, no crash",
     ),
     "intersection": ScenarioSpec(
         "intersection",
-        20.0,
+        35.0,
         110.0,
         9.0,
-        success="cover 110 m within 20 s, no crash: cross the junction",
+        success="cross the junction to 20 m into the route's exit road within the time "
+        "limit, no crash",
     ),
     "ngsim": ScenarioSpec(
         "ngsim",
@@ -124,10 +135,10 @@ ROAD_MARGIN_M = 10.0
 """Road a highway-env start must leave ahead of the ego beyond the goal [m]."""
 
 SCENARIO_REVISIONS: dict[str, int] = {
-    "highway": 1,
-    "merge": 2,
-    "roundabout": 1,
-    "intersection": 2,
+    "highway": 2,
+    "merge": 3,
+    "roundabout": 2,
+    "intersection": 3,
     "ngsim": 2,
 }
 """Revision of each scenario's episode starts. Bump a scenario's revision with every
@@ -141,7 +152,11 @@ roundabout start had room, so theirs are unchanged. Revision 2 of ``ngsim``: the
 drawn among the vehicles logged for :data:`NGSIM_MIN_EGO_SEC` from the start frame on.
 Before, the ego only had to be present at the start: of the starts drawn with
 ``default_rng(0)`` to ``default_rng(399)``, 68 had less than 3 s of logged ego future, 21
-less than 1.6 s, and one none (its episode ended, won, after one step)."""
+less than 1.6 s, and one none (its episode ended, won, after one step).
+Revision 2 of ``highway`` and ``roundabout``, 3 of ``merge`` and ``intersection``: every
+start carries the routes of its agents (:mod:`ctt_rl.data.routes`) and its time limits,
+and a start is kept only if its ego has a route (an ego that has missed its roundabout
+exit and circles has none), instead of the room check of :func:`road_ahead`."""
 
 
 @dataclass(frozen=True)
@@ -166,7 +181,14 @@ class Start:
         lane_relation: ``(M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
         lane_id: ``(M,)`` int64.
         lane_source_id: ``(M,)`` int64.
-        goal_m: progress that counts as success [m].
+        goal_m: progress that counts as success [m] where an agent has no route.
+        route_xy: ``(N, R, 2)`` float32 every agent's route from its start position to
+            its end (:func:`~ctt_rl.data.routes.vehicle_route`; ``None``: no agent has
+            one, as in NGSIM logs) [m].
+        route_ok: ``(N,)`` bool, the agent has a route.
+        route_lane: ``(N, M)`` bool, the lane segments of the roads on the agent's route.
+        time_limit: ``(N,)`` float32 the time the agent has to finish its route
+            (:func:`~ctt_rl.data.routes.route_time_limit`; NaN without a route) [s].
     """
 
     name: str
@@ -187,6 +209,10 @@ class Start:
     lane_id: np.ndarray
     lane_source_id: np.ndarray
     goal_m: float
+    route_xy: np.ndarray | None = None
+    route_ok: np.ndarray | None = None
+    route_lane: np.ndarray | None = None
+    time_limit: np.ndarray | None = None
 
     @property
     def num_agents(self) -> int:
@@ -205,6 +231,8 @@ def start_from_recording(
     step: int,
     agent_radius: float = 60.0,
     goal_m: float | None = None,
+    routes: dict[int, Route | None] | None = None,
+    scenario: str | None = None,
 ) -> Start:
     """Cut a :class:`Start` out of a log.
 
@@ -219,6 +247,9 @@ def start_from_recording(
         agent_radius: agents farther than this from the ego are left out [m].
         goal_m: success progress; ``None`` takes :data:`GOAL_FRACTION_NGSIM` times the
             logged ego's path length over the future frames.
+        routes: the route of each log row at ``frame`` (highway-env logs,
+            :func:`~ctt_rl.data.highway.simulate_episode`); ``None``: no routes.
+        scenario: the scenario whose time limits the routes get (with ``routes``).
 
     Returns:
         The start.
@@ -249,6 +280,7 @@ def start_from_recording(
         goal_m = GOAL_FRACTION_NGSIM * float(seg.sum())
     lm = rec.lane_map
     f32 = np.float32
+    route = {} if routes is None else _route_fields(lm, rows, routes, scenario)
     return Start(
         name=f"{rec.name}@{frame}",
         hist_xy=xy[:, :h].astype(f32),
@@ -268,7 +300,31 @@ def start_from_recording(
         lane_id=lm.lane_id.astype(np.int64),
         lane_source_id=lm.source_id.astype(np.int64),
         goal_m=float(goal_m),
+        **route,
     )
+
+
+def _route_fields(
+    lm: LaneMap, rows: np.ndarray, routes: dict[int, Route | None], scenario: str | None
+) -> dict[str, np.ndarray]:
+    """The ``route_*`` and ``time_limit`` fields of a start of log ``rows``."""
+    if scenario is None:
+        raise ValueError("routes need the scenario whose time limits they get")
+    n, m = len(rows), lm.num_segments
+    xy = np.zeros((n, ROUTE_POINTS, 2), np.float32)
+    ok = np.zeros(n, bool)
+    on = np.zeros((n, m), bool)
+    limit = np.full(n, np.nan, np.float32)
+    edge = np.array([lm.source_names[int(i)].split(":")[0] for i in lm.source_id])
+    for j, row in enumerate(rows):
+        r = routes.get(int(row))
+        if r is None:
+            continue
+        ok[j] = True
+        xy[j] = r.xy
+        on[j] = np.isin(edge, [f"{a}->{b}" for a, b in r.edges])
+        limit[j] = route_time_limit(r, scenario)
+    return {"route_xy": xy, "route_ok": ok, "route_lane": on, "time_limit": limit}
 
 
 def road_ahead(start: Start, cap: float = math.inf) -> float:
@@ -428,15 +484,22 @@ def sample_start(
             f"ngsim: no drawn frame had a vehicle logged for {NGSIM_MIN_EGO_SEC:.0f} s "
             f"in {attempts} attempts"
         )
-    room = spec.goal_m + ROAD_MARGIN_M
     for _ in range(attempts):
         seed = int(rng.integers(2**62))
         lead = spec.warmup_sec + (num_hist - 1) * dt
         duration = lead + (episode_sec + dt if with_future else dt)
-        rec, _ = simulate_episode(scenario, seed, TrafficConfig(duration=duration))
         frame = round(lead / log_dt)
-        if rec.ego is not None and frame < rec.num_steps and rec.valid[rec.ego, frame]:
-            start = start_from_recording(
+        rec, info = simulate_episode(
+            scenario, seed, TrafficConfig(duration=duration), route_frame=frame
+        )
+        routes = info["routes"]
+        if (
+            rec.ego is not None
+            and frame < rec.num_steps
+            and rec.valid[rec.ego, frame]
+            and routes.get(rec.ego) is not None  # a route to finish (module doc)
+        ):
+            return start_from_recording(
                 rec,
                 rec.ego,
                 frame,
@@ -445,10 +508,9 @@ def sample_start(
                 num_fut=num_fut if with_future else 0,
                 step=step,
                 goal_m=spec.goal_m,
+                routes=routes,
+                scenario=scenario,
             )
-            if road_ahead(start, cap=room) >= room:  # room to succeed (module doc)
-                return start
     raise RuntimeError(
-        f"{scenario}: no episode kept its ego with {room:.0f} m of road ahead for "
-        f"{attempts} attempts"
+        f"{scenario}: no episode kept its ego on a route to finish for {attempts} attempts"
     )

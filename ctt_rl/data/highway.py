@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ctt_rl.data.recording import LaneMap, Recording, build_lane_map
+from ctt_rl.data.routes import Route, route_finished, route_time_limit, vehicle_route
 from ctt_rl.scene import AgentType, LaneRelation
 
 __all__ = [
@@ -248,8 +249,19 @@ def _vehicle_class() -> type:
 class _Sim:
     """Spawns and steps highway-env IDM/MOBIL traffic on one road, recording states."""
 
-    def __init__(self, scenario: str, cfg: TrafficConfig, rng: np.random.Generator):
+    def __init__(
+        self,
+        scenario: str,
+        cfg: TrafficConfig,
+        rng: np.random.Generator,
+        route_frame: int | None = None,
+        stop_at_finish: bool = False,
+    ):
         self.scenario, self.cfg, self.rng = scenario, cfg, rng
+        self.route_frame, self.stop_at_finish = route_frame, stop_at_finish
+        self.routes: dict[int, Route | None] = {}
+        self.ego_finish_step = -1
+        self.ego_deadline: int | None = None
         self.road = make_road(scenario, rng, cfg.highway_lanes)
         self.net = self.road.network
         self.cls = _vehicle_class()
@@ -441,6 +453,18 @@ class _Sim:
                 keep.append(v)
         self.road.vehicles = keep
 
+    def take_routes(self) -> None:
+        """Every vehicle's route from now (:func:`~ctt_rl.data.routes.vehicle_route`)."""
+        self.routes = {
+            self.ids[id(v)]: vehicle_route(self.net, v, self.scenario) for v in self.road.vehicles
+        }
+        ego = self.routes.get(self.ids[id(self.ego)])
+        if ego is not None:
+            limit = route_time_limit(ego, self.scenario)
+            self.ego_deadline = self.step_index + math.ceil(limit / self.cfg.dt - 1e-9)
+        else:
+            self.ego_deadline = self.step_index
+
     def run(self) -> tuple[int, int]:
         steps = int(round(self.cfg.duration / self.cfg.dt))
         self.setup()
@@ -448,6 +472,15 @@ class _Sim:
         for t in range(steps):
             self.step_index = t
             self.record(t)
+            if t == self.route_frame:
+                self.take_routes()
+            if self.routes and self.ego_finish_step < 0 and self.ego_deadline is not None:
+                route = self.routes.get(self.ids[id(self.ego)])
+                if route is not None and route_finished(self.net, self.ego, route):
+                    self.ego_finish_step = t
+                stop = self.ego_finish_step >= 0 or t >= self.ego_deadline or route is None
+                if self.stop_at_finish and stop:
+                    break
             self.road.act()
             self.road.step(self.cfg.dt)
             self.prune()
@@ -465,6 +498,8 @@ def simulate_episode(
     num_points: int = 20,
     max_segment_length: float = 50.0,
     name: str | None = None,
+    route_frame: int | None = None,
+    stop_at_finish: bool = False,
 ) -> tuple[Recording, dict]:
     """Simulate one episode of highway-env IDM/MOBIL traffic and return its log.
 
@@ -475,15 +510,25 @@ def simulate_episode(
         num_points: points per lane segment.
         max_segment_length: longest lane segment [m].
         name: log name (default ``"{scenario}/{seed}"``).
+        route_frame: the log step at which every vehicle's route is taken
+            (:func:`~ctt_rl.data.routes.vehicle_route`; ``None``: no routes). From then
+            on the log's ego is timed against its route's time limit
+            (:func:`~ctt_rl.data.routes.route_time_limit`).
+        stop_at_finish: end the log at the step the ego reaches its route's end, or
+            when its time limit has passed (it did not), instead of after
+            ``cfg.duration``.
 
     Returns:
-        ``(recording, info)`` with ``info`` counting vehicles and crashes.
+        ``(recording, info)`` with ``info`` counting vehicles and crashes; with
+        ``route_frame`` also ``routes`` (``{row: Route | None}`` of the vehicles present
+        then) and ``ego_finish_step`` (the log step the ego reached its route's end; -1:
+        it did not, within its time limit and the log).
     """
     check_scenario(scenario)
     rng = np.random.default_rng(seed)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sim = _Sim(scenario, cfg, rng)
+        sim = _Sim(scenario, cfg, rng, route_frame, stop_at_finish)
         steps, ego_id = sim.run()
     ids = sorted(sim.tracks)
     v = len(ids)
@@ -514,4 +559,8 @@ def simulate_episode(
         ego=ids.index(ego_id),
         crash_step=np.array([sim.crash_step.get(i, -1) for i in ids], dtype=np.int64),
     )
-    return rec, {"vehicles": v, "crashes": sim.crashes, "ego_crashed": sim.ego_crashed}
+    info = {"vehicles": v, "crashes": sim.crashes, "ego_crashed": sim.ego_crashed}
+    if route_frame is not None:
+        info["routes"] = {ids.index(i): r for i, r in sim.routes.items()}
+        info["ego_finish_step"] = sim.ego_finish_step
+    return rec, info

@@ -25,7 +25,7 @@ from ctt_rl.envs.scenarios import SCENARIO_REVISIONS
 def test_step_counts_follow_dt_and_the_periods() -> None:
     cfg = EnvConfig(scenario="highway", dt=0.2, decision_sec=1.0, replan_sec=0.4)
     assert (cfg.decision_steps, cfg.replan_steps) == (5, 2)
-    assert cfg.max_steps == 75  # highway's 15 s
+    assert cfg.max_steps == 100  # highway's longest time limit, 20 s
     assert EnvConfig(episode_sec=2.0).max_steps == 10
     assert EnvConfig(action_type="control").decision_steps == 1  # one dt per decision
     assert EnvConfig(decision_sec=0.05).decision_steps == 1  # never 0

@@ -123,7 +123,9 @@ def test_replay_traffic_lasts_a_time_limit_longer_than_the_scenarios() -> None:
     before = int(core.state.valid[0, 1:].sum())
     while not bool(core.scene_done[0]):
         core.step(_hold(core))
-    assert int(core.ep_t[0]) == cfg.max_steps > 15 / cfg.dt  # this seed's ego lasts 17 s
+    assert core.episode.fut_valid.shape[2] >= cfg.max_steps > 15 / cfg.dt
+    # the episode lasts the ego's route time limit (at most episode_sec)
+    assert int(core.ep_t[0]) <= int(core.episode.limit_steps[0, 0]) <= cfg.max_steps
     assert int(core.state.valid[0, 1:].sum()) >= before - 2  # a few may leave the map
 
 

@@ -127,7 +127,7 @@ def _rollout_vec(seed: int, steps: int) -> np.ndarray:
 def test_batched_rollouts_repeat_exactly_from_the_same_seed() -> None:
     a, b = _rollout_vec(3, 200), _rollout_vec(3, 200)
     np.testing.assert_array_equal(a, b)
-    assert a.shape == (200, 2 * 8 + 2)
+    assert a.shape == (200, 2 * 15 + 2)
 
 
 def _highway_vec(**kw) -> gym.vector.VectorEnv:
@@ -168,7 +168,7 @@ def test_vector_env_autoreset_of_one_scene_does_not_step_its_new_episode() -> No
     obs, r, term, trunc, _ = env.step(a)
     assert int(core.ep_t[0]) == 0 and int(core.ep_t[1]) == t1 + 1
     assert r[0] == 0 and not (term[0] or trunc[0])
-    assert obs["ego"][0, -1] == 0  # elapsed time of the new episode
+    assert obs["ego"][0, 7] == 0  # elapsed time of the new episode
     env.step(a)
     assert int(core.ep_t[0]) == 1
 

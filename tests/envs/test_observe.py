@@ -38,7 +38,7 @@ def test_the_ego_features() -> None:
     ref = core.cfg.spec.ref_speed
     # speed, accel, sin / cos of the heading to the lane, lateral / width, width / 4 m,
     # progress / goal, elapsed / limit
-    want = [10.0 / ref, 0.0, 0.0, 1.0, 0.5 / 3.5, 3.5 / 4.0, 0.0, 0.0]
+    want = [10.0 / ref, 0.0, 0.0, 1.0, 0.5 / 3.5, 3.5 / 4.0, 0.0, 0.0, 0.0] + [0.0] * 6
     np.testing.assert_allclose(obs["ego"][0, 0], want, atol=1e-6)
 
 

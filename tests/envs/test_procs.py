@@ -113,7 +113,7 @@ def test_sb3_contract_shapes_terminal_observations_and_time_limits(pair) -> None
                 saw_end = True
                 assert isinstance(d["TimeLimit.truncated"], bool)
                 assert set(d["terminal_observation"]) == set(obs)
-                assert d["terminal_observation"]["ego"].shape == (8,)
+                assert d["terminal_observation"]["ego"].shape == (15,)
                 assert d["episode_metrics"] == d["metrics"]
     assert saw_end
 
@@ -139,7 +139,7 @@ def test_attributes_methods_and_frames(pair) -> None:
     assert pv.action_masks().shape == (3, 5)
     # a method of the workers' envs only: each index gets its worker's result
     now = pv.env_method("reset_scenes", [])  # resets nothing, observes
-    assert [o["ego"].shape for o in now] == [(2, 8), (2, 8), (1, 8)] and now[0] is now[1]
+    assert [o["ego"].shape for o in now] == [(2, 15), (2, 15), (1, 15)] and now[0] is now[1]
     assert pv.env_is_wrapped(object) == [False] * 3
     pv.set_attr("render_mode", None)  # the parent's and the workers'
     assert pv.render_mode is None

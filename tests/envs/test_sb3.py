@@ -24,7 +24,7 @@ def test_sb3_vec_env_runs_ppo() -> None:
     model = PPO("MultiInputPolicy", venv, n_steps=8, batch_size=8, n_epochs=1, seed=0)
     model.learn(16)
     obs = venv.reset()
-    assert obs["ego"].shape == (2, 8)
+    assert obs["ego"].shape == (2, 15)
     masks = venv.env_method("action_masks")
     assert len(masks) == 2 and masks[0].shape == (5,)
 

@@ -9,9 +9,7 @@ import pytest
 from helpers import straight_road_start
 
 from ctt_rl.envs.scenarios import (
-    ROAD_MARGIN_M,
     SCENARIO_REVISIONS,
-    SCENARIO_SPECS,
     road_ahead,
     sample_start,
 )
@@ -58,38 +56,15 @@ def test_a_ring_road_is_capped_and_a_car_on_no_lane_is_not_judged():
     assert road_ahead(backwards, cap=500.0) == 500.0
 
 
-def test_merge_starts_leave_room_for_the_goal():
-    # held-out merge episode 7: its first simulation starts the ego 171 m before the end of
-    # the road (x = 289 of 460), short of the 220 m goal; the next one is kept instead
-    room = SCENARIO_SPECS["merge"].goal_m + ROAD_MARGIN_M
+def test_merge_starts_give_the_ego_a_route_past_the_merge():
+    # held-out merge episode 7 (the start that once lacked road for the distance goal)
     rng = np.random.default_rng(np.random.SeedSequence([10_000, 7]))
     start = sample_start("merge", rng, num_agents=12, num_hist=6, dt=0.2, with_future=False)
-    assert road_ahead(start) >= room
-    assert abs(float(start.hist_xy[0, -1, 0]) - 288.87) > 1.0
-    assert SCENARIO_REVISIONS["merge"] == 2
-
-
-def test_eight_short_merge_simulations_in_a_row_do_not_end_training():
-    # a scene generator of a training run (SeedSequence(0), scene 1, 40th episode) whose
-    # next 8 merge simulations all start too close to the end of the road; with 8 attempts
-    # this raised in the middle of a benchmark run
-    rng = np.random.default_rng()
-    rng.bit_generator.state = {
-        "bit_generator": "PCG64",
-        "state": {
-            "state": 177987717722107968000539857826332439200,
-            "inc": 329002041808208584022837328454739705169,
-        },
-        "has_uint32": 0,
-        "uinteger": 0,
-    }
-    kw = dict(num_agents=12, num_hist=6, dt=0.2, with_future=False)
-    state = rng.bit_generator.state
-    with pytest.raises(RuntimeError, match="230 m of road ahead for 8 attempts"):
-        sample_start("merge", rng, attempts=8, **kw)
-    rng.bit_generator.state = state
-    start = sample_start("merge", rng, **kw)
-    assert road_ahead(start) >= SCENARIO_SPECS["merge"].goal_m + ROAD_MARGIN_M
+    assert start.route_ok is not None and bool(start.route_ok[0])
+    assert start.route_xy is not None and start.time_limit is not None
+    end_x = float(start.route_xy[0, -1, 0])  # 20 m into the road after the merge (c -> d)
+    assert end_x > float(start.hist_xy[0, -1, 0])
+    assert SCENARIO_REVISIONS["merge"] == 3
 
 
 def test_ngsim_egos_are_logged_for_the_minimum_episode():
