@@ -19,12 +19,18 @@ direction, 0.5 below 6 m, else 0), ``ttc_ok`` the time to collision never below 
 divides by the logged expert's), ``comfortable`` the episode's mean ``|jerk|`` at most
 4.13 m/s³ (nuPlan's bound on the largest). nuPlan's speed-limit term is left out: the
 maps have no limits.
+
+Every key of :data:`CI_MEANS` (a mean over the episodes of a per-episode value, ``cls``
+included: it is scored per episode) comes with its 95 % percentile-bootstrap interval
+``KEY_ci95 = [low, high]`` over the episodes (:func:`bootstrap_interval`, 2 000
+resamples, seed 0: the same episodes give the same interval). Rates of episodes get
+Wilson intervals instead (:func:`wilson_interval`; the benchmark rows carry them).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -34,9 +40,11 @@ from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
 
 __all__ = [
+    "CI_MEANS",
     "EVAL_KEYS",
     "JERK_BOUND",
     "TTC_THRESHOLD",
+    "bootstrap_interval",
     "closed_loop_score",
     "evaluate",
     "sb3_policy",
@@ -61,6 +69,25 @@ EVAL_KEYS = (
     "ttc_compliance",
     "cls",
 )
+
+CI_MEANS = (
+    "progress_m",
+    "mean_speed",
+    "jerk",
+    "mode_consistency",
+    "guard_rate",
+    "progress_ratio",
+    "driving_direction_compliance",
+    "cls",
+)
+"""The :data:`EVAL_KEYS` that are means over the episodes of a real per-episode value.
+
+:func:`evaluate` gives each a 95 % percentile-bootstrap interval ``KEY_ci95`` over the
+episodes (:func:`bootstrap_interval`). Not here: the rates of episodes with an event
+(``success_rate``, ``collision_rate``, ``hit_rate``, ``ttc_compliance``, ...; Wilson
+intervals, :func:`wilson_interval`) and ``traffic_collisions_per_1000_vs`` (a ratio of
+sums over the episodes, not a mean of per-episode values).
+"""
 
 
 TTC_THRESHOLD = 0.95
@@ -109,6 +136,68 @@ def wilson_interval(rate: float, n: int, z: float = 1.96) -> tuple[float, float]
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+_BOOTSTRAP_CHUNK = 1 << 20
+"""Resampled values drawn per vectorised batch in :func:`bootstrap_interval` (memory)."""
+
+
+def bootstrap_interval(
+    values: Sequence[float] | np.ndarray,
+    *,
+    resamples: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """Percentile-bootstrap interval of the mean of ``values`` (default: 95 %).
+
+    Draws ``resamples`` samples of ``n`` values with replacement (one seeded
+    :class:`numpy.random.Generator`, vectorised in batches of about 2**20 values), takes
+    each one's mean, and returns the ``(1 - level) / 2`` and ``(1 + level) / 2``
+    quantiles of those means (linear interpolation), clipped to ``[min, max]`` of the
+    values (where every mean lies; a constant sample gives exactly ``(c, c)``). The
+    result depends only on the values, their order, ``resamples``, ``level`` and
+    ``seed``.
+
+    Non-finite values (NaN, ±inf) are dropped first: the interval is that of the finite
+    values' mean. With no finite value it is ``(nan, nan)``, as :func:`evaluate`'s mean
+    of no values is NaN. One finite value gives a zero-width interval at it (a bootstrap
+    cannot see the spread of one value).
+
+    Args:
+        values: the per-episode values, shape ``(n,)``, in their unit (the interval is
+            in the same unit).
+        resamples: bootstrap resamples (at least 1).
+        level: the coverage, in ``(0, 1)``.
+        seed: the resampling generator's seed.
+
+    Returns:
+        ``(low, high)``, floats with ``low <= high``.
+
+    Raises:
+        ValueError: ``values`` not one-dimensional, ``resamples < 1`` or ``level``
+            outside ``(0, 1)``.
+    """
+    x = np.asarray(values, dtype=np.float64)
+    if x.ndim != 1:
+        raise ValueError(f"values must be one-dimensional, got shape {x.shape}")
+    if resamples < 1:
+        raise ValueError(f"resamples {resamples} is not at least 1")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level {level} is not in (0, 1)")
+    x = x[np.isfinite(x)]
+    n = x.size
+    if n == 0:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    means = np.empty(resamples)
+    batch = max(1, _BOOTSTRAP_CHUNK // n)  # resamples per draw: (batch, n) indices
+    for start in range(0, resamples, batch):
+        m = min(batch, resamples - start)
+        means[start : start + m] = x[rng.integers(0, n, size=(m, n))].mean(axis=1)
+    alpha = (1.0 - level) / 2.0
+    low, high = np.clip(np.quantile(means, [alpha, 1.0 - alpha]), x.min(), x.max())
+    return float(low), float(high)
+
+
 def sb3_policy(model: Any, deterministic: bool = True) -> Callable:
     """A ``policy(core, rng)`` from an SB3 model (MaskablePPO gets the action masks)."""
     maskable = type(model).__name__ == "MaskablePPO"
@@ -133,13 +222,16 @@ def evaluate(
     model: Any = None,
     ego_plan: Callable[[DrivingCore], Any] | None = None,
     progress: bool | str = False,
-) -> dict[str, float]:
+    episode_values: bool = False,
+) -> dict[str, Any]:
     """Mean metrics over ``episodes`` held-out episodes (module doc).
 
     ``ego_plan(core)``, called after ``policy`` at every decision, gives the plan the
     ego executes instead of its action's lane path (:meth:`DrivingCore.step`'s
     ``ego_plan``; ``None`` keeps the lane path), for diagnostics. ``progress``: a
     progress bar of the finished episodes on stderr (a string: its label).
+    ``episode_values``: also return the per-episode values behind the intervals (for
+    pooling the episodes of several evaluations, as the benchmark does over seeds).
 
     Returns:
         :data:`EVAL_KEYS` plus ``episodes`` and ``eval_decisions``: rates in ``[0, 1]``
@@ -152,6 +244,13 @@ def evaluate(
         ``guard_rate`` the follow guard's interventions per traffic car-step;
         ``progress_ratio``, ``driving_direction_compliance``, ``ttc_compliance`` and
         ``cls``: means over the episodes (:func:`closed_loop_score`).
+        For each key of :data:`CI_MEANS`, ``KEY_ci95``: ``[low, high]`` (a list of two
+        floats, the key's unit), its 95 % bootstrap interval over the episodes
+        (:func:`bootstrap_interval`, defaults; ``[nan, nan]`` where the key has no
+        finite value, e.g. ``mode_consistency`` of other action types). With
+        ``episode_values``, also ``"episode_values"``: ``{key: [value of episode 0, 1,
+        ...]}`` for the keys of :data:`CI_MEANS` (length ``episodes``; empty where the
+        metric does not exist).
     """
     if cfg.num_controlled != 1:
         raise ValueError("evaluate() scores single-ego environments")
@@ -206,7 +305,9 @@ def evaluate(
         vals = [r[key] for r in rows if key in r]
         return float(np.mean(vals)) if vals else float("nan")
 
-    return {
+    # the per-episode values behind each mean of CI_MEANS (its row key is its metric's)
+    values = {key: [r[key] for r in rows if key in r] for key in CI_MEANS}
+    res: dict[str, Any] = {
         "success_rate": mean("success"),
         "collision_rate": mean("collision"),
         "at_fault_collision_rate": mean("at_fault_collision"),
@@ -228,3 +329,8 @@ def evaluate(
         "episodes": float(len(rows)),
         "eval_decisions": float(decisions),
     }
+    for key, vals in values.items():
+        res[f"{key}_ci95"] = list(bootstrap_interval(vals))
+    if episode_values:
+        res["episode_values"] = values
+    return res

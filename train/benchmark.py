@@ -55,7 +55,14 @@ from typing import Any
 import numpy as np
 
 from ctt_rl.agents.baselines import BASELINES
-from ctt_rl.agents.evaluate import EVAL_KEYS, evaluate, sb3_policy, wilson_interval
+from ctt_rl.agents.evaluate import (
+    CI_MEANS,
+    EVAL_KEYS,
+    bootstrap_interval,
+    evaluate,
+    sb3_policy,
+    wilson_interval,
+)
 from ctt_rl.agents.factory import algo_class
 from ctt_rl.agents.shipped import load_policy, shipped_policies
 from ctt_rl.data.dataset import atomic_write_bytes
@@ -165,6 +172,7 @@ def _held_out(
         episodes=cfg.episodes,
         num_envs=cfg.num_envs,
         progress=progress and label,
+        episode_values=True,  # cached with it: a row pools its seeds' episodes
     )
 
 
@@ -327,6 +335,7 @@ def _anchor_run(cfg: BenchmarkConfig, seed: int) -> dict[str, Any]:
                 crashed.append(bool(info.get("crashed", False)))
                 prog.append(float(env.unwrapped.vehicle.position[0] - x0))
                 speed.append(prog[-1] / max(t / env.unwrapped.config["policy_frequency"], 1e-6))
+        per_episode = {"progress_m": prog, "mean_speed": speed}
         return {
             # highway-env's task: survive the episode; success = no crash by its time limit
             "success_rate": 1 - float(np.mean(crashed)),
@@ -337,6 +346,8 @@ def _anchor_run(cfg: BenchmarkConfig, seed: int) -> dict[str, Any]:
             "jerk": float("nan"),
             "mode_consistency": float("nan"),
             "episodes": float(cfg.episodes),
+            **{f"{k}_ci95": list(bootstrap_interval(v)) for k, v in per_episode.items()},
+            "episode_values": per_episode,
         }
 
     res = _cached(run / f"eval_{cfg.episodes}.json", final_eval)
@@ -348,7 +359,27 @@ def _anchor_run(cfg: BenchmarkConfig, seed: int) -> dict[str, Any]:
     }
 
 
+def _pooled_interval(key: str, runs: list[dict[str, Any]]) -> list[float] | None:
+    """The 95 % bootstrap interval of ``key``'s mean over the episodes of every run pooled.
+
+    ``None`` where a run has no per-episode values of ``key`` (an evaluation cached
+    before they were kept, a planner without the metric) or none is finite.
+    """
+    per_run = [(r.get("episode_values") or {}).get(key) for r in runs]
+    if not per_run or any(v is None for v in per_run):
+        return None
+    low, high = bootstrap_interval(np.concatenate([np.asarray(v, dtype=float) for v in per_run]))
+    return [low, high] if np.isfinite(low) and np.isfinite(high) else None
+
+
 def _mean_rows(scenario: str, planner: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One table row: the mean over ``runs`` (the seeds) of each key, with its intervals.
+
+    A rate of :data:`CI_RATES` gets its 95 % Wilson interval, a mean of
+    :data:`~ctt_rl.agents.evaluate.CI_MEANS` its 95 % percentile-bootstrap interval
+    (:func:`_pooled_interval`), both over the episodes of every seed pooled
+    (``KEY_ci95``: ``[low, high]`` or ``None``).
+    """
     row: dict[str, Any] = {"scenario": scenario, "planner": planner, "seeds": len(runs)}
     for key in (*EVAL_KEYS, "train_wall_s", "episodes"):
         vals = [r[key] for r in runs if r.get(key) is not None and np.isfinite(r[key])]
@@ -358,6 +389,9 @@ def _mean_rows(scenario: str, planner: str, runs: list[dict[str, Any]]) -> dict[
     for key in CI_RATES:
         rate = row.get(key)
         row[f"{key}_ci95"] = None if rate is None else list(wilson_interval(rate, n))
+    # 95 % percentile-bootstrap intervals of the means, over the same pooled episodes
+    for key in CI_MEANS:
+        row[f"{key}_ci95"] = None if row.get(key) is None else _pooled_interval(key, runs)
     for key in ("decisions_to_80", "decisions_to_90"):
         vals = [r[key] for r in runs]
         # a seed that never reaches the level makes the planner's value unknown (None)

@@ -20,10 +20,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from ctt_rl.agents.evaluate import CI_MEANS
 from ctt_rl.agents.shipped import POLICIES_DIR
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.config import revision_tag
 from ctt_rl.train.benchmark_config import (
+    CI_RATES,
     PLANNERS,
     ROW_KEYS,
     SCENARIO_IDS,
@@ -36,7 +38,25 @@ from ctt_rl.train.benchmark_config import (
 )
 from ctt_rl.train.render_env import render_episode
 
-__all__ = ["ship_policies", "write_outputs"]
+__all__ = ["TABLE_KEYS", "ship_policies", "write_outputs"]
+
+
+def _table_keys() -> tuple[str, ...]:
+    """:data:`ROW_KEYS` with the bootstrap-interval columns of the means after the rates'.
+
+    Each ``KEY_ci95`` of :data:`~ctt_rl.agents.evaluate.CI_MEANS` that ``ROW_KEYS`` does
+    not already list goes right after the last Wilson column (``KEY_ci95`` of
+    :data:`CI_RATES`), or at the end where there is none.
+    """
+    keys = list(ROW_KEYS)
+    extra = [f"{k}_ci95" for k in CI_MEANS if f"{k}_ci95" not in keys]
+    rates = [i for i, k in enumerate(keys) if k in {f"{r}_ci95" for r in CI_RATES}]
+    at = rates[-1] + 1 if rates else len(keys)
+    return (*keys[:at], *extra, *keys[at:])
+
+
+TABLE_KEYS = _table_keys()
+"""The columns of ``benchmark.csv`` and ``benchmark.md``, in order."""
 
 
 def write_outputs(
@@ -49,10 +69,10 @@ def write_outputs(
     """
     out = Path(cfg.out)
     buf = io.StringIO(newline="")
-    w = csv.DictWriter(buf, fieldnames=list(ROW_KEYS))
+    w = csv.DictWriter(buf, fieldnames=list(TABLE_KEYS))
     w.writeheader()
     for r in rows:
-        w.writerow({k: r.get(k) for k in ROW_KEYS})
+        w.writerow({k: r.get(k) for k in TABLE_KEYS})
     # whole files at once: another process on the same --out may write them too
     atomic_write_bytes(out / "benchmark.csv", buf.getvalue().encode())
 
@@ -65,8 +85,8 @@ def write_outputs(
             return "[" + ", ".join(f"{x:.2f}" for x in v) + "]"
         return str(v)
 
-    md = ["| " + " | ".join(ROW_KEYS) + " |", "|" + "---|" * len(ROW_KEYS)]
-    md += ["| " + " | ".join(fmt(r.get(k)) for k in ROW_KEYS) + " |" for r in rows]
+    md = ["| " + " | ".join(TABLE_KEYS) + " |", "|" + "---|" * len(TABLE_KEYS)]
+    md += ["| " + " | ".join(fmt(r.get(k)) for k in TABLE_KEYS) + " |" for r in rows]
     table = "\n".join(md) + "\n"
     atomic_write_bytes(out / "benchmark.md", table.encode())
     files: dict[str, Any] = {"csv": str(out / "benchmark.csv"), "md": str(out / "benchmark.md")}
@@ -221,7 +241,10 @@ def _ship_locked(cfg: BenchmarkConfig, command: str, dest: Path) -> dict[str, di
                 "train_wall_s": meta["train_wall_s"],
                 "decisions_to_80": first_reach(curve, 0.8),
                 "decisions_to_90": first_reach(curve, 0.9),
-                "held_out": json.loads(ev.read_text()),
+                # without the per-episode values (the package keeps the summary only)
+                "held_out": {
+                    k: v for k, v in json.loads(ev.read_text()).items() if k != "episode_values"
+                },
                 "command": command,
             }
     atomic_write_bytes(index_path, (json.dumps(index, indent=2, sort_keys=True) + "\n").encode())

@@ -67,3 +67,69 @@ def test_closed_loop_score_known_values() -> None:
     # a near miss (TTC 0.5 s) and a jerky ride lose their weights: (5 * 0.5 + 0 + 0) / 12
     low = closed_loop_score({**good, "min_ttc": 0.5, "jerk": 5.0, "progress_ratio": 0.5})
     assert low["ttc_compliance"] == 0.0 and low["cls"] == pytest.approx(2.5 / 12)
+
+
+def test_bootstrap_interval_of_a_constant_sample_is_the_constant() -> None:
+    from ctt_rl.agents.evaluate import bootstrap_interval
+
+    assert bootstrap_interval([0.1] * 7) == (0.1, 0.1)  # zero width, exactly at it
+    assert bootstrap_interval(np.full(50, -2.5), resamples=10) == (-2.5, -2.5)
+    assert bootstrap_interval([4.0]) == (4.0, 4.0)  # one value: nothing to resample
+
+
+def test_bootstrap_interval_of_a_large_normal_sample_matches_the_normal_theory() -> None:
+    """N(3, 2²), n = 2000: the interval covers the mean, and its width is the normal
+    2 · 1.96 · s / sqrt(n) within 6 % (over 20 data seeds the ratio stayed in 0.96–1.04:
+    the resampling noise of 2000 resamples' 2.5 / 97.5 % quantiles)."""
+    from ctt_rl.agents.evaluate import bootstrap_interval
+
+    x = np.random.default_rng(123).normal(3.0, 2.0, size=2000)
+    lo, hi = bootstrap_interval(x)
+    assert lo < x.mean() < hi and lo < 3.0 < hi
+    assert hi - lo == pytest.approx(2 * 1.96 * x.std(ddof=1) / np.sqrt(x.size), rel=0.06)
+    # a 50 % interval is narrower, inside the 95 % one (same resamples: same seed)
+    lo50, hi50 = bootstrap_interval(x, level=0.5)
+    assert lo < lo50 < x.mean() < hi50 < hi
+
+
+def test_bootstrap_interval_is_seeded_and_drops_non_finite_values() -> None:
+    from ctt_rl.agents.evaluate import bootstrap_interval
+
+    x = np.random.default_rng(7).exponential(size=40)
+    assert bootstrap_interval(x, seed=5) == bootstrap_interval(list(x), seed=5)
+    assert bootstrap_interval(x, seed=5) != bootstrap_interval(x, seed=6)
+    # NaN and ±inf are dropped: the interval of the finite values' mean
+    dirty = np.concatenate([x[:10], [np.nan, np.inf], x[10:], [-np.inf]])
+    assert bootstrap_interval(dirty) == bootstrap_interval(x)
+    # nothing finite: (nan, nan), like evaluate()'s mean of no values
+    assert np.isnan(bootstrap_interval([])).all()
+    assert np.isnan(bootstrap_interval([np.nan, np.inf])).all()
+    for bad in ({"resamples": 0}, {"level": 1.0}, {"level": 0.0}):
+        with pytest.raises(ValueError):
+            bootstrap_interval(x, **bad)
+    with pytest.raises(ValueError, match="one-dimensional"):
+        bootstrap_interval(np.ones((2, 3)))
+
+
+def test_evaluate_gives_every_mean_its_bootstrap_interval() -> None:
+    from ctt_rl.agents.evaluate import CI_MEANS, EVAL_KEYS, bootstrap_interval, evaluate
+
+    assert set(CI_MEANS) <= set(EVAL_KEYS)
+    cfg = EnvConfig(
+        scenario="highway", action_type="trajectory", traffic="idm", num_agents=6, episode_sec=2
+    )
+    res = evaluate(baseline("constant_speed")[0], cfg, episodes=3, num_envs=3, episode_values=True)
+    values = res["episode_values"]
+    assert set(values) == set(CI_MEANS)
+    for key in CI_MEANS:
+        lo, hi = res[f"{key}_ci95"]
+        if key == "mode_consistency":  # a mode-action metric: no values, no interval
+            assert values[key] == [] and np.isnan([lo, hi]).all()
+            continue
+        assert len(values[key]) == 3 and np.mean(values[key]) == pytest.approx(res[key])
+        assert lo <= res[key] + 1e-12 and res[key] <= hi + 1e-12
+        assert [lo, hi] == list(bootstrap_interval(values[key]))
+    # the per-episode values only on request; the intervals always
+    plain = evaluate(baseline("constant_speed")[0], cfg, episodes=3, num_envs=3)
+    assert "episode_values" not in plain
+    np.testing.assert_equal(plain, {k: v for k, v in res.items() if k != "episode_values"})

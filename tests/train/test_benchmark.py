@@ -54,8 +54,15 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
     assert rows["meta_dqn"]["train_wall_s"] > 0 and rows["constant_speed"]["train_wall_s"] == 0
     lo, hi = rows["constant_speed"]["success_rate_ci95"]  # Wilson, over 2 episodes: wide
     assert lo <= rows["constant_speed"]["success_rate"] <= hi and hi - lo > 0.5
+    for r in rows.values():  # bootstrap intervals of the means, over the same episodes
+        lo, hi = r["progress_m_ci95"]
+        assert lo <= r["progress_m"] <= hi
+    assert rows["meta_dqn"]["cls_ci95"] is not None
+    assert rows["highway_env_dqn"]["jerk_ci95"] is None  # highway-env has no jerk
     out = Path(cfg.out)
     assert (out / "benchmark.csv").read_text().startswith("scenario,planner,success_rate")
+    header = (out / "benchmark.csv").read_text().splitlines()[0].split(",")
+    assert header.index("progress_m_ci95") == header.index("at_fault_collision_rate_ci95") + 1
     assert "| highway | meta_dqn |" in (out / "benchmark.md").read_text()
     assert (out / "curves_highway.png").is_file()
     assert {Path(p).name for p in res["files"]["gifs"]} == {
@@ -112,6 +119,8 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     row = f"| merge/trajectory_ppo | PPO | {ENV_REVISIONS['trajectory']} s2 |"
     assert row in (dest / "POLICY_CARD.md").read_text()
     assert meta["held_out"]["success_rate"] == trained["success_rate"]
+    assert "episode_values" not in meta["held_out"]  # the package keeps the summary
+    assert meta["held_out"]["progress_m_ci95"] == trained["progress_m_ci95"]  # one seed
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # today's revisions: no warning
         model = load_policy("merge", "trajectory_ppo", dest)
@@ -393,3 +402,37 @@ def test_a_run_locked_by_another_process_is_busy_until_that_process_ends(tmp_pat
         holder.wait()
     with run_lock(cfg, "highway_idm", wait=False):  # a killed holder leaves no stale lock
         pass
+
+
+def test_row_intervals_of_the_means_pool_the_episodes_of_every_seed() -> None:
+    """Two seeds' evaluations: the row's bootstrap interval is that of their episodes
+    pooled (like the Wilson intervals of the rates); a seed without per-episode values
+    (an evaluation cached before they were kept) leaves it unknown."""
+    import numpy as np
+
+    from ctt_rl.agents.evaluate import CI_MEANS, bootstrap_interval, wilson_interval
+    from ctt_rl.train.benchmark import _mean_rows
+
+    def run(progress: list[float]) -> dict:
+        vals = {k: [] for k in CI_MEANS} | {"progress_m": progress, "jerk": [1.0] * 4}
+        return {
+            "success_rate": 0.5,
+            "collision_rate": 0.25,
+            "progress_m": float(np.mean(progress)),
+            "jerk": 1.0,
+            "mode_consistency": float("nan"),
+            "episodes": 4.0,
+            "decisions_to_80": None,
+            "decisions_to_90": None,
+            "episode_values": vals,
+        }
+
+    a, b = run([10.0, 20.0, 30.0, 40.0]), run([50.0, 60.0, 70.0, 80.0])
+    row = _mean_rows("highway", "idm", [a, b])
+    assert row["progress_m"] == 45.0
+    assert row["progress_m_ci95"] == list(bootstrap_interval([10.0 * i for i in range(1, 9)]))
+    assert row["jerk_ci95"] == [1.0, 1.0]
+    assert row["mode_consistency_ci95"] is None and row["cls_ci95"] is None
+    assert row["success_rate_ci95"] == list(wilson_interval(0.5, 8))
+    old = {k: v for k, v in b.items() if k != "episode_values"}
+    assert _mean_rows("highway", "idm", [a, old])["progress_m_ci95"] is None
