@@ -16,6 +16,10 @@ controlled agents of a :class:`~ctt_rl.envs.core.DrivingCore` (``(B, k)`` ints o
 * ``oracle`` (``trajectory``): the privileged look-ahead planner
   (:mod:`ctt_rl.agents.oracle`: candidate actions tried in copies of the simulator), an
   upper bound;
+* ``pdm_closed`` (``trajectory``): PDM-Closed (Dauner et al. 2023, the nuPlan challenge's
+  winner; :mod:`ctt_rl.agents.pdm`): IDM proposals at several speed factors and lateral
+  offsets, scored over a 4 s constant-velocity forecast of the other cars; not
+  privileged (it reads the current state only);
 * ``idm`` (``control``): the ego drives by IDM (desired speed: the scenario's reference
   speed) with pure-pursuit lane keeping, like ``traffic="idm"`` cars.
 """
@@ -29,6 +33,7 @@ import numpy as np
 import torch
 
 from ctt_rl.agents.oracle import oracle
+from ctt_rl.agents.pdm import pdm_closed
 from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.idm import idm_accel
 from ctt_rl.model.dynamics import yaw_rate_limit
@@ -108,6 +113,7 @@ BASELINES: dict[str, tuple[Baseline, str]] = {
     "constant_speed": (constant_speed, "trajectory"),
     "brake": (brake, "trajectory"),
     "oracle": (oracle, "trajectory"),
+    "pdm_closed": (pdm_closed, "trajectory"),
     "idm": (idm, "control"),
 }
 """name -> (policy, action type it needs)."""

@@ -64,6 +64,7 @@ PLANNERS: dict[str, tuple[str, str, str]] = {
     "constant_speed": ("rule", "trajectory", ""),
     "brake": ("rule", "trajectory", ""),
     "oracle": ("rule", "trajectory", ""),
+    "pdm_closed": ("rule", "trajectory", ""),
     "highway_env_dqn": ("anchor", "meta", "DQN"),
 }
 """planner -> (kind, action type, algorithm)."""

@@ -8,7 +8,7 @@ likely feasible mode under the CTT prior — the CTT-greedy baseline), ``idle`` 
 and speed: ``meta`` IDLE, ``trajectory`` ``[current speed, 0]``, ``control`` zero; for
 ``mode`` the most likely lane with free homotopy), a rule baseline of
 :mod:`ctt_rl.agents.baselines` (``ctt_greedy``, ``random_mode``, ``constant_speed``,
-``brake``, ``oracle``, ``idm``; played in its own action type), or the path of a
+``brake``, ``oracle``, ``pdm_closed``, ``idm``; played in its own action type), or the path of a
 stable-baselines3 ``.zip``. A ``.zip`` is played with the algorithm and action type it
 was trained with (:func:`policy_info`: the shipped
 policies' index, a train-rl run's ``run.json``, the zip itself); ``--algo`` /
