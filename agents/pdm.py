@@ -337,8 +337,7 @@ def pdm_rollout(
     v0 = st.speed[:, 0].clamp_min(0)
     reach = v0.clamp_min(top_speed) * (horizon * dt + _PATH_MARGIN_SEC) + 10.0  # (B,)
     grid = torch.linspace(0, 1, _PATH_POINTS)[None, None] * reach[:, None, None]  # (B, 1, D)
-    fork = {} if prefer is None else {"prefer": prefer}  # the env's way at forks
-    path = lane_curve(st, lane, lats[:, None, None] * width, grid, **fork)[:, :, 0]  # (L, B, D, 2)
+    path = lane_curve(st, lane, lats[:, None, None] * width, grid, prefer)[:, :, 0]  # (L, B, D, 2)
     rel = torch.where(st.lane_valid, st.lane_relation[rows, lane][:, 0], LaneRelation.NONE)
     sides = [(rel == r).any(-1) for r in (LaneRelation.LEFT, LaneRelation.RIGHT)]
     side = {0.0: torch.ones(b, dtype=torch.bool), 1.0: sides[0], -1.0: sides[1]}
@@ -602,8 +601,7 @@ def pdm_closed(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
     top = 1.2 * core.spec.ref_speed
     horizon = max(2, round(PDM_HORIZON_SEC / cfg.dt))
     with torch.no_grad():
-        prefer = getattr(ep, "route_here", None)  # the route, where the env has one
-        prefer = None if prefer is None else prefer[idx, :1]
+        prefer = ep.route_here[idx]  # forks: the route's way, as the env's lane paths
         ro = pdm_rollout(sub, top, cfg.dt, horizon, bounds=core.sim_cfg.bounds, prefer=prefer)
         met = pdm_metrics(
             sub,

@@ -15,7 +15,7 @@ from typing import Any
 
 import ctt_rl
 from ctt_rl.agents.factory import algo_class
-from ctt_rl.envs.config import revision_record
+from ctt_rl.envs.config import ROUTE_OBS_REVISIONS, revision_record
 
 __all__ = ["POLICIES_DIR", "load_policy", "shipped_policies"]
 
@@ -29,7 +29,10 @@ def shipped_policies(root: str | os.PathLike | None = None) -> dict[str, dict[st
     Each entry holds ``file`` (absolute path of the SB3 zip), ``scenario``, ``planner``,
     ``algo``, ``action_type``, ``traffic``, ``decisions`` (decisions trained),
     ``train_wall_s``, ``decisions_to_80`` / ``decisions_to_90``, ``held_out`` (the
-    benchmark's final evaluation) and ``command``.
+    benchmark's final evaluation), ``command`` and ``env``: the
+    :class:`~ctt_rl.envs.config.EnvConfig` fields the policy needs (``route_obs=False``
+    for one trained before the route observation, :data:`ROUTE_OBS_REVISIONS
+    <ctt_rl.envs.config.ROUTE_OBS_REVISIONS>`).
     Empty when nothing is shipped.
 
     Args:
@@ -48,6 +51,8 @@ def shipped_policies(root: str | os.PathLike | None = None) -> dict[str, dict[st
         if not path.is_file():
             raise FileNotFoundError(f"{index} lists {key} but {path} is missing")
         meta["file"] = str(path)
+        if meta.get("env_revision", 1) < ROUTE_OBS_REVISIONS[meta["action_type"]]:
+            meta["env"] = {**meta.get("env", {}), "route_obs": False}
     return entries
 
 

@@ -20,6 +20,7 @@ from ctt_rl.modes import Homotopy
 __all__ = [
     "ACTION_TYPES",
     "ENV_REVISIONS",
+    "ROUTE_OBS_REVISIONS",
     "FOLLOW_GUARDS",
     "HOMOTOPY_OPTIONS",
     "MODE_MASKS",
@@ -70,6 +71,12 @@ Revision 2 of ``control``: CTT-driven cars track their plan from the pose it was
 types; before, every ``control`` step restarted the tracked path at the car's current
 pose, so between re-plans it ran back to plan points already passed and the plan's speed changes (a
 braking plan) were not followed."""
+
+
+ROUTE_OBS_REVISIONS: dict[str, int] = {"mode": 5, "trajectory": 4, "control": 5, "meta": 4}
+"""The first revision of each action type whose ``ego`` observation carries the route
+(:attr:`EnvConfig.route_obs`): a policy trained on an earlier one needs
+``route_obs=False``."""
 
 
 def revision_record(scenario: str, action_type: str) -> dict[str, int]:
@@ -229,6 +236,10 @@ class EnvConfig:
             by default: it moves the traffic's re-plan (and its random draw) from the
             start of a decision to the observation before it, so with several scenes
             per batch episodes can differ from ``plan_prior=False`` ones seed for seed.
+        route_obs: the ``ego`` observation carries the agent's route (a flag and its
+            points 10, 25 and 50 m ahead: 15 values); ``False`` leaves it out (8 values,
+            the layout of policies trained before the route revision,
+            :data:`ROUTE_OBS_REVISIONS`).
         crop_agents: run the CTT on the agent slots in use only: every CTT input is
             cropped to the highest slot valid in its history window (the controlled
             agents at least), and the plans of the slots above it stay as they were.
@@ -277,6 +288,7 @@ class EnvConfig:
     plan_on_road: bool = True
     follow_guard: str = "traffic"
     plan_prior: bool = False
+    route_obs: bool = True
     crop_agents: bool = False
     guard_params: IDMParams = GUARD_PARAMS
     guard_conflicts: bool = True

@@ -26,7 +26,7 @@ from gymnasium import spaces
 
 from ctt_rl.envs.config import META_ACTIONS, REWARD_TERMS, EnvConfig
 from ctt_rl.envs.core import DrivingCore
-from ctt_rl.envs.observe import AGENT_OBS, EGO_OBS, LANE_OBS
+from ctt_rl.envs.observe import AGENT_OBS, LANE_OBS, ego_obs_size
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.envs.scenarios import Start
 
@@ -92,7 +92,7 @@ def observation_space(cfg: EnvConfig) -> spaces.Dict:
     """The Dict observation of one controlled agent (:meth:`DrivingCore.observe`)."""
     box = functools.partial(spaces.Box, low=-10.0, high=10.0, dtype=np.float32)
     d = {
-        "ego": box(shape=(EGO_OBS,)),
+        "ego": box(shape=(ego_obs_size(cfg),)),
         "agents": box(shape=(cfg.obs_agents, AGENT_OBS)),
         "lanes": box(shape=(cfg.obs_lanes, cfg.obs_lane_points, LANE_OBS)),
     }

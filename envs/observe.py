@@ -15,7 +15,7 @@ from ctt_rl.envs.routes import route_ahead
 from ctt_rl.envs.state import SimState
 from ctt_rl.geometry import project_to_polyline, rotate, wrap_angle
 
-__all__ = ["AGENT_OBS", "EGO_OBS", "LANE_OBS", "observe"]
+__all__ = ["AGENT_OBS", "EGO_OBS", "LANE_OBS", "ego_obs_size", "observe"]
 
 EGO_OBS = 15
 """Features of ``obs["ego"]``."""
@@ -23,6 +23,11 @@ AGENT_OBS = 7
 """Features per agent of ``obs["agents"]``."""
 LANE_OBS = 5
 """Features per lane point of ``obs["lanes"]``."""
+
+
+def ego_obs_size(cfg: EnvConfig) -> int:
+    """Values of the ``ego`` observation: :data:`EGO_OBS`, 8 without ``route_obs``."""
+    return EGO_OBS if cfg.route_obs else EGO_OBS - 7
 
 
 def observe(
@@ -81,11 +86,11 @@ def observe(
             width / 4.0,
             ep.route_s / ep.route_len.clamp_min(1.0),
             ep.ep_t[:, None].float() / ep.limit_steps.float(),
-            ep.route_ok.float(),
         ],
         -1,
     )
-    ego = torch.cat([ego, route_obs.flatten(2)], -1)
+    if cfg.route_obs:
+        ego = torch.cat([ego, ep.route_ok[..., None].float(), route_obs.flatten(2)], -1)
     # agents
     rel = rotate(st.xy[:, None] - me_xy[:, :, None], -me_h[..., None])  # (B, k, N, 2)
     vel = st.velocity

@@ -76,7 +76,8 @@ def test_every_shipped_policy_loads_and_acts_in_its_environment():
         # a policy trained on other revisions of the environment still loads, and says so
         stale = [w for w in caught if "results do not apply" in str(w.message)]
         assert (not stale) if current else len(stale) == 1, key
-        env = gym.make(SCENARIO_IDS[meta["scenario"]], action_type=meta["action_type"])
+        kw_env = meta.get("env", {})  # e.g. route_obs=False for a policy of older revisions
+        env = gym.make(SCENARIO_IDS[meta["scenario"]], action_type=meta["action_type"], **kw_env)
         obs, _ = env.reset(seed=0)
         kw = {"action_masks": env.unwrapped.action_masks()} if meta["algo"] == "MaskablePPO" else {}
         action, _ = model.predict(obs, deterministic=True, **kw)

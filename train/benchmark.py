@@ -27,7 +27,8 @@ logits anchored on the CTT's prior, so it starts as CTT-greedy), ``trajectory_pp
 ``trajectory_ppo_prior`` (PPO on ``trajectory`` with its mean anchored on the CTT's plan
 for the ego, so it starts as ``ctt_plan``: the fair counterpart of ``mode_ppo_prior``),
 ``trajectory_sac``, ``control_ppo``, ``meta_dqn``, the rule baselines ``ctt_greedy``,
-``ctt_plan``, ``idm``, ``random_mode``, ``constant_speed``, and ``highway_env_dqn``:
+``ctt_plan``, ``idm``, ``random_mode``, ``constant_speed``, ``pdm_closed`` (PDM-Closed,
+:mod:`ctt_rl.agents.pdm`), and ``highway_env_dqn``:
 highway-env's documented recipe (SB3 DQN with an MLP, 20k steps on ``highway-fast-v0``),
 trained and evaluated on highway-env's own environment, in the ``highway`` rows only, so
 readers can place our numbers.
@@ -158,13 +159,18 @@ def _held_out(
     policy: Any,
     progress: bool,
     label: str,
+    env: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The held-out evaluation of a planner's ``policy`` (the benchmark's env fields)."""
+    """The held-out evaluation of a planner's ``policy``.
+
+    In the benchmark's env fields, and ``env``: fields a shipped policy needs
+    (:func:`~ctt_rl.agents.shipped.shipped_policies`).
+    """
     env_cfg = EnvConfig(
         scenario=scenario,
         action_type=action_type,
         traffic=cfg.traffic,
-        **planner_env(cfg, planner),
+        **{**planner_env(cfg, planner), **(env or {})},
     )
     return evaluate(
         policy,
@@ -254,7 +260,9 @@ def _shipped_run(
     def final_eval() -> dict:
         policy = sb3_policy(load_policy(scenario, planner, cfg.policies_dir))
         label = f"{scenario} shipped {planner}"
-        return _held_out(cfg, scenario, planner, meta["action_type"], policy, progress, label)
+        return _held_out(
+            cfg, scenario, planner, meta["action_type"], policy, progress, label, meta.get("env")
+        )
 
     res = _cached(path / eval_file(cfg, scenario, meta["action_type"]), final_eval)
     keys = ("train_wall_s", "decisions_to_80", "decisions_to_90")

@@ -223,6 +223,8 @@ def render_episode(
             env_kwargs["action_type"] = action_type
         if info.get("plan_prior"):
             env_kwargs.setdefault("plan_prior", True)
+        if info.get("route_obs") is False:  # trained before the route observation
+            env_kwargs.setdefault("route_obs", False)
     env_kwargs = {k: v for k, v in env_kwargs.items() if v is not None}
 
     env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)

@@ -24,6 +24,7 @@ import json
 import os
 import pickletools
 import random
+import re
 import shutil
 import sys
 import time
@@ -42,6 +43,7 @@ from ctt_rl.agents.factory import algo_class, make_model
 from ctt_rl.agents.prior import PRIOR_ENV, is_prior_policy
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.config import EnvConfig, revision_record
+from ctt_rl.envs.observe import EGO_OBS
 from ctt_rl.envs.procs import make_sb3_vec
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.jsonio import strict_json
@@ -216,7 +218,9 @@ def checkpoint_info(path: str | os.PathLike) -> dict[str, Any]:
     ``action_type`` from its action space where that tells: ``mode`` (the masked mode
     space), ``meta`` (a plain ``Discrete``), ``trajectory`` (a ``Box`` with a
     ``plan_prior`` observation; a ``Box`` alone is ``trajectory`` or ``control``);
-    ``plan_prior``: whether it observes the CTT's plan.
+    ``plan_prior``: whether it observes the CTT's plan; ``route_obs``: whether its
+    ``ego`` observation carries the route (:attr:`EnvConfig.route_obs
+    <ctt_rl.envs.config.EnvConfig>`).
 
     Returns:
         The keys the file tells (none for a file that is no SB3 zip).
@@ -241,6 +245,9 @@ def checkpoint_info(path: str | os.PathLike) -> dict[str, Any]:
     observed = data.get("observation_space", {}).get("spaces")  # the spaces' repr
     if isinstance(observed, str):
         info["plan_prior"] = "'plan_prior'" in observed
+        ego = re.search(r"'ego': Box\([^()]*\((\d+),\)", observed)
+        if ego is not None:
+            info["route_obs"] = int(ego.group(1)) == EGO_OBS
     if action.endswith(".ModeActionSpace'>"):
         info["action_type"] = "mode"
     elif action.endswith(".Discrete'>"):

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from ctt_rl.envs.config import ENV_REVISIONS
+from ctt_rl.envs.scenarios import SCENARIO_REVISIONS
 from ctt_rl.train.benchmark import run_benchmark
 from ctt_rl.train.benchmark_config import BenchmarkConfig
 
@@ -66,8 +67,9 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
     assert "| highway | meta_dqn |" in (out / "benchmark.md").read_text()
     assert (out / "curves_highway.png").is_file()
     assert {Path(p).name for p in res["files"]["gifs"]} == {
-        f"highway_meta_dqn_r{ENV_REVISIONS['meta']}.gif",
-        f"highway_constant_speed_r{ENV_REVISIONS['trajectory']}.gif",
+        f"highway_meta_dqn_r{ENV_REVISIONS['meta']}_s{SCENARIO_REVISIONS['highway']}.gif",
+        f"highway_constant_speed_r{ENV_REVISIONS['trajectory']}"
+        f"_s{SCENARIO_REVISIONS['highway']}.gif",
     }
     # a second invocation reuses every cached run and evaluation
     stamp = (out / "runs/highway/meta_dqn/seed0/model.zip").stat().st_mtime
@@ -85,9 +87,10 @@ def test_tiny_benchmark_writes_rows_and_files_and_caches(tmp_path: Path) -> None
     with pytest.raises(ValueError, match=r"trained on revision \d+ of the 'meta' environment"):
         run_benchmark(cfg, progress=False)
     # ... or on other episode starts of the scenario
-    assert info["scenario_revision"] == 1
-    meta.write_text(json.dumps({**info, "scenario_revision": 2}))
-    with pytest.raises(ValueError, match=r"trained on revision 2 of the 'highway' starts"):
+    assert info["scenario_revision"] == SCENARIO_REVISIONS["highway"]
+    other = SCENARIO_REVISIONS["highway"] + 1
+    meta.write_text(json.dumps({**info, "scenario_revision": other}))
+    with pytest.raises(ValueError, match=rf"trained on revision {other} of the 'highway' starts"):
         run_benchmark(cfg, progress=False)
     meta.write_text(json.dumps(info))
     # ... and so is one trained with other training settings, or another anchor length
@@ -114,9 +117,10 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     assert list(index) == ["merge/trajectory_ppo"]
     meta = index["merge/trajectory_ppo"]
     assert meta["algo"] == "PPO" and meta["decisions"] >= 32 and meta["command"]
-    # merge starts are at revision 2: the index and the card say so
-    assert meta["scenario_revision"] == 2
-    row = f"| merge/trajectory_ppo | PPO | {ENV_REVISIONS['trajectory']} s2 |"
+    # the index and the card record the merge starts' revision
+    sr = SCENARIO_REVISIONS["merge"]
+    assert meta["scenario_revision"] == sr
+    row = f"| merge/trajectory_ppo | PPO | {ENV_REVISIONS['trajectory']} s{sr} |"
     assert row in (dest / "POLICY_CARD.md").read_text()
     assert meta["held_out"]["success_rate"] == trained["success_rate"]
     assert "episode_values" not in meta["held_out"]  # the package keeps the summary
@@ -152,7 +156,7 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     (stale_dir / "policies.json").write_text(json.dumps(stale))
     name = Path(meta["file"]).name
     shutil.copy(dest / name, stale_dir / name)
-    at = f"at 2 and {ENV_REVISIONS['trajectory']}"
+    at = f"at {SCENARIO_REVISIONS['merge']} and {ENV_REVISIONS['trajectory']}"
     with pytest.warns(UserWarning, match=f"revision 1 of the merge starts.*{at}"):
         load_policy("merge", "trajectory_ppo", stale_dir)
 
