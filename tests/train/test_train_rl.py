@@ -15,6 +15,7 @@ from helpers import TINY_RL_ENV, tiny_rl_options
 
 from ctt_rl.agents.shipped import POLICIES_DIR
 from ctt_rl.envs.config import ENV_REVISIONS
+from ctt_rl.envs.scenarios import SCENARIO_REVISIONS
 from ctt_rl.train.cli import build_parser, main
 from ctt_rl.train.render_env import policy_info
 from ctt_rl.train.train_rl import PROGRESS, checkpoint_info, train_rl
@@ -96,7 +97,10 @@ def test_resumed_run_goes_on_with_new_training_episodes(tmp_path: Path, monkeypa
         train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, resume=True, seed=1, **kw)
     # a checkpoint of other episode starts (an older scenario revision) is not resumed
     state = torch.load(out / RNG, weights_only=False)
-    assert state["revisions"] == {"env": ENV_REVISIONS["meta"], "scenario": 2}
+    assert state["revisions"] == {
+        "env": ENV_REVISIONS["meta"],
+        "scenario": SCENARIO_REVISIONS["merge"],
+    }
     torch.save({**state, "revisions": {"env": ENV_REVISIONS["meta"], "scenario": 1}}, out / RNG)
     with pytest.raises(ValueError, match="trained on environment revisions"):
         train_rl("ctt_rl/Merge-v0", "meta", "PPO", 96, out, resume=True, **kw)
@@ -201,6 +205,7 @@ def test_cli_resume_on_another_env_or_algo_is_a_usage_error(tmp_path: Path, caps
         "algo": "PPO",
         "action_type": "trajectory",
         "plan_prior": False,
+        "route_obs": True,
     }
 
 
@@ -232,12 +237,14 @@ def test_checkpoint_info_of_the_shipped_zips() -> None:
         "algo": "MaskablePPO",
         "action_type": "mode",
         "plan_prior": False,
+        "route_obs": False,  # trained before the route observation
     }
     assert checkpoint_info(POLICIES_DIR / "merge_mode_ppo_prior.zip")["algo"] == "MaskablePPO"
     # a Box action space is trajectory or control: the zip alone does not say which
     assert checkpoint_info(POLICIES_DIR / "merge_trajectory_ppo.zip") == {
         "algo": "PPO",
         "plan_prior": False,
+        "route_obs": False,
     }
     assert policy_info(POLICIES_DIR / "merge_trajectory_ppo.zip")["action_type"] == "trajectory"
     assert checkpoint_info(POLICIES_DIR / "policies.json") == {}  # not a zip
@@ -249,6 +256,7 @@ def test_checkpoint_info_of_the_shipped_zips() -> None:
         ("DQN", "meta", {"algo": "DQN", "action_type": "meta", "plan_prior": False}),
         ("SAC", "trajectory", {"algo": "SAC", "plan_prior": False}),
         ("PPO", "mode", {"algo": "PPO", "action_type": "mode", "plan_prior": False}),
+        # every zip of today's environment observes the route
     ],
 )
 def test_checkpoint_info_of_each_algorithm(algo, action_type, want, tmp_path: Path) -> None:
@@ -267,7 +275,7 @@ def test_checkpoint_info_of_each_algorithm(algo, action_type, want, tmp_path: Pa
     )
     extra = {"buffer_size": 64} if algo in ("DQN", "SAC") else {"n_steps": 8, "batch_size": 8}
     make_model(algo, venv, action_type, **extra).save(str(tmp_path / "m.zip"))
-    assert checkpoint_info(tmp_path / "m.zip") == want
+    assert checkpoint_info(tmp_path / "m.zip") == {**want, "route_obs": True}
 
 
 def test_train_rl_prints_strict_json(tmp_path: Path) -> None:
