@@ -46,7 +46,8 @@ reaching the end of the agent's route within its time limit (:mod:`ctt_rl.envs.r
 :mod:`ctt_rl.data.routes`; before, covering the scenario's goal distance within the
 episode), with at most 1 m driven against the lanes; the ``progress`` reward and
 ``progress_m`` count progress along the route; lane paths take the route's way at a fork;
-the ``ego`` observation carries the route (15 values; it had 8).
+the ``ego`` observation carries the route (15 values; it had 8); traffic cars enter at
+the map's entries and far ones leave (:mod:`ctt_rl.envs.inflow`, ``inflow=True``).
 Revision 4 of ``mode`` and ``control``, 3 of ``trajectory`` and ``meta``: CTT traffic
 is guarded by default (``follow_guard="traffic"``; it was ``"off"``), the guard brakes
 behind the car ahead on the planned path as well as in the straight corridor, plan
@@ -240,6 +241,8 @@ class EnvConfig:
             points 10, 25 and 50 m ahead: 15 values); ``False`` leaves it out (8 values,
             the layout of policies trained before the route revision,
             :data:`ROUTE_OBS_REVISIONS`).
+        inflow: traffic cars enter at the map's entries and far ones leave
+            (:mod:`ctt_rl.envs.inflow`; ``ctt`` and ``idm`` traffic).
         crop_agents: run the CTT on the agent slots in use only: every CTT input is
             cropped to the highest slot valid in its history window (the controlled
             agents at least), and the plans of the slots above it stay as they were.
@@ -289,6 +292,7 @@ class EnvConfig:
     follow_guard: str = "traffic"
     plan_prior: bool = False
     route_obs: bool = True
+    inflow: bool = True
     crop_agents: bool = False
     guard_params: IDMParams = GUARD_PARAMS
     guard_conflicts: bool = True

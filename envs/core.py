@@ -30,6 +30,7 @@ Everything goes through :func:`ctt_rl.envs.sim.step`, one simulation step of ``d
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections.abc import Sequence
 from typing import Any
@@ -47,6 +48,7 @@ from ctt_rl.envs.episode import (
     window_route,
 )
 from ctt_rl.envs.idm import IDMPolicy
+from ctt_rl.envs.inflow import INFLOW_RATE, entry_lanes, inflow_generator, inflow_step
 from ctt_rl.envs.lane_plans import (
     action_plan,
     check_ego_plan,
@@ -154,6 +156,13 @@ class DrivingCore:
         agent, ``relevant``, ``homotopy`` slot, all ``(B, k)``) for rendering; ``None``
         before one."""
         self._gen = torch.Generator().manual_seed(0)
+        self._inflow_rate = (
+            INFLOW_RATE.get(cfg.scenario, 0.0) if cfg.inflow and cfg.traffic != "replay" else 0.0
+        )
+        self._inflow_rngs = [np.random.default_rng(0) for _ in range(num_envs)]
+        """Every scene's generator of inflow draws (:mod:`ctt_rl.envs.inflow`), seeded by
+        :meth:`reset` from the scene's start (:func:`~ctt_rl.envs.inflow.inflow_generator`)."""
+        self._entries: torch.Tensor | None = None
 
     @property
     def k(self) -> int:
@@ -236,6 +245,7 @@ class DrivingCore:
         cfg = self.cfg
         for i, s in zip(indices, draw_starts(cfg, rngs, starts), strict=True):
             self.starts[i] = s
+            self._inflow_rngs[i] = inflow_generator(s)
         if indices:
             self._gen.manual_seed(int(rngs[0].integers(2**62)))
         mask = torch.zeros(self.num_envs, dtype=torch.bool)
@@ -244,6 +254,7 @@ class DrivingCore:
             raise RuntimeError("every scene needs a start; reset all scenes first")
         starts = [s for s in self.starts if s is not None]
         fresh, self.lanes, window = start_state(starts, cfg.num_agents, cfg.sim_lanes, self.sim_cfg)
+        self._entries = entry_lanes(self.lanes)
         if self.state is None or self.window is None:
             self.state, self.window = fresh, window
         else:  # other scenes keep their lane window (same full-map indices, maps padded)
@@ -309,6 +320,8 @@ class DrivingCore:
         new.lanes = LaneMap(*(getattr(lanes, f.name)[idx] for f in dataclasses.fields(lanes)))
         new.window = LaneWindow(*(getattr(window, f.name)[idx] for f in dataclasses.fields(window)))
         new.set_rng_state(self.rng_state)
+        new._inflow_rngs = [copy.deepcopy(self._inflow_rngs[i]) for i in idx.tolist()]
+        new._entries = entry_lanes(new.lanes)
         new._prepare_decision()
         return new
 
@@ -484,6 +497,19 @@ class DrivingCore:
             if cfg.validate:
                 SimState(**nxt.tensors())
             nxt = st.where(live, nxt)  # frozen scenes keep their state
+            if self._inflow_rate > 0:
+                assert self.lanes is not None and self._entries is not None
+                nxt, ep, _ = inflow_step(
+                    nxt,
+                    ep,
+                    self.lanes,
+                    self._entries,
+                    live,
+                    self._inflow_rngs,
+                    dt=cfg.dt,
+                    rate=self._inflow_rate,
+                    ref_speed=self.spec.ref_speed,
+                )
             self.state = nxt
             ep = push_history(ep, nxt, live)
             ep = ep.replace(

@@ -16,7 +16,8 @@ traffic the CTT has learned:
   most neighbours there as the ego.
 
 Agents are those valid at the start frame within ``agent_radius`` of the ego, nearest
-first, at most ``num_agents`` (ego first); nobody enters later (documented limitation).
+first, at most ``num_agents`` (ego first); later cars enter through the environment's
+inflow (:mod:`ctt_rl.envs.inflow`).
 
 A highway-env start is kept only if it leaves room to succeed: at least the scenario's
 goal plus :data:`ROAD_MARGIN_M` of road ahead of the ego (:func:`road_ahead`); otherwise

@@ -171,6 +171,7 @@ def test_crop_agents_runs_the_ctt_on_the_used_slots_and_matches_the_full_batch(
             num_agents=16,
             num_controlled=k,
             crop_agents=crop,
+            inflow=False,  # cropping is the subject: the start's slots stay the used ones
         )
         core = DrivingCore(cfg, 2, model=shared_model(None))
         core.reset([np.random.default_rng(i) for i in range(2)])

@@ -1,0 +1,217 @@
+"""Inflow: traffic cars enter at the map's entries, and cars far away leave.
+
+Without it nobody enters a scene, and traffic thins out over an episode as cars drive
+off. Every simulation step (:func:`inflow_step`):
+
+* **Leaving**: a traffic car (agents ``k ..``) not crashed and farther than
+  :data:`LEAVE_RADIUS_M` from every controlled agent is removed (its slot becomes free),
+  as highway-env's own simulation prunes vehicles far from its ego.
+* **Entering**: each entry lane of the map (:func:`entry_lanes`: a lane no other lane
+  continues into, whose start lies within :data:`ENTRY_RADIUS_M` of a controlled agent),
+  and each lane segment starting :data:`UPSTREAM_BAND_M` upstream of one, draws a car
+  with probability ``rate * dt`` (Poisson arrivals, highway-env's rate
+  ``density / 100 m * speed``, :data:`INFLOW_RATE`), from the scene's own generator. The
+  car takes a free slot (the lowest), at the lane's start with its heading, if no car in
+  that lane is within ``10 m + its speed × 1 s`` ahead of that point (highway-env's
+  rule) and no car at all within 6 m; its speed is
+  drawn in :data:`ENTRY_SPEED` of the scenario's reference speed, and no faster than the
+  nearest car ahead on that lane. It enters with one history frame (its first) and a
+  constant-speed plan along its heading until the next re-plan.
+
+Only ``ctt`` and ``idm`` traffic get inflow (``replay`` replays its log).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from ctt_rl.envs.episode import EpisodeState
+from ctt_rl.envs.lane_window import LaneMap
+from ctt_rl.envs.scenarios import Start
+from ctt_rl.envs.state import SimState
+from ctt_rl.scene import LaneRelation
+
+__all__ = [
+    "ENTRY_LANE_HALF_M",
+    "ENTRY_RADIUS_M",
+    "ENTRY_SPEED",
+    "INFLOW_RATE",
+    "LEAVE_RADIUS_M",
+    "UPSTREAM_BAND_M",
+    "entry_lanes",
+    "inflow_generator",
+    "inflow_step",
+]
+
+LEAVE_RADIUS_M = 300.0
+"""Traffic farther than this from every controlled agent leaves the scene [m] (beyond
+:data:`ENTRY_RADIUS_M`, so a car that has just entered stays)."""
+
+ENTRY_RADIUS_M = 250.0
+"""Entries farther than this from every controlled agent draw no cars [m] (the
+scenario maps' entries lie 50-230 m from their starts' egos)."""
+
+INFLOW_RATE: dict[str, float] = {
+    "highway": 0.25,
+    "merge": 0.25,
+    "roundabout": 0.12,
+    "intersection": 0.15,
+    "ngsim": 0.0,
+}
+"""Arrivals per second per entry lane: highway-env's ``density / 100 m × speed`` at the
+mean density of the starts (2.75 vehicles per 100 m of lane, ``TrafficConfig.density``)
+and the entry speeds of its inflow (25 m/s on highway roads, 9 m/s urban, × 0.7 in the
+roundabout), divided by the lanes of highway-env's entry roads that our maps split into
+several entry lanes where a lane starts mid-road. NGSIM logs have no entries."""
+
+UPSTREAM_BAND_M = (200.0, 250.0)
+"""Where the simulated region's own entries lie: the start of a lane segment this far
+upstream of a controlled agent (within 25° of pointing at it) draws cars like a map
+entry [m]. It keeps a long road (the 3 km highway, whose only entry soon falls behind)
+supplied from behind; segments are at most 50 m long, so each lane has one start in
+the band."""
+
+ENTRY_LANE_HALF_M = 2.5
+"""A car within this of an entry lane's line (sideways) is in that lane [m]."""
+
+ENTRY_SPEED = (0.7, 1.0)
+"""An entering car's speed, as fractions of the scenario's reference speed."""
+
+
+def inflow_generator(start: Start) -> np.random.Generator:
+    """The generator of a scene's inflow draws, seeded by its start's name.
+
+    A drawn start's name holds the seed of its simulation (``"merge/<seed>"``) or its log
+    and frame, so the arrivals follow the episode's seed without a draw from the
+    episode's generator (which would shift every later episode's draws, and those of a
+    worker of :class:`~ctt_rl.envs.procs.ProcVecEnv` against one process).
+    """
+    digest = hashlib.sha256(start.name.encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+
+
+def entry_lanes(lanes: LaneMap) -> torch.Tensor:
+    """``(B, M)`` bool: the lanes of every full map that no other lane continues into."""
+    rel = lanes.relation
+    into = ((rel == int(LaneRelation.NEXT)) & lanes.valid[:, :, None]).any(1)  # [b, j]
+    return lanes.valid & ~into
+
+
+def inflow_step(
+    st: SimState,
+    ep: EpisodeState,
+    lanes: LaneMap,
+    entries: torch.Tensor,
+    live: torch.Tensor,
+    rngs: Sequence[np.random.Generator],
+    *,
+    dt: float,
+    rate: float,
+    ref_speed: float,
+) -> tuple[SimState, EpisodeState, torch.Tensor]:
+    """Remove far traffic and let new cars enter, in the scenes ``live`` (module doc).
+
+    Args:
+        st: the state after a simulation step.
+        ep: the episode, its history not yet holding ``st``.
+        lanes: every scene's full map.
+        entries: ``(B, M)`` bool, :func:`entry_lanes` of ``lanes``.
+        live: ``(B,)`` bool, scenes stepped.
+        rngs: one generator per scene (the scene's inflow draws).
+        dt: the simulation step [s].
+        rate: arrivals per second per entry lane.
+        ref_speed: the scenario's reference speed [m/s].
+
+    Returns:
+        ``(st, ep, entered)``: the state and episode with the cars that left and
+        entered, and ``(B, N)`` bool, the slots a car entered this step.
+    """
+    k = ep.done.shape[1]
+    b, n = st.valid.shape
+    ctl_xy, ctl_ok = st.xy[:, :k], st.valid[:, :k]
+    gap = (st.xy[:, :, None] - ctl_xy[:, None]).norm(dim=-1)  # (B, N, k)
+    near = torch.where(ctl_ok[:, None], gap, math.inf).amin(-1)  # (B, N)
+    traffic = st.valid.clone()
+    traffic[:, :k] = False
+    leave = traffic & ~st.crashed & (near > LEAVE_RADIUS_M) & live[:, None]
+    valid = st.valid & ~leave
+    entered = torch.zeros(b, n, dtype=torch.bool)
+    xy, heading, speed = st.xy.clone(), st.heading.clone(), st.speed.clone()
+    start_xy = lanes.xysc[:, :, 0, :2]  # (B, M, 2)
+    start_h = torch.atan2(lanes.xysc[:, :, 0, 2], lanes.xysc[:, :, 0, 3])
+    # entries of the simulated region: a lane segment starting UPSTREAM_BAND_M upstream
+    to_ctl = ctl_xy[:, None] - start_xy[:, :, None]  # (B, M, k, 2)
+    dist = torch.where(ctl_ok[:, None], to_ctl.norm(dim=-1), math.inf)  # (B, M, k)
+    lane_dir = lanes.xysc[:, :, 0, 2:].flip(-1)  # (cos, sin) of the start heading
+    along = (to_ctl * lane_dir[:, :, None]).sum(-1) / dist.clamp_min(1e-6)
+    lo, hi = UPSTREAM_BAND_M
+    band = ((dist >= lo) & (dist < hi) & (along > 0.9)).any(-1)
+    within = (dist <= ENTRY_RADIUS_M).any(-1)
+    sources = ((entries & within) | (band & lanes.valid)) & live[:, None]
+    for i in np.flatnonzero(live.numpy()):
+        cand = torch.nonzero(sources[i]).flatten()
+        if cand.numel() == 0 or rate <= 0:
+            continue
+        rng = rngs[i]
+        draws = rng.uniform(size=int(cand.numel()))  # one per entry, every step
+        speeds = rng.uniform(*ENTRY_SPEED, size=int(cand.numel())) * ref_speed
+        for j, lane in enumerate(cand.tolist()):
+            if draws[j] >= rate * dt:
+                continue
+            p = start_xy[i, lane]
+            free = torch.nonzero(~valid[i, k:]).flatten()
+            if free.numel() == 0:
+                break
+            v = float(speeds[j])
+            h = float(start_h[i, lane])
+            rel = xy[i] - p
+            lon = rel @ torch.tensor([math.cos(h), math.sin(h)])
+            lat = rel @ torch.tensor([-math.sin(h), math.cos(h)])
+            in_lane = valid[i] & (lat.abs() < ENTRY_LANE_HALF_M)
+            if bool((in_lane & (lon > -6.0) & (lon < 10.0 + v)).any()):
+                continue  # highway-env's rule: room of 10 m + 1 s at its speed
+            if bool((valid[i] & (rel.norm(dim=-1) < 6.0)).any()):
+                continue  # a car across the lane line
+            close = in_lane & (lon > 0) & (lon < 60.0)
+            if bool(close.any()):
+                v = min(v, float(speed[i][close][lon[close].argmin()].clamp_min(0.0)))
+            slot = k + int(free[0])
+            valid[i, slot] = True
+            entered[i, slot] = True
+            xy[i, slot], heading[i, slot], speed[i, slot] = p, h, v
+    if not bool((leave | entered).any()):
+        return st, ep, entered
+    z = torch.zeros_like(st.speed)
+    st = st.replace(
+        valid=valid,
+        xy=torch.where(valid[..., None], xy, 0.0),
+        heading=torch.where(valid, heading, z),
+        speed=torch.where(valid, speed, z),
+        accel=torch.where(entered | ~valid, z, st.accel),
+        length=torch.where(entered, 4.5, st.length),
+        width=torch.where(entered, 1.8, st.width),
+        crashed=st.crashed & valid & ~entered,
+        off_road=st.off_road & valid & ~entered,
+        progress=torch.where(entered | ~valid, z, st.progress),
+    )
+    gone = entered | leave  # the slot's history belongs to another car
+    tf = ep.plan_xy.shape[2]
+    steps = torch.arange(1, tf + 1, dtype=torch.float32)
+    direction = torch.stack([torch.cos(st.heading), torch.sin(st.heading)], -1)
+    line = st.xy[:, :, None] + direction[:, :, None] * (st.speed[..., None] * dt * steps)[..., None]
+    e2, e3 = entered[..., None], entered[..., None, None]
+    ep = ep.replace(
+        hist_valid=ep.hist_valid & ~gone[..., None],
+        fut_valid=ep.fut_valid & ~gone[..., None],
+        plan_xy=torch.where(e3, line, ep.plan_xy),
+        plan_speed=torch.where(e2, st.speed[..., None].expand(-1, -1, tf), ep.plan_speed),
+        plan_origin_xy=torch.where(e2, st.xy, ep.plan_origin_xy),
+        plan_origin_speed=torch.where(entered, st.speed, ep.plan_origin_speed),
+        idm_speed=torch.where(entered, st.speed.clamp_min(5.0), ep.idm_speed),
+    )
+    return st, ep, entered
