@@ -15,8 +15,9 @@ off. Every simulation step (:func:`inflow_step`):
   that lane is within ``10 m + its speed × 1 s`` ahead of that point (highway-env's
   rule) and no car at all within 6 m; its speed is
   drawn in :data:`ENTRY_SPEED` of the scenario's reference speed, and no faster than the
-  nearest car ahead on that lane. It enters with one history frame (its first) and a
-  constant-speed plan along its heading until the next re-plan.
+  nearest car ahead on that lane. Its history (what the CTT sees of it) is that of a car
+  that drove to the entry at that speed along the lane's heading, and until the next
+  re-plan it keeps that speed.
 
 Only ``ctt`` and ``idm`` traffic get inflow (``replay`` replays its log).
 """
@@ -205,8 +206,15 @@ def inflow_step(
     direction = torch.stack([torch.cos(st.heading), torch.sin(st.heading)], -1)
     line = st.xy[:, :, None] + direction[:, :, None] * (st.speed[..., None] * dt * steps)[..., None]
     e2, e3 = entered[..., None], entered[..., None, None]
+    # its past: driving at its speed along its heading up to the entry
+    h = ep.hist_xy.shape[2]
+    back = torch.arange(h, 0, -1, dtype=torch.float32) * dt  # the H frames before now
+    past = st.xy[:, :, None] - direction[:, :, None] * (st.speed[..., None] * back)[..., None]
     ep = ep.replace(
-        hist_valid=ep.hist_valid & ~gone[..., None],
+        hist_xy=torch.where(e3, past, ep.hist_xy),
+        hist_heading=torch.where(e2, st.heading[..., None].expand(-1, -1, h), ep.hist_heading),
+        hist_speed=torch.where(e2, st.speed[..., None].expand(-1, -1, h), ep.hist_speed),
+        hist_valid=(ep.hist_valid & ~gone[..., None]) | e2,
         fut_valid=ep.fut_valid & ~gone[..., None],
         plan_xy=torch.where(e3, line, ep.plan_xy),
         plan_speed=torch.where(e2, st.speed[..., None].expand(-1, -1, tf), ep.plan_speed),

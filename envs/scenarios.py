@@ -96,10 +96,10 @@ SCENARIO_SPECS: dict[str, ScenarioSpec] = {
     ),
     "merge": ScenarioSpec(
         "merge",
-        35.0,
+        40.0,
         220.0,
         22.0,
-        success="reach 20 m past the merge within the time limit, no crash (from the "
+        success="reach 100 m past the merge within the time limit, no crash (from the "
         "ramp this means merging)",
     ),
     "roundabout": ScenarioSpec(

@@ -8,11 +8,11 @@ and merge drivers follow the road). Where the route ends depends on the scenario
 (:data:`ROUTE_ENDS`):
 
 * ``highway``: :data:`HIGHWAY_ROUTE_M` along the vehicle's road;
-* ``merge``: :data:`ROUTE_TAIL_M` into the road after the merge (``c -> d``), so a ramp
-  driver has merged;
-* ``roundabout``: :data:`ROUTE_TAIL_M` into its exit road (``..xs -> ..xr``), so ending
-  inside the ring is not the end;
-* ``intersection``: :data:`ROUTE_TAIL_M` into the road it leaves the junction by.
+* ``merge``: :data:`ROUTE_TAIL_M` (100 m) into the road after the merge (``c -> d``), so
+  a ramp driver has merged;
+* ``roundabout``: :data:`ROUTE_TAIL_M` (20 m) into its exit road (``..xs -> ..xr``), so
+  ending inside the ring is not the end;
+* ``intersection``: :data:`ROUTE_TAIL_M` (20 m) into the road it leaves the junction by.
 
 A vehicle whose lane chain does not reach such a road within :data:`MAX_ROUTE_EDGES`
 roads gets no route (``None``). Points are in the world frame of
@@ -46,8 +46,10 @@ __all__ = [
 HIGHWAY_ROUTE_M = 200.0
 """Route length of a ``highway`` driver along its road [m]."""
 
-ROUTE_TAIL_M = 20.0
-"""How far into the route's last road its end lies [m]."""
+ROUTE_TAIL_M: dict[str, float] = {"merge": 100.0, "roundabout": 20.0, "intersection": 20.0}
+"""How far into the route's last road its end lies, per scenario [m]. Merge routes end
+100 m past the merge (of the 150 m road after it): a main-road driver who starts close
+to the merge still has a drive ahead, farther than a car at 20 m/s needs to stop."""
 
 MAX_ROUTE_EDGES = 12
 """Roads a route may run through."""
@@ -133,7 +135,8 @@ def vehicle_route(network: object, vehicle: object, scenario: str) -> Route | No
             if nxt == lanes[-1]:  # a dead end
                 return None
             lanes.append(nxt)
-        end_s = ROUTE_TAIL_M if len(lanes) > 1 else min(lane.length, s0 + ROUTE_TAIL_M)
+        tail = ROUTE_TAIL_M[scenario]
+        end_s = tail if len(lanes) > 1 else min(lane.length, s0 + tail)
     pieces = []
     for i, idx in enumerate(lanes):
         ln = network.get_lane(idx)

@@ -31,8 +31,8 @@ def test_a_roundabout_route_ends_in_its_exit_road() -> None:
     route = vehicle_route(road.network, car, "roundabout")
     assert route is not None
     assert route.edges[0] == ("ser", "ses") and route.end_edge == ("nxs", "nxr")
-    assert route.end_s == ROUTE_TAIL_M
-    end = road.network.get_lane(route.lanes[-1]).position(ROUTE_TAIL_M, 0.0)
+    assert route.end_s == ROUTE_TAIL_M["roundabout"]
+    end = road.network.get_lane(route.lanes[-1]).position(ROUTE_TAIL_M["roundabout"], 0.0)
     assert np.allclose(route.xy[-1], [end[0], -end[1]], atol=1e-6)  # y mirrored
     seg = np.linalg.norm(np.diff(route.xy, axis=0), axis=-1)
     assert seg.sum() == pytest.approx(route.length, rel=1e-3)
