@@ -45,7 +45,9 @@ Revision 5 of ``mode`` and ``control``, 4 of ``trajectory`` and ``meta``: succes
 reaching the end of the agent's route within its time limit (:mod:`ctt_rl.envs.routes`,
 :mod:`ctt_rl.data.routes`; before, covering the scenario's goal distance within the
 episode), with at most 1 m driven against the lanes; the ``progress`` reward and
-``progress_m`` count progress along the route; lane paths take the route's way at a fork;
+``progress_m`` count progress along the route; lane paths take the route's way at a
+fork and start on the route's lane where the agent is in its band
+(:func:`~ctt_rl.envs.lane_window.aligned_lane`);
 the ``ego`` observation carries the route (15 values; it had 8); traffic cars enter at
 the map's entries and far ones leave (:mod:`ctt_rl.envs.inflow`, ``inflow=True``).
 Revision 4 of ``mode`` and ``control``, 3 of ``trajectory`` and ``meta``: CTT traffic

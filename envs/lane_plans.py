@@ -277,7 +277,7 @@ def action_plan(
     rows = torch.arange(b)[:, None]
     prefer = ep.route_here  # forks: the route's way
     if cfg.action_type == "trajectory":
-        lane, _ = aligned_lane(st, k)
+        lane, _ = aligned_lane(st, k, prefer)
         width = st.lane_width[rows, lane]
         a = torch.as_tensor(actions, dtype=torch.float32).reshape(b, k, 2).clamp(-1, 1)
         v_target = (a[..., 0] + 1) / 2 * 1.2 * cfg.spec.ref_speed

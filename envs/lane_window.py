@@ -178,8 +178,19 @@ def carry_lanes(
     return torch.where(match.any(-1), match.float().argmax(-1), fallback)
 
 
-def aligned_lane(st: SimState, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+ROUTE_BAND_M = 1.0
+"""A preferred lane (:func:`aligned_lane`) is taken while the agent is within half its
+width + this of it [m]."""
+
+
+def aligned_lane(
+    st: SimState, k: int, prefer: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Nearest lane aligned (< 45°) with the heading of each of the first ``k`` agents.
+
+    With ``prefer`` ``(B, k, L)`` bool (an agent's route lanes), an aligned preferred lane
+    whose band (half its width + :data:`ROUTE_BAND_M`) holds the agent wins over nearer
+    ones: just past a roundabout exit the ring's lane may still be the nearest.
 
     Returns:
         ``(lane (B, k) int64, has_lane (B, k) bool)``, window-local lane indices.
@@ -194,6 +205,11 @@ def aligned_lane(st: SimState, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     aligned = wrap_angle(proj.heading - st.heading[:, agents, None]).abs() < math.pi / 4
     ok = aligned & valid
     dist = torch.where(ok, proj.distance, math.inf)
+    if prefer is not None:
+        rows = torch.arange(st.batch_size)[:, None, None]
+        band = st.lane_width[rows, cand] / 2 + ROUTE_BAND_M
+        pref = torch.gather(prefer, 2, cand) & ok & (proj.distance <= band)
+        dist = torch.where(pref.any(-1, keepdim=True), torch.where(pref, dist, math.inf), dist)
     return torch.gather(cand, 2, dist.argmin(-1, keepdim=True))[..., 0], ok.any(-1)
 
 

@@ -60,7 +60,7 @@ def on_route_lane(st: SimState, ep: EpisodeState) -> torch.Tensor:
         ep: the episode (``route_here``: the route's lanes in ``st``'s lane window).
     """
     k = ep.done.shape[1]
-    lane, has = aligned_lane(st, k)
+    lane, has = aligned_lane(st, k, ep.route_here)
     on = torch.gather(ep.route_here, 2, lane[..., None])[..., 0]
     return has & on
 
