@@ -188,16 +188,32 @@ limit (highway 30, merge 20, intersection 10 m/s), or where highway-env's limit 
 one its drivers keep (its roundabout ring says 20 m/s), the fastest desired speed of the
 urban traffic (12 m/s, :class:`~ctt_rl.data.highway.TrafficConfig`)."""
 
-ROUTE_TIME_MARGIN = 2.0
-"""Factor on the time a route takes at :data:`ROUTE_SPEED`."""
+ROUTE_TIME_MARGIN: dict[str, float] = {
+    "highway": 1.8,
+    "merge": 2.0,
+    "roundabout": 2.0,
+    "intersection": 2.0,
+}
+"""Factor on the time a route takes at :data:`ROUTE_SPEED`, per scenario. The highway's
+is tighter: on an open road a route is only hard in time, and at 2.0 + 5 s (10.9 m/s
+on average) holding the start speed finished 29 of 30 held-out highway routes; 1.8 and
+no slack asks for 16.7 m/s, which highway-env's own drivers of those starts make in
+18-20 m/s (their finish times were 1.5-1.7 times the time at 30 m/s)."""
 
-ROUTE_TIME_SLACK = 5.0
-"""Seconds added to every route's time limit (a start from standstill, a wait to merge)."""
+ROUTE_TIME_SLACK: dict[str, float] = {
+    "highway": 0.0,
+    "merge": 5.0,
+    "roundabout": 5.0,
+    "intersection": 5.0,
+}
+"""Seconds added to a route's time limit, per scenario (a start from standstill, a wait
+to merge or to enter)."""
 
 
 def route_time_limit(route: Route, scenario: str) -> float:
     """The time a driver has to finish ``route`` [s].
 
-    ``ROUTE_TIME_MARGIN * length / ROUTE_SPEED[scenario] + ROUTE_TIME_SLACK``.
+    ``ROUTE_TIME_MARGIN[s] * length / ROUTE_SPEED[s] + ROUTE_TIME_SLACK[s]``.
     """
-    return ROUTE_TIME_MARGIN * route.length / ROUTE_SPEED[scenario] + ROUTE_TIME_SLACK
+    speed = ROUTE_SPEED[scenario]
+    return ROUTE_TIME_MARGIN[scenario] * route.length / speed + ROUTE_TIME_SLACK[scenario]
