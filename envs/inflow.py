@@ -154,21 +154,21 @@ def inflow_step(
     band = ((dist >= lo) & (dist < hi) & (along > 0.9)).any(-1)
     within = (dist <= ENTRY_RADIUS_M).any(-1)
     sources = ((entries & within) | (band & lanes.valid)) & live[:, None]
+    src = sources.numpy()
     for i in np.flatnonzero(live.numpy()):
-        cand = torch.nonzero(sources[i]).flatten()
-        if cand.numel() == 0 or rate <= 0:
+        cand = np.flatnonzero(src[i])
+        if cand.size == 0 or rate <= 0:
             continue
         rng = rngs[i]
-        draws = rng.uniform(size=int(cand.numel()))  # one per entry, every step
-        speeds = rng.uniform(*ENTRY_SPEED, size=int(cand.numel())) * ref_speed
-        for j, lane in enumerate(cand.tolist()):
-            if draws[j] >= rate * dt:
-                continue
+        draws = rng.uniform(size=cand.size)  # one per entry, every step
+        speeds = rng.uniform(*ENTRY_SPEED, size=cand.size) * ref_speed
+        hit = draws < rate * dt
+        for lane, v_draw in zip(cand[hit].tolist(), speeds[hit].tolist(), strict=True):
             p = start_xy[i, lane]
             free = torch.nonzero(~valid[i, k:]).flatten()
             if free.numel() == 0:
                 break
-            v = float(speeds[j])
+            v = v_draw
             h = float(start_h[i, lane])
             rel = xy[i] - p
             lon = rel @ torch.tensor([math.cos(h), math.sin(h)])
