@@ -6,6 +6,13 @@ with its successor links as ``NEXT`` and its same-direction neighbours as ``LEFT
 ``RIGHT``. Every dynamic obstacle becomes one track, sampled on the scenario's time
 steps ``0 .. S-1``.
 
+Uncertain states are reduced to one value: a position given as a shape (rectangle,
+circle, polygon, shapely geometry) becomes its centre, an interval (velocity,
+orientation, ...) its midpoint; states with an interval time step are left out. Lanelet
+bounds with a ``z`` coordinate are projected onto ``x, y``. A log whose step does not
+divide the ``target_dt`` of :func:`load_commonroad` (e.g. 0.25 s) is resampled onto it
+(:func:`~ctt_rl.data.recording.resample_recording`).
+
 The files are parsed with ``commonroad-io``; its deprecation notices (printed for old
 2018b-style tags) are silenced around the read.
 """
@@ -24,7 +31,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from ctt_rl.data.recording import LaneMap, Recording, RecordingError, build_lane_map
+from ctt_rl.data.recording import (
+    LaneMap,
+    Recording,
+    RecordingError,
+    build_lane_map,
+    resample_recording,
+)
 from ctt_rl.geometry import resample_polyline
 from ctt_rl.scene import AgentType, LaneRelation
 
@@ -99,6 +112,30 @@ def _bounds(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return resample(left), resample(right)
 
 
+def _bound(vertices: Any, path: str, lid: int, side: str) -> np.ndarray:
+    """A lanelet bound as a ``(K, 2)`` float64 polyline [m] (a ``z`` column is dropped).
+
+    Raises:
+        CommonRoadError: the bound is not ``(K>=2, 2)`` or ``(K>=2, 3)`` finite points; the
+            message names the file, the lanelet and the fault.
+    """
+    where = f"{path}: lanelet {lid}: {side} bound"
+    try:
+        b = np.asarray(vertices, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise CommonRoadError(f"{where} is not an array of points ({e})") from e
+    if b.ndim != 2 or b.shape[1] not in (2, 3):
+        raise CommonRoadError(
+            f"{where} must be (K, 2) or (K, 3) points (x, y[, z]), got shape {b.shape}"
+        )
+    if len(b) < 2:
+        raise CommonRoadError(f"{where} has {len(b)} point(s), needs at least 2")
+    b = b[:, :2]
+    if not np.isfinite(b).all():
+        raise CommonRoadError(f"{where} has non-finite coordinates (NaN/inf)")
+    return b
+
+
 def _lane_map(scenario: Any, path: str, *, num_points: int, max_segment_length: float) -> LaneMap:
     """Build the lane map of a scenario's lanelet network."""
     lanelets = list(scenario.lanelet_network.lanelets)
@@ -113,9 +150,11 @@ def _lane_map(scenario: Any, path: str, *, num_points: int, max_segment_length: 
         lid = int(ll.lanelet_id)
         try:
             left, right = _bounds(
-                np.asarray(ll.left_vertices, dtype=np.float64),
-                np.asarray(ll.right_vertices, dtype=np.float64),
+                _bound(ll.left_vertices, path, lid, "left"),
+                _bound(ll.right_vertices, path, lid, "right"),
             )
+        except CommonRoadError:
+            raise
         except ValueError as e:
             raise CommonRoadError(f"{path}: lanelet {lid} has degenerate bounds ({e})") from e
         centerlines.append(0.5 * (left + right))
@@ -191,18 +230,60 @@ def _step(state: Any) -> int | None:
     return None
 
 
+def _is_number(v: Any) -> bool:
+    """Whether ``v`` is a plain real number (not a bool)."""
+    return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)
+
+
+def _xy(pos: Any, depth: int = 0) -> np.ndarray:
+    """``(2,)`` float64 [m] of an exact point or the centre of an uncertain position.
+
+    Accepts a point ``(2,)`` / ``(3,)`` (``z`` dropped), a shapely ``Point`` (``.x``,
+    ``.y``), an object with a ``.center`` (commonroad-io occupancies and shapes:
+    rectangle, circle, polygon, group), a shapely geometry (its ``.centroid``) or an
+    object with a ``.shapely_object``.
+
+    Raises:
+        TypeError: ``pos`` is none of these.
+        ValueError: a point of another shape.
+    """
+    if isinstance(pos, (np.ndarray, list, tuple)):
+        a = np.asarray(pos, dtype=np.float64)
+        if a.shape not in ((2,), (3,)):
+            raise ValueError(f"position has shape {a.shape}, expected (2,) or (3,)")
+        return a[:2].copy()
+    x, y = getattr(pos, "x", None), getattr(pos, "y", None)
+    if _is_number(x) and _is_number(y):
+        return np.array([float(x), float(y)])
+    if depth < 4:
+        for attr in ("center", "centroid", "shapely_object"):
+            inner = getattr(pos, attr, None)
+            if inner is not None and not callable(inner):
+                return _xy(inner, depth + 1)
+    raise TypeError(f"cannot take a position from a {type(pos).__name__}")
+
+
 def _position(state: Any) -> np.ndarray:
-    """``(2,)`` [m] position of a state (the centre of an uncertain position shape)."""
-    pos = state.position
-    center = getattr(pos, "center", None)
-    return np.asarray(pos if center is None else center, dtype=np.float64).reshape(2)
+    """``(2,)`` float64 [m] position of a state (the centre of an uncertain position).
+
+    Raises:
+        TypeError, ValueError: the position is of no known form (see :func:`_xy`).
+    """
+    return _xy(state.position)
 
 
 def _float(state: Any, name: str) -> float | None:
-    """A scalar state attribute as float, or ``None`` if absent / not a plain number."""
+    """A scalar state attribute as float, or ``None`` if absent / not a number.
+
+    An interval (commonroad-io ``Interval`` / ``AngleInterval``: ``.start``, ``.end``)
+    gives its midpoint.
+    """
     v = getattr(state, name, None)
-    if isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool):
+    if _is_number(v):
         return float(v)
+    start, end = getattr(v, "start", None), getattr(v, "end", None)
+    if _is_number(start) and _is_number(end):
+        return 0.5 * (float(start) + float(end))
     return None
 
 
@@ -234,6 +315,11 @@ def _tracks(scenario: Any, path: str, speed_source: str = "positions") -> dict[s
     num_steps = 1 + max((_step(s[-1]) or 0 for s in per_obstacle if s), default=-1)
     if num_steps <= 0:
         raise CommonRoadError(f"{path}: dynamic obstacles have no states")
+    if max(len(s) for s in per_obstacle) == 1:
+        raise CommonRoadError(
+            f"{path}: all {len(obstacles)} dynamic obstacles have only one state each (an "
+            "initial state, no trajectory): no motion to learn from"
+        )
     v = len(obstacles)
     out = {
         "xy": np.zeros((v, num_steps, 2)),
@@ -253,9 +339,15 @@ def _tracks(scenario: Any, path: str, speed_source: str = "positions") -> dict[s
         if not states:
             continue
         steps = np.array([_step(s) for s in states], dtype=np.int64)
-        xy = np.stack([_position(s) for s in states])
+        try:
+            xy = np.stack([_position(s) for s in states])
+        except (TypeError, ValueError) as e:
+            raise CommonRoadError(
+                f"{path}: dynamic obstacle {ob.obstacle_id}: unreadable position ({e})"
+            ) from e
         t = steps * dt
-        vel = np.gradient(xy, t, axis=0) if len(states) > 1 else np.zeros_like(xy)
+        with np.errstate(invalid="ignore"):  # inf positions: refused by Recording below
+            vel = np.gradient(xy, t, axis=0) if len(states) > 1 else np.zeros_like(xy)
         heading = np.arctan2(vel[:, 1], vel[:, 0])  # used where a state has no orientation
         for k, s in enumerate(states):
             h = _float(s, "orientation")
@@ -279,12 +371,19 @@ def _tracks(scenario: Any, path: str, speed_source: str = "positions") -> dict[s
     return out
 
 
+def _divides(dt: float, step: float) -> bool:
+    """Whether ``step`` is a whole multiple (>= 1) of ``dt`` (both [s], to 1e-6 s)."""
+    k = round(step / dt)
+    return k >= 1 and abs(k * dt - step) <= 1e-6
+
+
 def load_commonroad(
     path: str | os.PathLike[str],
     *,
     num_points: int = 20,
     max_segment_length: float = 50.0,
     speed_source: str = "positions",
+    target_dt: float | None = 0.1,
 ) -> Recording:
     """Load one CommonRoad XML scenario (2018b or 2020a) as a :class:`Recording`.
 
@@ -295,6 +394,13 @@ def load_commonroad(
         speed_source: ``"positions"`` (default: speed of the positions' motion) or
             ``"file"`` (the recorded velocities; in these NGSIM files they agree with the
             positions' speed to within 3 %).
+        target_dt: [s] a step the recording's ``dt`` must divide, so that windows of any
+            ``step_sec`` that is a multiple of it can be cut. A file whose step divides it
+            (0.1 s, 0.05 s, 0.02 s, ... for 0.1) is kept as recorded, bit for bit; any
+            other (0.25 s, 0.2 s, 0.04 s, ...) is resampled onto ``target_dt`` by
+            :func:`~ctt_rl.data.recording.resample_recording` (linear in time, headings
+            on the circle, valid where both neighbouring samples are). ``None``: always
+            keep the file's step.
 
     Returns:
         :class:`Recording` with ``V`` = number of dynamic obstacles and ``S`` = last
@@ -303,21 +409,42 @@ def load_commonroad(
         are differenced where the file has no velocity), ``valid`` ``(V, S)`` where the
         obstacle has a state,
         ``length`` / ``width`` ``(V,)`` [m], ``agent_id`` the obstacle ids, ``dt`` the
-        scenario step [s], ``name`` the path as given and ``ego=None``. The lane map has
+        scenario step [s] (``target_dt`` if resampled; ``S`` then counts steps of
+        ``target_dt``), ``name`` the path as given and ``ego=None``. The lane map has
         one source lane per lanelet (``source_id`` = lanelet id).
 
     Raises:
         FileNotFoundError: the file does not exist.
-        CommonRoadError: the file is not a readable CommonRoad scenario, or it has no
-            lanelets or no dynamic obstacles.
+        ValueError: a bad ``speed_source`` or ``target_dt`` argument.
+        CommonRoadError: the file is not a readable CommonRoad scenario, has no lanelets,
+            no dynamic obstacles or only one state per obstacle, a malformed lanelet
+            bound or state, or fails any other check; the message starts with the path.
     """
+    if speed_source not in ("positions", "file"):
+        raise ValueError(f"speed_source must be 'positions' or 'file', got {speed_source!r}")
+    if target_dt is not None and not (math.isfinite(target_dt) and target_dt > 0):
+        raise ValueError(f"target_dt must be positive or None, got {target_dt!r}")
     name = os.fspath(path)
     scenario = _read_scenario(name)
-    lane_map = _lane_map(
-        scenario, name, num_points=num_points, max_segment_length=max_segment_length
-    )
-    tracks = _tracks(scenario, name, speed_source)
-    return Recording(**tracks, dt=float(scenario.dt), lane_map=lane_map, name=name, ego=None)
+    try:
+        lane_map = _lane_map(
+            scenario, name, num_points=num_points, max_segment_length=max_segment_length
+        )
+        tracks = _tracks(scenario, name, speed_source)
+        dt = float(scenario.dt)
+        rec = Recording(**tracks, dt=dt, lane_map=lane_map, name=name, ego=None)
+        if target_dt is not None and not _divides(dt, target_dt):
+            rec = resample_recording(rec, target_dt)
+    except CommonRoadError:
+        raise
+    except RecordingError as e:  # Recording checks: their message starts with the name
+        msg = str(e) if str(e).startswith(f"{name}: ") else f"{name}: {e}"
+        raise CommonRoadError(msg) from e
+    except Exception as e:  # anything else commonroad-io's objects may throw at us
+        raise CommonRoadError(
+            f"{name}: cannot convert the scenario ({type(e).__name__}: {e})"
+        ) from e
+    return rec
 
 
 def load_commonroad_many(
@@ -325,6 +452,7 @@ def load_commonroad_many(
     *,
     num_points: int = 20,
     max_segment_length: float = 50.0,
+    target_dt: float | None = 0.1,
 ) -> list[Recording]:
     """Load several CommonRoad files with :func:`load_commonroad`, in order.
 
@@ -332,6 +460,8 @@ def load_commonroad_many(
         paths: the ``.xml`` files.
         num_points: ``P``, points per lane segment.
         max_segment_length: longest lane segment [m].
+        target_dt: [s] step the recordings' ``dt`` must divide (see
+            :func:`load_commonroad`).
 
     Returns:
         One :class:`Recording` per path.
@@ -341,6 +471,8 @@ def load_commonroad_many(
         CommonRoadError: a file cannot be read or is empty (see :func:`load_commonroad`).
     """
     return [
-        load_commonroad(p, num_points=num_points, max_segment_length=max_segment_length)
+        load_commonroad(
+            p, num_points=num_points, max_segment_length=max_segment_length, target_dt=target_dt
+        )
         for p in paths
     ]

@@ -18,7 +18,7 @@ import torch
 from ctt_rl.geometry import project_to_polyline, resample_polyline
 from ctt_rl.scene import LaneRelation
 
-__all__ = ["LaneMap", "Recording", "RecordingError", "build_lane_map"]
+__all__ = ["LaneMap", "Recording", "RecordingError", "build_lane_map", "resample_recording"]
 
 
 class RecordingError(ValueError):
@@ -128,11 +128,18 @@ def build_lane_map(
     first: dict[int, int] = {}
     members: dict[int, list[int]] = {}
     for line, sid in zip(centerlines, source_ids, strict=True):
+        label = f"source lane {sid}"
+        if source_names and int(sid) in source_names:
+            label += f" ({source_names[int(sid)]})"
         line = np.asarray(line, dtype=np.float64)
-        if line.ndim != 2 or line.shape[1] != 2 or len(line) < 2 or not np.isfinite(line).all():
-            raise RecordingError(f"source lane {sid}: centreline must be finite (K>=2, 2)")
+        if line.ndim != 2 or line.shape[1] != 2 or len(line) < 2:
+            raise RecordingError(
+                f"{label}: centreline must be a (K>=2, 2) polyline, got shape {line.shape}"
+            )
+        if not np.isfinite(line).all():
+            raise RecordingError(f"{label}: centreline has non-finite points (NaN/inf)")
         if np.linalg.norm(np.diff(line, axis=0), axis=1).sum() < 1e-3:
-            raise RecordingError(f"source lane {sid}: centreline has zero length")
+            raise RecordingError(f"{label}: centreline has zero length")
         sid = int(sid)
         first[sid] = len(pieces)
         members[sid] = []
@@ -279,3 +286,73 @@ class Recording:
     def num_steps(self) -> int:
         """``S``."""
         return self.valid.shape[1]
+
+
+def resample_recording(rec: Recording, dt: float) -> Recording:
+    """Resample a recording's tracks onto another time step, by linear interpolation.
+
+    Log step ``s`` lies at time ``s * rec.dt``; the new step ``k`` at ``k * dt``, for
+    every ``k`` with ``k * dt <= (S - 1) * rec.dt``. A new step that falls on a log step
+    (within 1e-6 log steps) copies it exactly; one between two log steps interpolates
+    them linearly in time (``xy``, ``speed``; ``heading`` along the shorter arc of the
+    circle) and is valid only where both neighbouring log steps are valid. Invalid
+    steps are zero. A crash is moved to the first new step at or after its time.
+
+    Args:
+        rec: the log, ``S`` steps of ``rec.dt`` [s].
+        dt: the new step [s], > 0.
+
+    Returns:
+        :class:`Recording` with ``S' = floor((S - 1) * rec.dt / dt) + 1`` steps of ``dt``:
+        ``xy`` ``(V, S', 2)`` [m], ``heading`` / ``speed`` / ``valid`` ``(V, S')``; the
+        lane map, sizes, types, ids, ``ego`` and ``name`` are those of ``rec``. ``rec``
+        itself if ``dt`` equals ``rec.dt``.
+
+    Raises:
+        RecordingError: ``dt`` is not a positive finite number.
+    """
+    if not (math.isfinite(dt) and dt > 0):
+        raise RecordingError(f"{rec.name}: cannot resample to dt={dt}, must be positive")
+    if abs(dt - rec.dt) <= 1e-9 * rec.dt:
+        return rec
+    s = rec.num_steps
+    num = math.floor((s - 1) * rec.dt / dt + 1e-6) + 1
+    u = np.arange(num) * (dt / rec.dt)  # new steps in units of log steps
+    nearest = np.round(u)
+    exact = np.abs(u - nearest) <= 1e-6
+    i0 = np.where(exact, nearest, np.floor(u)).astype(np.int64).clip(0, s - 1)
+    i1 = np.where(exact, i0, i0 + 1).clip(0, s - 1)
+    w = np.where(exact, 0.0, u - i0)  # (S',) weight of the later log step
+    valid = rec.valid[:, i0] & rec.valid[:, i1]
+
+    def lerp(a: np.ndarray) -> np.ndarray:
+        a0, a1 = a[:, i0], a[:, i1]
+        ww = w.reshape((1, -1) + (1,) * (a.ndim - 2))
+        return np.where(ww == 0.0, a0, (1.0 - ww) * a0 + ww * a1)
+
+    h0, h1 = rec.heading[:, i0], rec.heading[:, i1]
+    with np.errstate(invalid="ignore", over="ignore"):
+        turn = (h1 - h0 + math.pi) % (2.0 * math.pi) - math.pi  # shorter arc from h0 to h1
+        heading = np.where(w == 0.0, h0, h0 + w * turn)
+    crash = rec.crash_step
+    if crash is not None:
+        k = np.ceil(crash * (rec.dt / dt) - 1e-6).astype(np.int64).clip(0, num - 1)
+        crash = np.where(crash >= 0, k, -1).astype(np.int64)
+    with np.errstate(invalid="ignore", over="ignore"):  # junk at invalid steps is dropped
+        xy = np.where(valid[..., None], lerp(rec.xy), 0.0)
+        speed = np.where(valid, lerp(rec.speed), 0.0)
+    return Recording(
+        xy=xy,
+        heading=np.where(valid, heading, 0.0),
+        speed=speed,
+        valid=valid,
+        length=rec.length,
+        width=rec.width,
+        agent_type=rec.agent_type,
+        agent_id=rec.agent_id,
+        dt=float(dt),
+        lane_map=rec.lane_map,
+        name=rec.name,
+        ego=rec.ego,
+        crash_step=crash,
+    )
