@@ -41,8 +41,10 @@ __all__ = [
     "final_lane_mode",
     "homotopy",
     "label_scene_modes",
-    "null_lane",
     "lane_continuation",
+    "lane_ranking_key",
+    "null_lane",
+    "reachable_lanes",
     "relabel",
 ]
 
@@ -74,8 +76,13 @@ class ModeThresholds:
     Attributes:
         x_tolerance: how far before the lane start an agent still counts [m].
         x_scale: longitudinal margin normaliser [m].
-        y_near: half-width of the ON band [m].
-        y_far: lateral reach of LEFTOF / RIGHTOF [m].
+        y_near: half-width of the ON band [m] where the lane width is not given.
+        y_far: lateral reach of LEFTOF / RIGHTOF [m] where the lane width is not given;
+            with a width, ``y_far - y_near`` beyond the band's edge.
+        y_near_per_width: with the lane widths given, the ON band's half-width is this
+            fraction of each lane's width (``0.5``: the lane itself; ``None``: ``y_near``
+            for every lane). A fixed 1.8 m band misses cars on wide urban lanes and
+            overlaps the neighbours of narrow ones.
         psi_max: largest heading difference that counts as aligned [rad].
         psi_scale: heading margin normaliser [rad].
         homotopy_angle: ``|theta|`` below which a pair is ``S`` [rad].
@@ -85,6 +92,7 @@ class ModeThresholds:
     x_scale: float = 30.0
     y_near: float = 1.8
     y_far: float = 5.0
+    y_near_per_width: float | None = 0.5
     psi_max: float = math.pi / 4
     psi_scale: float = 0.5
     homotopy_angle: float = math.pi / 6
@@ -107,6 +115,7 @@ def a2l_margins(
     lane_valid: torch.Tensor,
     th: ModeThresholds = DEFAULT_THRESHOLDS,
     proj: PolylineProjection | None = None,
+    lane_width: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Margins of every pairwise a2l label.
 
@@ -123,6 +132,8 @@ def a2l_margins(
         th: thresholds.
         proj: the projection of ``xy`` onto ``lane_xy`` (fields ``(..., N, T, M)``) if
             the caller has it already; computed here otherwise.
+        lane_width: ``(..., M)`` [m] lane widths: the ON band scales with them
+            (``th.y_near_per_width``); ``None``: the fixed ``th.y_near`` band.
 
     Returns:
         ``(..., N, T, M, 7)`` margins in :class:`A2L` order; padded lanes get a large
@@ -136,8 +147,13 @@ def a2l_margins(
     y = proj.lateral
     xa = (th.x_tolerance + proj.s) / th.x_scale
     xb = (proj.length - proj.s) / th.x_scale
-    y_ln, y_rn = th.y_near + y, th.y_near - y
-    y_lf, y_rf = th.y_far + y, th.y_far - y
+    if lane_width is None or th.y_near_per_width is None:
+        y_near, y_far = th.y_near, th.y_far
+    else:
+        y_near = th.y_near_per_width * lane_width[..., None, None, :].to(y.dtype)
+        y_far = y_near + (th.y_far - th.y_near)
+    y_ln, y_rn = y_near + y, y_near - y
+    y_lf, y_rf = y_far + y, y_far - y
     psi_m = (th.psi_max - psi.abs()) / th.psi_scale
 
     def mn(*xs: torch.Tensor) -> torch.Tensor:
@@ -251,6 +267,58 @@ def lane_continuation(lane_relation: torch.Tensor, steps: int | None = None) -> 
     return reach > 0
 
 
+def reachable_lanes(start: torch.Tensor, lane_relation: torch.Tensor, hops: int) -> torch.Tensor:
+    """Segments reachable from a set of segments within ``hops`` ``NEXT`` links.
+
+    Args:
+        start: ``(..., M)`` bool, the segments to start from.
+        lane_relation: ``(..., M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
+        hops: links to follow (``0``: ``start`` itself).
+
+    Returns:
+        ``(..., M)`` bool: ``start`` and every continuation up to ``hops`` links on.
+    """
+    nxt = (lane_relation == LaneRelation.NEXT).to(torch.float32)
+    reach = start.to(torch.float32)
+    for _ in range(hops):
+        reach = ((reach + (reach[..., None, :] @ nxt)[..., 0, :]) > 0).to(torch.float32)
+    return reach > 0
+
+
+REACH_HOPS = 3
+"""``NEXT`` links followed from the lanes agents are on when scene lanes are chosen
+(:func:`lane_ranking_key`): 3 segments of up to 50 m cover a 4 s horizon at 30 m/s."""
+
+REACH_RADIUS = 2.0
+"""An agent whose centre is within this distance of a segment is on it [m]."""
+
+REACH_RANK = 4.0
+"""Reachable segments rank as if this close to an anchor [m]: as near as the next lane."""
+
+
+def lane_ranking_key(
+    anchor_dist: torch.Tensor, current_dist: torch.Tensor, lane_relation: torch.Tensor
+) -> torch.Tensor:
+    """Sort key of the lane segments a scene keeps, smallest first.
+
+    A segment's key is its distance to the nearest anchor (the agents' positions now and
+    extrapolated at constant velocity), except that segments reachable within
+    :data:`REACH_HOPS` ``NEXT`` links from one an agent is on now count at most
+    :data:`REACH_RANK` away: the lanes of a turn are kept although a straight
+    extrapolation passes far from them. Only the map and the current state are used.
+
+    Args:
+        anchor_dist: ``(..., M)`` [m] distance of each segment to the nearest anchor.
+        current_dist: ``(..., M)`` [m] distance to the nearest agent's current position.
+        lane_relation: ``(..., M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
+
+    Returns:
+        ``(..., M)`` key [m] (``anchor_dist``'s dtype).
+    """
+    reach = reachable_lanes(current_dist <= REACH_RADIUS, lane_relation, REACH_HOPS)
+    return torch.where(reach, anchor_dist.clamp_max(REACH_RANK), anchor_dist)
+
+
 @dataclass(frozen=True)
 class SceneModes:
     """Ground-truth scene-mode labels of a scene or batch (leading ``...`` = ``()`` or ``B``).
@@ -307,8 +375,14 @@ def label_scene_modes(scene: Scene, th: ModeThresholds = DEFAULT_THRESHOLDS) -> 
     """
     c = scene.current
     lane_xy, lane_valid = scene.lane_xy, scene.lane_valid
+    width = scene.lane_width
     hist = a2l_margins(
-        scene.agent_xy[..., : c + 1, :], scene.agent_heading[..., : c + 1], lane_xy, lane_valid, th
+        scene.agent_xy[..., : c + 1, :],
+        scene.agent_heading[..., : c + 1],
+        lane_xy,
+        lane_valid,
+        th,
+        lane_width=width,
     )
     hist_valid = scene.agent_valid[..., : c + 1]
     hist = torch.where(hist_valid[..., None, None], hist, torch.zeros_like(hist))
@@ -322,7 +396,7 @@ def label_scene_modes(scene: Scene, th: ModeThresholds = DEFAULT_THRESHOLDS) -> 
     gather_t = last[..., None, None].expand(*last.shape, 1, 2)
     xy_f = torch.gather(scene.agent_xy, -2, gather_t)  # (..., N, 1, 2)
     h_f = torch.gather(scene.agent_heading, -1, last[..., None])  # (..., N, 1)
-    fin = a2l_margins(xy_f, h_f, lane_xy, lane_valid, th)[..., 0, :, A2L.ON]  # (..., N, M)
+    fin = a2l_margins(xy_f, h_f, lane_xy, lane_valid, th, lane_width=width)[..., 0, :, A2L.ON]
     final_lane, final_margins = final_lane_mode(fin)
     final_valid = has_fut & scene.agent_valid[..., c]
     m = scene.num_lanes

@@ -11,6 +11,7 @@ from ctt_rl.envs.episode import EpisodeState
 from ctt_rl.envs.lane_window import LaneWindow
 from ctt_rl.envs.state import SimState
 from ctt_rl.geometry import nearest_point_distance
+from ctt_rl.modes import lane_ranking_key
 from ctt_rl.scene import AgentType, SceneBatch
 
 __all__ = ["crop_to_used", "scene_batch"]
@@ -29,7 +30,9 @@ def scene_batch(
 
     The ``max_lanes`` window lanes nearest to the agents now, half-way through the
     prediction horizon and at its end (at their current velocity) are given, nearest
-    first; lane ids are the full map's indices, stable as the window moves.
+    first, with the continuations of the agents' current lanes ranked as near
+    (:func:`~ctt_rl.modes.lane_ranking_key`, as the training windows choose them); lane
+    ids are the full map's indices, stable as the window moves.
 
     Args:
         st: the simulator state.
@@ -53,6 +56,8 @@ def scene_batch(
     anchors = torch.cat([cur, cur + vel * horizon / 2, cur + vel * horizon], 1)  # (B, 3N, 2)
     a_ok = valid_now.repeat(1, 3)
     d = nearest_point_distance(anchors, a_ok, st.lane_xy)  # (B, M)
+    now = nearest_point_distance(cur, valid_now, st.lane_xy)  # (B, M)
+    d = lane_ranking_key(d, now, st.lane_relation)
     d = torch.where(st.lane_valid, d, math.inf)
     idx = torch.argsort(d, dim=-1, stable=True)[:, :lm]  # (B, L)
     rows = torch.arange(b)[:, None]

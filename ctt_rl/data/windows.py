@@ -9,6 +9,7 @@ import torch
 
 from ctt_rl.data.recording import Recording, RecordingError
 from ctt_rl.geometry import polyline_distance
+from ctt_rl.modes import lane_ranking_key
 from ctt_rl.scene import Scene
 
 __all__ = ["WindowConfig", "cut_windows", "select_lanes"]
@@ -34,6 +35,8 @@ class WindowConfig:
             ego of a window at each current frame (those with most neighbours first).
         drop_crashes: leave out windows in which one of their agents collides (logs that
             record collisions: simulated traffic), so the data teach collision-free driving.
+        lane_reach: rank the continuations of the agents' current lanes as near when
+            choosing the lanes (:func:`select_lanes`); ``False``: distance alone.
     """
 
     hist_sec: float = 1.0
@@ -46,6 +49,7 @@ class WindowConfig:
     min_fut_sec: float | None = None
     egos_per_time: int = 1
     drop_crashes: bool = True
+    lane_reach: bool = True
 
     def __post_init__(self) -> None:
         for name in ("hist_sec", "fut_sec", "step_sec", "stride_sec", "agent_radius"):
@@ -64,25 +68,49 @@ class WindowConfig:
         """Future frames."""
         return round(self.fut_sec / self.step_sec)
 
-    def ratio(self, dt: float) -> int:
+    def ratio(self, dt: float, name: str | None = None) -> int:
         """Log steps per model step.
+
+        Args:
+            dt: the log step [s].
+            name: the log's name (e.g. its file), put in front of the error message.
+
+        Returns:
+            ``step_sec / dt``, a whole number >= 1.
 
         Raises:
             RecordingError: if ``step_sec`` is not a multiple of the log step ``dt``.
         """
         r = round(self.step_sec / dt)
         if r < 1 or abs(r * dt - self.step_sec) > 1e-6:
-            raise RecordingError(f"step_sec={self.step_sec} is not a multiple of the log dt={dt}")
+            where = f"{name}: " if name is not None else ""
+            raise RecordingError(
+                f"{where}step_sec={self.step_sec} is not a multiple of the log dt={dt} "
+                "(resample the log, e.g. with ctt_rl.data.recording.resample_recording)"
+            )
         return r
 
 
-def select_lanes(lane_points: torch.Tensor, anchors: torch.Tensor, max_lanes: int) -> torch.Tensor:
+def select_lanes(
+    lane_points: torch.Tensor,
+    anchors: torch.Tensor,
+    max_lanes: int,
+    *,
+    current: torch.Tensor | None = None,
+    lane_relation: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Indices of the ``max_lanes`` segments nearest to any anchor point, nearest first.
+
+    With ``current`` and ``lane_relation``, the segments reachable from the ones the
+    current positions are on rank as :func:`~ctt_rl.modes.lane_ranking_key` says (the
+    lanes of a turn are kept).
 
     Args:
         lane_points: ``(L, P, 2)`` [m].
         anchors: ``(K, 2)`` [m].
         max_lanes: count.
+        current: ``(N, 2)`` [m] the agents' current positions.
+        lane_relation: ``(L, L)`` int64 :class:`~ctt_rl.scene.LaneRelation` of the map.
 
     Returns:
         ``(min(L, max_lanes),)`` int64.
@@ -91,6 +119,9 @@ def select_lanes(lane_points: torch.Tensor, anchors: torch.Tensor, max_lanes: in
         return torch.zeros(0, dtype=torch.int64)
     d = polyline_distance(anchors[None, :, :], lane_points[:, None])  # (L, K)
     score = d.amin(-1)
+    if current is not None and lane_relation is not None:
+        now = polyline_distance(current[None, :, :], lane_points[:, None]).amin(-1)  # (L,)
+        score = lane_ranking_key(score, now, lane_relation)
     return torch.argsort(score, stable=True)[:max_lanes]
 
 
@@ -102,7 +133,9 @@ def cut_windows(rec: Recording, cfg: WindowConfig = WindowConfig()) -> list[Scen
     current frame. Agents must be valid at the current frame. With ``drop_crashes``, a
     window is skipped when one of its agents collides within it. Lanes are the segments
     nearest to the agents' current positions and their constant-velocity positions at
-    half and full horizon (no future information is used to choose them).
+    half and full horizon, with the continuations of the agents' current lanes ranked
+    as near (:func:`~ctt_rl.modes.lane_ranking_key`); no future information is used to
+    choose them.
 
     Args:
         rec: the log.
@@ -111,7 +144,7 @@ def cut_windows(rec: Recording, cfg: WindowConfig = WindowConfig()) -> list[Scen
     Returns:
         Scenes with ``T = num_hist + num_fut`` frames, unpadded in ``N`` and ``M``.
     """
-    r = cfg.ratio(rec.dt)
+    r = cfg.ratio(rec.dt, name=rec.name)
     nh, nf = cfg.num_hist, cfg.num_fut
     min_fut = nf if cfg.min_fut_sec is None else max(1, round(cfg.min_fut_sec / cfg.step_sec))
     stride = max(1, round(cfg.stride_sec / rec.dt))
@@ -119,6 +152,7 @@ def cut_windows(rec: Recording, cfg: WindowConfig = WindowConfig()) -> list[Scen
     last = rec.num_steps - 1 - min_fut * r
     lanes_all = torch.as_tensor(rec.lane_map.points, dtype=torch.float64)
     xysc_all = torch.as_tensor(rec.lane_map.xysc())
+    relation_all = torch.as_tensor(rec.lane_map.relation)
     scenes: list[Scene] = []
     offsets = np.arange(-(nh - 1), nf + 1) * r
     for c in range(first, last + 1, stride):
@@ -155,7 +189,13 @@ def cut_windows(rec: Recording, cfg: WindowConfig = WindowConfig()) -> list[Scen
             )
             horizon = nf * cfg.step_sec
             anchors = np.concatenate([cur, cur + vel * horizon / 2, cur + vel * horizon])
-            li = select_lanes(lanes_all, torch.as_tensor(anchors), cfg.max_lanes)
+            li = select_lanes(
+                lanes_all,
+                torch.as_tensor(anchors),
+                cfg.max_lanes,
+                current=torch.as_tensor(cur) if cfg.lane_reach else None,
+                lane_relation=relation_all,
+            )
             lm = rec.lane_map
             scenes.append(
                 Scene(

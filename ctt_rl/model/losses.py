@@ -153,9 +153,13 @@ def consistency_terms(
     c = batch.current
     xy, head = dec["xy"], dec["heading"]
     lanes = batch.lane_xy[:, None]
-    on = a2l_margins(xy[..., -1:, :], head[..., -1:], lanes, batch.lane_valid[:, None])[
-        ..., 0, :, A2L.ON
-    ]
+    on = a2l_margins(
+        xy[..., -1:, :],
+        head[..., -1:],
+        lanes,
+        batch.lane_valid[:, None],
+        lane_width=batch.lane_width[:, None],
+    )[..., 0, :, A2L.ON]
     _, lm = final_lane_mode(on)  # (B, K, N, M+1)
     ml = lm.gather(-1, final_lane[..., None])[..., 0]
     now = valid_now[:, None] & mode_valid[..., None]

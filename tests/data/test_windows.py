@@ -5,6 +5,7 @@ import torch
 from ctt_rl.data.highway import scenario_lane_map
 from ctt_rl.data.recording import Recording, RecordingError
 from ctt_rl.data.windows import WindowConfig, cut_windows, select_lanes
+from ctt_rl.scene import LaneRelation
 
 
 def recording(steps=80, n=5, ego=0, spacing=15.0, nan=False):
@@ -99,3 +100,52 @@ def test_windows_with_a_collision_are_dropped():
     # a collision of a vehicle outside every window does not matter
     crash[1], crash[4] = -1, 75
     assert len(cut_windows(rec, WindowConfig(agent_radius=20.0))) == 5
+
+
+def test_the_lanes_of_a_turn_are_kept_although_the_straight_extrapolation_misses_them():
+    # a car at (10, 0) heading +x at 10 m/s on segment 0 (x 0..20); segment 1 continues
+    # it with a right turn down to (20, -40); three distractor lanes lie 3-5 m from the
+    # straight extrapolation, none of them reachable from segment 0
+    turn = torch.tensor([[20.0, 0.0], [20.0, -40.0]])
+    lanes = torch.stack(
+        [
+            torch.tensor([[0.0, 0.0], [20.0, 0.0]]),
+            turn,
+            torch.tensor([[20.0, 3.0], [60.0, 3.0]]),
+            torch.tensor([[20.0, 4.5], [60.0, 4.5]]),
+            torch.tensor([[20.0, 5.0], [60.0, 5.0]]),
+        ]
+    )
+    relation = torch.zeros(5, 5, dtype=torch.int64)
+    relation[0, 1], relation[1, 0] = int(LaneRelation.NEXT), int(LaneRelation.PREVIOUS)
+    cur = torch.tensor([[10.0, 0.0]])
+    anchors = torch.tensor([[10.0, 0.0], [30.0, 0.0], [50.0, 0.0]])
+    # by distance alone the turn (10 m from the nearest anchor) loses to the distractors
+    assert select_lanes(lanes, anchors, 3).tolist() == [0, 2, 3]
+    # reachable from the car's lane: ranked as if 4 m away, ahead of the 4.5 and 5 m lanes
+    got = select_lanes(lanes, anchors, 3, current=cur, lane_relation=relation)
+    assert got.tolist() == [0, 2, 1]
+    # a segment nobody is on does not pull its continuations in
+    far = torch.tensor([[10.0, 30.0]])
+    assert select_lanes(lanes, anchors, 3, current=far, lane_relation=relation).tolist() == [
+        0,
+        2,
+        3,
+    ]
+
+
+def test_final_lane_band_scales_with_the_lane_width():
+    from ctt_rl.modes import A2L, DEFAULT_THRESHOLDS, a2l_margins
+
+    lane = torch.tensor([[[0.0, 0.0], [50.0, 0.0]]])  # (M=1, P, 2)
+    xy = torch.tensor([[[25.0, 2.2]]])  # (N=1, T=1, 2): 2.2 m left of the centreline
+    head = torch.zeros(1, 1)
+    valid = torch.ones(1, dtype=torch.bool)
+    fixed = a2l_margins(xy, head, lane, valid)[0, 0, 0, A2L.ON]
+    wide = a2l_margins(xy, head, lane, valid, lane_width=torch.tensor([5.0]))[0, 0, 0, A2L.ON]
+    narrow = a2l_margins(xy, head, lane, valid, lane_width=torch.tensor([4.0]))[0, 0, 0, A2L.ON]
+    assert DEFAULT_THRESHOLDS.y_near == 1.8
+    assert fixed < 0  # outside the fixed 1.8 m band
+    assert wide > 0  # inside half of a 5 m lane
+    assert narrow < 0  # outside half of a 4 m lane
+    torch.testing.assert_close(wide, torch.tensor(2.5 - 2.2), rtol=0, atol=1e-5)  # y margin
