@@ -4,6 +4,7 @@ Subcommands::
 
     ctt-rl generate --scenario merge --episodes 20 --out DIR [--seed K] [--workers 2]
     ctt-rl import-commonroad FILE.xml ... --out DIR
+    ctt-rl import-ngsim SRC_DIR --out DIR   (de-duplicated, split: DIR/train, DIR/val)
     ctt-rl dataset-stats DIR [--json]
     ctt-rl modes FILE.xml|DIR [--json]
     ctt-rl demo [--out DIR]
@@ -61,6 +62,16 @@ def _cmd_import(args: argparse.Namespace) -> int:
     manifest = import_commonroad(args.files, args.out, window, progress=not args.quiet)
     windows = sum(r["windows"] for r in manifest["shards"])
     print(strict_json({"out": str(args.out), "files": len(args.files), "windows": windows}))
+    return 0
+
+
+def _cmd_import_ngsim(args: argparse.Namespace) -> int:
+    from ctt_rl.train.generate import import_ngsim, import_window_from_args
+
+    window = import_window_from_args(args)
+    record = import_ngsim(args.src, args.out, window, progress=not args.quiet)
+    keys = ("train_windows", "val_windows", "duplicates", "too_short")
+    print(strict_json({"out": str(args.out), **{k: record[k] for k in keys}}))
     return 0
 
 
@@ -144,6 +155,13 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("import-commonroad", help="import CommonRoad XML files as a dataset")
     add_import_arguments(i)
     i.set_defaults(fn=_cmd_import)
+
+    ng = sub.add_parser(
+        "import-ngsim",
+        help="import a folder of NGSIM CommonRoad files, de-duplicated and split by recording",
+    )
+    add_import_arguments(ng, source="src")
+    ng.set_defaults(fn=_cmd_import_ngsim)
 
     s = sub.add_parser("dataset-stats", help="scene-mode statistics of a dataset")
     s.add_argument("dir", type=Path, help="a dataset directory")

@@ -27,8 +27,23 @@ from tqdm.auto import tqdm
 
 from ctt_rl.argtypes import nonnegative_float, positive_float, positive_int
 from ctt_rl.data.commonroad import load_commonroad
-from ctt_rl.data.dataset import DatasetError, read_manifest, read_shard, write_manifest, write_shard
-from ctt_rl.data.highway import SCENARIOS, TrafficConfig, check_scenario, simulate_episode
+from ctt_rl.data.dataset import (
+    DatasetError,
+    atomic_write_bytes,
+    read_manifest,
+    read_shard,
+    write_manifest,
+    write_shard,
+)
+from ctt_rl.data.highway import (
+    SCENARIOS,
+    TRAFFIC_PRESETS,
+    TrafficConfig,
+    check_scenario,
+    simulate_episode,
+)
+from ctt_rl.data.ngsim import HELD_OUT, split_recordings
+from ctt_rl.data.recording import Recording
 from ctt_rl.data.windows import WindowConfig, cut_windows
 from ctt_rl.scene import SceneBatch, collate
 from ctt_rl.train.options import add_options, config_kwargs, option
@@ -44,6 +59,7 @@ __all__ = [
     "episode_seed",
     "generate_dataset",
     "import_commonroad",
+    "import_ngsim",
     "import_window_from_args",
 ]
 
@@ -94,7 +110,7 @@ class GenerateConfig:
             raise ValueError("episodes and episodes_per_shard must be >= 1")
         w, dt = self.window, self.traffic.dt
         fut = w.num_fut if w.min_fut_sec is None else max(1, round(w.min_fut_sec / w.step_sec))
-        needed = (w.num_hist - 1 + fut) * w.ratio(dt) + 1  # log frames of one window
+        needed = _window_frames(w, dt)  # log frames of one window
         if round(self.traffic.duration / dt) < needed:  # simulate_episode logs this many
             raise ValueError(
                 f"duration {self.traffic.duration:g} s is too short for one window "
@@ -320,6 +336,7 @@ def import_commonroad(
     lane_points: int = 20,
     max_segment_length: float = 50.0,
     progress: bool = True,
+    recordings: Sequence[Recording] | None = None,
 ) -> dict:
     """Import CommonRoad scenarios as a dataset, one shard per file.
 
@@ -327,6 +344,16 @@ def import_commonroad(
     ``window.min_fut_sec``, default 0.4 s: two model steps); missing frames are padded
     invalid. The manifest records each file's name and SHA-256: rerunning the import
     into ``out`` resumes only from files of the same content.
+
+    Args:
+        files: the ``.xml`` files.
+        out: the dataset directory.
+        window: window cutting (default :data:`IMPORT_WINDOW`).
+        lane_points: points per lane segment.
+        max_segment_length: longest lane segment [m].
+        progress: show progress bars on stderr.
+        recordings: the files already loaded with these lane settings, in order (they
+            are read here otherwise).
 
     Raises:
         FileNotFoundError / CommonRoadError: naming the bad file, before anything is
@@ -339,10 +366,16 @@ def import_commonroad(
     files = [str(f) for f in files]
     if not files:
         raise ValueError("import_commonroad() needs at least one file")
-    recs = [
-        load_commonroad(f, num_points=lane_points, max_segment_length=max_segment_length)
-        for f in tqdm(files, desc="read commonroad", unit="file", disable=not progress)
-    ]
+    if recordings is not None and len(recordings) != len(files):
+        raise ValueError(f"{len(files)} files but {len(recordings)} recordings")
+    recs = (
+        list(recordings)
+        if recordings is not None
+        else [
+            load_commonroad(f, num_points=lane_points, max_segment_length=max_segment_length)
+            for f in tqdm(files, desc="read commonroad", unit="file", disable=not progress)
+        ]
+    )
     settings: dict[str, Any] = {
         "files": [_file_record(f) for f in files],
         "window": dataclasses.asdict(window),
@@ -387,17 +420,92 @@ def import_commonroad(
     return manifest
 
 
+def _window_frames(window: WindowConfig, dt: float) -> int:
+    """Log frames of the shortest window ``window`` cuts from a log of step ``dt``."""
+    fut = (
+        window.num_fut
+        if window.min_fut_sec is None
+        else max(1, round(window.min_fut_sec / window.step_sec))
+    )
+    return (window.num_hist - 1 + fut) * window.ratio(dt) + 1
+
+
+def import_ngsim(
+    src: str | os.PathLike,
+    out: str | os.PathLike,
+    window: WindowConfig | None = None,
+    *,
+    held_out: Sequence[str] = HELD_OUT,
+    progress: bool = True,
+) -> dict:
+    """Import every CommonRoad file of ``src``, de-duplicated and split by recording.
+
+    Writes ``out/train`` and ``out/val`` (:func:`import_commonroad` datasets; by default
+    the held-out recordings are :data:`~ctt_rl.data.ngsim.HELD_OUT`) and ``out/split.json``: which
+    file went where, the copies dropped (:func:`~ctt_rl.data.ngsim.split_recordings`)
+    and the recordings too short for one window. Resumable as :func:`import_commonroad`.
+
+    Args:
+        src: a directory of ``.xml`` files.
+        out: the output directory.
+        window: window cutting (default :data:`IMPORT_WINDOW`).
+        held_out: file stems of the held-out recordings.
+        progress: show progress bars on stderr.
+
+    Returns:
+        The split record (also ``out/split.json``), with the window count of each part.
+
+    Raises:
+        FileNotFoundError: ``src`` is not a directory or holds no ``.xml`` file.
+        CommonRoadError: naming a file that cannot be read.
+    """
+    window = window or IMPORT_WINDOW
+    src, out = Path(src), Path(out)
+    files = sorted(str(f) for f in src.glob("*.xml")) if src.is_dir() else []
+    if not files:
+        raise FileNotFoundError(f"{src}: no CommonRoad .xml files in this directory")
+    recs = {
+        f: load_commonroad(f)
+        for f in tqdm(files, desc="read commonroad", unit="file", disable=not progress)
+    }
+    split = split_recordings(files, [recs[f] for f in files], held_out)
+    short = [f for f in files if recs[f].num_steps < _window_frames(window, recs[f].dt)]
+    record: dict[str, Any] = {
+        "source": str(src),
+        "duplicates": [[os.path.basename(a), os.path.basename(b)] for a, b in split.duplicates],
+        "too_short": [os.path.basename(f) for f in short],
+    }
+    for part, chosen in (("train", split.train), ("val", split.held_out)):
+        use = [f for f in chosen if f not in short]
+        manifest = import_commonroad(
+            use, out / part, window, progress=progress, recordings=[recs[f] for f in use]
+        )
+        record[part] = [os.path.basename(f) for f in use]
+        record[f"{part}_windows"] = sum(r["windows"] for r in manifest["shards"])
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "split.json", (json.dumps(record, indent=1) + "\n").encode())
+    return record
+
+
 # ---------------------------------------------------------------------------- CLI
 def add_generate_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``ctt-rl generate``.
 
     One per :class:`GenerateConfig` field that has one, ``--duration``
-    (:data:`TRAFFIC_OPTIONS`), ``--stride`` (:data:`WINDOW_OPTIONS`), and the run's
-    ``--out``, ``--workers`` and ``--quiet``.
+    (:data:`TRAFFIC_OPTIONS`), ``--stride`` (:data:`WINDOW_OPTIONS`), ``--traffic-preset``
+    (:data:`~ctt_rl.data.highway.TRAFFIC_PRESETS`, the base the traffic options change),
+    and the run's ``--out``, ``--workers`` and ``--quiet``.
     """
     add_options(p, GenerateConfig)
     add_options(p, TrafficConfig, only=TRAFFIC_OPTIONS, overrides=TRAFFIC_OPTIONS)
     add_options(p, WindowConfig, only=("stride_sec",), overrides=WINDOW_OPTIONS)
+    p.add_argument(
+        "--traffic-preset",
+        choices=sorted(TRAFFIC_PRESETS),
+        default="default",
+        help="the traffic randomisation (ctt_rl.data.highway.TRAFFIC_PRESETS); "
+        "'congested' is dense, slow traffic (default: %(default)s)",
+    )
     p.add_argument(
         "--out", required=True, type=Path, help="dataset directory (resumes one it started)"
     )
@@ -420,17 +528,21 @@ def config_from_args(args: argparse.Namespace) -> GenerateConfig:
     window = config_kwargs(args, WindowConfig, only=("stride_sec",), overrides=WINDOW_OPTIONS)
     return GenerateConfig(
         **config_kwargs(args, GenerateConfig),
-        traffic=TrafficConfig(**traffic),
+        traffic=dataclasses.replace(TRAFFIC_PRESETS[args.traffic_preset], **traffic),
         window=WindowConfig(**window),
     )
 
 
-def add_import_arguments(p: argparse.ArgumentParser) -> None:
-    """The options of ``ctt-rl import-commonroad``.
+def add_import_arguments(p: argparse.ArgumentParser, source: str = "files") -> None:
+    """The options of ``ctt-rl import-commonroad`` (and ``import-ngsim``).
 
-    The files, ``--out``, one per :data:`WINDOW_OPTIONS` entry and ``--quiet``.
+    The files (``source="files"``) or a directory (``"src"``), ``--out``, one per
+    :data:`WINDOW_OPTIONS` entry and ``--quiet``.
     """
-    p.add_argument("files", nargs="+", help="CommonRoad scenario XML files")
+    if source == "files":
+        p.add_argument("files", nargs="+", help="CommonRoad scenario XML files")
+    else:
+        p.add_argument("src", type=Path, help="a directory of CommonRoad scenario XML files")
     p.add_argument("--out", required=True, type=Path, help="dataset directory")
     add_options(p, WindowConfig, only=WINDOW_OPTIONS, overrides=WINDOW_OPTIONS)
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -26,6 +26,7 @@ from ctt_rl.scene import AgentType, LaneRelation
 
 __all__ = [
     "SCENARIOS",
+    "TRAFFIC_PRESETS",
     "TrafficConfig",
     "UnknownScenarioError",
     "check_scenario",
@@ -226,6 +227,20 @@ class TrafficConfig:
     max_braking_imposed: tuple[float, float] = (1.0, 4.0)
     keep_radius: float = 160.0
     highway_lanes: int = 4
+
+
+TRAFFIC_PRESETS: dict[str, TrafficConfig] = {
+    "default": TrafficConfig(),
+    "congested": TrafficConfig(
+        density=(3.5, 9.0),
+        desired_speed=(4.0, 24.0),
+        distance_wanted=(2.0, 5.0),
+        time_wanted=(0.8, 1.8),
+    ),
+}
+"""Named traffic randomisations. ``congested`` is dense, slow-wanting traffic: on the
+highway its speeds span about 4-18 m/s (5th-95th percentile; ``default`` 16-27 m/s),
+the range of the NGSIM recordings' slow half (0-19 m/s)."""
 
 
 def _u(rng: np.random.Generator, rng_pair: tuple[float, float]) -> float:
