@@ -22,8 +22,18 @@ from ctt_rl.scene import SceneBatch
 __all__ = [
     "METRIC_KEYS",
     "MetricAccumulator",
+    "SPEED_BINS",
     "constant_velocity",
 ]
+
+SPEED_BINS: tuple[tuple[float, float], ...] = (
+    (0.0, 4.0),
+    (4.0, 8.0),
+    (8.0, 15.0),
+    (15.0, 25.0),
+    (25.0, math.inf),
+)
+"""Current-speed bins ``[lo, hi)`` [m/s] of the ``ml_along_*`` / ``ml_cross_*`` keys."""
 
 METRIC_KEYS: tuple[str, ...] = (
     "ml_ade",
@@ -50,6 +60,10 @@ METRIC_KEYS: tuple[str, ...] = (
     "a2l_consistency_cell",
     "collision_ml_pair",
     "collision_all_pair",
+    "ml_claimed_lane",
+    "ml_along",
+    "ml_cross",
+    *(f"ml_{kind}_{lo:g}_{hi:g}" for lo, hi in SPEED_BINS for kind in ("along", "cross")),
     "scenes",
 )
 """The keys of :meth:`MetricAccumulator.compute`, in order."""
@@ -156,6 +170,14 @@ class MetricAccumulator:
       lane) cell. ``collision_ml_pair``: overlapping (pair of agents valid now, future
       frame) in the ML mode over all of them; ``collision_all_pair``: the same over
       valid modes.
+    * ``ml_claimed_lane``: over agents valid now (scenes with a valid mode), the ML
+      mode's relabelled trajectory ends in the final lane its mode claims (the ML
+      mode's share of ``a2l_consistency``).
+    * ``ml_along`` [m]: the ML trajectory's error along the GT's heading, signed
+      (positive: ahead of the GT), and ``ml_cross`` [m] the absolute error across it,
+      averaged over the GT-valid future frames of agents valid now. ``ml_along_LO_HI``
+      / ``ml_cross_LO_HI``: the same over the agents whose current speed is in
+      ``[LO, HI)`` m/s (:data:`SPEED_BINS`; ``inf`` for the open bin).
     * ``scenes``: the number of scenes accumulated.
 
     Args:
@@ -286,6 +308,24 @@ class MetricAccumulator:
         # equal one-hots agree on every cell; different ones on all but two
         cells = cells.expand_as(same)
         self._add_counts("a2l_consistency_cell", cells - 2 * (1 - same), cells, cell_mask)
+
+        # ---- tracking errors of the ML mode, by current speed
+        full_now = now & has_mode[:, None]
+        rel_ml = _gather_k(rel.final_lane, ml)
+        claimed = _gather_k(pred.final_lane, ml)
+        self._add("ml_claimed_lane", rel_ml == claimed, _gather_k(rel.final_valid, ml) & full_now)
+        err = _gather_k(pred.xy.double(), ml) - gt_xy  # (B, N, Tf, 2)
+        h = batch.agent_heading[:, :, c + 1 :].double()
+        along = err[..., 0] * torch.cos(h) + err[..., 1] * torch.sin(h)
+        cross = (-err[..., 0] * torch.sin(h) + err[..., 1] * torch.cos(h)).abs()
+        frames = fv & has_mode[:, None, None]
+        self._add("ml_along", along, frames)
+        self._add("ml_cross", cross, frames)
+        speed = batch.agent_speed[:, :, c].abs()[:, :, None]  # (B, N, 1)
+        for lo, hi in SPEED_BINS:
+            in_bin = frames & (speed >= lo) & (speed < hi)
+            self._add(f"ml_along_{lo:g}_{hi:g}", along, in_bin)
+            self._add(f"ml_cross_{lo:g}_{hi:g}", cross, in_bin)
 
         # ---- collisions
         now_k = now[:, None].expand(b, k, n)

@@ -1,8 +1,9 @@
+import dataclasses
 import math
 
 import pytest
 import torch
-from helpers import LANE_Y, NUM_FUT, NUM_HIST, make_scene, track
+from helpers import DT, LANE_Y, NUM_FUT, NUM_HIST, make_scene, track
 
 from ctt_rl.geometry import collisions
 from ctt_rl.metrics import METRIC_KEYS, MetricAccumulator, constant_velocity
@@ -351,7 +352,7 @@ def test_accumulation_over_batches_equals_one_batch():
     a, j = split.compute(), joint.compute()
     assert a["scenes"] == 2.0
     for key in METRIC_KEYS:
-        assert a[key] == pytest.approx(j[key], abs=1e-6), key
+        assert a[key] == pytest.approx(j[key], abs=1e-6, nan_ok=True), key
     joint.reset()
     assert joint.compute()["scenes"] == 0.0 and math.isnan(joint.compute()["ml_ade"])
 
@@ -364,3 +365,35 @@ def test_relabel_is_differentiable():
     (modes.final_lane_margins[..., LEFT].sum() + modes.a2a_theta[..., 0, 1].sum()).backward()
     assert h.grad[0, 0, 0, -1].abs() > 0  # final-lane margin <- final heading
     assert xy.grad[0, 0, :, 1:].abs().sum() > 0  # homotopy winding <- positions
+
+
+def test_along_and_cross_track_errors_by_speed_bin():
+    b = free_scene()  # three cars heading +x at 20, 18 and 22 m/s
+    xy, h, v = gt_future(b)
+    ahead_left = xy + torch.tensor([1.5, -0.5])  # 1.5 m ahead, 0.5 m to the right
+    pred = one_hot_prediction(b, ahead_left, h, v, torch.zeros(1, 1))
+    out = metrics(b, pred)
+    assert out["ml_along"] == pytest.approx(1.5, abs=1e-5)
+    assert out["ml_cross"] == pytest.approx(0.5, abs=1e-5)
+    assert out["ml_along_15_25"] == pytest.approx(1.5, abs=1e-5)
+    assert out["ml_cross_15_25"] == pytest.approx(0.5, abs=1e-5)
+    for lo, hi in ((0, 4), (4, 8), (8, 15)):
+        assert math.isnan(out[f"ml_along_{lo}_{hi}"]) and math.isnan(out[f"ml_cross_{lo}_{hi}"])
+    assert math.isnan(out["ml_along_25_inf"])
+    # its factors are its own trajectories' labels: it ends where it claims
+    assert out["ml_claimed_lane"] == 1.0
+    # a mode that claims another final lane than its path reaches
+    wrong = dataclasses.replace(pred, final_lane=(pred.final_lane + 1) % (b.num_lanes + 1))
+    assert metrics(b, wrong)["ml_claimed_lane"] == 0.0
+
+
+def test_constant_velocity_runs_ahead_of_a_braking_car():
+    # one car at 20 m/s that brakes at 2 m/s^2 from the current frame on: x = 20 t - t^2
+    t = (torch.arange(NUM_HIST + NUM_FUT, dtype=torch.float64) - (NUM_HIST - 1)) * DT
+    x = 20.0 * t - torch.where(t > 0, t**2, torch.zeros_like(t))
+    b = batch_of(torch.stack([x, torch.full_like(x, LANE_Y[RIGHT])], -1))
+    out = metrics(b, constant_velocity(b))
+    fut = t[NUM_HIST:]
+    assert out["ml_along"] == pytest.approx(float((fut**2).mean()), rel=1e-4)  # a t^2 / 2
+    assert out["ml_cross"] == pytest.approx(0.0, abs=1e-4)
+    assert out["ml_along_15_25"] == pytest.approx(out["ml_along"], rel=1e-9)
