@@ -89,7 +89,11 @@ def brake(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
 
 
 def idm(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
-    """IDM + lane keeping for the controlled agents, as normalised ``control`` actions."""
+    """IDM + lane keeping along their routes for the controlled agents (``control`` actions).
+
+    At forks the lane keeping takes the route's way (``EpisodeState.route_here``), so the
+    baseline leaves a roundabout at its route's exit and turns where its route turns.
+    """
     if core.cfg.action_type != "control":
         raise ValueError("idm needs action_type='control'")
     st = core.state
@@ -98,7 +102,8 @@ def idm(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
     v0 = torch.full_like(st.speed, core.spec.ref_speed)
     params = dataclasses.replace(core.cfg.idm_params, desired_speed=v0)
     accel = idm_accel(st, params, core.cfg.dt)[:, :k]
-    yaw = core.idm.lane_keep_yaw_rate(st)[:, :k]
+    assert core.episode is not None
+    yaw = core.idm.lane_keep_yaw_rate(st, prefer=core.episode.route_here)[:, :k]
     lo, hi = core.sim_cfg.bounds.accel
     a0 = torch.where(accel >= 0, accel / hi, -accel / lo).clamp(-1, 1)
     lim = yaw_rate_limit(st.speed[:, :k], core.sim_cfg.bounds).clamp_min(1e-6)

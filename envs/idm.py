@@ -21,10 +21,12 @@ from typing import NamedTuple
 
 import torch
 
+from ctt_rl.envs.lane_window import ROUTE_BAND_M
 from ctt_rl.envs.lanes import aim_along_lanes, lane_links
 from ctt_rl.envs.state import SimState, lane_candidates
 from ctt_rl.envs.tracking import pairwise_frame, pure_pursuit_yaw_rate
 from ctt_rl.geometry import project_to_polyline, wrap_angle
+from ctt_rl.scene import LaneRelation
 
 __all__ = [
     "GUARD_PARAMS",
@@ -400,11 +402,20 @@ class IDMPolicy:
 
     __call__ = act
 
-    def lane_keep_yaw_rate(self, state: SimState) -> torch.Tensor:
+    def lane_keep_yaw_rate(
+        self, state: SimState, prefer: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Pure-pursuit yaw rate along the nearest aligned lane (class doc), unscaled.
+
+        With ``prefer``, the first ``k`` agents follow their routes: an aligned preferred
+        lane whose band (half its width + :data:`~ctt_rl.envs.lane_window.ROUTE_BAND_M`)
+        holds the agent is followed before nearer ones, and at a fork the lookahead
+        continues onto the preferred successor (as the env's lane paths do).
 
         Args:
             state: the state.
+            prefer: ``(B, k, M)`` bool, each of the first ``k`` agents' route lanes, or
+                ``None``.
 
         Returns:
             ``(B, N)`` [rad/s].
@@ -412,11 +423,39 @@ class IDMPolicy:
         if state.num_lanes == 0 or state.num_agents == 0:
             return torch.zeros_like(state.speed)
         near = lane_candidates(state)
-        proj, _, valid = near
+        proj, cand, valid = near
         aligned = wrap_angle(proj.heading - state.heading[..., None]).abs() < self.max_lane_angle
+        follow = aligned & valid
         links = lane_links(state.lane_xy, state.lane_valid, state.lane_relation)
         aim, has_lane = aim_along_lanes(
-            near, aligned & valid, self.lookahead, state.lane_xy, links, self.max_hops
+            near, follow, self.lookahead, state.lane_xy, links, self.max_hops
         )
+        if prefer is not None:
+            aim, has_lane = aim.clone(), has_lane.clone()
+            rows = torch.arange(state.batch_size)[:, None, None]
+            nxt_mask = (state.lane_relation == LaneRelation.NEXT) & state.lane_valid[:, None]
+            for j in range(prefer.shape[1]):
+                pref_c = torch.gather(prefer[:, j : j + 1], 2, cand[:, j : j + 1])
+                band = state.lane_width[rows, cand[:, j : j + 1]] / 2 + ROUTE_BAND_M
+                on_route = pref_c & follow[:, j : j + 1] & (proj.distance[:, j : j + 1] <= band)
+                follow_j = torch.where(
+                    on_route.any(-1, keepdim=True), on_route, follow[:, j : j + 1]
+                )
+                routed = nxt_mask & prefer[:, j, None, :]  # (B, M, M)
+                nxt = torch.where(routed.any(-1), routed.to(torch.float32).argmax(-1), links.next)
+                near_j = (
+                    type(proj)(*(f[:, j : j + 1] for f in proj)),
+                    cand[:, j : j + 1],
+                    valid[:, j : j + 1],
+                )
+                aim_j, has_j = aim_along_lanes(
+                    near_j,
+                    follow_j,
+                    self.lookahead,
+                    state.lane_xy,
+                    links._replace(next=nxt),
+                    self.max_hops,
+                )
+                aim[:, j], has_lane[:, j] = aim_j[:, 0], has_j[:, 0]
         yaw_rate = pure_pursuit_yaw_rate(state.xy, state.heading, state.speed, aim)
         return torch.where(has_lane, yaw_rate, 0.0)

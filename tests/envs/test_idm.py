@@ -267,3 +267,41 @@ def test_policy_batched_and_invalid():
         assert torch.allclose(ab, a[b : b + 1], atol=1e-6)
         assert torch.allclose(wb, w[b : b + 1], atol=1e-6)
     assert float(w[0, 0]) < 0 and float(w[1, 0]) > 0  # towards y = 0 and y = 3.5
+
+
+def fork_lanes(points: int = 20) -> tuple:
+    """Lane 0 east to x = 0; lane 1 continues east, lane 2 bends up to (40, 20)."""
+    x = torch.linspace(-60.0, 0.0, points)
+    approach = torch.stack([x, torch.zeros_like(x)], -1)
+    xs = torch.linspace(0.0, 40.0, points)
+    straight_on = torch.stack([xs, torch.zeros_like(xs)], -1)
+    bend = torch.stack([xs, 20.0 * (1 - torch.cos(math.pi * xs / 80.0))], -1)
+    rel = torch.zeros(3, 3, dtype=torch.int64)
+    for j in (1, 2):
+        rel[0, j], rel[j, 0] = LaneRelation.NEXT, LaneRelation.PREVIOUS
+    return torch.stack([approach, straight_on, bend])[None], rel[None]
+
+
+@pytest.mark.parametrize(("route", "y_end"), [((0, 1), 0.0), ((0, 2), 20.0)])
+def test_lane_keeping_takes_the_route_at_a_fork(route, y_end):
+    lanes, rel = fork_lanes()
+    start = make([[-30.0, 0.0]], 10.0, lanes=lanes, lane_relation=rel)
+    prefer = torch.zeros(1, 1, 3, dtype=torch.bool)
+    prefer[0, 0, list(route)] = True
+    policy = IDMPolicy(IDMParams(desired_speed=10.0), dt=DT)
+    st = start
+    for _ in range(60):  # 6 s: past the fork and to the end of the branch
+        accel, _ = policy.act(st)
+        yaw = policy.lane_keep_yaw_rate(st, prefer=prefer)
+        st = step(st, accel, yaw, DT)
+    assert float(st.xy[0, 0, 0]) > 20.0
+    x = float(st.xy[0, 0, 0])
+    y_lane = 0.0 if y_end == 0.0 else 20.0 * (1 - math.cos(math.pi * x / 80.0))
+    assert abs(float(st.xy[0, 0, 1]) - y_lane) < 0.6
+    # without a route the lowest-index successor (straight on) is followed
+    if route == (0, 2):
+        st = start
+        for _ in range(60):
+            accel, yaw = policy.act(st)
+            st = step(st, accel, yaw, DT)
+        assert abs(float(st.xy[0, 0, 1])) < 0.3
