@@ -37,10 +37,15 @@ __all__ = [
     "revision_tag",
 ]
 
-ENV_REVISIONS: dict[str, int] = {"mode": 5, "trajectory": 4, "control": 5, "meta": 4}
+ENV_REVISIONS: dict[str, int] = {"mode": 6, "trajectory": 5, "control": 6, "meta": 5}
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it.
+Revision 6 of ``mode`` and ``control``, 5 of ``trajectory`` and ``meta``: the straight
+bridge over a gap between a lane and its successor is drivable (highway-env's roundabout
+exits start 5.6-7.7 m from the ring; :func:`~ctt_rl.envs.lanes.lane_gap_bridges`), and
+the CTT's input keeps the continuations of the agents' current lanes
+(:func:`~ctt_rl.modes.lane_ranking_key`).
 Revision 5 of ``mode`` and ``control``, 4 of ``trajectory`` and ``meta``: success is
 reaching the end of the agent's route within its time limit (:mod:`ctt_rl.envs.routes`,
 :mod:`ctt_rl.data.routes`; before, covering the scenario's goal distance within the

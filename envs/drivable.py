@@ -10,7 +10,10 @@ neighbour at an angle of more than 5°). nuPlan's drivable area includes the jun
 polygons, wider than the lane bands where a roundabout's entry meets its ring or an exit
 leaves it, and highway-env's lane-following IDM driver cuts those corners by up to 1.4 m
 past the bands (16 roundabout episodes), while it never leaves a band mid-lane (at most
-0.01 m past it in any of the four scenarios). The straight joints of a highway's 50 m
+0.01 m past it in any of the four scenarios). Where a lane's successor starts away from
+its end (highway-env's roundabout exits begin 5.6-7.7 m from the ring), the straight
+bridge between them (:func:`~ctt_rl.envs.lanes.lane_gap_bridges`) is drivable with the
+junction tolerance. The straight joints of a highway's 50 m
 segments are no junctions: the shoulder gets no allowance. Unlike the simulator's centre test
 (:func:`~ctt_rl.envs.state.off_road`: the centre more than half a lane + 1 m from every
 centreline), a car driving with three quarters of its box on the shoulder fails it.
@@ -20,9 +23,9 @@ from __future__ import annotations
 
 import torch
 
-from ctt_rl.envs.lanes import junction_ends, near_lane_projection
+from ctt_rl.envs.lanes import junction_ends, lane_gap_bridges, near_lane_projection
 from ctt_rl.envs.state import SimState
-from ctt_rl.geometry import box_corners
+from ctt_rl.geometry import box_corners, polyline_distance
 
 __all__ = ["DRIVABLE_TOLERANCE", "JUNCTION_ALLOWANCE", "outside_drivable_area"]
 
@@ -64,5 +67,11 @@ def outside_drivable_area(
     at_junction = (j_start & (proj.s < width)) | (j_end & (proj.s > proj.length - width))
     half = width / 2 + tolerance + torch.where(at_junction, JUNCTION_ALLOWANCE, 0.0)
     inside = ((proj.distance <= half) & ok).any(-1)  # (B, 4k)
+    bridge, pair, b_ok = lane_gap_bridges(state.lane_xy, state.lane_valid, state.lane_relation)
+    if bool(b_ok.any()):  # gaps between a lane and its successor: a junction's bridge
+        d = polyline_distance(corners.reshape(b, agents * 4, 1, 2), bridge[:, None])  # (B,4k,G)
+        w = torch.gather(state.lane_width, 1, pair.flatten(1)).view_as(pair).amin(-1)  # (B,G)
+        near = (d <= (w / 2 + tolerance + JUNCTION_ALLOWANCE)[:, None]) & b_ok[:, None]
+        inside = inside | near.any(-1)
     has_map = state.lane_valid.any(-1, keepdim=True)
     return valid & has_map & ~inside.view(b, agents, 4).all(-1)

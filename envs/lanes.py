@@ -22,10 +22,12 @@ from ctt_rl.scene import LaneRelation
 
 __all__ = [
     "JUNCTION_ANGLE",
+    "LANE_GAP_M",
     "NEAR_LANES",
     "LaneLinks",
     "aim_along_lanes",
     "along_path",
+    "lane_gap_bridges",
     "lane_links",
     "lane_projection",
     "junction_ends",
@@ -141,6 +143,51 @@ def junction_ends(
         return start, end
 
     return _kept("junctions", (lane_xy, lane_valid, lane_relation), build)
+
+
+LANE_GAP_M = 0.5
+"""A ``NEXT`` link whose lanes' end and start lie farther apart than this is a gap [m]."""
+
+
+def lane_gap_bridges(
+    lane_xy: torch.Tensor, lane_valid: torch.Tensor, lane_relation: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The straight bridges over gaps between lanes and their successors, kept per map.
+
+    highway-env's roundabout starts its exit lanes 5.6-7.7 m from the ends of the ring
+    lanes they continue; a car following its route crosses that gap. Each ``NEXT`` link
+    ``i -> j`` whose end and start lie more than :data:`LANE_GAP_M` apart gets the
+    segment from ``i``'s last point to ``j``'s first, as wide as the narrower lane.
+
+    Args:
+        lane_xy: ``(B, M, P, 2)`` [m].
+        lane_valid: ``(B, M)`` bool.
+        lane_relation: ``(B, M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
+
+    Returns:
+        ``(bridge (B, G, 2, 2) [m], pair (B, G, 2) int64 lanes i, j, valid (B, G) bool)``,
+        ``G`` the most bridges of a scene (at least 1, padding invalid). Callers must not
+        modify them.
+    """
+
+    def build() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        b = lane_xy.shape[0]
+        link = lane_valid[:, :, None] & lane_valid[:, None, :]
+        nxt = (lane_relation == LaneRelation.NEXT) & link
+        gap = (lane_xy[:, :, None, -1] - lane_xy[:, None, :, 0]).norm(dim=-1)  # (B, M, M)
+        sel = nxt & (gap > LANE_GAP_M)
+        g = max(1, int(sel.flatten(1).sum(-1).max())) if b else 1
+        bridge = torch.zeros(b, g, 2, 2, dtype=lane_xy.dtype)
+        pair = torch.zeros(b, g, 2, dtype=torch.int64)
+        valid = torch.zeros(b, g, dtype=torch.bool)
+        for s, i, j in sel.nonzero().tolist():
+            k = int(valid[s].sum())
+            bridge[s, k, 0], bridge[s, k, 1] = lane_xy[s, i, -1], lane_xy[s, j, 0]
+            pair[s, k, 0], pair[s, k, 1] = i, j
+            valid[s, k] = True
+        return bridge, pair, valid
+
+    return _kept("gaps", (lane_xy, lane_valid, lane_relation), build)
 
 
 def _segment_lengths(lane_xy: torch.Tensor) -> torch.Tensor:

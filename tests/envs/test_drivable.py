@@ -139,3 +139,22 @@ def test_at_a_junction_the_tolerance_grows() -> None:
     lane_xy, rel = lanes(10.0)
     start, end = junction_ends(lane_xy, torch.ones(1, 2, dtype=torch.bool), rel)
     assert end[0].tolist() == [True, False] and start[0].tolist() == [False, True]
+
+
+def test_the_gap_between_a_lane_and_its_successor_is_drivable() -> None:
+    from ctt_rl.scene import LaneRelation
+
+    # lane 0 ends at x = 0, its successor lane 1 starts 10 m on (a roundabout exit's gap)
+    x0, x1 = torch.linspace(-60.0, 0.0, 20), torch.linspace(10.0, 70.0, 20)
+    lanes = torch.stack([torch.stack([x, torch.zeros_like(x)], -1) for x in (x0, x1)])[None]
+    rel = torch.zeros(1, 2, 2, dtype=torch.int64)
+    rel[0, 0, 1], rel[0, 1, 0] = LaneRelation.NEXT, LaneRelation.PREVIOUS
+    # in the gap (corners 2.75 m from either lane); 5 m to its side; on lane 1
+    xy = torch.tensor([[[5.0, 0.0], [5.0, 5.0], [30.0, 0.0]]])
+    st = SimState.create(
+        xy, torch.zeros(1, 3), torch.full((1, 3), 10.0), lane_xy=lanes, lane_relation=rel
+    )
+    assert outside_drivable_area(st, 3).tolist() == [[False, True, False]]
+    # the same gap without the NEXT link is no road
+    bare = SimState.create(xy, torch.zeros(1, 3), torch.full((1, 3), 10.0), lane_xy=lanes)
+    assert outside_drivable_area(bare, 3).tolist() == [[True, True, False]]
