@@ -235,6 +235,10 @@ class EnvConfig:
         guard_conflicts: the follow guard also makes a guarded car yield where its plan
             meets another car's within 3 s and the other gets there first
             (:func:`~ctt_rl.envs.idm.find_conflict_leader`).
+        guard_lane_changes: the follow guard also makes a guarded car keep its lane while
+            its plan changes lanes into a gap that MOBIL's safety criterion refuses
+            (:mod:`ctt_rl.envs.gap_acceptance`; forced merges near a ramp's end accept
+            harder braking).
         plan_prior: ``trajectory`` actions with ``ctt`` traffic only: the CTT re-plans at
             the observation (the same state as at the start of the next decision) and
             the observation gains ``plan_prior`` ``(2,)``, the agent's trajectory in the
@@ -303,6 +307,7 @@ class EnvConfig:
     crop_agents: bool = False
     guard_params: IDMParams = GUARD_PARAMS
     guard_conflicts: bool = True
+    guard_lane_changes: bool = True
     infeasible: str = "replace"
     episode_sec: float | None = None
     checkpoint: str | None = None

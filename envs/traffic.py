@@ -16,6 +16,7 @@ import torch
 
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.episode import EpisodeState
+from ctt_rl.envs.gap_acceptance import lane_change_held
 from ctt_rl.envs.idm import (
     IDMPolicy,
     find_conflict_leader,
@@ -227,12 +228,16 @@ def traffic_controls(
     planned path (:func:`~ctt_rl.envs.idm.find_path_leader`) and, with
     ``cfg.guard_conflicts``, a stopped virtual leader where its plan meets another car's
     within :data:`YIELD_HORIZON_SEC` when it would get there later
-    (:func:`~ctt_rl.envs.idm.find_conflict_leader`), whichever brakes hardest.
+    (:func:`~ctt_rl.envs.idm.find_conflict_leader`), whichever brakes hardest. With
+    ``cfg.guard_lane_changes``, a guarded car whose plan changes lanes into a gap that
+    :func:`~ctt_rl.envs.gap_acceptance.lane_change_held` refuses keeps its lane (IDM's
+    lane keeping steers it) until the gap opens or it re-plans.
 
     Returns:
         ``(accel (B, N) [m/s²], yaw rate (B, N) [rad/s], scripted, guarded)``;
         ``scripted``: the logged poses replay traffic is set to, else ``None``;
-        ``guarded``: ``(B, N)`` bool, the guard lowered the agent's acceleration.
+        ``guarded``: ``(B, N)`` bool, the guard lowered the agent's acceleration or held
+        its lane change.
     """
     k = ep.done.shape[1]
     target = torch.cat([ep.plan_origin_xy[:, :, None], ep.plan_xy], 2)
@@ -285,6 +290,13 @@ def traffic_controls(
             cap = torch.minimum(cap, guard_accel(st, cfg.guard_params, cfg.dt, conflict))
         lowered = guarded & st.active & (cap < accel)
         accel = torch.where(guarded, torch.minimum(accel, cap), accel)
+        if cfg.guard_lane_changes:
+            held = guarded & lane_change_held(
+                st, ep.plan_xy, ep.since_replan, cfg.guard_params, cfg.dt
+            )
+            if bool(held.any()):  # no gap: keep the lane for now
+                yaw = torch.where(held, idm.lane_keep_yaw_rate(st), yaw)
+                lowered = lowered | held
         return accel, yaw, scripted, lowered
     return accel, yaw, scripted, torch.zeros_like(st.valid)
 

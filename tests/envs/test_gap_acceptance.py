@@ -1,0 +1,85 @@
+"""Gap acceptance of planned lane changes (``ctt_rl.envs.gap_acceptance``) on a
+hand-built two-lane road: car 0 in the right lane plans a change to the left lane; car
+1 in the left lane is where the answer is obvious."""
+
+from __future__ import annotations
+
+import torch
+
+from ctt_rl.envs.gap_acceptance import lane_change_held
+from ctt_rl.envs.idm import GUARD_PARAMS
+from ctt_rl.envs.state import SimState
+from ctt_rl.scene import LaneRelation
+
+torch.set_num_threads(1)
+
+DT = 0.1
+LEFT_Y = 3.5  # lanes 3.5 m wide: right lane y = 0, left lane y = 3.5
+
+
+def _state(x1: float, v1: float, *, lane_end: float | None = None) -> SimState:
+    """Car 0 at x = 0 (right lane, 20 m/s), car 1 at ``x1`` in the left lane at ``v1``."""
+    end = 400.0 if lane_end is None else lane_end
+    xr = torch.linspace(-100.0, end, 60)
+    xl = torch.linspace(-100.0, 400.0, 60)
+    lanes = torch.stack(
+        [
+            torch.stack([xr, torch.zeros_like(xr)], -1),
+            torch.stack([xl, torch.full_like(xl, LEFT_Y)], -1),
+        ]
+    )[None]
+    rel = torch.zeros(1, 2, 2, dtype=torch.int64)
+    rel[0, 0, 1], rel[0, 1, 0] = LaneRelation.LEFT, LaneRelation.RIGHT
+    xy = torch.tensor([[[0.0, 0.0], [x1, LEFT_Y]]])
+    speed = torch.tensor([[20.0, v1]])
+    return SimState.create(xy, torch.zeros(1, 2), speed, lane_xy=lanes, lane_relation=rel)
+
+
+def _plans(change: bool) -> torch.Tensor:
+    """``(1, 2, 50, 2)``: car 0 moves to the left lane over 3 s (or keeps its lane)."""
+    t = torch.arange(1, 51) * DT
+    y0 = LEFT_Y * (t / 3.0).clamp(max=1.0) if change else torch.zeros_like(t)
+    car0 = torch.stack([20.0 * t, y0], -1)
+    car1 = torch.stack([20.0 * t, torch.full_like(t, LEFT_Y)], -1)
+    return torch.stack([car0, car1])[None]
+
+
+def _held(st: SimState, change: bool = True) -> list[bool]:
+    return lane_change_held(
+        st, _plans(change), torch.zeros(1, dtype=torch.int64), GUARD_PARAMS, DT
+    )[0].tolist()
+
+
+def test_a_car_close_behind_in_the_target_lane_refuses_the_gap() -> None:
+    assert _held(_state(-8.0, 20.0)) == [True, False]
+
+
+def test_a_car_far_behind_accepts_it() -> None:
+    assert _held(_state(-60.0, 20.0)) == [False, False]
+
+
+def test_a_fast_car_closing_in_from_behind_refuses_it() -> None:
+    # 30 m behind at the same speed is a fine gap; at 35 m/s against 20 it is not
+    assert _held(_state(-30.0, 20.0)) == [False, False]
+    assert _held(_state(-30.0, 35.0)) == [True, False]
+
+
+def test_a_car_beside_refuses_it() -> None:
+    assert _held(_state(1.0, 20.0)) == [True, False]
+
+
+def test_a_slow_car_just_ahead_in_the_target_lane_refuses_it() -> None:
+    assert _held(_state(12.0, 5.0)) == [True, False]
+
+
+def test_a_plan_that_keeps_its_lane_is_never_held() -> None:
+    assert _held(_state(-8.0, 20.0), change=False) == [False, False]
+
+
+def test_near_the_end_of_its_lane_a_forced_merge_accepts_harder_braking() -> None:
+    # 18 m behind at 22 m/s: the follower would brake at about 5 m/s^2 (over the 3 m/s^2
+    # of a free lane change, under the 6 of a forced merge)
+    assert _held(_state(-18.0, 22.0)) == [True, False]
+    assert _held(_state(-18.0, 22.0, lane_end=30.0)) == [False, False]
+    # side by side is refused even there
+    assert _held(_state(1.0, 20.0, lane_end=30.0)) == [True, False]
