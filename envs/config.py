@@ -45,7 +45,8 @@ Revision 6 of ``mode`` and ``control``, 5 of ``trajectory`` and ``meta``: the st
 bridge over a gap between a lane and its successor is drivable (highway-env's roundabout
 exits start 5.6-7.7 m from the ring; :func:`~ctt_rl.envs.lanes.lane_gap_bridges`), and
 the CTT's input keeps the continuations of the agents' current lanes
-(:func:`~ctt_rl.modes.lane_ranking_key`).
+(:func:`~ctt_rl.modes.lane_ranking_key`), and guarded traffic changes lanes only into
+gaps that MOBIL's safety criterion accepts (``guard_lane_changes``).
 Revision 5 of ``mode`` and ``control``, 4 of ``trajectory`` and ``meta``: success is
 reaching the end of the agent's route within its time limit (:mod:`ctt_rl.envs.routes`,
 :mod:`ctt_rl.data.routes`; before, covering the scenario's goal distance within the
