@@ -541,9 +541,11 @@ def add_import_arguments(p: argparse.ArgumentParser, source: str = "files") -> N
     """
     if source == "files":
         p.add_argument("files", nargs="+", help="CommonRoad scenario XML files")
+        out_help = "dataset directory"
     else:
         p.add_argument("src", type=Path, help="a directory of CommonRoad scenario XML files")
-    p.add_argument("--out", required=True, type=Path, help="dataset directory")
+        out_help = "output directory: OUT/train, OUT/val (datasets) and OUT/split.json"
+    p.add_argument("--out", required=True, type=Path, help=out_help)
     add_options(p, WindowConfig, only=WINDOW_OPTIONS, overrides=WINDOW_OPTIONS)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
