@@ -45,8 +45,9 @@ Revision 6 of ``mode`` and ``control``, 5 of ``trajectory`` and ``meta``: the st
 bridge over a gap between a lane and its successor is drivable (highway-env's roundabout
 exits start 5.6-7.7 m from the ring; :func:`~ctt_rl.envs.lanes.lane_gap_bridges`), and
 the CTT's input keeps the continuations of the agents' current lanes
-(:func:`~ctt_rl.modes.lane_ranking_key`), and guarded traffic changes lanes only into
-gaps that MOBIL's safety criterion accepts (``guard_lane_changes``).
+(:func:`~ctt_rl.modes.lane_ranking_key`), guarded traffic changes lanes only into
+gaps that MOBIL's safety criterion accepts (``guard_lane_changes``), and a car joining
+a lane at an angle (a roundabout entry) yields to the others there (``right_of_way``).
 Revision 5 of ``mode`` and ``control``, 4 of ``trajectory`` and ``meta``: success is
 reaching the end of the agent's route within its time limit (:mod:`ctt_rl.envs.routes`,
 :mod:`ctt_rl.data.routes`; before, covering the scenario's goal distance within the
@@ -236,6 +237,10 @@ class EnvConfig:
         guard_conflicts: the follow guard also makes a guarded car yield where its plan
             meets another car's within 3 s and the other gets there first
             (:func:`~ctt_rl.envs.idm.find_conflict_leader`).
+        right_of_way: where plans meet (``guard_conflicts``), a car on a lane that joins
+            another less smoothly than a second lane does (a roundabout entry, a ramp, a
+            turn into an exit; :func:`~ctt_rl.envs.lanes.yielding_lanes`) yields to the
+            cars of the other lanes even when it would get there first.
         guard_lane_changes: the follow guard also makes a guarded car keep its lane while
             its plan changes lanes into a gap that MOBIL's safety criterion refuses
             (:mod:`ctt_rl.envs.gap_acceptance`; forced merges near a ramp's end accept
@@ -309,6 +314,7 @@ class EnvConfig:
     guard_params: IDMParams = GUARD_PARAMS
     guard_conflicts: bool = True
     guard_lane_changes: bool = True
+    right_of_way: bool = True
     infeasible: str = "replace"
     episode_sec: float | None = None
     checkpoint: str | None = None

@@ -37,6 +37,7 @@ __all__ = [
     "path_onto_road",
     "point_along_polyline",
     "value_along",
+    "yielding_lanes",
 ]
 
 
@@ -143,6 +144,43 @@ def junction_ends(
         return start, end
 
     return _kept("junctions", (lane_xy, lane_valid, lane_relation), build)
+
+
+def yielding_lanes(
+    lane_xy: torch.Tensor, lane_valid: torch.Tensor, lane_relation: torch.Tensor
+) -> torch.Tensor:
+    """Lanes whose cars give way where they join another lane, computed once per map.
+
+    Where several lanes lead into one (a roundabout's entry joins the ring, a ramp the
+    main road, turns into an intersection's exit), the one that continues it most
+    smoothly (smallest heading change from its last segment to the joined lane's first)
+    has the right of way; the others yield, unless they turn no more than
+    :data:`JUNCTION_ANGLE` beyond it.
+
+    Args:
+        lane_xy: ``(B, M, P, 2)`` [m].
+        lane_valid: ``(B, M)`` bool.
+        lane_relation: ``(B, M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
+
+    Returns:
+        ``(B, M)`` bool. Callers must not modify it.
+    """
+
+    def build() -> torch.Tensor:
+        xy, ok = lane_xy, lane_valid
+        d_last = xy[:, :, -1] - xy[:, :, -2]
+        d_first = xy[:, :, 1] - xy[:, :, 0]
+        h_last = torch.atan2(d_last[..., 1], d_last[..., 0])  # (B, M)
+        h_first = torch.atan2(d_first[..., 1], d_first[..., 0])
+        nxt = (lane_relation == LaneRelation.NEXT) & ok[:, :, None] & ok[:, None, :]  # [i, j]
+        turn = wrap_angle(h_first[:, None, :] - h_last[:, :, None]).abs()  # i into j
+        turn = torch.where(nxt, turn, math.inf)
+        best = turn.amin(1, keepdim=True)  # (B, 1, M): the smoothest way into j
+        joins = nxt.sum(1, keepdim=True) > 1  # j has several predecessors
+        gives = nxt & joins & (turn > best + JUNCTION_ANGLE)
+        return gives.any(-1)
+
+    return _kept("yield", (lane_xy, lane_valid, lane_relation), build)
 
 
 LANE_GAP_M = 0.5

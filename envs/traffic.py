@@ -25,7 +25,8 @@ from ctt_rl.envs.idm import (
     guard_accel,
     idm_accel,
 )
-from ctt_rl.envs.lanes import path_onto_road
+from ctt_rl.envs.lane_window import aligned_lane
+from ctt_rl.envs.lanes import path_onto_road, yielding_lanes
 from ctt_rl.envs.mode_actions import ModeChoice, ModeDecision, sample_mode
 from ctt_rl.envs.sim import Scripted
 from ctt_rl.envs.state import SimConfig, SimState
@@ -228,7 +229,9 @@ def traffic_controls(
     planned path (:func:`~ctt_rl.envs.idm.find_path_leader`) and, with
     ``cfg.guard_conflicts``, a stopped virtual leader where its plan meets another car's
     within :data:`YIELD_HORIZON_SEC` when it would get there later
-    (:func:`~ctt_rl.envs.idm.find_conflict_leader`), whichever brakes hardest. With
+    (:func:`~ctt_rl.envs.idm.find_conflict_leader`; with ``cfg.right_of_way`` a car on
+    a lane that joins another less smoothly, :func:`~ctt_rl.envs.lanes.yielding_lanes`,
+    yields whoever gets there first), whichever brakes hardest. With
     ``cfg.guard_lane_changes``, a guarded car whose plan changes lanes into a gap that
     :func:`~ctt_rl.envs.gap_acceptance.lane_change_held` refuses keeps its lane (IDM's
     lane keeping steers it) until the gap opens or it re-plans.
@@ -284,8 +287,19 @@ def traffic_controls(
         cap = torch.minimum(cap, guard_accel(st, cfg.guard_params, cfg.dt, on_path))
         if cfg.guard_conflicts:
             horizon = max(1, round(YIELD_HORIZON_SEC / cfg.dt))
+            gives_way = None
+            if cfg.right_of_way:
+                lane, has = aligned_lane(st, st.num_agents)
+                yl = yielding_lanes(st.lane_xy, st.lane_valid, st.lane_relation)
+                gives_way = has & torch.gather(yl, 1, lane)
             conflict = find_conflict_leader(
-                st, target, ep.plan_xy, ep.since_replan, horizon, cfg.guard_params.lateral_margin
+                st,
+                target,
+                ep.plan_xy,
+                ep.since_replan,
+                horizon,
+                cfg.guard_params.lateral_margin,
+                gives_way,
             )
             cap = torch.minimum(cap, guard_accel(st, cfg.guard_params, cfg.dt, conflict))
         lowered = guarded & st.active & (cap < accel)

@@ -168,6 +168,33 @@ def test_conflict_leader_makes_the_later_car_yield_where_plans_cross():
     # the guard then caps agent 1's acceleration: it brakes
     cap = guard_accel(s, GUARD_PARAMS, 0.2, lead)
     assert float(cap[0, 1]) < 0 and float(cap[0, 0]) == math.inf
+    # right of way: agent 0 gives way (it joins from a yielding lane), though it is first
+    gw = torch.tensor([[True, False]])
+    row = find_conflict_leader(s, paths, plans, now, horizon=30, gives_way=gw)
+    assert bool(row.exists[0, 0]) and int(row.index[0, 0]) == 1
+    assert not bool(row.exists[0, 1])
+    # both yielding (or neither): arrival decides, as without right of way
+    both = find_conflict_leader(s, paths, plans, now, 30, gives_way=torch.ones(1, 2).bool())
+    assert both.exists.tolist() == lead.exists.tolist()
+
+
+def test_the_lane_that_joins_at_an_angle_gives_way():
+    from ctt_rl.envs.lanes import yielding_lanes
+
+    x = torch.linspace(-40.0, 0.0, 10)
+    main = torch.stack([x, torch.zeros_like(x)], -1)  # east, ends at the origin
+    entry = torch.stack([x, x], -1)  # from the south-west at 45 degrees
+    on = torch.stack([-x.flip(0), torch.zeros_like(x)], -1)  # east from the origin
+    lanes = torch.stack([main, entry, on])[None]
+    rel = torch.zeros(1, 3, 3, dtype=torch.int64)
+    for i in (0, 1):
+        rel[0, i, 2], rel[0, 2, i] = LaneRelation.NEXT, LaneRelation.PREVIOUS
+    ok = torch.ones(1, 3, dtype=torch.bool)
+    assert yielding_lanes(lanes, ok, rel).tolist() == [[False, True, False]]
+    # a single lane into another yields to nobody
+    rel1 = rel.clone()
+    rel1[0, 1, 2] = rel1[0, 2, 1] = 0
+    assert yielding_lanes(lanes, ok, rel1).tolist() == [[False, False, False]]
 
 
 def test_params_validated():
