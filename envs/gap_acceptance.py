@@ -30,6 +30,7 @@ from ctt_rl.scene import LaneRelation
 __all__ = [
     "FORCED_DECEL",
     "LANE_END_M",
+    "CONTINUATION_HOPS",
     "LOOK_SEC",
     "SAFE_DECEL",
     "SIDE_REACH_M",
@@ -52,6 +53,9 @@ LANE_END_M = 40.0
 SIDE_REACH_M = 6.0
 """Cars up to this far to the side of the change are in the target lane [m]."""
 
+CONTINUATION_HOPS = 4
+"""``NEXT`` links along which a planned point still continues the car's lane."""
+
 
 def _interaction_decel(
     gap: torch.Tensor, v: torch.Tensor, dv: torch.Tensor, p: IDMParams
@@ -65,10 +69,11 @@ def _interaction_decel(
 def _on_a_continuation(
     st: SimState, lane: torch.Tensor, ahead: torch.Tensor, cand: torch.Tensor
 ) -> torch.Tensor:
-    """Whether each candidate's planned point lies on a lane up to two ``NEXT`` links on.
+    """Whether each candidate's planned point lies on a continuation of its lane.
 
-    A plan that turns onto a junction's connector or into a roundabout's exit leaves
-    the band of the lane the car is in by continuing along the map: no lane change.
+    Continuations are the lanes up to :data:`CONTINUATION_HOPS` ``NEXT`` links on. A
+    plan that turns onto a junction's connector or into a roundabout's exit leaves the
+    band of the lane the car is in by continuing along the map: no lane change.
 
     Args:
         st: the state.
@@ -82,9 +87,11 @@ def _on_a_continuation(
     out = torch.zeros_like(cand)
     bi, ii = cand.nonzero(as_tuple=True)
     nxt = (st.lane_relation[bi] == LaneRelation.NEXT) & st.lane_valid[bi, None]  # (K, M, M)
-    first = nxt[torch.arange(len(bi)), lane[bi, ii]]  # (K, M)
-    second = (first.float()[:, None] @ nxt.float())[:, 0] > 0
-    succ = first | second
+    succ = nxt[torch.arange(len(bi)), lane[bi, ii]]  # (K, M): one link on
+    reach = succ.float()
+    for _ in range(CONTINUATION_HOPS - 1):  # short lanelets: a turn spans several
+        reach = ((reach + (reach[:, None] @ nxt.float())[:, 0]) > 0).float()
+    succ = reach > 0
     proj = project_to_polyline(ahead[bi, ii][:, None], st.lane_xy[bi])  # (K, M)
     half = st.lane_width[bi] / 2
     inside = (proj.lateral.abs() <= half) & (proj.s >= -1.0) & (proj.s <= proj.length + 1.0)

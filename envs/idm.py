@@ -199,9 +199,9 @@ def find_conflict_leader(
         now: ``(B,)`` int64 steps since the plans were made.
         horizon: plan points looked at ahead of ``now``.
         lateral_margin: added to the half widths [m].
-        gives_way: ``(B, N)`` bool, agents on a lane that yields where it joins another
-            (:func:`~ctt_rl.envs.lanes.yielding_lanes`): of a pair where only one gives
-            way, it yields whoever gets there first (right of way); ``None``: by arrival.
+        gives_way: ``(B, N, N)`` bool, ``[i, j]``: ``i`` gives way to ``j`` (right of
+            way, :func:`~ctt_rl.envs.lanes.yielding_lanes`): where their plans meet,
+            ``i`` yields whoever gets there first; ``None``: by arrival only.
 
     Returns:
         :class:`Leader` (speed 0); ``index`` is the agent yielded to.
@@ -234,8 +234,8 @@ def find_conflict_leader(
     idx = torch.arange(n)
     later = (eta > eta_j) | ((eta == eta_j) & (idx[None, :, None] > idx[None, None, :]))
     if gives_way is not None:
-        gw_i, gw_j = gives_way[:, :, None], gives_way[:, None, :]
-        later = torch.where(gw_i & ~gw_j, True, torch.where(~gw_i & gw_j, False, later))
+        gw, gw_t = gives_way, gives_way.transpose(1, 2)
+        later = torch.where(gw & ~gw_t, True, torch.where(gw_t & ~gw, False, later))
     proj = project_to_polyline(c, path_xy[:, :, None])  # c on i's path: (B, N, N)
     s_self = project_to_polyline(state.xy, path_xy).s  # (B, N)
     yields = meets & later & (proj.s > s_self[:, :, None])  # [i, j]: i yields to j

@@ -163,10 +163,12 @@ def yielding_lanes(
         lane_relation: ``(B, M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
 
     Returns:
-        ``(B, M)`` bool. Callers must not modify it.
+        ``(gives, joins)``: ``(B, M)`` bool, the lane gives way; ``(B, M, M)`` bool,
+        ``[a, b]``: lane ``b`` is the one ``a`` leads into or leads into the same lane
+        as ``a`` (whom a car on ``a`` gives way to). Callers must not modify them.
     """
 
-    def build() -> torch.Tensor:
+    def build() -> tuple[torch.Tensor, torch.Tensor]:
         xy, ok = lane_xy, lane_valid
         d_last = xy[:, :, -1] - xy[:, :, -2]
         d_first = xy[:, :, 1] - xy[:, :, 0]
@@ -178,13 +180,18 @@ def yielding_lanes(
         best = turn.amin(1, keepdim=True)  # (B, 1, M): the smoothest way into j
         joins = nxt.sum(1, keepdim=True) > 1  # j has several predecessors
         gives = nxt & joins & (turn > best + JUNCTION_ANGLE)
-        return gives.any(-1)
+        nf = nxt.to(torch.float32)
+        shared = (nf @ nf.transpose(1, 2)) > 0  # [a, b]: a common successor
+        return gives.any(-1), nxt | shared
 
     return _kept("yield", (lane_xy, lane_valid, lane_relation), build)
 
 
 LANE_GAP_M = 0.5
 """A ``NEXT`` link whose lanes' end and start lie farther apart than this is a gap [m]."""
+
+MAX_BRIDGE_M = 10.0
+"""Gaps longer than this get no bridge [m]: a successor that far away is no junction."""
 
 
 def lane_gap_bridges(
@@ -194,8 +201,9 @@ def lane_gap_bridges(
 
     highway-env's roundabout starts its exit lanes 5.6-7.7 m from the ends of the ring
     lanes they continue; a car following its route crosses that gap. Each ``NEXT`` link
-    ``i -> j`` whose end and start lie more than :data:`LANE_GAP_M` apart gets the
-    segment from ``i``'s last point to ``j``'s first, as wide as the narrower lane.
+    ``i -> j`` whose end and start lie more than :data:`LANE_GAP_M` and at most
+    :data:`MAX_BRIDGE_M` apart gets the segment from ``i``'s last point to ``j``'s first,
+    as wide as the narrower lane.
 
     Args:
         lane_xy: ``(B, M, P, 2)`` [m].
@@ -213,7 +221,7 @@ def lane_gap_bridges(
         link = lane_valid[:, :, None] & lane_valid[:, None, :]
         nxt = (lane_relation == LaneRelation.NEXT) & link
         gap = (lane_xy[:, :, None, -1] - lane_xy[:, None, :, 0]).norm(dim=-1)  # (B, M, M)
-        sel = nxt & (gap > LANE_GAP_M)
+        sel = nxt & (gap > LANE_GAP_M) & (gap <= MAX_BRIDGE_M)
         g = max(1, int(sel.flatten(1).sum(-1).max())) if b else 1
         bridge = torch.zeros(b, g, 2, 2, dtype=lane_xy.dtype)
         pair = torch.zeros(b, g, 2, dtype=torch.int64)

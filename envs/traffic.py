@@ -217,6 +217,24 @@ def replan_traffic(
     return spread(out["xy"]), spread(out["speed"]), which
 
 
+def _gives_way(st: SimState) -> torch.Tensor | None:
+    """Who gives way to whom where lanes join (right of way).
+
+    Returns:
+        ``(B, N, N)`` bool, ``[i, j]``: ``i`` is on a lane that gives way
+        (:func:`~ctt_rl.envs.lanes.yielding_lanes`) and ``j`` on the lane it joins or on
+        another lane into it; ``None`` where no lane of the map gives way.
+    """
+    gives, joins = yielding_lanes(st.lane_xy, st.lane_valid, st.lane_relation)
+    if not bool(gives.any()):
+        return None
+    lane, has = aligned_lane(st, st.num_agents)
+    gw = has & torch.gather(gives, 1, lane)  # (B, N)
+    rows = torch.arange(st.batch_size)[:, None, None]
+    pair = joins[rows, lane[:, :, None], lane[:, None, :]]  # (B, N, N)
+    return gw[:, :, None] & pair & has[:, None, :] & ~gw[:, None, :]
+
+
 def traffic_controls(
     st: SimState, ep: EpisodeState, cfg: EnvConfig, idm: IDMPolicy
 ) -> tuple[torch.Tensor, torch.Tensor, Scripted | None, torch.Tensor]:
@@ -289,9 +307,7 @@ def traffic_controls(
             horizon = max(1, round(YIELD_HORIZON_SEC / cfg.dt))
             gives_way = None
             if cfg.right_of_way:
-                lane, has = aligned_lane(st, st.num_agents)
-                yl = yielding_lanes(st.lane_xy, st.lane_valid, st.lane_relation)
-                gives_way = has & torch.gather(yl, 1, lane)
+                gives_way = _gives_way(st)
             conflict = find_conflict_leader(
                 st,
                 target,

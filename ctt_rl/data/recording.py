@@ -333,7 +333,8 @@ def resample_recording(rec: Recording, dt: float) -> Recording:
     h0, h1 = rec.heading[:, i0], rec.heading[:, i1]
     with np.errstate(invalid="ignore", over="ignore"):
         turn = (h1 - h0 + math.pi) % (2.0 * math.pi) - math.pi  # shorter arc from h0 to h1
-        heading = np.where(w == 0.0, h0, h0 + w * turn)
+        mid = (h0 + w * turn + math.pi) % (2.0 * math.pi) - math.pi  # back into [-pi, pi)
+        heading = np.where(w == 0.0, h0, mid)
     crash = rec.crash_step
     if crash is not None:
         k = np.ceil(crash * (rec.dt / dt) - 1e-6).astype(np.int64).clip(0, num - 1)

@@ -326,8 +326,10 @@ class Decoder(nn.Module):
 
         Agent-lane features at the key frames for the lanes each agent sees, the
         ``is chosen`` flag, and each lane's ON margin at the end of ``fut_xy``:
-        ``min((y_near - |lateral|) / y_near, (length - s) / x_scale)`` with the label
-        thresholds of :data:`~ctt_rl.modes.DEFAULT_THRESHOLDS`.
+        ``min((y_near - |lateral|) / y_near, (length - s) / x_scale)`` with the fixed
+        ``y_near`` and ``x_scale`` of :data:`~ctt_rl.modes.DEFAULT_THRESHOLDS` (the labels'
+        band scales with the lane width; this feature keeps the 1.8 m band the networks
+        were trained with).
         """
         tk = self.num_keys
         a_xy, a_h, _ = at_keys

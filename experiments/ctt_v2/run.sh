@@ -34,7 +34,7 @@ $G --scenario roundabout --episodes 60 --out data/train/roundabout
 $G --scenario intersection --episodes 40 --out data/train/intersection
 $BIN/ctt-rl import-ngsim ../shared/data/commonroad --out data/ngsim --stride 0.5 --egos-per-time 4 --quiet
 
-# NGSIM's 876 training windows count four times (about 12 % of the mix)
+# NGSIM's 876 training windows count four times (3 504 of 21 953 windows: 16 %)
 NG=data/ngsim/train
 ARGS=(
   --data data/train/highway data/train/highway_congested data/train/merge

@@ -169,13 +169,15 @@ def test_conflict_leader_makes_the_later_car_yield_where_plans_cross():
     cap = guard_accel(s, GUARD_PARAMS, 0.2, lead)
     assert float(cap[0, 1]) < 0 and float(cap[0, 0]) == math.inf
     # right of way: agent 0 gives way (it joins from a yielding lane), though it is first
-    gw = torch.tensor([[True, False]])
+    gw = torch.tensor([[[False, True], [False, False]]])  # [i, j]: 0 gives way to 1
     row = find_conflict_leader(s, paths, plans, now, horizon=30, gives_way=gw)
     assert bool(row.exists[0, 0]) and int(row.index[0, 0]) == 1
     assert not bool(row.exists[0, 1])
-    # both yielding (or neither): arrival decides, as without right of way
-    both = find_conflict_leader(s, paths, plans, now, 30, gives_way=torch.ones(1, 2).bool())
-    assert both.exists.tolist() == lead.exists.tolist()
+    # each giving way to the other (or neither): arrival decides, as without right of way
+    both = torch.tensor([[[False, True], [True, False]]])
+    assert find_conflict_leader(s, paths, plans, now, 30, gives_way=both).exists.tolist() == (
+        lead.exists.tolist()
+    )
 
 
 def test_the_lane_that_joins_at_an_angle_gives_way():
@@ -190,11 +192,19 @@ def test_the_lane_that_joins_at_an_angle_gives_way():
     for i in (0, 1):
         rel[0, i, 2], rel[0, 2, i] = LaneRelation.NEXT, LaneRelation.PREVIOUS
     ok = torch.ones(1, 3, dtype=torch.bool)
-    assert yielding_lanes(lanes, ok, rel).tolist() == [[False, True, False]]
+    gives, joins = yielding_lanes(lanes, ok, rel)
+    assert gives.tolist() == [[False, True, False]]
+    # a car on the entry gives way to cars on the lane it joins and on the main lane
+    assert joins[0, 1].tolist() == [True, True, True] and joins[0, 0].tolist() == [
+        True,
+        True,
+        True,
+    ]
+    assert joins[0, 2].tolist() == [False, False, False]  # lane 2 leads nowhere here
     # a single lane into another yields to nobody
     rel1 = rel.clone()
     rel1[0, 1, 2] = rel1[0, 2, 1] = 0
-    assert yielding_lanes(lanes, ok, rel1).tolist() == [[False, False, False]]
+    assert yielding_lanes(lanes, ok, rel1)[0].tolist() == [[False, False, False]]
 
 
 def test_params_validated():
