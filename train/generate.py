@@ -42,7 +42,7 @@ from ctt_rl.data.highway import (
     check_scenario,
     simulate_episode,
 )
-from ctt_rl.data.ngsim import HELD_OUT, split_recordings
+from ctt_rl.data.ngsim import HELD_OUT, position_overlap, split_recordings
 from ctt_rl.data.recording import Recording
 from ctt_rl.data.windows import WindowConfig, cut_windows
 from ctt_rl.scene import SceneBatch, collate
@@ -420,6 +420,10 @@ def import_commonroad(
     return manifest
 
 
+SHARED_WARN = 0.05
+"""``import_ngsim`` warns when a training and a held-out recording share more positions."""
+
+
 def _window_frames(window: WindowConfig, dt: float) -> int:
     """Log frames of the shortest window ``window`` cuts from a log of step ``dt``."""
     fut = (
@@ -442,8 +446,10 @@ def import_ngsim(
 
     Writes ``out/train`` and ``out/val`` (:func:`import_commonroad` datasets; by default
     the held-out recordings are :data:`~ctt_rl.data.ngsim.HELD_OUT`) and ``out/split.json``: which
-    file went where, the copies dropped (:func:`~ctt_rl.data.ngsim.split_recordings`)
-    and the recordings too short for one window. Resumable as :func:`import_commonroad`.
+    file went where, the copies dropped (:func:`~ctt_rl.data.ngsim.split_recordings`),
+    the recordings too short for one window and the largest share of positions between a
+    training and a held-out recording (a warning above :data:`SHARED_WARN`). Resumable as
+    :func:`import_commonroad`.
 
     Args:
         src: a directory of ``.xml`` files.
@@ -470,10 +476,24 @@ def import_ngsim(
     }
     split = split_recordings(files, [recs[f] for f in files], held_out)
     short = [f for f in files if recs[f].num_steps < _window_frames(window, recs[f].dt)]
+    overlap, pair = max(
+        ((position_overlap(recs[a], recs[b]), [a, b]) for a in split.train for b in split.held_out),
+        default=(0.0, []),
+    )
+    if overlap > SHARED_WARN:
+        print(
+            f"warning: {' and '.join(pair)} share {overlap:.1%} of their positions: the "
+            "held-out recording may overlap the training one in time",
+            file=sys.stderr,
+        )
     record: dict[str, Any] = {
         "source": str(src),
         "duplicates": [[os.path.basename(a), os.path.basename(b)] for a, b in split.duplicates],
         "too_short": [os.path.basename(f) for f in short],
+        "largest_train_held_out_overlap": {
+            "fraction": round(overlap, 4),
+            "files": [os.path.basename(f) for f in pair],
+        },
     }
     for part, chosen in (("train", split.train), ("val", split.held_out)):
         use = [f for f in chosen if f not in short]

@@ -66,6 +66,8 @@ def test_import_ngsim_writes_both_parts_and_the_record(tmp_path: Path) -> None:
     assert record["duplicates"] == [[A_COPY, A]]
     assert record["train"] == [B] and record["val"] == [A]
     assert record["train_windows"] > 0 and record["val_windows"] > 0
+    shared = record["largest_train_held_out_overlap"]
+    assert shared["files"] == [B, A] and 0.0 <= shared["fraction"] < 0.05
     assert json.loads((tmp_path / "out" / "split.json").read_text()) == record
     # what the parts hold: the windows of their own recordings only
     from ctt_rl.data.dataset import SceneDataset
