@@ -101,7 +101,7 @@ def _on_a_continuation(
 
 def lane_change_held(
     st: SimState, plan_xy: torch.Tensor, now: torch.Tensor, params: IDMParams, dt: float
-) -> torch.Tensor:
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Which cars' planned lane change has no acceptable gap now (module doc).
 
     Args:
@@ -112,13 +112,16 @@ def lane_change_held(
         dt: step [s].
 
     Returns:
-        ``(B, N)`` bool: the car is in its lane, its plan leaves it, and the gap on that
-        side is refused.
+        ``(held, lane_end)``: ``(B, N)`` bool, the car is in its lane, its plan leaves it
+        and the gap on that side is refused; ``(B, N)`` [m] for held cars on a lane that
+        ends within :data:`LANE_END_M`, how far ahead it ends (``inf`` otherwise): a held
+        car stops there rather than drive off its lane's end.
     """
     b, n = st.valid.shape
     tf = plan_xy.shape[2]
+    none = torch.full_like(st.speed, math.inf)
     if n < 2 or tf == 0 or st.num_lanes == 0:
-        return torch.zeros_like(st.valid)
+        return torch.zeros_like(st.valid), none
     rows = torch.arange(b)[:, None]
     lane, has = aligned_lane(st, n)  # (B, N)
     pts = st.lane_xy[rows, lane]  # (B, N, P, 2)
@@ -135,10 +138,10 @@ def lane_change_held(
         & ((there.lateral - here.lateral).abs() > 1.0)
     )
     if not bool(leaving.any()):
-        return leaving
+        return leaving, none
     leaving = leaving & ~_on_a_continuation(st, lane, ahead, leaving)
     if not bool(leaving.any()):
-        return leaving
+        return leaving, none
     side = torch.sign(there.lateral - here.lateral)  # +1: to the left
     pf = pairwise_frame(st)  # [i, j]: j in i's frame
     on_side = (
@@ -161,4 +164,5 @@ def lane_change_held(
     ends = ~torch.gather(links.has_next, 1, lane) & (here.length - here.s < LANE_END_M)
     limit = torch.where(ends, FORCED_DECEL, SAFE_DECEL)[..., None]  # (B, N, 1)
     refused = beside | (behind & (follower < -limit)) | (front & (own < -limit))
-    return leaving & refused.any(-1)
+    held = leaving & refused.any(-1)
+    return held, torch.where(held & ends, here.length - here.s, math.inf)

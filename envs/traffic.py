@@ -19,6 +19,7 @@ from ctt_rl.envs.episode import EpisodeState
 from ctt_rl.envs.gap_acceptance import lane_change_held
 from ctt_rl.envs.idm import (
     IDMPolicy,
+    Leader,
     find_conflict_leader,
     find_leader,
     find_path_leader,
@@ -252,7 +253,8 @@ def traffic_controls(
     yields whoever gets there first), whichever brakes hardest. With
     ``cfg.guard_lane_changes``, a guarded car whose plan changes lanes into a gap that
     :func:`~ctt_rl.envs.gap_acceptance.lane_change_held` refuses keeps its lane (IDM's
-    lane keeping steers it) until the gap opens or it re-plans.
+    lane keeping steers it, and it stops before the end of a lane that ends) until the
+    gap opens or it re-plans.
 
     Returns:
         ``(accel (B, N) [m/s²], yaw rate (B, N) [rad/s], scripted, guarded)``;
@@ -321,11 +323,20 @@ def traffic_controls(
         lowered = guarded & st.active & (cap < accel)
         accel = torch.where(guarded, torch.minimum(accel, cap), accel)
         if cfg.guard_lane_changes:
-            held = guarded & lane_change_held(
+            held, lane_end = lane_change_held(
                 st, ep.plan_xy, ep.since_replan, cfg.guard_params, cfg.dt
             )
-            if bool(held.any()):  # no gap: keep the lane for now
+            held = held & guarded
+            if bool(held.any()):  # no gap: keep the lane for now, stop before its end
                 yaw = torch.where(held, idm.lane_keep_yaw_rate(st), yaw)
+                stop = held & torch.isfinite(lane_end)
+                end = Leader(
+                    torch.full_like(stop, -1, dtype=torch.int64),
+                    lane_end - st.length / 2,
+                    torch.zeros_like(lane_end),
+                    stop,
+                )
+                accel = torch.minimum(accel, guard_accel(st, cfg.guard_params, cfg.dt, end))
                 lowered = lowered | held
         return accel, yaw, scripted, lowered
     return accel, yaw, scripted, torch.zeros_like(st.valid)

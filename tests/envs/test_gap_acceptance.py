@@ -4,6 +4,8 @@ hand-built two-lane road: car 0 in the right lane plans a change to the left lan
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ctt_rl.envs.gap_acceptance import lane_change_held
@@ -45,9 +47,8 @@ def _plans(change: bool) -> torch.Tensor:
 
 
 def _held(st: SimState, change: bool = True) -> list[bool]:
-    return lane_change_held(
-        st, _plans(change), torch.zeros(1, dtype=torch.int64), GUARD_PARAMS, DT
-    )[0].tolist()
+    now = torch.zeros(1, dtype=torch.int64)
+    return lane_change_held(st, _plans(change), now, GUARD_PARAMS, DT)[0][0].tolist()
 
 
 def test_a_car_close_behind_in_the_target_lane_refuses_the_gap() -> None:
@@ -81,5 +82,18 @@ def test_near_the_end_of_its_lane_a_forced_merge_accepts_harder_braking() -> Non
     # of a free lane change, under the 6 of a forced merge)
     assert _held(_state(-18.0, 22.0)) == [True, False]
     assert _held(_state(-18.0, 22.0, lane_end=30.0)) == [False, False]
-    # side by side is refused even there
-    assert _held(_state(1.0, 20.0, lane_end=30.0)) == [True, False]
+    # side by side is refused even there, and the held car is told where its lane ends
+    st = _state(1.0, 20.0, lane_end=30.0)
+    held, end = lane_change_held(
+        st, _plans(True), torch.zeros(1, dtype=torch.int64), GUARD_PARAMS, DT
+    )
+    assert held[0].tolist() == [True, False]
+    assert abs(float(end[0, 0]) - 30.0) < 0.1 and math.isinf(float(end[0, 1]))
+    # a held car on a lane that goes on gets no end
+    assert math.isinf(
+        float(
+            lane_change_held(
+                _state(1.0, 20.0), _plans(True), torch.zeros(1, dtype=torch.int64), GUARD_PARAMS, DT
+            )[1][0, 0]
+        )
+    )
