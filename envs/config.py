@@ -45,9 +45,8 @@ Revision 6 of ``mode`` and ``control``, 5 of ``trajectory`` and ``meta``: the st
 bridge over a gap between a lane and its successor is drivable (highway-env's roundabout
 exits start 5.6-7.7 m from the ring; :func:`~ctt_rl.envs.lanes.lane_gap_bridges`), and
 the CTT's input keeps the continuations of the agents' current lanes
-(:func:`~ctt_rl.modes.lane_ranking_key`), guarded traffic changes lanes only into
-gaps that MOBIL's safety criterion accepts (``guard_lane_changes``), and a car joining
-a lane at an angle (a roundabout entry) yields to the others there (``right_of_way``).
+(:func:`~ctt_rl.modes.lane_ranking_key`), and guarded traffic changes lanes only into
+gaps that MOBIL's safety criterion accepts (``guard_lane_changes``).
 Revision 5 of ``mode`` and ``control``, 4 of ``trajectory`` and ``meta``: success is
 reaching the end of the agent's route within its time limit (:mod:`ctt_rl.envs.routes`,
 :mod:`ctt_rl.data.routes`; before, covering the scenario's goal distance within the
@@ -240,7 +239,9 @@ class EnvConfig:
         right_of_way: where plans meet (``guard_conflicts``), a car on a lane that joins
             another less smoothly than a second lane does (a roundabout entry, a ramp, a
             turn into an exit; :func:`~ctt_rl.envs.lanes.yielding_lanes`) yields to the
-            cars of the other lanes even when it would get there first.
+            cars of the other lanes even when it would get there first. Off by default:
+            on 30-40 held-out roundabout episodes it did not lower the traffic's crashes
+            (IDM ego: 3 against 2 traffic-traffic episodes of 30; docs/BENCHMARK.md).
         guard_lane_changes: the follow guard also makes a guarded car keep its lane while
             its plan changes lanes into a gap that MOBIL's safety criterion refuses
             (:mod:`ctt_rl.envs.gap_acceptance`; forced merges near a ramp's end accept
@@ -314,7 +315,7 @@ class EnvConfig:
     guard_params: IDMParams = GUARD_PARAMS
     guard_conflicts: bool = True
     guard_lane_changes: bool = True
-    right_of_way: bool = True
+    right_of_way: bool = False
     infeasible: str = "replace"
     episode_sec: float | None = None
     checkpoint: str | None = None
