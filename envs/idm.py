@@ -21,8 +21,7 @@ from typing import NamedTuple
 
 import torch
 
-from ctt_rl.envs.lane_window import ROUTE_BAND_M
-from ctt_rl.envs.lanes import aim_along_lanes, lane_links
+from ctt_rl.envs.lanes import ROUTE_BAND_M, aim_along_lanes, lane_links
 from ctt_rl.envs.state import SimState, lane_candidates
 from ctt_rl.envs.tracking import pairwise_frame, pure_pursuit_yaw_rate
 from ctt_rl.geometry import project_to_polyline, wrap_angle
@@ -415,7 +414,7 @@ class IDMPolicy:
         """Pure-pursuit yaw rate along the nearest aligned lane (class doc), unscaled.
 
         With ``prefer``, the first ``k`` agents follow their routes: an aligned preferred
-        lane whose band (half its width + :data:`~ctt_rl.envs.lane_window.ROUTE_BAND_M`)
+        lane whose band (half its width + :data:`~ctt_rl.envs.lanes.ROUTE_BAND_M`)
         holds the agent is followed before nearer ones, and at a fork the lookahead
         continues onto the preferred successor (as the env's lane paths do).
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ctt_rl.envs.lanes import ROUTE_BAND_M
 from ctt_rl.envs.scenarios import Start
 from ctt_rl.envs.state import SimConfig, SimState, lane_candidates
 from ctt_rl.geometry import wrap_angle
@@ -178,19 +179,15 @@ def carry_lanes(
     return torch.where(match.any(-1), match.float().argmax(-1), fallback)
 
 
-ROUTE_BAND_M = 1.0
-"""A preferred lane (:func:`aligned_lane`) is taken while the agent is within half its
-width + this of it [m]."""
-
-
 def aligned_lane(
     st: SimState, k: int, prefer: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Nearest lane aligned (< 45°) with the heading of each of the first ``k`` agents.
 
     With ``prefer`` ``(B, k, L)`` bool (an agent's route lanes), an aligned preferred lane
-    whose band (half its width + :data:`ROUTE_BAND_M`) holds the agent wins over nearer
-    ones: just past a roundabout exit the ring's lane may still be the nearest.
+    whose band (half its width + :data:`~ctt_rl.envs.lanes.ROUTE_BAND_M`) holds the agent
+    wins over nearer ones: just past a roundabout exit the ring's lane may still be the
+    nearest.
 
     Returns:
         ``(lane (B, k) int64, has_lane (B, k) bool)``, window-local lane indices.

@@ -24,6 +24,7 @@ __all__ = [
     "JUNCTION_ANGLE",
     "LANE_GAP_M",
     "NEAR_LANES",
+    "ROUTE_BAND_M",
     "LaneLinks",
     "aim_along_lanes",
     "along_path",
@@ -56,6 +57,10 @@ def lane_projection(xy: torch.Tensor, lane_xy: torch.Tensor) -> PolylineProjecti
 
 NEAR_LANES = 6
 """Lanes per agent that :func:`near_lane_projection` projects onto."""
+
+ROUTE_BAND_M = 1.0
+"""A preferred (route) lane is taken while the agent is within half its width + this of
+it [m] (:func:`~ctt_rl.envs.lane_window.aligned_lane`, the ``idm`` lane keeping)."""
 
 
 class LaneLinks(NamedTuple):
