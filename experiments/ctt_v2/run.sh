@@ -4,19 +4,31 @@
 # are seeded, so a fresh machine rebuilds the same windows), and training resumes
 # runs/ctt_v2 from its last checkpoint, or from the one committed here when runs/ is gone.
 #
-#   bash experiments/ctt_v2/run.sh [STOP_AFTER_STEPS]
+#   bash experiments/ctt_v2/run.sh [ctt|nomode] [STOP_AFTER_STEPS]
 #
-# Afterwards `bash experiments/ctt_v2/run.sh save` copies the last checkpoint and the log
-# here, to be committed.
+# `nomode` trains the no-mode baseline (issue 23 item 6): the same network, data and
+# steps with the latent modes learned only through the min-over-K loss
+# (--no-mode-supervision), in runs/nomode_v2. Both runs can go at once, one core each.
+# Afterwards `bash experiments/ctt_v2/run.sh save` copies each run's last checkpoint and
+# log here (ckpt_last.pt / log.jsonl, nomode/...), to be committed.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 HERE=experiments/ctt_v2
-RUN=runs/ctt_v2
 BIN=.venv/bin
 if [[ "${1:-}" == "save" ]]; then
-  cp "$RUN/ckpt_last.pt" "$HERE/ckpt_last.pt"
-  cp "$RUN/log.jsonl" "$HERE/log.jsonl"
+  for pair in "runs/ctt_v2:$HERE" "runs/nomode_v2:$HERE/nomode"; do
+    run=${pair%%:*} dest=${pair#*:}
+    if [[ -f $run/ckpt_last.pt ]]; then
+      mkdir -p "$dest" && cp "$run/ckpt_last.pt" "$run/log.jsonl" "$dest/"
+    fi
+  done
   exit 0
+fi
+KIND=ctt
+if [[ "${1:-}" == "ctt" || "${1:-}" == "nomode" ]]; then KIND=$1; shift; fi
+RUN=runs/ctt_v2 SAVED=$HERE EXTRA=()
+if [[ $KIND == nomode ]]; then
+  RUN=runs/nomode_v2 SAVED=$HERE/nomode EXTRA=(--no-mode-supervision --num-modes 6)
 fi
 STOP=()
 [[ -n "${1:-}" ]] && STOP=(--stop-after "$1")
@@ -43,10 +55,10 @@ ARGS=(
         data/val/intersection data/ngsim/val
   --out $RUN --steps 12000 --batch-size 16 --lr 1e-3 --warmup 200
   --eval-every 500 --ckpt-every 250 --val-batches 16 --val-modes 6 --threads 1 --seed 0 --quiet
-  --d-model 32 --d-edge 16 --enc-blocks 1 --refine-rounds 1 --no-a2l-history
+  --d-model 32 --d-edge 16 --enc-blocks 1 --refine-rounds 1 --no-a2l-history "${EXTRA[@]}"
 )
-if [[ ! -f $RUN/ckpt_last.pt && -f $HERE/ckpt_last.pt ]]; then
-  mkdir -p $RUN && cp $HERE/ckpt_last.pt $RUN/ && cp $HERE/log.jsonl $RUN/
+if [[ ! -f $RUN/ckpt_last.pt && -f $SAVED/ckpt_last.pt ]]; then
+  mkdir -p $RUN && cp $SAVED/ckpt_last.pt $SAVED/log.jsonl $RUN/
 fi
 if [[ -f $RUN/ckpt_last.pt ]]; then
   $BIN/ctt-rl train-ctt "${ARGS[@]}" --resume "${STOP[@]}"
