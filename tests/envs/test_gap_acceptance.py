@@ -97,3 +97,53 @@ def test_near_the_end_of_its_lane_a_forced_merge_accepts_harder_braking() -> Non
             )[1][0, 0]
         )
     )
+
+
+def test_traffic_controls_hold_the_lane_change_and_stop_none_on_an_open_lane() -> None:
+    import numpy as np
+    from helpers import straight_road_start
+
+    from ctt_rl.envs.config import EnvConfig
+    from ctt_rl.envs.core import DrivingCore
+    from ctt_rl.envs.traffic import traffic_controls
+
+    # ego far behind; car 1 on the right lane at x = 0; car 2 on the left lane 8 m behind
+    cars = [(-80.0, 0.0, 20.0), (0.0, 0.0, 20.0), (-8.0, LEFT_Y, 20.0)]
+    out = {}
+    for on in (False, True):
+        cfg = EnvConfig(
+            scenario="highway",
+            action_type="trajectory",
+            traffic="ctt",
+            num_agents=4,
+            num_modes=2,
+            inflow=False,
+            guard_lane_changes=on,
+        )
+        core = DrivingCore(cfg, 1)
+        core.reset([np.random.default_rng(0)], starts=[straight_road_start(cars)])
+        st, ep = core.state, core.episode
+        tf = ep.plan_xy.shape[2]
+        t = torch.arange(1, tf + 1) * cfg.dt
+        plan = ep.plan_xy.clone()
+        speed = ep.plan_speed.clone()
+        for i in (1, 2):  # both drive on at 20 m/s; car 1 moves to the left lane in 3 s
+            x0, y0 = float(st.xy[0, i, 0]), float(st.xy[0, i, 1])
+            dy = LEFT_Y * (t / 3.0).clamp(max=1.0) if i == 1 else torch.zeros_like(t)
+            plan[0, i] = torch.stack([x0 + 20.0 * t, y0 + dy], -1)
+            speed[0, i] = 20.0
+        ep = ep.replace(
+            plan_xy=plan,
+            plan_speed=speed,
+            plan_origin_xy=st.xy.clone(),
+            plan_origin_speed=st.speed.clone(),
+            since_replan=torch.zeros_like(ep.since_replan),
+        )
+        accel, yaw, _, guarded = traffic_controls(st, ep, cfg, core.idm)
+        out[on] = (float(accel[0, 1]), float(yaw[0, 1]), bool(guarded[0, 1]))
+    # unguarded, car 1 steers left into the gap; guarded, it keeps its lane (the lane
+    # keeping yaw on a straight lane is ~0) and counts as guarded; its lane goes on, so
+    # it is not made to stop
+    assert out[False][1] > 0.05 and not out[False][2]
+    assert abs(out[True][1]) < 0.01 and out[True][2]
+    assert out[True][0] > -1.0
