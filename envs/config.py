@@ -43,7 +43,7 @@ type's revision with every change that can alter its episodes; training runs rec
 and cached benchmark runs and evaluations are keyed by it.
 Revision 6 of ``mode`` and ``control``, 5 of ``trajectory`` and ``meta``: the straight
 bridge over a gap between a lane and its successor is drivable (highway-env's roundabout
-exits start 5.6-7.7 m from the ring; :func:`~ctt_rl.envs.lanes.lane_gap_bridges`), and
+exits start 5.6-7.7 m from the ring; :func:`~ctt_rl.envs.lane_topology.lane_gap_bridges`), and
 the CTT's input keeps the continuations of the agents' current lanes
 (:func:`~ctt_rl.modes.lane_ranking_key`), and guarded traffic changes lanes only into
 gaps that MOBIL's safety criterion accepts (``guard_lane_changes``).
@@ -238,7 +238,7 @@ class EnvConfig:
             (:func:`~ctt_rl.envs.idm.find_conflict_leader`).
         right_of_way: where plans meet (``guard_conflicts``), a car on a lane that joins
             another less smoothly than a second lane does (a roundabout entry, a ramp, a
-            turn into an exit; :func:`~ctt_rl.envs.lanes.yielding_lanes`) yields to the
+            turn into an exit; :func:`~ctt_rl.envs.lane_topology.yielding_lanes`) yields to the
             cars of the other lanes even when it would get there first. Off by default:
             on 30-40 held-out roundabout episodes it did not lower the traffic's crashes
             (IDM ego: 3 against 2 traffic-traffic episodes of 30; docs/BENCHMARK.md).

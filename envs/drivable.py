@@ -5,16 +5,17 @@ centreline. A car complies when every corner of its box is within
 ``lane_width / 2 + tolerance`` of some valid lane (nuPlan's drivable-area compliance with
 its 0.3 m tolerance). At junctions the tolerance grows by :data:`JUNCTION_ALLOWANCE`: a
 corner within one lane width (along the lane) of a lane's start or end that is a
-junction (:func:`~ctt_rl.envs.lanes.junction_ends`: the lane splits or merges there, or meets its
-neighbour at an angle of more than 5°). nuPlan's drivable area includes the junction
-polygons, wider than the lane bands where a roundabout's entry meets its ring or an exit
-leaves it, and highway-env's lane-following IDM driver cuts those corners by up to 1.4 m
-past the bands (16 roundabout episodes), while it never leaves a band mid-lane (at most
-0.01 m past it in any of the four scenarios). Where a lane's successor starts away from
-its end (highway-env's roundabout exits begin 5.6-7.7 m from the ring), the straight
-bridge between them (:func:`~ctt_rl.envs.lanes.lane_gap_bridges`) is drivable with the
-junction tolerance. The straight joints of a highway's 50 m
-segments are no junctions: the shoulder gets no allowance. Unlike the simulator's centre test
+junction (:func:`~ctt_rl.envs.lane_topology.junction_ends`: the lane splits or merges
+there, or meets its neighbour at an angle of more than 5°). nuPlan's drivable area
+includes the junction polygons, wider than the lane bands where a roundabout's entry
+meets its ring or an exit leaves it, and highway-env's lane-following IDM driver cuts
+those corners by up to 1.4 m past the bands (16 roundabout episodes), while it never
+leaves a band mid-lane (at most 0.01 m past it in any of the four scenarios). Where a
+lane's successor starts away from its end (highway-env's roundabout exits begin 5.6-7.7
+m from the ring), the straight bridge between them
+(:func:`~ctt_rl.envs.lane_topology.lane_gap_bridges`) is drivable with the junction
+tolerance. The straight joints of a highway's 50 m segments are no junctions: the
+shoulder gets no allowance. Unlike the simulator's centre test
 (:func:`~ctt_rl.envs.state.off_road`: the centre more than half a lane + 1 m from every
 centreline), a car driving with three quarters of its box on the shoulder fails it.
 """
@@ -23,7 +24,8 @@ from __future__ import annotations
 
 import torch
 
-from ctt_rl.envs.lanes import junction_ends, lane_gap_bridges, near_lane_projection
+from ctt_rl.envs.lane_topology import junction_ends, lane_gap_bridges
+from ctt_rl.envs.lanes import near_lane_projection
 from ctt_rl.envs.state import SimState
 from ctt_rl.geometry import box_corners, polyline_distance
 

@@ -199,7 +199,7 @@ def find_conflict_leader(
         horizon: plan points looked at ahead of ``now``.
         lateral_margin: added to the half widths [m].
         gives_way: ``(B, N, N)`` bool, ``[i, j]``: ``i`` gives way to ``j`` (right of
-            way, :func:`~ctt_rl.envs.lanes.yielding_lanes`): where their plans meet,
+            way, :func:`~ctt_rl.envs.lane_topology.yielding_lanes`): where their plans meet,
             ``i`` yields whoever gets there first; ``None``: by arrival only.
 
     Returns:

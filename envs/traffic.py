@@ -26,8 +26,9 @@ from ctt_rl.envs.idm import (
     guard_accel,
     idm_accel,
 )
+from ctt_rl.envs.lane_topology import yielding_lanes
 from ctt_rl.envs.lane_window import aligned_lane
-from ctt_rl.envs.lanes import path_onto_road, yielding_lanes
+from ctt_rl.envs.lanes import path_onto_road
 from ctt_rl.envs.mode_actions import ModeChoice, ModeDecision, sample_mode
 from ctt_rl.envs.sim import Scripted
 from ctt_rl.envs.state import SimConfig, SimState
@@ -223,7 +224,7 @@ def _gives_way(st: SimState) -> torch.Tensor | None:
 
     Returns:
         ``(B, N, N)`` bool, ``[i, j]``: ``i`` is on a lane that gives way
-        (:func:`~ctt_rl.envs.lanes.yielding_lanes`) and ``j`` on the lane it joins or on
+        (:func:`~ctt_rl.envs.lane_topology.yielding_lanes`) and ``j`` on the lane it joins or on
         another lane into it; ``None`` where no lane of the map gives way.
     """
     gives, joins = yielding_lanes(st.lane_xy, st.lane_valid, st.lane_relation)
@@ -249,7 +250,7 @@ def traffic_controls(
     ``cfg.guard_conflicts``, a stopped virtual leader where its plan meets another car's
     within :data:`YIELD_HORIZON_SEC` when it would get there later
     (:func:`~ctt_rl.envs.idm.find_conflict_leader`; with ``cfg.right_of_way`` a car on
-    a lane that joins another less smoothly, :func:`~ctt_rl.envs.lanes.yielding_lanes`,
+    a lane that joins another less smoothly, :func:`~ctt_rl.envs.lane_topology.yielding_lanes`,
     yields whoever gets there first), whichever brakes hardest. With
     ``cfg.guard_lane_changes``, a guarded car whose plan changes lanes into a gap that
     :func:`~ctt_rl.envs.gap_acceptance.lane_change_held` refuses keeps its lane (IDM's

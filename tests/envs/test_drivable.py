@@ -110,7 +110,7 @@ def test_at_a_junction_the_tolerance_grows() -> None:
     # right edge. Where the second segment turns (10 deg, a junction) the corners within
     # one lane width (3.5 m) of the joint get the 1.5 m junction allowance; mid-segment,
     # and at the joint of two straight segments (a highway's), they do not.
-    from ctt_rl.envs.lanes import junction_ends
+    from ctt_rl.envs.lane_topology import junction_ends
     from ctt_rl.scene import LaneRelation
 
     def lanes(turn_deg: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -181,7 +181,7 @@ def test_conflict_leader_makes_the_later_car_yield_where_plans_cross():
 
 
 def test_the_lane_that_joins_at_an_angle_gives_way():
-    from ctt_rl.envs.lanes import yielding_lanes
+    from ctt_rl.envs.lane_topology import yielding_lanes
 
     x = torch.linspace(-40.0, 0.0, 10)
     main = torch.stack([x, torch.zeros_like(x)], -1)  # east, ends at the origin
