@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ctt_rl.data.fast_road import accelerate
 from ctt_rl.data.recording import LaneMap, Recording, build_lane_map
 from ctt_rl.data.routes import Route, route_finished, route_time_limit, vehicle_route
 from ctt_rl.scene import AgentType, LaneRelation
@@ -277,7 +278,8 @@ class _Sim:
         self.routes: dict[int, Route | None] = {}
         self.ego_finish_step = -1
         self.ego_deadline: int | None = None
-        self.road = make_road(scenario, rng, cfg.highway_lanes)
+        # exact pre-filters of highway-env's all-pairs loops (same traffic, faster)
+        self.road = accelerate(make_road(scenario, rng, cfg.highway_lanes))
         self.net = self.road.network
         self.cls = _vehicle_class()
         self.next_id = 0
