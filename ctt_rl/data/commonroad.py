@@ -440,7 +440,9 @@ def load_commonroad(
     except RecordingError as e:  # Recording checks: their message starts with the name
         msg = str(e) if str(e).startswith(f"{name}: ") else f"{name}: {e}"
         raise CommonRoadError(msg) from e
-    except Exception as e:  # anything else commonroad-io's objects may throw at us
+    except (AttributeError, TypeError, ValueError, KeyError, IndexError, ArithmeticError) as e:
+        # what commonroad-io's objects throw on files it parsed but cannot describe; other
+        # errors (a bug of ours) propagate as they are
         raise CommonRoadError(
             f"{name}: cannot convert the scenario ({type(e).__name__}: {e})"
         ) from e
