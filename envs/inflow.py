@@ -155,6 +155,11 @@ def inflow_step(
     within = (dist <= ENTRY_RADIUS_M).any(-1)
     sources = ((entries & within) | (band & lanes.valid)) & live[:, None]
     src = sources.numpy()
+    # the per-car tests run on numpy views of the cloned tensors: a few scalars and
+    # N-vectors per candidate, where torch's per-operator overhead would dominate
+    valid_np, entered_np = valid.numpy(), entered.numpy()
+    xy_np, heading_np, speed_np = xy.numpy(), heading.numpy(), speed.numpy()
+    start_np, start_h_np = start_xy.numpy(), start_h.numpy()
     for i in np.flatnonzero(live.numpy()):
         cand = np.flatnonzero(src[i])
         if cand.size == 0 or rate <= 0:
@@ -164,27 +169,29 @@ def inflow_step(
         speeds = rng.uniform(*ENTRY_SPEED, size=cand.size) * ref_speed
         hit = draws < rate * dt
         for lane, v_draw in zip(cand[hit].tolist(), speeds[hit].tolist(), strict=True):
-            p = start_xy[i, lane]
-            free = torch.nonzero(~valid[i, k:]).flatten()
-            if free.numel() == 0:
+            p = start_np[i, lane]
+            free = np.flatnonzero(~valid_np[i, k:])
+            if free.size == 0:
                 break
             v = v_draw
-            h = float(start_h[i, lane])
-            rel = xy[i] - p
-            lon = rel @ torch.tensor([math.cos(h), math.sin(h)])
-            lat = rel @ torch.tensor([-math.sin(h), math.cos(h)])
-            in_lane = valid[i] & (lat.abs() < ENTRY_LANE_HALF_M)
-            if bool((in_lane & (lon > -6.0) & (lon < 10.0 + v)).any()):
+            h = float(start_h_np[i, lane])
+            cos_h, sin_h = np.float32(math.cos(h)), np.float32(math.sin(h))
+            rel = xy_np[i] - p
+            lon = rel[:, 0] * cos_h + rel[:, 1] * sin_h
+            lat = rel[:, 1] * cos_h - rel[:, 0] * sin_h
+            ok = valid_np[i]
+            in_lane = ok & (np.abs(lat) < ENTRY_LANE_HALF_M)
+            if (in_lane & (lon > -6.0) & (lon < 10.0 + v)).any():
                 continue  # highway-env's rule: room of 10 m + 1 s at its speed
-            if bool((valid[i] & (rel.norm(dim=-1) < 6.0)).any()):
+            if (ok & (np.hypot(rel[:, 0], rel[:, 1]) < 6.0)).any():
                 continue  # a car across the lane line
             close = in_lane & (lon > 0) & (lon < 60.0)
-            if bool(close.any()):
-                v = min(v, float(speed[i][close][lon[close].argmin()].clamp_min(0.0)))
+            if close.any():
+                v = min(v, max(float(speed_np[i][close][lon[close].argmin()]), 0.0))
             slot = k + int(free[0])
-            valid[i, slot] = True
-            entered[i, slot] = True
-            xy[i, slot], heading[i, slot], speed[i, slot] = p, h, v
+            valid_np[i, slot] = True
+            entered_np[i, slot] = True
+            xy_np[i, slot], heading_np[i, slot], speed_np[i, slot] = p, h, v
     if not bool((leave | entered).any()):
         return st, ep, entered
     z = torch.zeros_like(st.speed)

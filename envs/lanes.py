@@ -118,7 +118,7 @@ def _kept(name: str, ts: tuple[torch.Tensor, ...], build: Callable[[], Any]) -> 
     if hit is not None and all(r() is t for r, t in zip(hit[0], ts, strict=True)):
         return hit[1]
     value = build()
-    if len(_KEPT) >= 16:
+    if len(_KEPT) >= 64:
         _KEPT.pop(next(iter(_KEPT)))
     _KEPT[key] = ([weakref.ref(t) for t in ts], value)
     return value

@@ -388,6 +388,8 @@ class SimState:
             return self
 
         def pick(theirs: torch.Tensor, mine: torch.Tensor) -> torch.Tensor:
+            if theirs is mine:  # e.g. the lanes: keeping the tensor keeps what was kept on it
+                return mine
             m = mask.view(-1, *([1] * (mine.dim() - 1)))
             return torch.where(m, theirs, mine)
 
