@@ -92,10 +92,16 @@ def _on_a_continuation(
     for _ in range(CONTINUATION_HOPS - 1):  # short lanelets: a turn spans several
         reach = ((reach + (reach[:, None] @ nxt.float())[:, 0]) > 0).float()
     succ = reach > 0
-    proj = project_to_polyline(ahead[bi, ii][:, None], st.lane_xy[bi])  # (K, M)
-    half = st.lane_width[bi] / 2
+    # project onto the S continuations of each candidate only (padded, S << M)
+    s_max = int(succ.sum(-1).max()) if len(bi) else 0
+    if s_max == 0:
+        return out
+    has, idx = succ.to(torch.int8).topk(s_max, dim=-1)  # (K, S)
+    rows = torch.arange(len(bi))[:, None]
+    proj = project_to_polyline(ahead[bi, ii][:, None], st.lane_xy[bi][rows, idx])  # (K, S)
+    half = st.lane_width[bi][rows, idx] / 2
     inside = (proj.lateral.abs() <= half) & (proj.s >= -1.0) & (proj.s <= proj.length + 1.0)
-    out[bi, ii] = (inside & succ).any(-1)
+    out[bi, ii] = (inside & has.bool()).any(-1)
     return out
 
 

@@ -147,3 +147,37 @@ def test_traffic_controls_hold_the_lane_change_and_stop_none_on_an_open_lane() -
     assert out[False][1] > 0.05 and not out[False][2]
     assert abs(out[True][1]) < 0.01 and out[True][2]
     assert out[True][0] > -1.0
+
+
+def _turn_state(linked: bool) -> SimState:
+    """The right lane ends at x = 30 m; lane 2 leaves from there to the left, up 0.4 m per m
+    (a turn or an exit, a ``NEXT`` link of the right lane when ``linked``); a car beside."""
+    st = _state(1.0, 20.0, lane_end=30.0)
+    x2 = torch.linspace(30.0, 130.0, 60)
+    turn = torch.stack([x2, 0.4 * (x2 - 30.0)], -1)
+    lanes = torch.cat([st.lane_xy, turn[None, None]], 1)
+    rel = torch.zeros(1, 3, 3, dtype=torch.int64)
+    rel[0, 0, 1], rel[0, 1, 0] = LaneRelation.LEFT, LaneRelation.RIGHT
+    if linked:
+        rel[0, 0, 2], rel[0, 2, 0] = LaneRelation.NEXT, LaneRelation.PREVIOUS
+    return SimState.create(st.xy, st.heading, st.speed, lane_xy=lanes, lane_relation=rel)
+
+
+def _turn_plans() -> torch.Tensor:
+    """Car 0 follows lane 2 from x = 30 m on; car 1 keeps the left lane."""
+    t = torch.arange(1, 51) * DT
+    x = 20.0 * t
+    car0 = torch.stack([x, 0.4 * (x - 30.0).clamp_min(0.0)], -1)
+    car1 = torch.stack([x, torch.full_like(t, LEFT_Y)], -1)
+    return torch.stack([car0, car1])[None]
+
+
+def test_a_plan_along_a_continuation_of_its_lane_is_no_lane_change() -> None:
+    now = torch.zeros(1, dtype=torch.int64)
+    held = [
+        lane_change_held(_turn_state(linked), _turn_plans(), now, GUARD_PARAMS, DT)[0][0].tolist()
+        for linked in (True, False)
+    ]
+    # following the lane's successor off its band is a turn; without the link it is a
+    # change into the gap beside, refused
+    assert held == [[False, False], [True, False]]
