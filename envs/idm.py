@@ -235,12 +235,17 @@ def find_conflict_leader(
     if gives_way is not None:
         gw, gw_t = gives_way, gives_way.transpose(1, 2)
         later = torch.where(gw & ~gw_t, True, torch.where(gw_t & ~gw, False, later))
-    proj = project_to_polyline(c, path_xy[:, :, None])  # c on i's path: (B, N, N)
     s_self = project_to_polyline(state.xy, path_xy).s  # (B, N)
-    yields = meets & later & (proj.s > s_self[:, :, None])  # [i, j]: i yields to j
-    li, lj = state.length[:, :, None], state.length[:, None, :]
-    gap_all = proj.s - s_self[:, :, None] - (li + lj) / 2
-    gap_all = torch.where(yields, gap_all, math.inf)
+    # c on i's path, for the pairs where i is the later one only (few of the N^2)
+    bi, ii, jj = (meets & later).nonzero(as_tuple=True)
+    c_s = project_to_polyline(c[bi, ii, jj], path_xy[bi, ii]).s  # (K,)
+    ahead = c_s > s_self[bi, ii]  # a conflict behind it on its path is not its to yield
+    bi, ii, jj = bi[ahead], ii[ahead], jj[ahead]
+    length = state.length
+    gap_all = torch.full((b, n, n), math.inf, dtype=state.xy.dtype)
+    gap_all[bi, ii, jj] = c_s[ahead] - s_self[bi, ii] - (length[bi, ii] + length[bi, jj]) / 2
+    yields = torch.zeros(b, n, n, dtype=torch.bool)
+    yields[bi, ii, jj] = True  # [i, j]: i yields to j
     gap, index = gap_all.min(-1)
     exists = yields.any(-1)
     zero = torch.zeros_like(state.speed)
