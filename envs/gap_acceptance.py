@@ -20,12 +20,12 @@ import math
 import torch
 
 from ctt_rl.envs.idm import IDMParams
+from ctt_rl.envs.lane_topology import lane_continuations
 from ctt_rl.envs.lane_window import aligned_lane
 from ctt_rl.envs.lanes import lane_links
 from ctt_rl.envs.state import SimState
 from ctt_rl.envs.tracking import pairwise_frame
 from ctt_rl.geometry import project_to_polyline
-from ctt_rl.scene import LaneRelation
 
 __all__ = [
     "FORCED_DECEL",
@@ -86,20 +86,17 @@ def _on_a_continuation(
     """
     out = torch.zeros_like(cand)
     bi, ii = cand.nonzero(as_tuple=True)
-    nxt = (st.lane_relation[bi] == LaneRelation.NEXT) & st.lane_valid[bi, None]  # (K, M, M)
-    succ = nxt[torch.arange(len(bi)), lane[bi, ii]]  # (K, M): one link on
-    reach = succ.float()
-    for _ in range(CONTINUATION_HOPS - 1):  # short lanelets: a turn spans several
-        reach = ((reach + (reach[:, None] @ nxt.float())[:, 0]) > 0).float()
-    succ = reach > 0
+    # short lanelets: a turn spans several links
+    reach = lane_continuations(st.lane_valid, st.lane_relation, CONTINUATION_HOPS)
+    succ = reach[bi, lane[bi, ii]]  # (K, M)
     # project onto the S continuations of each candidate only (padded, S << M)
     s_max = int(succ.sum(-1).max()) if len(bi) else 0
     if s_max == 0:
         return out
     has, idx = succ.to(torch.int8).topk(s_max, dim=-1)  # (K, S)
-    rows = torch.arange(len(bi))[:, None]
-    proj = project_to_polyline(ahead[bi, ii][:, None], st.lane_xy[bi][rows, idx])  # (K, S)
-    half = st.lane_width[bi][rows, idx] / 2
+    scene = bi[:, None]
+    proj = project_to_polyline(ahead[bi, ii][:, None], st.lane_xy[scene, idx])  # (K, S)
+    half = st.lane_width[scene, idx] / 2
     inside = (proj.lateral.abs() <= half) & (proj.s >= -1.0) & (proj.s <= proj.length + 1.0)
     out[bi, ii] = (inside & has.bool()).any(-1)
     return out

@@ -20,6 +20,7 @@ __all__ = [
     "LANE_GAP_M",
     "MAX_BRIDGE_M",
     "junction_ends",
+    "lane_continuations",
     "lane_gap_bridges",
     "yielding_lanes",
 ]
@@ -62,6 +63,31 @@ def junction_ends(
         return start, end
 
     return _kept("junctions", (lane_xy, lane_valid, lane_relation), build)
+
+
+def lane_continuations(
+    lane_valid: torch.Tensor, lane_relation: torch.Tensor, hops: int
+) -> torch.Tensor:
+    """Which lanes continue each lane within ``hops`` ``NEXT`` links, computed once per map.
+
+    Args:
+        lane_valid: ``(B, M)`` bool.
+        lane_relation: ``(B, M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
+        hops: the most links followed (``>= 1``).
+
+    Returns:
+        ``(B, M, M)`` bool, ``[i, j]``: ``j`` is reached from ``i`` in 1 to ``hops``
+        links. Callers must not modify it.
+    """
+
+    def build() -> torch.Tensor:
+        nxt = ((lane_relation == LaneRelation.NEXT) & lane_valid[:, None]).float()
+        reach = nxt
+        for _ in range(hops - 1):
+            reach = ((reach + reach @ nxt) > 0).float()
+        return reach > 0
+
+    return _kept(f"continuations{hops}", (lane_valid, lane_relation), build)
 
 
 def yielding_lanes(
