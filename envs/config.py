@@ -37,10 +37,14 @@ __all__ = [
     "revision_tag",
 ]
 
-ENV_REVISIONS: dict[str, int] = {"mode": 6, "trajectory": 5, "control": 6, "meta": 5}
+ENV_REVISIONS: dict[str, int] = {"mode": 7, "trajectory": 6, "control": 7, "meta": 6}
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it.
+Revision 7 of ``mode`` and ``control``, 6 of ``trajectory`` and ``meta``: the shipped CTT
+is v2 (the lean network trained on varied simulated drivers and NGSIM,
+``ctt_rl/checkpoints/MODEL_CARD.md``) with its own realisability head; the inflow's
+entry tests run in float32 numpy (ties at their thresholds may fall otherwise).
 Revision 6 of ``mode`` and ``control``, 5 of ``trajectory`` and ``meta``: the straight
 bridge over a gap between a lane and its successor is drivable (highway-env's roundabout
 exits start 5.6-7.7 m from the ring; :func:`~ctt_rl.envs.lane_topology.lane_gap_bridges`), and

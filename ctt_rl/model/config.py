@@ -136,4 +136,4 @@ _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(CTTConfig)}
 LEAN_CTT_CONFIG = CTTConfig(d_model=32, d_edge=16, enc_blocks=1, refine_rounds=1, a2l_history=False)
 """The lean traffic network chosen by measured speed and held-out accuracy of equal-length
 training runs (docs/LEAN_CTT.md): about 5x less time per call than the default, 136 k
-parameters against 729 k. Not yet the shipped checkpoint's config."""
+parameters against 729 k. The shipped checkpoint's config (v2, ``checkpoints/MODEL_CARD.md``)."""

@@ -1,4 +1,6 @@
-"""The CTT v2 held-out table from ``evaluate.sh``'s JSON files (Markdown on stdout).
+"""The CTT v2 held-out table from ``evaluate.sh``'s JSON files, as Markdown on stdout.
+
+Usage::
 
     python experiments/ctt_v2/summarize.py experiments/ctt_v2/eval
 """

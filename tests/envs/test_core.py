@@ -325,7 +325,8 @@ def test_ctt_traffic_reacts_to_a_braking_ego_and_replay_does_not() -> None:
 
 def test_follow_guard_makes_ctt_traffic_stop_behind_a_braking_ego() -> None:
     """At the default re-plan period (1 s) the CTT follower's plans slow too little
-    behind an ego that brakes hard (15 to 13-14 m/s in 4 s), and it runs into the ego;
+    behind an ego that brakes hard (15 to 11-14 m/s in 4 s, by checkpoint), and it runs
+    into the ego;
     with ``follow_guard`` its tracking controller brakes behind the ego instead
     (``"traffic"``; ``"all"`` would not touch the ego's ``control`` actions either)."""
     start = straight_road_start([(45.0, 0.0, 15.0), (5.0, 0.0, 15.0)], lanes_y=(0.0,))
@@ -349,7 +350,7 @@ def test_follow_guard_makes_ctt_traffic_stop_behind_a_braking_ego() -> None:
             gap.append(float(st.xy[0, 0, 0] - st.xy[0, 1, 0]) - 4.5)  # bumper to bumper
         result[guard] = (bool(core.state.crashed[0, 0]), np.array(speed), np.array(gap))
     crashed, v_free, _ = result["off"]
-    assert crashed and v_free[20] > 12.0  # barely slower 4 s in
+    assert crashed and v_free[20] > 10.0  # less than a third slower 4 s in
     crashed, v_guard, gap = result["traffic"]
     assert not crashed and gap.min() > 1.0
     assert v_guard[-1] < 0.3 * v_guard[0]
