@@ -158,6 +158,7 @@ def mode_ppo_rate(
     n_steps: int | None = None,
     progress: bool = True,
     env_kwargs: dict[str, Any] | None = None,
+    num_procs: int = 1,
 ) -> dict[str, Any]:
     """Scene-decisions per wall second of a short ``train-rl`` MaskablePPO run on modes.
 
@@ -173,10 +174,11 @@ def mode_ppo_rate(
         n_steps: rollout length per scene (``None``: ``make_model``'s, 128).
         progress: show ``train-rl``'s progress bar (stderr).
         env_kwargs: further :class:`~ctt_rl.envs.config.EnvConfig` fields.
+        num_procs: worker processes of the scenes (``train-rl --num-procs``).
 
     Returns:
         ``{"decisions_per_s", "decisions", "wall_s", "algo", "mode_mask", "num_envs",
-        "n_steps"}``; ``wall_s`` [s].
+        "num_procs", "n_steps"}``; ``wall_s`` [s].
     """
     algo = "MaskablePPO"
     steps_per = 128 if n_steps is None else n_steps
@@ -191,6 +193,7 @@ def mode_ppo_rate(
             total,
             tmp,
             num_envs=num_envs,
+            num_procs=num_procs,
             eval_every=never,
             eval_episodes=1,
             ckpt_every=never,
@@ -207,6 +210,7 @@ def mode_ppo_rate(
         "algo": algo,
         "mode_mask": mask,
         "num_envs": num_envs,
+        "num_procs": num_procs,
         "n_steps": steps_per,
     }
 
