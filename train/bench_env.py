@@ -22,10 +22,11 @@ traffic on the env defaults otherwise (12 agents, 3 modes), ``B = 8`` and ``B = 
 ``"timed_steps"`` counts the timed steps of each (at least one each, whatever
 ``--seconds``) (:func:`~ctt_rl.train.bench_rl.mode_decision_rates`).
 
-RL (``rl``; ``--no-rl`` skips it): training throughput with updates included, one
-process. ``"mode_ppo"``: scene-decisions per wall second of ``MaskablePPO`` on ``mode``
-actions through ``train-rl``'s own :func:`~ctt_rl.train.train_rl.train_rl` (its defaults:
-4 scenes, ``n_steps`` 128; ``--rl-rollouts`` rollouts, the wall of ``learn``)
+RL (``rl``; ``--no-rl`` skips it): training throughput with updates included.
+``"mode_ppo"``: scene-decisions per wall second of ``MaskablePPO`` on ``mode`` actions
+through ``train-rl``'s own :func:`~ctt_rl.train.train_rl.train_rl` (``--rl-num-envs``
+scenes, default 4, in ``--rl-num-procs`` worker processes, default 1: ``train-rl``'s
+defaults; ``n_steps`` 128; ``--rl-rollouts`` rollouts, the wall of ``learn``)
 (:func:`~ctt_rl.train.bench_rl.mode_ppo_rate`); ``"highway_env_dqn"``: environment
 steps per wall second of highway-env's documented SB3 DQN recipe on ``highway-fast-v0``
 (:data:`~ctt_rl.train.bench_rl.HIGHWAY_DQN_KWARGS`; ``--rl-dqn-steps`` steps past
@@ -254,6 +255,8 @@ def bench(
     rl: bool = True,
     rl_rollouts: int = 2,
     rl_dqn_steps: int = 800,
+    rl_num_envs: int = 4,
+    rl_num_procs: int = 1,
     progress: bool = True,
 ) -> dict:
     """The throughput report (module doc).
@@ -267,6 +270,8 @@ def bench(
             (:mod:`~ctt_rl.train.bench_rl`).
         rl_rollouts: PPO rollouts of ``mode_ppo``.
         rl_dqn_steps: DQN steps past ``learning_starts`` of ``highway_env_dqn``.
+        rl_num_envs: scenes of ``mode_ppo``.
+        rl_num_procs: worker processes of ``mode_ppo``'s scenes.
         progress: progress bars (stderr) of the mode decisions and RL runs.
     """
     ours = {}
@@ -295,7 +300,13 @@ def bench(
     if mode_decisions:
         out["mode_decisions"] = mode_decision_rates(seconds, scenario=scenario, progress=progress)
     if rl:
-        ppo = mode_ppo_rate(scenario, rollouts=rl_rollouts, progress=progress)
+        ppo = mode_ppo_rate(
+            scenario,
+            rollouts=rl_rollouts,
+            num_envs=rl_num_envs,
+            num_procs=rl_num_procs,
+            progress=progress,
+        )
         dqn = highway_env_dqn_rate(rl_dqn_steps, progress=progress)
         out["rl"] = {
             "mode_ppo": ppo["decisions_per_s"],
@@ -434,7 +445,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--rl-rollouts",
         type=positive_int,
         default=2,
-        help="PPO rollouts of the mode MaskablePPO run (4 scenes x 128 decisions each; default: 2)",
+        help="PPO rollouts of the mode MaskablePPO run (scenes x 128 decisions each; default: 2)",
+    )
+    p.add_argument(
+        "--rl-num-envs",
+        type=positive_int,
+        default=4,
+        help="scenes of the mode MaskablePPO run (default: 4, train-rl's)",
+    )
+    p.add_argument(
+        "--rl-num-procs",
+        type=positive_int,
+        default=1,
+        help="worker processes of its scenes (default: 1; 2 with --rl-num-envs 16 uses both "
+        "cores of a 2-core machine)",
     )
     p.add_argument(
         "--rl-dqn-steps",
@@ -528,6 +552,8 @@ def run_from_args(args: argparse.Namespace) -> int:
             rl=not args.no_rl,
             rl_rollouts=args.rl_rollouts,
             rl_dqn_steps=args.rl_dqn_steps,
+            rl_num_envs=args.rl_num_envs,
+            rl_num_procs=args.rl_num_procs,
         )
     if args.json:
         print(json.dumps(res))
