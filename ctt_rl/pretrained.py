@@ -16,10 +16,19 @@ import torch
 
 from ctt_rl.model.checkpoint import load_model
 
-__all__ = ["PRETRAINED_PATH", "load_pretrained"]
+__all__ = ["NO_MODE_PATH", "PRETRAINED_PATH", "load_pretrained", "shipped_no_mode"]
 
 PRETRAINED_PATH = Path(__file__).parent / "checkpoints" / "ctt_default.pt"
 """Where the package's default checkpoint lives."""
+
+NO_MODE_PATH = PRETRAINED_PATH.with_name("nomode_default.pt")
+"""The no-mode latent baseline trained beside the shipped CTT (same network, data and
+steps, ``--no-mode-supervision``; ``MODEL_CARD.md``)."""
+
+
+def shipped_no_mode() -> Path | None:
+    """:data:`NO_MODE_PATH` when the package ships it, else ``None``."""
+    return NO_MODE_PATH if NO_MODE_PATH.is_file() else None
 
 
 def load_pretrained(path: str | os.PathLike | None = None, map_location: Any = "cpu"):

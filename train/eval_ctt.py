@@ -9,7 +9,9 @@ Usage::
 :func:`evaluate` runs a model over every window of some datasets (shard by shard, in
 batches) and returns the :class:`~ctt_rl.metrics.MetricAccumulator` metrics;
 :func:`eval_report` adds the baselines: constant velocity (always) and the no-mode
-latent model (a checkpoint trained with ``--no-mode-supervision``, when given).
+latent model (a checkpoint trained with ``--no-mode-supervision``: the one given, or,
+evaluating the shipped CTT, the shipped one (:func:`~ctt_rl.pretrained.shipped_no_mode`)
+unless ``--no-baseline``).
 :func:`predict_latency` times one prediction call, one-shot and autoregressive.
 """
 
@@ -350,7 +352,15 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``ctt-rl eval-ctt``."""
     p.add_argument("--ckpt", type=Path, default=None, help="default: the shipped checkpoint")
     p.add_argument("--data", nargs="+", required=True, help="dataset directories")
-    p.add_argument("--baseline-ckpt", type=Path, default=None, help="a no-mode model")
+    base = p.add_mutually_exclusive_group()
+    base.add_argument(
+        "--baseline-ckpt",
+        type=Path,
+        default=None,
+        help="a no-mode model (default: with the shipped CTT, the shipped no-mode baseline "
+        "when the package has one)",
+    )
+    base.add_argument("--no-baseline", action="store_true", help="no no-mode baseline")
     p.add_argument("--modes", type=positive_int, default=None, help="K (default: the model's)")
     p.add_argument("--autoregressive", action="store_true", help="autoregressive decoder")
     p.add_argument(
@@ -383,10 +393,13 @@ def run_from_args(args: argparse.Namespace) -> int:
     """Evaluate as parsed options say and print the report."""
     if args.threads:
         torch.set_num_threads(args.threads)
+    baseline = args.baseline_ckpt
+    if baseline is None and args.ckpt is None and not args.no_baseline:
+        baseline = pretrained.shipped_no_mode()
     report = eval_report(
         args.ckpt,
         args.data,
-        args.baseline_ckpt,
+        baseline,
         num_modes=args.modes,
         batch_size=args.batch_size,
         max_batches=args.max_batches,

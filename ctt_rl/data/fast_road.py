@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BOX_SLACK_M", "MIRRORED", "accelerate", "fast_class", "lane_box"]
+__all__ = ["BOX_SLACK_M", "MIRRORED", "accelerate", "centreline_box", "fast_class", "lane_box"]
 
 BOX_SLACK_M: float = 1e-3
 """Extra margin of every pre-filter [m]: orders of magnitude above the float error of the

@@ -223,3 +223,23 @@ def test_eval_ctt_reports_the_modes_a_no_mode_model_used(data, nomode_ckpt) -> N
     assert report["latency"]["num_modes"] == 4
     rc, out, _ = run_cli([*argv, "--quiet"])
     assert rc == 0 and "K=4" in out
+
+
+def test_the_shipped_ctt_is_evaluated_against_the_shipped_no_mode_baseline(data, ckpts):
+    """Without ``--ckpt`` the baseline defaults to the shipped one (when shipped);
+    ``--no-baseline`` leaves it out, and naming both is a usage error."""
+    from ctt_rl.pretrained import shipped_no_mode
+
+    argv = ["eval-ctt", "--data", str(data), "--json", "--quiet", "--max-batches", "1"]
+    _, nomode = ckpts
+    with pytest.raises(SystemExit) as e:
+        run_cli(argv + ["--no-baseline", "--baseline-ckpt", str(nomode)])
+    assert e.value.code == 2
+    if shipped_no_mode() is None:
+        pytest.skip("this package ships no no-mode baseline")
+    rc, out, err = run_cli(argv)
+    assert rc == 0, err
+    assert json.loads(out)["baselines"]["no_mode_latent"] is not None
+    rc, out, err = run_cli(argv + ["--no-baseline"])
+    assert rc == 0, err
+    assert json.loads(out)["baselines"]["no_mode_latent"] is None
