@@ -226,8 +226,8 @@ def test_eval_ctt_reports_the_modes_a_no_mode_model_used(data, nomode_ckpt) -> N
 
 
 def test_the_shipped_ctt_is_evaluated_against_the_shipped_no_mode_baseline(data, ckpts):
-    """Without ``--ckpt`` the baseline defaults to the shipped one (when shipped);
-    ``--no-baseline`` leaves it out, and naming both is a usage error."""
+    """Without ``--ckpt`` the baseline defaults to the shipped one; ``--no-baseline``
+    leaves it out, and naming both is a usage error."""
     from ctt_rl.pretrained import shipped_no_mode
 
     argv = ["eval-ctt", "--data", str(data), "--json", "--quiet", "--max-batches", "1"]
@@ -235,8 +235,7 @@ def test_the_shipped_ctt_is_evaluated_against_the_shipped_no_mode_baseline(data,
     with pytest.raises(SystemExit) as e:
         run_cli(argv + ["--no-baseline", "--baseline-ckpt", str(nomode)])
     assert e.value.code == 2
-    if shipped_no_mode() is None:
-        pytest.skip("this package ships no no-mode baseline")
+    assert shipped_no_mode() is not None  # the package ships checkpoints/nomode_default.pt
     rc, out, err = run_cli(argv)
     assert rc == 0, err
     assert json.loads(out)["baselines"]["no_mode_latent"] is not None
