@@ -29,6 +29,7 @@ Wilson intervals instead (:func:`wilson_interval`; the benchmark rows carry them
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -226,6 +227,9 @@ def evaluate(
 ) -> dict[str, Any]:
     """Mean metrics over ``episodes`` held-out episodes (module doc).
 
+    The episodes' starts are drawn fresh from ``seed`` whatever ``cfg.start_bank`` says
+    (a start bank is a training set, :mod:`~ctt_rl.envs.start_bank`).
+
     ``ego_plan(core)``, called after ``policy`` at every decision, gives the plan the
     ego executes instead of its action's lane path (:meth:`DrivingCore.step`'s
     ``ego_plan``; ``None`` keeps the lane path), for diagnostics. ``progress``: a
@@ -254,6 +258,7 @@ def evaluate(
     """
     if cfg.num_controlled != 1:
         raise ValueError("evaluate() scores single-ego environments")
+    cfg = dataclasses.replace(cfg, start_bank=0)  # held out: fresh starts, never a bank's
     b = min(num_envs, episodes)
     core = DrivingCore(cfg, b, model=model)  # default: envs.models.shared_model
     rng = np.random.default_rng(seed)

@@ -279,6 +279,13 @@ class EnvConfig:
             unmasked ``action_space.sample()`` is too; counted in the
             ``replaced_actions`` metric), or ``"raise"`` s :class:`InvalidActionError`.
         episode_sec: time limit [s] (``None``: the scenario's).
+        start_bank: ``0``: every episode's start is simulated from the scene's generator
+            (0.2-0.5 s each on highway-env's scenarios). ``S > 0``: it is a copy of one of
+            ``S`` starts simulated once per machine and cached
+            (:mod:`~ctt_rl.envs.start_bank`), the entry drawn from the same generator: a
+            finite training set of starts, for RL training (``train-rl --start-bank``).
+            Held-out evaluations (:func:`~ctt_rl.agents.evaluate.evaluate`) always
+            draw fresh starts.
         checkpoint: CTT checkpoint (``None``: the shipped one).
         realisability_head: the realisability head of ``mode_mask="learned"`` (``None``:
             the one shipped for the shipped checkpoint; another checkpoint needs its
@@ -322,6 +329,7 @@ class EnvConfig:
     right_of_way: bool = False
     infeasible: str = "replace"
     episode_sec: float | None = None
+    start_bank: int = 0
     checkpoint: str | None = None
     realisability_head: str | None = None
     idm_params: IDMParams = field(default_factory=IDMParams)
@@ -360,6 +368,10 @@ class EnvConfig:
             raise ValueError(
                 f"EnvConfig.drivable_tolerance must be >= 0, got {self.drivable_tolerance}"
             )
+        if isinstance(self.start_bank, bool) or not (
+            isinstance(self.start_bank, int) and self.start_bank >= 0
+        ):
+            raise ValueError(f"EnvConfig.start_bank must be an int >= 0, got {self.start_bank!r}")
         if self.episode_sec is not None and not self.episode_sec > 0:
             raise ValueError(f"EnvConfig.episode_sec must be positive, got {self.episode_sec}")
         if self.infeasible not in ("raise", "replace"):

@@ -18,6 +18,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,9 +26,18 @@ import torch
 from ctt_rl.data.routes import ROUTE_POINTS
 from ctt_rl.envs.config import NUM_HIST, EnvConfig
 from ctt_rl.envs.scenarios import Start, sample_start
+from ctt_rl.envs.start_bank import bank_key, bank_starts, ensure_bank
 from ctt_rl.envs.state import SimState
 
-__all__ = ["EpisodeState", "draw_starts", "push_history", "start_episodes", "window_route"]
+__all__ = [
+    "EpisodeState",
+    "draw_starts",
+    "prepare_start_bank",
+    "push_history",
+    "start_bank_key",
+    "start_episodes",
+    "window_route",
+]
 
 _BOOL = frozenset(
     {
@@ -260,8 +270,12 @@ def draw_starts(
 ) -> list[Start]:
     """The starts of the scenes being reset: ``starts`` checked, or drawn from ``rngs``.
 
+    Drawn starts are simulated (:func:`~ctt_rl.envs.scenarios.sample_start`) or, with
+    ``cfg.start_bank``, copies of entries of that many starts simulated once
+    (:mod:`~ctt_rl.envs.start_bank`); either way one per generator, from its draws.
+
     Args:
-        cfg: the settings (scenario, agents, time step, time limit, traffic).
+        cfg: the settings (scenario, agents, time step, time limit, traffic, bank).
         rngs: one generator per reset scene.
         starts: given starts (hand-built scenes, tests) instead of drawing them.
 
@@ -276,18 +290,35 @@ def draw_starts(
                     f"more than num_agents={cfg.num_agents}"
                 )
         return list(starts)
-    return [
-        sample_start(
-            cfg.scenario,
-            rng,
-            num_agents=cfg.num_agents,
-            num_hist=NUM_HIST,
-            dt=cfg.dt,
-            with_future=cfg.traffic == "replay" or cfg.scenario == "ngsim",
-            episode_sec=cfg.episode_sec,
-        )
-        for rng in rngs
-    ]
+    if cfg.start_bank:
+        return bank_starts(start_bank_key(cfg), cfg.start_bank, list(rngs))
+    return [sample_start(cfg.scenario, rng, **_start_args(cfg)) for rng in rngs]
+
+
+def _start_args(cfg: EnvConfig) -> dict[str, Any]:
+    """:func:`~ctt_rl.envs.scenarios.sample_start`'s keyword arguments for ``cfg``."""
+    return {
+        "num_agents": cfg.num_agents,
+        "num_hist": NUM_HIST,
+        "dt": cfg.dt,
+        "with_future": cfg.traffic == "replay" or cfg.scenario == "ngsim",
+        "episode_sec": cfg.episode_sec,
+    }
+
+
+def start_bank_key(cfg: EnvConfig) -> dict[str, Any]:
+    """The key of ``cfg``'s start bank (:func:`~ctt_rl.envs.start_bank.bank_key`)."""
+    return bank_key(cfg.scenario, **_start_args(cfg))
+
+
+def prepare_start_bank(cfg: EnvConfig, *, procs: int = 1, progress: bool = True) -> None:
+    """Build ``cfg``'s start bank where it is missing or short, in ``procs`` processes.
+
+    Nothing to do where ``cfg.start_bank`` is 0; an environment would otherwise build
+    it at its first reset, in one process (:func:`~ctt_rl.envs.start_bank.ensure_bank`).
+    """
+    if cfg.start_bank:
+        ensure_bank(start_bank_key(cfg), cfg.start_bank, procs=procs, progress=progress)
 
 
 def start_episodes(

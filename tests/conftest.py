@@ -1,9 +1,10 @@
-"""Fixtures shared by the test modules: one torch thread per test, a tiny merge dataset
-and tiny checkpoints."""
+"""Fixtures shared by the test modules: one torch thread per test, a private cache, a
+tiny merge dataset and tiny checkpoints."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import pytest
@@ -25,6 +26,23 @@ def one_torch_thread():
     torch's default thread count (``--threads 0``) must not leave its worker on two.
     """
     torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_cache(tmp_path_factory) -> Path:
+    """``$CTT_RL_CACHE`` (start banks) in a temporary folder of the test session.
+
+    Set in ``os.environ``, so the worker processes a test starts inherit it; a test
+    never reads or writes the user's ``~/.cache/ctt-rl``.
+    """
+    path = tmp_path_factory.mktemp("cache")
+    before = os.environ.get("CTT_RL_CACHE")
+    os.environ["CTT_RL_CACHE"] = str(path)
+    yield path
+    if before is None:
+        os.environ.pop("CTT_RL_CACHE", None)
+    else:
+        os.environ["CTT_RL_CACHE"] = before
 
 
 @pytest.fixture(scope="session")

@@ -5,9 +5,7 @@ Throughput: simulated seconds per wall-clock second of our batched environments
 actions at one decision per simulated second, the CTT re-planning once per simulated
 second) and, in the same process, of highway-env's own environments with random
 actions, plus the ratios. ``ctt_crop_b64`` is ``ctt_b64`` with the CTT input cropped to
-the agent slots in use (``EnvConfig.crop_agents``, opt-in); ``ctt_lean_b64`` is ``ctt_b64``
-with a freshly initialised network of ``LEAN_CTT_CONFIG`` (the lean config chosen for
-speed, docs/LEAN_CTT.md, not yet trained: its traffic is not meaningful, its time is).
+the agent slots in use (``EnvConfig.crop_agents``, opt-in).
 The CTT call is also measured in FLOPs
 (``torch.utils.flop_counter``) and achieved GFLOP/s against a dense float32 matmul timed
 here, so the numbers say how close to the machine's limit the model runs.
@@ -25,8 +23,11 @@ traffic on the env defaults otherwise (12 agents, 3 modes), ``B = 8`` and ``B = 
 RL (``rl``; ``--no-rl`` skips it): training throughput with updates included.
 ``"mode_ppo"``: scene-decisions per wall second of ``MaskablePPO`` on ``mode`` actions
 through ``train-rl``'s own :func:`~ctt_rl.train.train_rl.train_rl` (``--rl-num-envs``
-scenes, default 4, in ``--rl-num-procs`` worker processes, default 1: ``train-rl``'s
-defaults; ``n_steps`` 128; ``--rl-rollouts`` rollouts, the wall of ``learn``)
+scenes, default 16, in ``--rl-num-procs`` worker processes of one torch thread each,
+default 2: both cores of a 2-core machine, the ``train-rl --num-envs 16 --num-procs 2``
+of docs/CLI.md; training episodes from a bank of ``--rl-start-bank`` starts, train-rl's
+default, built before the timing if missing; ``n_steps`` 128; ``--rl-rollouts``
+rollouts, the wall of ``learn``)
 (:func:`~ctt_rl.train.bench_rl.mode_ppo_rate`); ``"highway_env_dqn"``: environment
 steps per wall second of highway-env's documented SB3 DQN recipe on ``highway-fast-v0``
 (:data:`~ctt_rl.train.bench_rl.HIGHWAY_DQN_KWARGS`; ``--rl-dqn-steps`` steps past
@@ -69,8 +70,6 @@ from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.memory import heap_trimming
 from ctt_rl.envs.models import shared_model
 from ctt_rl.envs.scenarios import SCENARIO_SPECS
-from ctt_rl.model.config import LEAN_CTT_CONFIG
-from ctt_rl.model.ctt import build_model
 from ctt_rl.train.bench_rl import (
     highway_env_dqn_rate,
     mode_decision_rates,
@@ -81,6 +80,7 @@ from ctt_rl.train.benchmark_config import parse_env_fields
 from ctt_rl.train.mode_consistency import mode_consistency
 from ctt_rl.train.options import module_main
 from ctt_rl.train.sanity import sanity_gates
+from ctt_rl.train.train_rl_config import DEFAULT_START_BANK
 
 __all__ = [
     "CROP_SETTINGS",
@@ -88,7 +88,6 @@ __all__ = [
     "crop_speedup",
     "ctt_call_flops",
     "highway_env_rate",
-    "lean_model",
     "main",
     "our_rate",
     "soak",
@@ -110,17 +109,6 @@ def _core(
     if model is None and (traffic == "ctt" or action_type == "mode"):
         model = shared_model(None)
     return DrivingCore(cfg, b, model=model)
-
-
-def lean_model() -> Any:
-    """The lean network, freshly initialised, in eval mode.
-
-    Of :data:`~ctt_rl.model.config.LEAN_CTT_CONFIG`, shaped like the shipped checkpoint
-    (lanes, history, future, ``dt``); its speed does not depend on its weights.
-    """
-    ship = shared_model(None)
-    net = build_model(LEAN_CTT_CONFIG, ship.lane_points, ship.num_hist, ship.num_fut, ship.dt)
-    return net.eval()
 
 
 def our_rate(
@@ -255,8 +243,9 @@ def bench(
     rl: bool = True,
     rl_rollouts: int = 2,
     rl_dqn_steps: int = 800,
-    rl_num_envs: int = 4,
-    rl_num_procs: int = 1,
+    rl_num_envs: int = 16,
+    rl_num_procs: int = 2,
+    rl_start_bank: int = DEFAULT_START_BANK,
     progress: bool = True,
 ) -> dict:
     """The throughput report (module doc).
@@ -272,6 +261,7 @@ def bench(
         rl_dqn_steps: DQN steps past ``learning_starts`` of ``highway_env_dqn``.
         rl_num_envs: scenes of ``mode_ppo``.
         rl_num_procs: worker processes of ``mode_ppo``'s scenes.
+        rl_start_bank: starts in ``mode_ppo``'s start bank (``train-rl --start-bank``).
         progress: progress bars (stderr) of the mode decisions and RL runs.
     """
     ours = {}
@@ -280,8 +270,6 @@ def bench(
             ours[f"{traffic}_b{b}"] = our_rate(scenario, traffic, b, seconds)["sim_s_per_s"]
     # the opt-in crop of the CTT input to the agent slots in use (EnvConfig.crop_agents)
     ours["ctt_crop_b64"] = our_rate(scenario, "ctt", 64, seconds, crop_agents=True)["sim_s_per_s"]
-    # the lean network's speed, before it is trained and shipped (untrained weights)
-    ours["ctt_lean_b64"] = our_rate(scenario, "ctt", 64, seconds, model=lean_model())["sim_s_per_s"]
     hwy = {eid: highway_env_rate(eid, seconds) for eid in HIGHWAY_ENV_IDS}
     base = hwy["highway-fast-v0"]
     out: dict[str, Any] = {
@@ -305,6 +293,7 @@ def bench(
             rollouts=rl_rollouts,
             num_envs=rl_num_envs,
             num_procs=rl_num_procs,
+            start_bank=rl_start_bank,
             progress=progress,
         )
         dqn = highway_env_dqn_rate(rl_dqn_steps, progress=progress)
@@ -450,15 +439,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--rl-num-envs",
         type=positive_int,
-        default=4,
-        help="scenes of the mode MaskablePPO run (default: 4, train-rl's)",
+        default=16,
+        help="scenes of the mode MaskablePPO run (default: 16)",
     )
     p.add_argument(
         "--rl-num-procs",
         type=positive_int,
-        default=1,
-        help="worker processes of its scenes (default: 1; 2 with --rl-num-envs 16 uses both "
-        "cores of a 2-core machine)",
+        default=2,
+        help="worker processes of its scenes, one torch thread each (default: 2, both cores "
+        "of a 2-core machine; 1: train-rl's default)",
+    )
+    p.add_argument(
+        "--rl-start-bank",
+        type=nonnegative_int,
+        default=DEFAULT_START_BANK,
+        help="starts in the mode MaskablePPO run's start bank, built once per machine "
+        f"before it is timed (default: {DEFAULT_START_BANK}, train-rl's; 0: every start "
+        "simulated)",
     )
     p.add_argument(
         "--rl-dqn-steps",
@@ -554,6 +551,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             rl_dqn_steps=args.rl_dqn_steps,
             rl_num_envs=args.rl_num_envs,
             rl_num_procs=args.rl_num_procs,
+            rl_start_bank=args.rl_start_bank,
         )
     if args.json:
         print(json.dumps(res))

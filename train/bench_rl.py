@@ -25,6 +25,7 @@ from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.models import shared_model
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.train.train_rl import ppo_kwargs, train_rl
+from ctt_rl.train.train_rl_config import DEFAULT_START_BANK
 
 __all__ = [
     "HIGHWAY_DQN_KWARGS",
@@ -159,6 +160,7 @@ def mode_ppo_rate(
     progress: bool = True,
     env_kwargs: dict[str, Any] | None = None,
     num_procs: int = 1,
+    start_bank: int = DEFAULT_START_BANK,
 ) -> dict[str, Any]:
     """Scene-decisions per wall second of a short ``train-rl`` MaskablePPO run on modes.
 
@@ -175,11 +177,16 @@ def mode_ppo_rate(
         progress: show ``train-rl``'s progress bar (stderr).
         env_kwargs: further :class:`~ctt_rl.envs.config.EnvConfig` fields.
         num_procs: worker processes of the scenes (``train-rl --num-procs``).
+        start_bank: starts of the training episodes' bank (``train-rl --start-bank``,
+            its default; 0: every start simulated). ``env_kwargs`` may set it instead.
+            Building a missing bank happens before ``learn`` and is reported apart.
 
     Returns:
         ``{"decisions_per_s", "decisions", "wall_s", "algo", "mode_mask", "num_envs",
-        "num_procs", "n_steps"}``; ``wall_s`` [s].
+        "num_procs", "n_steps", "start_bank", "start_bank_build_s"}``; ``wall_s`` and
+        ``start_bank_build_s`` [s].
     """
+    env_kwargs = {"start_bank": start_bank, **(env_kwargs or {})}
     algo = "MaskablePPO"
     steps_per = 128 if n_steps is None else n_steps
     total = rollouts * steps_per * num_envs
@@ -202,7 +209,7 @@ def mode_ppo_rate(
             algo_kwargs=ppo_kwargs(algo, n_steps, num_envs),
         )
     wall = res["train_wall_s"] - res["eval_wall_s"]
-    mask = EnvConfig(**(env_kwargs or {})).mode_mask
+    mask = EnvConfig(**env_kwargs).mode_mask
     return {
         "decisions_per_s": res["decisions"] / wall,
         "decisions": res["decisions"],
@@ -212,6 +219,8 @@ def mode_ppo_rate(
         "num_envs": num_envs,
         "num_procs": num_procs,
         "n_steps": steps_per,
+        "start_bank": env_kwargs["start_bank"],
+        "start_bank_build_s": res["start_bank_build_s"],
     }
 
 

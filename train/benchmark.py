@@ -222,6 +222,7 @@ def _rl_run(
             run,
             traffic=cfg.traffic,
             num_envs=cfg.num_envs,
+            num_procs=cfg.num_procs,
             seed=seed,
             eval_every=cfg.eval_every,
             eval_episodes=cfg.eval_episodes,

@@ -157,6 +157,9 @@ class BenchmarkConfig:
             (sample efficiency).
         eval_episodes: episodes of each periodic evaluation.
         num_envs: scenes per batch, in training and evaluation.
+        num_procs: worker processes each training run's scenes are split over, one torch
+            thread each (``train-rl --num-procs``; not a setting of the table: it changes
+            the wall time, not what is trained).
         traffic: traffic policy of our environments.
         anchor_steps: training steps of highway-env's DQN recipe.
         n_steps: PPO rollout length per scene (unset: the algorithm's, 128 for PPO); small
@@ -190,6 +193,7 @@ class BenchmarkConfig:
     eval_every: int = option(5_000, type=positive_int)
     eval_episodes: int = option(20, type=positive_int)
     num_envs: int = option(8, type=positive_int)
+    num_procs: int = option(1, type=positive_int)
     traffic: str = option("ctt", choices=TRAFFIC_POLICIES)
     anchor_steps: int = option(20_000, type=positive_int)
     n_steps: int | None = option(None, type=positive_int)
@@ -215,11 +219,15 @@ class BenchmarkConfig:
         if bad:
             raise ValueError(f"unknown scenario(s) {bad}; valid: {', '.join(SCENARIO_IDS)}")
         counts = ("seeds", "budget", "episodes", "eval_every", "eval_episodes", "num_envs")
-        for name in (*counts, "anchor_steps"):
+        for name in (*counts, "num_procs", "anchor_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_steps is not None and self.n_steps < 1:
             raise ValueError(f"n_steps must be >= 1, got {self.n_steps}")
+        if self.num_procs > self.num_envs:
+            raise ValueError(
+                f"num_procs={self.num_procs} exceeds num_envs={self.num_envs} (scenes per worker)"
+            )
         # each planner's environment, as it will be built: bad --env fields (or ones a
         # planner's own fields clash with) fail now, before settings.json ties the --out
         for scenario in self.scenarios:

@@ -10,6 +10,12 @@ replay buffer of SAC / DQN) every ``--ckpt-every`` decisions and at the end, and
 ``--resume`` continues from the checkpoint. One environment step is one decision of the
 ego.
 
+Training episodes start from a bank of ``--start-bank`` starts (default
+:data:`~ctt_rl.train.train_rl_config.DEFAULT_START_BANK`; ``0``: every start simulated
+afresh), built once per machine before training, in as many processes as there are
+cores (:mod:`~ctt_rl.envs.start_bank`; ``run.json`` records the build's wall time as
+``start_bank_build_s``); the held-out evaluations draw fresh starts.
+
 What defines what a run trains (:data:`SETTINGS`: env, action type, algorithm, traffic,
 ...) is recorded in ``run.json`` and with every checkpoint in ``progress.json``; a
 ``--resume`` that asks for other settings is refused, naming them. A fresh run into an
@@ -43,6 +49,7 @@ from ctt_rl.agents.factory import algo_class, make_model
 from ctt_rl.agents.prior import PRIOR_ENV, is_prior_policy
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.config import EnvConfig, revision_record
+from ctt_rl.envs.episode import prepare_start_bank
 from ctt_rl.envs.observe import EGO_OBS
 from ctt_rl.envs.procs import make_sb3_vec
 from ctt_rl.envs.registration import ENV_IDS
@@ -438,6 +445,9 @@ def train_rl(
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
         _start_fresh(out)
+    t_bank = time.perf_counter()  # before the workers start, which would each build it
+    prepare_start_bank(cfg, procs=len(os.sched_getaffinity(0)), progress=not quiet)
+    bank_wall = time.perf_counter() - t_bank
     venv = make_sb3_vec(num_envs, num_procs, seed=seed, scenario=cfg.scenario, **kw)
     try:
         meta_path = out / "run.json"
@@ -521,6 +531,7 @@ def train_rl(
             "decisions": model.num_timesteps,
             "train_wall_s": wall,  # periodic held-out evaluations included
             "eval_wall_s": loop.eval_wall,  # ... which took this much of it
+            "start_bank_build_s": bank_wall,  # not in train_wall_s (0 for a built bank)
             "torch_threads": torch.get_num_threads(),
             **revision_record(cfg.scenario, cfg.action_type),
         }

@@ -13,7 +13,12 @@ from ctt_rl.envs.config import ACTION_TYPES, TRAFFIC_POLICIES
 from ctt_rl.envs.registration import ENV_IDS
 from ctt_rl.train.options import add_options, config_kwargs, option
 
-__all__ = ["TrainRLConfig", "add_arguments", "config_from_args"]
+__all__ = ["DEFAULT_START_BANK", "TrainRLConfig", "add_arguments", "config_from_args"]
+
+DEFAULT_START_BANK = 2048
+"""Starts in ``train-rl``'s start bank by default (:mod:`~ctt_rl.envs.start_bank`): about
+half as many as a 100k-decision run has episodes; building it takes 0.2-0.5 s of CPU per
+start, once per machine and scenario."""
 
 
 @dataclass(frozen=True)
@@ -41,6 +46,9 @@ class TrainRLConfig:
         n_steps: PPO rollout length per env (unset: the algorithm's).
         prior_logits: start from the CTT's prior: mode logits = log prior + learned;
             trajectory (PPO) mean = the CTT's plan + learned.
+        start_bank: training episodes start from a bank of this many starts simulated
+            once per machine (EnvConfig.start_bank; 0: each simulated afresh). Held-out
+            evaluations draw fresh starts.
     """
 
     env: str = option(choices=sorted(ENV_IDS))
@@ -60,6 +68,7 @@ class TrainRLConfig:
     num_threads: int | None = option(None, flag="--threads", type=nonnegative_int)
     n_steps: int | None = option(None, type=positive_int)
     prior_logits: bool = False
+    start_bank: int = option(DEFAULT_START_BANK, type=nonnegative_int)
 
     def train_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :func:`~ctt_rl.train.train_rl.train_rl` it sets."""
@@ -67,7 +76,10 @@ class TrainRLConfig:
             *("traffic", "num_envs", "num_procs", "seed"),
             *("eval_every", "eval_episodes", "ckpt_every", "resume", "quiet", "prior_logits"),
         )
-        return {k: getattr(self, k) for k in keys}
+        kw = {k: getattr(self, k) for k in keys}
+        if self.start_bank:
+            kw["env_kwargs"] = {"start_bank": self.start_bank}
+        return kw
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

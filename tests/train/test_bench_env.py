@@ -10,14 +10,14 @@ import pytest
 import torch
 
 from ctt_rl.envs.config import EnvConfig
+from ctt_rl.envs.episode import start_bank_key
 from ctt_rl.envs.memory import heap_trimming
-from ctt_rl.model.config import LEAN_CTT_CONFIG
+from ctt_rl.envs.start_bank import bank_path, ensure_bank
 from ctt_rl.train.bench_env import (
     CROP_SETTINGS,
     bench,
     crop_speedup,
     ctt_call_flops,
-    lean_model,
     our_rate,
     soak,
 )
@@ -36,13 +36,6 @@ def test_bench_pieces_measure_something() -> None:
     assert r["sim_s_per_s"] > 0 and r["decisions"] >= 2
     f = ctt_call_flops(b=2, repeats=1)
     assert f["gflop"] > 0 and f["achieved_gflops"] > 0 and f["matmul_gflops"] > 0
-
-
-def test_lean_network_runs_as_the_environments_traffic() -> None:
-    net = lean_model()
-    assert net.cfg == LEAN_CTT_CONFIG and not net.training
-    r = our_rate("highway", "ctt", 2, seconds=0.2, model=net)
-    assert r["sim_s_per_s"] > 0 and r["decisions"] >= 2
 
 
 def test_soak_counts_non_finite_values_and_memory() -> None:
@@ -98,8 +91,13 @@ def test_mode_decision_rates_time_both_masks_at_least_once() -> None:
 def test_rl_rates_train_and_count_their_steps() -> None:
     # "prior" and a 1 s episode keep the run short; the bench runs the default mask
     env = {"mode_mask": "prior", "episode_sec": 1.0}
-    ppo = mode_ppo_rate(rollouts=1, num_envs=1, n_steps=2, progress=False, env_kwargs=env)
-    assert ppo["decisions"] == 2 and ppo["mode_mask"] == "prior"
+    ppo = mode_ppo_rate(
+        rollouts=1, num_envs=1, n_steps=2, progress=False, env_kwargs=env, start_bank=2
+    )
+    assert ppo["decisions"] == 2 and ppo["mode_mask"] == "prior" and ppo["start_bank"] == 2
+    # its training episodes started from a bank of 2, built in the session's cache
+    key = start_bank_key(EnvConfig(scenario="highway", **env))
+    assert len(ensure_bank(key, 2, progress=False)) == 2 and bank_path(key).is_file()
     assert _positive(ppo["decisions_per_s"]) and _positive(ppo["wall_s"])
     dqn = highway_env_dqn_rate(4, progress=False, learning_starts=4, buffer_size=100)
     assert dqn["steps"] == 8 and dqn["learning_starts"] == 4
@@ -121,6 +119,6 @@ def test_bench_adds_mode_decisions_and_rl_and_their_ratios(monkeypatch) -> None:
     assert res["mode_decisions"] == modes
     assert res["rl"]["mode_ppo"] == 3.0 and res["rl"]["highway_env_dqn"] == 6.0
     assert res["rl_mode_ppo_vs_highway_dqn"] == 0.5
-    assert res["ratios_vs_highway_fast"]["ctt_lean_b64"] == 2.0
+    assert res["ratios_vs_highway_fast"]["ctt_crop_b64"] == 2.0
     res = bench(seconds=0.1, profile=False, mode_decisions=False, rl=False, progress=False)
     assert not {"mode_decisions", "rl", "rl_mode_ppo_vs_highway_dqn"} & set(res)
