@@ -66,6 +66,7 @@ CHUNK = 64
 """Entries built between two writes of a bank's file."""
 
 _FORMAT = 1
+_MIN_PER_PROC = 8  # missing entries per process below which a build stays in-process
 _LANE_FIELDS = ("lane_xysc", "lane_width", "lane_relation", "lane_id", "lane_source_id")
 _LOADED: dict[Path, list[Start]] = {}
 
@@ -207,6 +208,7 @@ def _build(
         disable=not progress,
     )
     pool = None
+    procs = min(procs, len(todo) // _MIN_PER_PROC)  # a few starts: not worth the processes
     if procs > 1:
         from ctt_rl.envs.procs import default_start_method
 

@@ -158,8 +158,10 @@ class BenchmarkConfig:
         eval_episodes: episodes of each periodic evaluation.
         num_envs: scenes per batch, in training and evaluation.
         num_procs: worker processes each training run's scenes are split over, one torch
-            thread each (``train-rl --num-procs``; not a setting of the table: it changes
-            the wall time, not what is trained).
+            thread each (``train-rl --num-procs``). Not a setting of the table (a cached
+            run may have used another): it changes the wall time and, where the CTT
+            draws, which episodes a seed gives, not how they are distributed
+            (:mod:`~ctt_rl.envs.procs`).
         traffic: traffic policy of our environments.
         anchor_steps: training steps of highway-env's DQN recipe.
         n_steps: PPO rollout length per scene (unset: the algorithm's, 128 for PPO); small

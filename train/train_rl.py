@@ -129,13 +129,15 @@ class _Loop(BaseCallback):
             self.next_ckpt += self.a["ckpt_every"]
         return True
 
-    def evaluate(self, model: Any = None) -> dict[str, float]:
+    def evaluate(self, model: Any = None, *, final: bool = False) -> dict[str, float]:
         """Evaluate on the held-out seeds and append a row to ``eval.jsonl``.
 
         Args:
             model: the model when this callback was never attached by ``learn`` (a
                 resumed run that had already reached its budget); its row is then not
                 logged to TensorBoard (SB3 sets the logger up in ``learn``).
+            final: the evaluation after ``learn``, outside the training wall time:
+                not counted in ``eval_wall_s`` either.
         """
         attached = model is None
         model = self.model if attached else model
@@ -147,7 +149,7 @@ class _Loop(BaseCallback):
             seed=EVAL_SEED,
             num_envs=min(8, self.a["eval_episodes"]),
         )
-        if attached:  # inside learn: part of the training wall time
+        if attached and not final:  # inside learn: part of the training wall time
             self.eval_wall += time.perf_counter() - t0
         row = {"decisions": model.num_timesteps, **res}
         row["wall_s"] = self.a["wall_before"] + time.perf_counter() - self.t0
@@ -512,7 +514,7 @@ def train_rl(
         # the saved model's row replaces any at its decision count (a periodic evaluation
         # of the policy before its last update, the final one of an earlier resume)
         _drop_rows_after(out / EVAL_LOG, model.num_timesteps - 1)
-        last = loop.evaluate() if remaining else loop.evaluate(model)
+        last = loop.evaluate(final=True) if remaining else loop.evaluate(model)
         meta = {
             "env": env_id,
             "action_type": action_type,

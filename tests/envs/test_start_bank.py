@@ -39,7 +39,8 @@ def cache(tmp_path, monkeypatch):
     return tmp_path
 
 
-def test_entry_i_is_the_start_its_seed_draws_however_the_bank_was_built(cache) -> None:
+def test_entry_i_is_the_start_its_seed_draws_however_the_bank_was_built(cache, monkeypatch) -> None:
+    monkeypatch.setattr(start_bank, "_MIN_PER_PROC", 1)  # two workers for two entries
     key = start_bank_key(CFG)
     first = ensure_bank(key, 2, progress=False)  # one process
     assert bank_path(key).parent == cache / "starts"

@@ -98,7 +98,7 @@ def test_rl_rates_train_and_count_their_steps() -> None:
     # its training episodes started from a bank of 2, built in the session's cache
     key = start_bank_key(EnvConfig(scenario="highway", **env))
     assert len(ensure_bank(key, 2, progress=False)) == 2 and bank_path(key).is_file()
-    assert _positive(ppo["decisions_per_s"]) and _positive(ppo["wall_s"])
+    assert _positive(ppo["decisions_per_s"]) and _positive(ppo["wall_s"]), ppo
     dqn = highway_env_dqn_rate(4, progress=False, learning_starts=4, buffer_size=100)
     assert dqn["steps"] == 8 and dqn["learning_starts"] == 4
     assert _positive(dqn["steps_per_s"]) and _positive(dqn["wall_s"])

@@ -57,12 +57,15 @@ def test_train_rl_cli_masked_modes(tmp_path: Path, capsys) -> None:
     rc = main(
         ["train-rl", "--env", "ctt_rl/Highway-v0", "--action-type", "mode"]
         + ["--algo", "MaskablePPO", "--steps", "16", "--out", str(tmp_path / "m")]
-        + ["--num-envs", "2", "--n-steps", "8", "--eval-every", "1000", "--eval-episodes", "2"]
-        + ["--quiet"]
+        + ["--num-envs", "2", "--n-steps", "8", "--eval-every", "8", "--eval-episodes", "2"]
+        + ["--quiet", "--start-bank", "3"]
     )
     assert rc == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["decisions"] == 16 and 0 <= res["eval"]["mode_consistency"] <= 1
+    assert res["env_kwargs"] == {"start_bank": 3}  # training episodes from a bank of 3
+    # the periodic evaluation (at 8) is a part of the training wall; the final one is not
+    assert 0 < res["eval_wall_s"] < res["train_wall_s"]
 
 
 def test_resumed_run_goes_on_with_new_training_episodes(tmp_path: Path, monkeypatch) -> None:
@@ -180,6 +183,7 @@ def test_cli_resume_on_another_env_or_algo_is_a_usage_error(tmp_path: Path, caps
     out = tmp_path / "hw"
     base = ["train-rl", "--action-type", "trajectory", "--traffic", "idm", "--num-envs", "2"]
     base += ["--out", str(out), "--eval-episodes", "1", "--quiet", "--threads", "1"]
+    base += ["--start-bank", "0"]  # every start simulated (the CLI's default is a bank)
     hw = ["--env", "ctt_rl/Highway-v0"]
     assert main([*base, *hw, "--algo", "PPO", "--n-steps", "4", "--steps", "8"]) == 0
     capsys.readouterr()
@@ -285,7 +289,7 @@ def test_train_rl_prints_strict_json(tmp_path: Path) -> None:
     argv = ["train-rl", "--env", MERGE, "--action-type", "trajectory"]
     argv += ["--algo", "PPO", "--traffic", "idm", "--num-envs", "2", "--n-steps", "4"]
     argv += ["--steps", "8", "--eval-every", "8", "--eval-episodes", "1", "--quiet"]
-    argv += ["--out", str(tmp_path / "m")]
+    argv += ["--out", str(tmp_path / "m"), "--start-bank", "2"]
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         assert module.run_from_args(build_parser().parse_args(argv)) == 0
