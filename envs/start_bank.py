@@ -42,9 +42,11 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import highway_env
 import numpy as np
 from tqdm.auto import tqdm
 
+from ctt_rl.data import fast_road, highway, recording, routes
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.scenarios import Start, sample_start
 
@@ -80,13 +82,8 @@ def cache_dir() -> Path:
 
 def _code_hash() -> str:
     """Hash of the code that simulates and shapes starts (and highway-env's version)."""
-    import highway_env
-
-    from ctt_rl.data import fast_road, highway, recording, routes
-    from ctt_rl.envs import scenarios
-
     h = hashlib.sha256(getattr(highway_env, "__version__", "?").encode())
-    for module in (highway, routes, fast_road, recording, scenarios):
+    for module in (highway, routes, fast_road, recording, inspect.getmodule(sample_start)):
         h.update(inspect.getsource(module).encode())
     return h.hexdigest()[:16]
 
@@ -210,10 +207,8 @@ def _build(
     pool = None
     procs = min(procs, len(todo) // _MIN_PER_PROC)  # a few starts: not worth the processes
     if procs > 1:
-        from ctt_rl.envs.procs import default_start_method
-
-        ctx = mp.get_context(default_start_method())
-        pool = ProcessPoolExecutor(procs, mp_context=ctx)
+        # "spawn": no fork of a process holding torch's threads (envs.procs' reason)
+        pool = ProcessPoolExecutor(procs, mp_context=mp.get_context("spawn"))
     try:
         for lo in range(0, len(todo), CHUNK):
             jobs = todo[lo : lo + CHUNK]
