@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import fcntl
+import functools
 import hashlib
 import inspect
 import json
@@ -44,6 +45,7 @@ from typing import Any
 
 import highway_env
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 
 from ctt_rl.data import fast_road, highway, recording, routes
@@ -80,6 +82,7 @@ def cache_dir() -> Path:
     return base / "starts"
 
 
+@functools.cache
 def _code_hash() -> str:
     """Hash of the code that simulates and shapes starts (and highway-env's version)."""
     h = hashlib.sha256(getattr(highway_env, "__version__", "?").encode())
@@ -135,9 +138,7 @@ def bank_entry(key: dict[str, Any], i: int) -> Start:
 
 
 def _entry_job(job: tuple[dict[str, Any], int]) -> Start:
-    import torch
-
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # a worker process of the build
     return bank_entry(*job)
 
 

@@ -234,7 +234,9 @@ def _ship_locked(cfg: BenchmarkConfig, command: str, dest: Path) -> dict[str, di
                 "algo": PLANNERS[planner][2],
                 "action_type": PLANNERS[planner][1],
                 "traffic": meta["traffic"],
-                "env": planner_env(cfg, planner),  # what it was trained and evaluated on
+                # what it was trained and evaluated on, less the training-only start bank
+                # (evaluations never use one; an env that asked for it would build it)
+                "env": {k: v for k, v in planner_env(cfg, planner).items() if k != "start_bank"},
                 "env_revision": meta.get("env_revision", 1),
                 "scenario_revision": meta.get("scenario_revision", 1),
                 "decisions": meta["decisions"],

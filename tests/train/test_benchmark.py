@@ -110,12 +110,15 @@ def test_shipped_policies_round_trip_and_quick_mode_evaluates_them(tmp_path: Pat
     cfg = tiny(
         tmp_path / "bm", scenarios=("merge",), planners=("trajectory_ppo",), n_steps=8, gifs=False
     )
+    # trained on a start bank of 2 (a training-only setting the shipped env leaves out)
+    cfg = dataclasses.replace(cfg, env_kwargs=(*cfg.env_kwargs, ("start_bank", 2)))
     trained = run_benchmark(cfg, progress=False)["rows"][0]
     dest = tmp_path / "policies"
     ship_policies(cfg, "ctt-rl benchmark (test)", dest)
     index = shipped_policies(dest)
     assert list(index) == ["merge/trajectory_ppo"]
     meta = index["merge/trajectory_ppo"]
+    assert "start_bank" not in meta["env"] and meta["env"] == dict(SMALL)
     assert meta["algo"] == "PPO" and meta["decisions"] >= 32 and meta["command"]
     # the index and the card record the merge starts' revision
     sr = SCENARIO_REVISIONS["merge"]
