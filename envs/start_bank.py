@@ -126,15 +126,8 @@ def bank_path(key: dict[str, Any]) -> Path:
 def bank_entry(key: dict[str, Any], i: int) -> Start:
     """Entry ``i`` of the bank of ``key``: the start drawn from ``default_rng([BANK_SEED, i])``."""
     rng = np.random.default_rng([BANK_SEED, int(i)])
-    return sample_start(
-        key["scenario"],
-        rng,
-        num_agents=key["num_agents"],
-        num_hist=key["num_hist"],
-        dt=key["dt"],
-        with_future=key["with_future"],
-        episode_sec=key["episode_sec"],
-    )
+    args = {k: v for k, v in key.items() if k not in ("format", "scenario", "code")}
+    return sample_start(key["scenario"], rng, **args)
 
 
 def _entry_job(job: tuple[dict[str, Any], int]) -> Start:
