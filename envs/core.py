@@ -48,7 +48,7 @@ from ctt_rl.envs.episode import (
     window_route,
 )
 from ctt_rl.envs.idm import IDMPolicy
-from ctt_rl.envs.inflow import INFLOW_RATE, entry_lanes, inflow_generator, inflow_step
+from ctt_rl.envs.inflow import INFLOW_RATE, Entries, entry_lanes, inflow_generator, inflow_step
 from ctt_rl.envs.lane_plans import (
     action_plan,
     check_ego_plan,
@@ -162,7 +162,7 @@ class DrivingCore:
         self._inflow_rngs = [np.random.default_rng(0) for _ in range(num_envs)]
         """Every scene's generator of inflow draws (:mod:`ctt_rl.envs.inflow`), seeded by
         :meth:`reset` from the scene's start (:func:`~ctt_rl.envs.inflow.inflow_generator`)."""
-        self._entries: torch.Tensor | None = None
+        self._entries: Entries | None = None
 
     @property
     def k(self) -> int:

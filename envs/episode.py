@@ -194,22 +194,32 @@ class EpisodeState:
     limit_steps: torch.Tensor
 
     def __post_init__(self) -> None:
+        self._check(self.__dict__)
+
+    def _check(self, fields: dict[str, Any]) -> None:
+        """Raise ``ValueError`` unless every tensor of ``fields`` fits this episode.
+
+        Args:
+            fields: ``{name: value}`` of some or all fields (the values already set).
+        """
         b = self.scene_done.shape[0]
         n = self.idm_speed.shape[1]
         k = self.done.shape[1]
-        for f in dataclasses.fields(self):
-            t = getattr(self, f.name)
+        for name in _FIELD_NAMES:
+            if name not in fields:
+                continue
+            t = fields[name]
             if not isinstance(t, torch.Tensor) or t.shape[:1] != (b,):
-                raise ValueError(f"EpisodeState.{f.name} must be a tensor of {b} scenes")
-            want = torch.bool if f.name in _BOOL else torch.int64 if f.name in _INT else None
+                raise ValueError(f"EpisodeState.{name} must be a tensor of {b} scenes")
+            want = torch.bool if name in _BOOL else torch.int64 if name in _INT else None
             if want is not None and t.dtype != want:
-                raise ValueError(f"EpisodeState.{f.name} must be {want}, got {t.dtype}")
+                raise ValueError(f"EpisodeState.{name} must be {want}, got {t.dtype}")
             if want is None and not t.is_floating_point():
-                raise ValueError(f"EpisodeState.{f.name} must be float, got {t.dtype}")
-            agents = k if f.name in _PER_CONTROLLED else n if f.name in _PER_AGENT else None
+                raise ValueError(f"EpisodeState.{name} must be float, got {t.dtype}")
+            agents = k if name in _PER_CONTROLLED else n if name in _PER_AGENT else None
             if agents is not None and (t.dim() < 2 or t.shape[1] != agents):
                 raise ValueError(
-                    f"EpisodeState.{f.name} {tuple(t.shape)}: dim 1 must be {agents} agents"
+                    f"EpisodeState.{name} {tuple(t.shape)}: dim 1 must be {agents} agents"
                 )
 
     @property
@@ -218,8 +228,33 @@ class EpisodeState:
         return self.scene_done.shape[0]
 
     def replace(self, **changes: torch.Tensor) -> EpisodeState:
-        """A copy with ``changes`` (validated)."""
-        return dataclasses.replace(self, **changes)
+        """A copy with ``changes`` (validated).
+
+        Only the changed fields are checked, unless a change alters one of the sizes the
+        checks compare with (``B``, ``N``, ``k``): the kept ones passed when ``self`` was
+        built, and its sizes are still the copy's.
+
+        Raises:
+            TypeError: a name that is not a field.
+            ValueError: a changed tensor that does not fit (see the class doc).
+        """
+        unknown = changes.keys() - _FIELD_NAMES
+        if unknown:
+            raise TypeError(f"EpisodeState has no field(s) {', '.join(sorted(unknown))}")
+        if any(
+            f in changes
+            and (
+                not isinstance(changes[f], torch.Tensor)
+                or changes[f].shape[:2] != getattr(self, f).shape[:2]
+            )
+            for f in _SIZE_FIELDS
+        ):
+            return dataclasses.replace(self, **changes)  # new sizes: check every field
+        new = object.__new__(EpisodeState)
+        new.__dict__.update(self.__dict__)
+        new.__dict__.update(changes)
+        new._check(changes)
+        return new
 
     def where(self, mask: torch.Tensor, other: EpisodeState) -> EpisodeState:
         """This state in scenes ``mask`` (``(B,)`` bool), ``other``'s elsewhere."""
@@ -247,6 +282,9 @@ _PER_AGENT = frozenset(
         "idm_speed",
     }
 )
+_FIELD_NAMES = tuple(f.name for f in dataclasses.fields(EpisodeState))
+_SIZE_FIELDS = ("scene_done", "idm_speed", "done")
+"""The fields whose sizes (``B``, ``N``, ``k``) every check compares with."""
 _PER_CONTROLLED = frozenset(
     f.name
     for f in dataclasses.fields(EpisodeState)

@@ -27,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -39,6 +40,7 @@ from ctt_rl.scene import LaneRelation
 
 __all__ = [
     "ENTRY_LANE_HALF_M",
+    "Entries",
     "ENTRY_RADIUS_M",
     "ENTRY_SPEED",
     "INFLOW_RATE",
@@ -96,18 +98,41 @@ def inflow_generator(start: Start) -> np.random.Generator:
     return np.random.default_rng(int.from_bytes(digest[:8], "little"))
 
 
-def entry_lanes(lanes: LaneMap) -> torch.Tensor:
-    """``(B, M)`` bool: the lanes of every full map that no other lane continues into."""
+@dataclass(frozen=True)
+class Entries:
+    """Where cars may enter every scene's full map: fixed while the maps are.
+
+    Attributes:
+        mask: ``(B, M)`` bool, the lanes no other lane continues into (map entries).
+        start_xy: ``(B, M, 2)`` every lane's first point [m].
+        start_h: ``(B, M)`` its heading there [rad].
+        start_dir: ``(B, M, 2)`` ``(cos, sin)`` of that heading.
+    """
+
+    mask: torch.Tensor
+    start_xy: torch.Tensor
+    start_h: torch.Tensor
+    start_dir: torch.Tensor
+
+
+def entry_lanes(lanes: LaneMap) -> Entries:
+    """The entries of every full map and every lane's start pose (:class:`Entries`)."""
     rel = lanes.relation
     into = ((rel == int(LaneRelation.NEXT)) & lanes.valid[:, :, None]).any(1)  # [b, j]
-    return lanes.valid & ~into
+    first = lanes.xysc[:, :, 0]  # (B, M, 4): x, y, sin, cos
+    return Entries(
+        mask=lanes.valid & ~into,
+        start_xy=first[..., :2],
+        start_h=torch.atan2(first[..., 2], first[..., 3]),
+        start_dir=first[..., 2:].flip(-1),
+    )
 
 
 def inflow_step(
     st: SimState,
     ep: EpisodeState,
     lanes: LaneMap,
-    entries: torch.Tensor,
+    entries: Entries,
     live: torch.Tensor,
     rngs: Sequence[np.random.Generator],
     *,
@@ -121,7 +146,7 @@ def inflow_step(
         st: the state after a simulation step.
         ep: the episode, its history not yet holding ``st``.
         lanes: every scene's full map.
-        entries: ``(B, M)`` bool, :func:`entry_lanes` of ``lanes``.
+        entries: :func:`entry_lanes` of ``lanes``.
         live: ``(B,)`` bool, scenes stepped.
         rngs: one generator per scene (the scene's inflow draws).
         dt: the simulation step [s].
@@ -143,17 +168,15 @@ def inflow_step(
     valid = st.valid & ~leave
     entered = torch.zeros(b, n, dtype=torch.bool)
     xy, heading, speed = st.xy.clone(), st.heading.clone(), st.speed.clone()
-    start_xy = lanes.xysc[:, :, 0, :2]  # (B, M, 2)
-    start_h = torch.atan2(lanes.xysc[:, :, 0, 2], lanes.xysc[:, :, 0, 3])
+    start_xy, start_h = entries.start_xy, entries.start_h  # (B, M, 2), (B, M)
     # entries of the simulated region: a lane segment starting UPSTREAM_BAND_M upstream
     to_ctl = ctl_xy[:, None] - start_xy[:, :, None]  # (B, M, k, 2)
     dist = torch.where(ctl_ok[:, None], to_ctl.norm(dim=-1), math.inf)  # (B, M, k)
-    lane_dir = lanes.xysc[:, :, 0, 2:].flip(-1)  # (cos, sin) of the start heading
-    along = (to_ctl * lane_dir[:, :, None]).sum(-1) / dist.clamp_min(1e-6)
+    along = (to_ctl * entries.start_dir[:, :, None]).sum(-1) / dist.clamp_min(1e-6)
     lo, hi = UPSTREAM_BAND_M
     band = ((dist >= lo) & (dist < hi) & (along > 0.9)).any(-1)
     within = (dist <= ENTRY_RADIUS_M).any(-1)
-    sources = ((entries & within) | (band & lanes.valid)) & live[:, None]
+    sources = ((entries.mask & within) | (band & lanes.valid)) & live[:, None]
     src = sources.numpy()
     # the per-car tests run on numpy views of the cloned tensors: a few scalars and
     # N-vectors per candidate, where torch's per-operator overhead would dominate

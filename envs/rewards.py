@@ -92,7 +92,7 @@ def account(
     terms["lane_change"] = changed.float()
     lane_changes = ep.lane_changes + changed.float()
     cur_lane = torch.where(active & has, lane, ep.cur_lane)
-    min_ttc = torch.where(active, torch.minimum(ep.min_ttc, ttc(st)[:, ctl]), ep.min_ttc)
+    min_ttc = torch.where(active, torch.minimum(ep.min_ttc, ttc(st, k)), ep.min_ttc)
     wrong = against_lane(st, k)
     wrong_way = ep.wrong_way + torch.where(active & wrong, dprog.abs(), 0.0)
     crashes, steps = traffic_collisions(prev, st, k)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextvars
 import dataclasses
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -64,6 +65,13 @@ def _sfield(*spec: str | int, dtype: torch.dtype) -> Any:
 
 
 S_ = TypeVar("S_", bound="SimState")
+
+
+@functools.cache
+def _specs(cls: type) -> dict[str, tuple[tuple[str | int, ...], torch.dtype]]:
+    """``{field: (shape spec, dtype)}`` of a :class:`SimState` class, in field order."""
+    return {f.name: (f.metadata["spec"], f.metadata["dtype"]) for f in dataclasses.fields(cls)}
+
 
 _FINITE = contextvars.ContextVar[dict[str, tuple[int, int]] | None]("_FINITE", default=None)
 """While :meth:`SimState.replace` builds a copy: the source's float fields found finite,
@@ -151,6 +159,53 @@ class SimState:
         if dims["P"] < 2:
             raise SimStateValidationError("lane polylines need at least 2 points (P >= 2)")
         object.__setattr__(self, "_finite", finite)
+        object.__setattr__(self, "_checked", (dims, device))
+
+    def _replaced(self: S_, changes: dict[str, Any]) -> S_ | None:
+        """``self`` with ``changes``, checking only what they can break; ``None`` if unsure.
+
+        The changed fields get every check of :meth:`__post_init__` against ``self``'s
+        sizes and device; a kept float field is scanned again only if it was modified in
+        place since ``self`` was checked. ``None`` (check the copy in full) when a change
+        is not a tensor or alters a size: then the full check gives the right error.
+        """
+        checked = self.__dict__.get("_checked")
+        if checked is None:
+            return None
+        dims, device = checked
+        specs = _specs(type(self))
+        for name, value in changes.items():
+            spec, dtype = specs[name]
+            if (
+                not isinstance(value, torch.Tensor)
+                or value.dtype != dtype
+                or value.device != device
+                or value.dim() != len(spec)
+                or any(
+                    (dims[d] if isinstance(d, str) else d) != s
+                    for d, s in zip(spec, value.shape, strict=True)
+                )
+            ):
+                return None
+        old_finite = self.__dict__["_finite"]
+        finite: dict[str, tuple[int, int]] = {}
+        for name, (_, dtype) in specs.items():
+            if not dtype.is_floating_point:
+                continue
+            value = changes[name] if name in changes else self.__dict__[name]
+            seen = (id(value), value._version)
+            if old_finite.get(name) != seen and not bool(torch.isfinite(value).all()):
+                bad = int((~torch.isfinite(value)).sum())
+                raise SimStateValidationError(
+                    f"SimState.{name}: {bad} non-finite value(s) (NaN/inf)"
+                )
+            finite[name] = seen
+        new = object.__new__(type(self))
+        for name in specs:
+            new.__dict__[name] = changes[name] if name in changes else self.__dict__[name]
+        new.__dict__["_finite"] = finite
+        new.__dict__["_checked"] = checked
+        return new
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -319,16 +374,22 @@ class SimState:
     def replace(self: S_, **changes: Any) -> S_:
         """Return a copy with some fields replaced (validated again).
 
-        The fields it keeps from ``self`` are not scanned for non-finite values again
-        unless they were modified in place since (every other check runs on all fields).
-        The copy keeps :func:`lane_candidates` computed on ``self`` when the tensors they
-        depend on are the same, unmodified ones.
+        The changed fields get every check against ``self``'s sizes; the fields it keeps
+        from ``self`` passed them when ``self`` was built and are only scanned for
+        non-finite values again if they were modified in place since. A change of a size
+        (``N``, ``M``, ...) checks every field. The copy keeps :func:`lane_candidates`
+        computed on ``self`` when the tensors they depend on are the same, unmodified ones.
         """
-        token = _FINITE.set(self.__dict__.get("_finite"))
-        try:
-            new = dataclasses.replace(self, **changes)
-        finally:
-            _FINITE.reset(token)
+        unknown = changes.keys() - _specs(type(self)).keys()
+        if unknown:
+            raise TypeError(f"SimState has no field(s) {', '.join(sorted(unknown))}")
+        new = self._replaced(changes)
+        if new is None:
+            token = _FINITE.set(self.__dict__.get("_finite"))
+            try:
+                new = dataclasses.replace(self, **changes)
+            finally:
+                _FINITE.reset(token)
         kept = kept_lane_candidates(self)
         if kept is not None and lane_key(new) == lane_key(self):
             remember_lane_candidates(new, kept)

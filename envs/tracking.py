@@ -162,7 +162,7 @@ def track_trajectory(
     return torch.where(valid, accel, 0.0), torch.where(valid, yaw_rate, 0.0)
 
 
-def ttc(state: SimState) -> torch.Tensor:
+def ttc(state: SimState, rows: int | None = None) -> torch.Tensor:
     """Time to collision with the agents ahead in each agent's corridor.
 
     For agent ``i`` and every other valid agent ``j`` whose centre is ahead
@@ -173,16 +173,21 @@ def ttc(state: SimState) -> torch.Tensor:
 
     Args:
         state: the state.
+        rows: only the first ``rows`` agents' times (the same values as the full
+            result's first columns); ``None``: every agent's.
 
     Returns:
-        ``(B, N)`` [s], ``inf`` when nothing is closing in ahead or the agent is invalid.
+        ``(B, N)`` [s] (``(B, rows)`` with ``rows``), ``inf`` when nothing is closing in
+        ahead or the agent is invalid.
     """
     pf = pairwise_frame(state)
-    wi, wj = state.width[:, :, None], state.width[:, None, :]
-    li, lj = state.length[:, :, None], state.length[:, None, :]
-    ahead = pf.mask & (pf.dx > 0) & (pf.dy.abs() < (wi + wj) / 2)
-    gap = pf.dx - (li + lj) / 2
-    closing = state.speed[:, :, None] - pf.speed_along
+    r = slice(None) if rows is None else slice(0, rows)
+    wi, wj = state.width[:, r, None], state.width[:, None, :]
+    li, lj = state.length[:, r, None], state.length[:, None, :]
+    dx, dy = pf.dx[:, r], pf.dy[:, r]
+    ahead = pf.mask[:, r] & (dx > 0) & (dy.abs() < (wi + wj) / 2)
+    gap = dx - (li + lj) / 2
+    closing = state.speed[:, r, None] - pf.speed_along[:, r]
     t = torch.where(gap <= 0, 0.0, gap / closing.clamp_min(1e-9))
     t = torch.where(ahead & ((closing > 0) | (gap <= 0)), t, math.inf)
     return t.amin(-1) if state.num_agents > 0 else t.sum(-1)
