@@ -37,10 +37,17 @@ __all__ = [
     "revision_tag",
 ]
 
-ENV_REVISIONS: dict[str, int] = {"mode": 7, "trajectory": 6, "control": 7, "meta": 6}
+ENV_REVISIONS: dict[str, int] = {"mode": 8, "trajectory": 6, "control": 7, "meta": 6}
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it.
+Revision 8 of ``mode``: a chosen mode is carried out more often. Where the executed
+decode, one drawn proposed mode, does not carry the chosen factors, another is drawn
+among those not tried and decoded, up to ``num_modes`` tries
+(:func:`~ctt_rl.envs.traffic.replan_mode`; before, one drawn mode was decoded whatever
+it did). Under the learned mask, where the head keeps none of the ego's actions, its
+``verify_top`` best-rated ones are decoded and those realised are kept and executed as
+decoded (before, the head's best was kept unverified).
 Revision 7 of ``mode`` and ``control``, 6 of ``trajectory`` and ``meta``: the shipped CTT
 is v2 (the lean network trained on varied simulated drivers and NGSIM,
 ``ctt_rl/checkpoints/MODEL_CARD.md``) with its own realisability head; the inflow's
@@ -219,6 +226,10 @@ class EnvConfig:
             checkpoint's own decodes) predicts that a decode carries the action out
             (the agent's most likely one where it predicts none); the decision then
             decodes only the drawn mode of the chosen actions, as ``"prior"`` does.
+        verify_top: ``mode_mask="learned"`` with one controlled agent: where the head
+            keeps none of the agent's actions, its ``verify_top`` best-rated ones are
+            decoded as ``"decoded"`` decodes them, those realised are kept, and the
+            chosen one executes its decode (0: keep the head's best unverified).
         plan_on_road: in ``mode`` (and for ``plan_prior``), pull the controlled agents'
             decoded waypoints that cut a curve or junction off the road back inside their
             nearest lane (:func:`~ctt_rl.envs.lanes.onto_road`, to 0.5 m inside its edge)
@@ -317,6 +328,7 @@ class EnvConfig:
     consistency_tol: float = 1.5
     drivable_tolerance: float = 0.3
     mode_mask: str = "learned"
+    verify_top: int = 4
     plan_on_road: bool = True
     follow_guard: str = "traffic"
     plan_prior: bool = False
@@ -393,6 +405,8 @@ class EnvConfig:
                 )
         if self.mode_mask not in MODE_MASKS:
             raise ValueError(f"mode_mask {self.mode_mask!r}: choose one of {', '.join(MODE_MASKS)}")
+        if self.verify_top < 0:
+            raise ValueError(f"verify_top must be >= 0, got {self.verify_top}")
         if self.obs_lane_points < 2 or self.mode_temperature < 0:
             raise ValueError("obs_lane_points >= 2 and mode_temperature >= 0")
         if isinstance(self.reward, dict):

@@ -29,10 +29,12 @@ __all__ = [
     "ActionDecodes",
     "ModeChoice",
     "ModeDecision",
+    "carried_out",
     "choose_modes",
     "conditions",
     "decode_actions",
     "decode_every_action",
+    "decode_rows",
     "merge_decisions",
     "plan_consistency",
     "prepare_mode_decision",
@@ -58,7 +60,8 @@ class ModeDecision:
         scene_lanes: ``(B, L')`` window index of each of ``batch``'s lanes.
         plans: with ``k = 1`` and ``mode_mask="decoded"``: the executed decode of every
             action, ``(xy (B, A, N', Tf, 2), heading, speed (B, A, N', Tf))`` (NaN for
-            actions not decoded); ``None`` otherwise.
+            actions not decoded); with ``mode_mask="learned"`` and ``verify_top > 0`` the
+            same for the actions verified (NaN elsewhere); ``None`` otherwise.
     """
 
     batch: SceneBatch
@@ -233,6 +236,13 @@ def prepare_mode_decision(
             raise ValueError("mode_mask='learned' needs the realisability head")
         logit = head(action_features(batch, enc, lane_idx, rel)).masked_fill(~mask, -math.inf)
         keep = mask & (logit >= head.logit_threshold)
+        unsure = ~keep.any(-1)  # (B, k): the head keeps none of the agent's actions
+        if k == 1 and cfg.verify_top > 0:
+            # decode the head's best few where it is unsure, and keep those realised
+            top = logit.topk(min(cfg.verify_top, logit.shape[-1]), -1).indices
+            todo = torch.zeros_like(mask).scatter_(-1, top, True) & mask & unsure[..., None]
+            realised, plans = decode_rows(model, batch, enc, todo, lane_idx, rel, cfg, generator)
+            keep = keep | (realised & todo)
         # never leave an agent without an action: the one most likely carried out
         best = F.one_hot(logit.argmax(-1), mask.shape[-1]).bool()
         mask = torch.where(keep.any(-1, keepdim=True), keep, best & mask)
@@ -357,23 +367,51 @@ def decode_every_action(
     """Decode every feasible (agent, action) alone; ``(B, k, A)`` bool, it is realised.
 
     Only the actions the prior ``mask`` allows are decoded (a scene with none decodes
-    all of its actions; :func:`decode_actions`); masked ones come back unrealised. The
-    executed decode of each action is drawn among its ``K`` decodes that carry its
-    factors, with one draw per (agent, action) whether decoded or not, so the generator
-    advances the same way whatever the mask.
+    all of its actions; :func:`decode_rows`); masked ones come back unrealised.
 
     Returns:
         ``(realised (B, k, A), plans)``: with ``k = 1`` the drawn decodes
         (:attr:`ModeDecision.plans`), else ``None``.
     """
-    b, k, na = mask.shape
-    rep = k * na
     todo = mask | ~mask.flatten(1).any(-1)[:, None, None]
+    return decode_rows(model, batch, enc, todo, lane_idx, relevant, cfg, generator)
+
+
+def decode_rows(
+    model: Any,
+    batch: SceneBatch,
+    enc: Any,
+    todo: torch.Tensor,
+    lane_idx: torch.Tensor,
+    relevant: torch.Tensor,
+    cfg: EnvConfig,
+    generator: torch.Generator,
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None]:
+    """Decode the (agent, action) rows ``todo`` ``(B, k, A)``; which are realised.
+
+    Each row is decoded ``num_modes`` times (:func:`decode_actions`). The executed decode
+    of each row is drawn among its decodes that carry its factors (among all of them
+    where none does), with one draw per (agent, action) whether decoded or not, so the
+    generator advances the same way whatever ``todo``.
+
+    Returns:
+        ``(realised (B, k, A), plans)``: with ``k = 1`` the drawn decodes
+        (:attr:`ModeDecision.plans`, NaN in the rows not decoded), else ``None``.
+    """
+    b, k, na = todo.shape
+    rep = k * na
+    realised = torch.zeros(b * rep, dtype=torch.bool)
+    if not bool(todo.any()):  # nothing to decode: draw as a decode would, plans all NaN
+        sample_mode(torch.zeros(b * rep, cfg.num_modes), cfg.mode_temperature, generator)
+        if k != 1:
+            return realised.view(b, k, na), None
+        n, tf = batch.num_agents, model.num_fut
+        xy = torch.full((b, na, n, tf, 2), math.nan)
+        return realised.view(b, k, na), (xy, xy[..., 0].clone(), xy[..., 0].clone())
     out = decode_actions(model, batch, enc, todo, lane_idx, relevant, cfg.num_modes)
     sel, pred, ok = out.sel, out.pred, out.ok
     rows = torch.arange(sel.numel())
     kk = pred.log_prob.shape[1]
-    realised = torch.zeros(b * rep, dtype=torch.bool)
     realised[sel] = ok.any(-1)
     logp = torch.zeros(b * rep, kk)  # rows not decoded draw from a uniform (unused)
     logp[sel] = torch.where(
@@ -426,6 +464,39 @@ def choose_modes(
     return ModeChoice(a, replaced, lane_slot, h_slot, final, a2a)
 
 
+def carried_out(
+    batch: SceneBatch,
+    relevant: torch.Tensor,
+    condition: tuple[torch.Tensor, torch.Tensor],
+    xy: torch.Tensor,
+    heading: torch.Tensor,
+    speed: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whether plans carry the controlled agents' clamped factors.
+
+    Args:
+        batch: the decision's CTT input (``B`` scenes of ``N'`` agents).
+        relevant: ``(B, k)`` each controlled agent's relevant agent (-1 none).
+        condition: ``(final (B, N'), a2a (B, N', N'))`` the clamped factors.
+        xy: ``(B, N', Tf, 2)`` the plans [m].
+        heading: ``(B, N', Tf)`` [rad].
+        speed: ``(B, N', Tf)`` [m/s].
+
+    Returns:
+        ``(lane_ok, homotopy_ok)``, ``(B, k)`` bool each: the plan ends on the clamped
+        final lane, and passes the relevant agent on the clamped side (always true
+        without one). Against the homotopy the plans were conditioned on: where two
+        controlled agents share a pair the lower index's choice is the one clamped.
+    """
+    b, k = relevant.shape
+    modes = relabel(batch, xy, heading, speed, history=False)
+    final, a2a_cond = condition
+    lane_ok = modes.final_lane[:, :k] == final[:, :k]
+    pair = (torch.arange(b)[:, None], torch.arange(k)[None], relevant.clamp_min(0))
+    h_ok = (relevant < 0) | (modes.a2a[pair] == a2a_cond[pair])
+    return lane_ok, h_ok
+
+
 def plan_consistency(
     dec: ModeDecision,
     choice: ModeChoice,
@@ -449,14 +520,9 @@ def plan_consistency(
         ``{"target_lane" (full-map lane, -1 free), "relevant", "homotopy": (B, k)}``.
     """
     b, k = dec.relevant.shape
-    modes = relabel(dec.batch, xy, heading, speed, history=False)
-    final, a2a_cond = choice.condition
-    lane_ok = modes.final_lane[:, :k] == final[:, :k]
+    lane_ok, h_ok = carried_out(dec.batch, dec.relevant, choice.condition, xy, heading, speed)
+    final = choice.condition[0]
     rel = dec.relevant
-    pair = (torch.arange(b)[:, None], torch.arange(k)[None], rel.clamp_min(0))
-    # against the homotopy the decode was conditioned on: where two controlled
-    # agents share a pair the lower index's choice is the one clamped
-    h_ok = (rel < 0) | (modes.a2a[pair] == a2a_cond[pair])
     local = final[:, :k]
     target = window_index.gather(1, dec.scene_lanes.gather(1, local.clamp_min(0)))
     info = {

@@ -9,6 +9,8 @@ IDM + lane keeping; ``"replay"`` replays the log.
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -29,7 +31,12 @@ from ctt_rl.envs.idm import (
 from ctt_rl.envs.lane_topology import yielding_lanes
 from ctt_rl.envs.lane_window import aligned_lane
 from ctt_rl.envs.lanes import path_onto_road
-from ctt_rl.envs.mode_actions import ModeChoice, ModeDecision, sample_mode
+from ctt_rl.envs.mode_actions import (
+    ModeChoice,
+    ModeDecision,
+    carried_out,
+    sample_mode,
+)
 from ctt_rl.envs.sim import Scripted
 from ctt_rl.envs.state import SimConfig, SimState
 from ctt_rl.envs.tracking import track_trajectory
@@ -104,18 +111,66 @@ def replan_mode(
     condition: tuple[torch.Tensor, torch.Tensor],
     cfg: EnvConfig,
     generator: torch.Generator,
+    road: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The decision's joint decode under ``condition``, one mode drawn per scene.
+    """The decision's joint decode under ``condition``: a drawn mode that carries it out.
+
+    One of the ``K`` proposed modes is drawn per scene and decoded. In the scenes whose
+    decode does not carry the controlled agents' clamped factors
+    (:func:`~ctt_rl.envs.mode_actions.carried_out`, on the plans after ``road``), another
+    is drawn among the valid ones not tried yet and decoded, up to ``K`` tries; a scene
+    where none does keeps its first. Every scene and mode is decoded on its own, so a
+    retry decodes its scenes only.
+
+    Args:
+        model: the CTT.
+        dec: the decision.
+        condition: ``(final (B, N'), a2a (B, N', N'))`` the clamped factors.
+        cfg: the settings (``num_modes``, ``mode_temperature``).
+        generator: draws the modes.
+        road: ``road(xy, scenes)`` applied to every decoded ``xy`` of the scenes
+            ``scenes`` (the ``plan_on_road`` pull), or ``None``.
 
     Returns:
-        ``(xy (B, N', Tf, 2), heading, speed (B, N', Tf))`` of the drawn modes over the
-        decision's CTT input's ``N'`` agents.
+        ``(xy (B, N', Tf, 2), heading, speed (B, N', Tf))`` of the executed modes over
+        the decision's CTT input's ``N'`` agents.
     """
     batch, enc = dec.batch, dec.enc
     prop = model.propose(batch, num_modes=cfg.num_modes, condition=condition, encoded=enc)
-    choice = sample_mode(prop.log_prob, cfg.mode_temperature, generator)
-    out = model.decode(batch, enc, *prop.pick(choice[:, None]))
-    return out["xy"][:, 0], out["heading"][:, 0], out["speed"][:, 0]
+    b, k = dec.relevant.shape
+    every = torch.arange(b)
+    clamped = condition[0][:, :k] >= 0  # (B, k)
+
+    def decode(rows: torch.Tensor, pick: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Mode ``pick`` ``(R,)`` of the scenes ``rows``, and whether it carries out."""
+        sub = batch.map_tensors(lambda t: t[rows])
+        sub_enc = dataclasses.replace(
+            enc, **{f.name: getattr(enc, f.name)[rows] for f in dataclasses.fields(enc)}
+        )
+        final_lane = prop.final_lane[rows, pick][:, None]
+        out = model.decode(sub, sub_enc, final_lane, prop.a2a[rows, pick][:, None])
+        xy, hd, sp = out["xy"][:, 0], out["heading"][:, 0], out["speed"][:, 0]
+        if road is not None:
+            xy = road(xy, rows)
+        cond = (condition[0][rows], condition[1][rows])
+        lane_ok, h_ok = carried_out(sub, dec.relevant[rows], cond, xy, hd, sp)
+        return xy, hd, sp, ((lane_ok & h_ok) | ~clamped[rows]).all(-1)
+
+    log_prob = prop.log_prob.clone()  # (B, K); -inf: invalid or tried
+    first = sample_mode(log_prob, cfg.mode_temperature, generator)
+    xy, hd, sp, ok = decode(every, first)
+    log_prob[every, first] = -math.inf
+    for _ in range(1, log_prob.shape[1]):
+        rows = every[~ok & torch.isfinite(log_prob).any(-1)]
+        if rows.numel() == 0:
+            break
+        pick = sample_mode(log_prob[rows], cfg.mode_temperature, generator)
+        log_prob[rows, pick] = -math.inf
+        rxy, rhd, rsp, good = decode(rows, pick)  # a retry replaces the plan only if it carries
+        xy, hd, sp = xy.clone(), hd.clone(), sp.clone()
+        xy[rows[good]], hd[rows[good]], sp[rows[good]] = rxy[good], rhd[good], rsp[good]
+        ok[rows[good]] = True
+    return xy, hd, sp
 
 
 def mode_plans(
@@ -128,23 +183,43 @@ def mode_plans(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Everyone's executed plans of a ``mode`` decision ``(B, N', Tf, ...)``.
 
-    The decode of the chosen actions (``dec.plans`` where every action was decoded
-    already, else :func:`replan_mode`), with ``plan_on_road`` the controlled agents'
-    waypoints that leave the road pulled back onto it.
+    The decode of the chosen actions (``dec.plans`` where the decision decoded the
+    chosen action already and, but under the exact ``"decoded"`` mask, it still carries
+    the action out after the pull; else :func:`replan_mode`), with ``plan_on_road`` the
+    controlled agents' waypoints that leave the road pulled back onto it.
 
     Returns:
         ``(xy [m], heading [rad], speed [m/s])``.
     """
     k, b = choice.actions.shape[1], st.batch_size
-    if dec.plans is not None:  # k = 1: every action was decoded already
-        rows, a = torch.arange(b), choice.actions.reshape(b)
-        xy, hd, sp = (p[rows, a] for p in dec.plans)
-    else:
-        xy, hd, sp = replan_mode(model, dec, choice.condition, cfg, generator)
+    road = None
     if cfg.plan_on_road:  # the car's sides, not only its centre, stay on the road
-        xy = xy.clone()
         half = float(st.width[:, :k].max()) / 2
-        xy[:, :k] = path_onto_road(xy[:, :k], st.lane_xy, st.lane_width, st.lane_valid, half)
+
+        def road(xy: torch.Tensor, scenes: torch.Tensor) -> torch.Tensor:
+            xy = xy.clone()
+            lanes = (st.lane_xy[scenes], st.lane_width[scenes], st.lane_valid[scenes])
+            xy[:, :k] = path_onto_road(xy[:, :k], *lanes, half)
+            return xy
+
+    if dec.plans is None:
+        return replan_mode(model, dec, choice.condition, cfg, generator, road)
+    # k = 1: the decision decoded some actions already (drawn among those carrying them)
+    every = torch.arange(b)
+    xy, hd, sp = (p[every, choice.actions.reshape(b)] for p in dec.plans)
+    have = ~torch.isnan(xy).flatten(1).any(-1)  # (B,) the chosen action was decoded
+    if road is not None:
+        xy = road(xy, every)
+    if cfg.mode_mask != "decoded":  # a decode that no longer carries out after the pull
+        plans = (t.nan_to_num() for t in (xy, hd, sp))  # rows not decoded: not checked
+        lane_ok, h_ok = carried_out(dec.batch, dec.relevant, choice.condition, *plans)
+        have = have & ((lane_ok & h_ok) | (choice.condition[0][:, :k] < 0)).all(-1)
+    if not bool(have.all()):
+        new = replan_mode(model, dec, choice.condition, cfg, generator, road)
+        xy, hd, sp = (
+            torch.where(have.view(-1, *([1] * (t.dim() - 1))), t, n)
+            for t, n in zip((xy, hd, sp), new, strict=True)
+        )
     return xy, hd, sp
 
 

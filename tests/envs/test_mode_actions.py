@@ -14,6 +14,7 @@ from ctt_rl.envs.config import HOMOTOPY_OPTIONS, EnvConfig, InvalidActionError
 from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.mode_actions import (
     ModeDecision,
+    carried_out,
     choose_modes,
     conditions,
     decode_every_action,
@@ -21,6 +22,7 @@ from ctt_rl.envs.mode_actions import (
     sample_mode,
 )
 from ctt_rl.envs.models import shared_model
+from ctt_rl.envs.realisability import action_features
 from ctt_rl.envs.state import SimState
 
 torch.set_num_threads(1)
@@ -183,3 +185,59 @@ def test_decoding_only_feasible_actions_changes_nothing_for_them() -> None:
     decoded = todo[:, 0]  # (B, A) with k = 1
     assert torch.equal(p_some[decoded], p_all[decoded])
     assert p_some[~decoded].isnan().all()
+
+
+def test_the_executed_decode_carries_the_chosen_mode_whenever_a_proposed_one_does() -> None:
+    """``replan_mode`` tries the ``K`` proposed modes until one carries the clamped
+    factors. Known answer from decoding all ``K`` of each scene (without the road pull,
+    ``plan_on_road=False``): where some carries them, the executed plan does."""
+    cfg = EnvConfig(
+        scenario="roundabout", action_type="mode", mode_mask="prior", plan_on_road=False
+    )
+    core = DrivingCore(cfg, 4, model=shared_model(None))
+    core.reset([np.random.default_rng([5, s]) for s in range(4)])
+    rng = np.random.default_rng(1)
+    some_retry = False
+    for _ in range(3):
+        dec = core.decision
+        m = core.action_masks()[:, 0]
+        a = np.array([[rng.choice(np.flatnonzero(m[i]))] for i in range(4)])
+        choice = choose_modes(dec, a, core.episode.done, "raise")
+        prop = core.model.propose(dec.batch, cfg.num_modes, choice.condition, dec.enc)
+        out = core.model.decode(dec.batch, dec.enc, prop.final_lane, prop.a2a)
+        can = torch.zeros(4, dtype=torch.bool)  # some proposed mode carries it
+        every = torch.ones(4, dtype=torch.bool)  # every valid one does
+        for j in range(prop.final_lane.shape[1]):
+            plan = (out[f][:, j] for f in ("xy", "heading", "speed"))
+            lane_ok, h_ok = carried_out(dec.batch, dec.relevant, choice.condition, *plan)
+            ok = (lane_ok & h_ok)[:, 0]
+            can |= ok & prop.mode_valid[:, j]
+            every &= ok | ~prop.mode_valid[:, j]
+        core.step(a)
+        carried = core.last_consistency["lane"][:, 0] & core.last_consistency["homotopy"][:, 0]
+        live = ~core.episode.done[:, 0]
+        assert bool((carried | ~can | ~live).all())
+        some_retry |= bool((can & ~every & live).any())
+    assert some_retry  # a draw could miss somewhere: the test is not trivial
+
+
+def test_the_learned_mask_keeps_only_verified_actions_where_the_head_is_unsure() -> None:
+    """With ``verify_top``, an ego whose head keeps none of its actions gets the realised
+    ones among its best-rated (each decoded, its plan kept), or the head's best."""
+    out = {}
+    for top in (0, 4):
+        cfg = EnvConfig(scenario="intersection", action_type="mode", verify_top=top)
+        core = DrivingCore(cfg, 6, model=shared_model(None))
+        core.reset([np.random.default_rng([9, s]) for s in range(6)])
+        out[top] = core.decision
+    plain, verified = out[0], out[4]
+    assert verified.plans is not None and plain.plans is None
+    decoded = ~verified.plans[0].flatten(2).isnan().any(-1)  # (B, A) verified actions
+    feats = action_features(plain.batch, plain.enc, plain.lane_idx, plain.relevant)
+    with torch.no_grad():
+        sure = (core.head(feats) >= core.head.logit_threshold) & plain.mask
+    unsure = ~sure[:, 0].any(-1)  # the head kept none of the ego's actions
+    assert bool(unsure.any()) and not bool(decoded[~unsure].any())
+    # where unsure: the kept ones were decoded (several where more than one is realised)
+    assert bool((~verified.mask[:, 0] | decoded)[unsure].all())
+    assert torch.equal(verified.mask[~unsure], plain.mask[~unsure])
