@@ -46,8 +46,8 @@ decode, one drawn proposed mode, does not carry the chosen factors, another is d
 among those not tried and decoded, up to ``num_modes`` tries
 (:func:`~ctt_rl.envs.traffic.replan_mode`; before, one drawn mode was decoded whatever
 it did). Under the learned mask, where the head keeps none of the ego's actions, its
-``verify_top`` best-rated ones are decoded and those realised are kept and executed as
-decoded (before, the head's best was kept unverified).
+``verify_top`` best-rated ones are decoded once each, and those realised are kept and
+executed as decoded (before, the head's best was kept unverified).
 Revision 7 of ``mode`` and ``control``, 6 of ``trajectory`` and ``meta``: the shipped CTT
 is v2 (the lean network trained on varied simulated drivers and NGSIM,
 ``ctt_rl/checkpoints/MODEL_CARD.md``) with its own realisability head; the inflow's
@@ -228,8 +228,8 @@ class EnvConfig:
             decodes only the drawn mode of the chosen actions, as ``"prior"`` does.
         verify_top: ``mode_mask="learned"`` with one controlled agent: where the head
             keeps none of the agent's actions, its ``verify_top`` best-rated ones are
-            decoded as ``"decoded"`` decodes them, those realised are kept, and the
-            chosen one executes its decode (0: keep the head's best unverified).
+            decoded in their most likely mode, those realised are kept, and the chosen
+            one executes its decode (0: keep the head's best unverified).
         plan_on_road: in ``mode`` (and for ``plan_prior``), pull the controlled agents'
             decoded waypoints that cut a curve or junction off the road back inside their
             nearest lane (:func:`~ctt_rl.envs.lanes.onto_road`, to 0.5 m inside its edge)

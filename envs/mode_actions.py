@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from ctt_rl.envs.config import HOMOTOPY_OPTIONS, EnvConfig, InvalidActionError
 from ctt_rl.envs.realisability import RealisabilityHead, action_features
 from ctt_rl.envs.state import SimState
+from ctt_rl.model.types import Prediction
 from ctt_rl.modes import relabel
 from ctt_rl.scene import SceneBatch
 
@@ -238,10 +239,13 @@ def prepare_mode_decision(
         keep = mask & (logit >= head.logit_threshold)
         unsure = ~keep.any(-1)  # (B, k): the head keeps none of the agent's actions
         if k == 1 and cfg.verify_top > 0:
-            # decode the head's best few where it is unsure, and keep those realised
+            # decode the head's best few once (a drawn mode each) where it is unsure, and
+            # keep those realised: one decode each buys as much as K (issue 21 note)
             top = logit.topk(min(cfg.verify_top, logit.shape[-1]), -1).indices
             todo = torch.zeros_like(mask).scatter_(-1, top, True) & mask & unsure[..., None]
-            realised, plans = decode_rows(model, batch, enc, todo, lane_idx, rel, cfg, generator)
+            realised, plans = decode_rows(
+                model, batch, enc, todo, lane_idx, rel, cfg, generator, one=True
+            )
             keep = keep | (realised & todo)
         # never leave an agent without an action: the one most likely carried out
         best = F.one_hot(logit.argmax(-1), mask.shape[-1]).bool()
@@ -318,13 +322,16 @@ def decode_actions(
     lane_idx: torch.Tensor,
     relevant: torch.Tensor,
     num_modes: int,
+    draw: tuple[float, torch.Generator] | None = None,
 ) -> ActionDecodes:
     """Decode the (scene, agent, action) rows ``todo`` ``(B, k, A)``, one agent clamped each.
 
     Each row clamps one controlled agent's action (its final lane and its homotopy with
     its relevant agent) and leaves every other factor free; the rows go through one
     batched ``predict`` of ``num_modes`` modes, and every decode is relabelled to tell
-    whether it carries the clamped factors.
+    whether it carries the clamped factors. With ``draw = (temperature, generator)`` one
+    of the ``num_modes`` proposed modes is drawn per row (:func:`sample_mode`) and only
+    it is decoded: the decodes are then ``(S, 1, ...)``.
     """
     b, k, na = todo.shape
     rep = k * na
@@ -341,7 +348,24 @@ def decode_actions(
         enc, **{f.name: getattr(enc, f.name)[scene] for f in dataclasses.fields(enc)}
     )
     final, a2a, hom = final[sel], a2a[sel], hom[sel]
-    pred = model.predict(rb, num_modes=num_modes, condition=(final, a2a), encoded=renc)
+    if draw is None:
+        pred = model.predict(rb, num_modes=num_modes, condition=(final, a2a), encoded=renc)
+    else:
+        prop = model.propose(rb, num_modes=num_modes, condition=(final, a2a), encoded=renc)
+        pick = sample_mode(prop.log_prob, draw[0], draw[1])[:, None]  # (S, 1)
+        lanes, homotopies = prop.pick(pick)
+        out = model.decode(rb, renc, lanes, homotopies)
+        pred = Prediction(
+            lanes,
+            homotopies,
+            prop.log_prob.gather(1, pick),
+            prop.mode_valid.gather(1, pick),
+            out["xy"],
+            out["heading"],
+            out["speed"],
+            renc.a2l_logits.softmax(-1),
+            renc.a2a_logits.softmax(-1),
+        )
     # label all K decodes of every row
     modes = relabel(rb, pred.xy, pred.heading, pred.speed, history=False)  # (S, K, ...)
     rows = torch.arange(sel.numel())
@@ -386,10 +410,12 @@ def decode_rows(
     relevant: torch.Tensor,
     cfg: EnvConfig,
     generator: torch.Generator,
+    one: bool = False,
 ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None]:
     """Decode the (agent, action) rows ``todo`` ``(B, k, A)``; which are realised.
 
-    Each row is decoded ``num_modes`` times (:func:`decode_actions`). The executed decode
+    Each row is decoded ``num_modes`` times (:func:`decode_actions`), or with ``one``
+    in one mode drawn among the ``num_modes`` proposed. The executed decode
     of each row is drawn among its decodes that carry its factors (among all of them
     where none does), with one draw per (agent, action) whether decoded or not, so the
     generator advances the same way whatever ``todo``.
@@ -402,13 +428,16 @@ def decode_rows(
     rep = k * na
     realised = torch.zeros(b * rep, dtype=torch.bool)
     if not bool(todo.any()):  # nothing to decode: draw as a decode would, plans all NaN
-        sample_mode(torch.zeros(b * rep, cfg.num_modes), cfg.mode_temperature, generator)
+        sample_mode(
+            torch.zeros(b * rep, 1 if one else cfg.num_modes), cfg.mode_temperature, generator
+        )
         if k != 1:
             return realised.view(b, k, na), None
         n, tf = batch.num_agents, model.num_fut
         xy = torch.full((b, na, n, tf, 2), math.nan)
         return realised.view(b, k, na), (xy, xy[..., 0].clone(), xy[..., 0].clone())
-    out = decode_actions(model, batch, enc, todo, lane_idx, relevant, cfg.num_modes)
+    draw = (cfg.mode_temperature, generator) if one else None
+    out = decode_actions(model, batch, enc, todo, lane_idx, relevant, cfg.num_modes, draw)
     sel, pred, ok = out.sel, out.pred, out.ok
     rows = torch.arange(sel.numel())
     kk = pred.log_prob.shape[1]
