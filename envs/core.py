@@ -467,11 +467,11 @@ class DrivingCore:
             assert dec is not None and self.model is not None
             choice = choose_modes(dec, actions, ep.done, cfg.infeasible)
             self.episode = ep.replace(replaced=ep.replaced + choice.replaced.float())
-            xy, hd, sp = mode_plans(self.model, dec, choice, st, cfg, self._gen)
+            xy, hd, sp, *carried = mode_plans(self.model, dec, choice, st, cfg, self._gen)
             self.episode = set_plan(self._ep(), st, xy, sp, live)
             assert self.window is not None
             lane_ok, h_ok, self.render_info = plan_consistency(
-                dec, choice, xy, hd, sp, self.window.index
+                dec, choice, xy, hd, sp, self.window.index, (carried[0], carried[1])
             )
             plan_ok = lane_ok & h_ok
         elif cfg.action_type in ("trajectory", "meta"):

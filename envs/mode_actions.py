@@ -533,6 +533,7 @@ def plan_consistency(
     heading: torch.Tensor,
     speed: torch.Tensor,
     window_index: torch.Tensor,
+    carried: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, np.ndarray]]:
     """Whether the executed plans carry the chosen factors, and what to render of them.
 
@@ -543,13 +544,16 @@ def plan_consistency(
         heading: ``(B, N', Tf)`` [rad].
         speed: ``(B, N', Tf)`` [m/s].
         window_index: ``(B, L)`` the lane window's full-map index.
+        carried: :func:`carried_out` of these plans when the caller has it.
 
     Returns:
         ``(lane_ok, homotopy_ok, render_info)``: ``(B, k)`` bool each, and
         ``{"target_lane" (full-map lane, -1 free), "relevant", "homotopy": (B, k)}``.
     """
     b, k = dec.relevant.shape
-    lane_ok, h_ok = carried_out(dec.batch, dec.relevant, choice.condition, xy, heading, speed)
+    if carried is None:
+        carried = carried_out(dec.batch, dec.relevant, choice.condition, xy, heading, speed)
+    lane_ok, h_ok = carried
     final = choice.condition[0]
     rel = dec.relevant
     local = final[:, :k]

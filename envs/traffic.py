@@ -104,6 +104,16 @@ def set_traffic_plans(
     return ep
 
 
+def _subset(dec: ModeDecision, scenes: torch.Tensor) -> tuple[SceneBatch, Any]:
+    """The CTT input and encoding of the decision's scenes ``scenes``."""
+    enc = dec.enc
+    batch = dec.batch.map_tensors(lambda t: t[scenes])
+    sub_enc = dataclasses.replace(
+        enc, **{f.name: getattr(enc, f.name)[scenes] for f in dataclasses.fields(enc)}
+    )
+    return batch, sub_enc
+
+
 @torch.no_grad()
 def replan_mode(
     model: Any,
@@ -112,7 +122,8 @@ def replan_mode(
     cfg: EnvConfig,
     generator: torch.Generator,
     road: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    scenes: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, ...]:
     """The decision's joint decode under ``condition``: a drawn mode that carries it out.
 
     One of the ``K`` proposed modes is drawn per scene and decoded. In the scenes whose
@@ -128,21 +139,26 @@ def replan_mode(
         condition: ``(final (B, N'), a2a (B, N', N'))`` the clamped factors.
         cfg: the settings (``num_modes``, ``mode_temperature``).
         generator: draws the modes.
-        road: ``road(xy, scenes)`` applied to every decoded ``xy`` of the scenes
-            ``scenes`` (the ``plan_on_road`` pull), or ``None``.
+        road: ``road(xy, scenes)`` applied to every decoded ``xy`` of the decision's
+            scenes ``scenes`` (the ``plan_on_road`` pull), or ``None``.
+        scenes: ``(S,)`` the decision's scenes to plan (``None``: all ``B``).
 
     Returns:
-        ``(xy (B, N', Tf, 2), heading, speed (B, N', Tf))`` of the executed modes over
-        the decision's CTT input's ``N'`` agents.
+        ``(xy (S, N', Tf, 2), heading, speed (S, N', Tf), lane_ok, homotopy_ok (S, k))``:
+        the executed modes over the decision's CTT input's ``N'`` agents, and whether
+        they carry the controlled agents' factors (:func:`carried_out`).
     """
-    batch, enc = dec.batch, dec.enc
-    prop = model.propose(batch, num_modes=cfg.num_modes, condition=condition, encoded=enc)
     b, k = dec.relevant.shape
-    every = torch.arange(b)
-    clamped = condition[0][:, :k] >= 0  # (B, k)
+    scenes = torch.arange(b) if scenes is None else scenes
+    batch, enc = (dec.batch, dec.enc) if scenes.numel() == b else _subset(dec, scenes)
+    cond = (condition[0][scenes], condition[1][scenes])
+    relevant = dec.relevant[scenes]
+    prop = model.propose(batch, num_modes=cfg.num_modes, condition=cond, encoded=enc)
+    every = torch.arange(scenes.numel())
+    clamped = cond[0][:, :k] >= 0  # (S, k)
 
     def decode(rows: torch.Tensor, pick: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """Mode ``pick`` ``(R,)`` of the scenes ``rows``, and whether it carries out."""
+        """Mode ``pick`` ``(R,)`` of the rows ``rows``, and whether it carries out."""
         sub = batch.map_tensors(lambda t: t[rows])
         sub_enc = dataclasses.replace(
             enc, **{f.name: getattr(enc, f.name)[rows] for f in dataclasses.fields(enc)}
@@ -151,14 +167,14 @@ def replan_mode(
         out = model.decode(sub, sub_enc, final_lane, prop.a2a[rows, pick][:, None])
         xy, hd, sp = out["xy"][:, 0], out["heading"][:, 0], out["speed"][:, 0]
         if road is not None:
-            xy = road(xy, rows)
-        cond = (condition[0][rows], condition[1][rows])
-        lane_ok, h_ok = carried_out(sub, dec.relevant[rows], cond, xy, hd, sp)
-        return xy, hd, sp, ((lane_ok & h_ok) | ~clamped[rows]).all(-1)
+            xy = road(xy, scenes[rows])
+        sub_cond = (cond[0][rows], cond[1][rows])
+        lane_ok, h_ok = carried_out(sub, relevant[rows], sub_cond, xy, hd, sp)
+        return xy, hd, sp, lane_ok, h_ok, ((lane_ok & h_ok) | ~clamped[rows]).all(-1)
 
-    log_prob = prop.log_prob.clone()  # (B, K); -inf: invalid or tried
+    log_prob = prop.log_prob.clone()  # (S, K); -inf: invalid or tried
     first = sample_mode(log_prob, cfg.mode_temperature, generator)
-    xy, hd, sp, ok = decode(every, first)
+    xy, hd, sp, lane_ok, h_ok, ok = decode(every, first)
     log_prob[every, first] = -math.inf
     for _ in range(1, log_prob.shape[1]):
         rows = every[~ok & torch.isfinite(log_prob).any(-1)]
@@ -166,13 +182,20 @@ def replan_mode(
             break
         pick = sample_mode(log_prob[rows], cfg.mode_temperature, generator)
         log_prob[rows, pick] = -math.inf
-        rxy, rhd, rsp, good = decode(rows, pick)  # a retry replaces the plan only if it carries
-        xy, hd, sp = xy.clone(), hd.clone(), sp.clone()
-        xy[rows[good]], hd[rows[good]], sp[rows[good]] = rxy[good], rhd[good], rsp[good]
-        ok[rows[good]] = True
-    return xy, hd, sp
+        rxy, rhd, rsp, rl, rh, good = decode(rows, pick)  # replaces only a plan that carries
+        at = rows[good]
+        xy[at], hd[at], sp[at], lane_ok[at], h_ok[at] = (
+            rxy[good],
+            rhd[good],
+            rsp[good],
+            rl[good],
+            rh[good],
+        )
+        ok[at] = True
+    return xy, hd, sp, lane_ok, h_ok
 
 
+@torch.no_grad()
 def mode_plans(
     model: Any,
     dec: ModeDecision,
@@ -180,7 +203,7 @@ def mode_plans(
     st: SimState,
     cfg: EnvConfig,
     generator: torch.Generator,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, ...]:
     """Everyone's executed plans of a ``mode`` decision ``(B, N', Tf, ...)``.
 
     The decode of the chosen actions (``dec.plans`` where the decision decoded the
@@ -189,7 +212,9 @@ def mode_plans(
     controlled agents' waypoints that leave the road pulled back onto it.
 
     Returns:
-        ``(xy [m], heading [rad], speed [m/s])``.
+        ``(xy [m], heading [rad], speed [m/s], lane_ok, homotopy_ok)``: the plans, and
+        ``(B, k)`` whether they carry the chosen factors
+        (:func:`~ctt_rl.envs.mode_actions.carried_out`).
     """
     k, b = choice.actions.shape[1], st.batch_size
     road = None
@@ -208,19 +233,23 @@ def mode_plans(
     every = torch.arange(b)
     xy, hd, sp = (p[every, choice.actions.reshape(b)] for p in dec.plans)
     have = ~torch.isnan(xy).flatten(1).any(-1)  # (B,) the chosen action was decoded
-    if road is not None:
-        xy = road(xy, every)
-    if cfg.mode_mask != "decoded":  # a decode that no longer carries out after the pull
-        plans = (t.nan_to_num() for t in (xy, hd, sp))  # rows not decoded: not checked
-        lane_ok, h_ok = carried_out(dec.batch, dec.relevant, choice.condition, *plans)
-        have = have & ((lane_ok & h_ok) | (choice.condition[0][:, :k] < 0)).all(-1)
-    if not bool(have.all()):
-        new = replan_mode(model, dec, choice.condition, cfg, generator, road)
-        xy, hd, sp = (
-            torch.where(have.view(-1, *([1] * (t.dim() - 1))), t, n)
-            for t, n in zip((xy, hd, sp), new, strict=True)
-        )
-    return xy, hd, sp
+    lane_ok = torch.zeros(b, k, dtype=torch.bool)
+    h_ok = torch.zeros(b, k, dtype=torch.bool)
+    rows = every[have]
+    if rows.numel() > 0:
+        if road is not None:
+            xy[rows] = road(xy[rows], rows)
+        sub = dec.batch if rows.numel() == b else _subset(dec, rows)[0]
+        cond = (choice.condition[0][rows], choice.condition[1][rows])
+        lo, ho = carried_out(sub, dec.relevant[rows], cond, xy[rows], hd[rows], sp[rows])
+        lane_ok[rows], h_ok[rows] = lo, ho
+        if cfg.mode_mask != "decoded":  # a decode that no longer carries out after the pull
+            have[rows] = ((lo & ho) | (cond[0][:, :k] < 0)).all(-1)
+    missing = every[~have]
+    if missing.numel() > 0:
+        out = replan_mode(model, dec, choice.condition, cfg, generator, road, missing)
+        xy[missing], hd[missing], sp[missing], lane_ok[missing], h_ok[missing] = out
+    return xy, hd, sp, lane_ok, h_ok
 
 
 @torch.no_grad()
