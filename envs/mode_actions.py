@@ -415,10 +415,11 @@ def decode_rows(
     """Decode the (agent, action) rows ``todo`` ``(B, k, A)``; which are realised.
 
     Each row is decoded ``num_modes`` times (:func:`decode_actions`), or with ``one``
-    in one mode drawn among the ``num_modes`` proposed. The executed decode
-    of each row is drawn among its decodes that carry its factors (among all of them
-    where none does), with one draw per (agent, action) whether decoded or not, so the
-    generator advances the same way whatever ``todo``.
+    in one mode drawn among the ``num_modes`` proposed. The executed decode of each row
+    is drawn among its decodes that carry its factors (among all of them where none
+    does), with one draw per (agent, action) whether decoded or not, so without ``one``
+    the generator advances the same way whatever ``todo`` (with it, each decoded row
+    takes one more draw).
 
     Returns:
         ``(realised (B, k, A), plans)``: with ``k = 1`` the drawn decodes
