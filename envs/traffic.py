@@ -104,14 +104,13 @@ def set_traffic_plans(
     return ep
 
 
-def _subset(dec: ModeDecision, scenes: torch.Tensor) -> tuple[SceneBatch, Any]:
-    """The CTT input and encoding of the decision's scenes ``scenes``."""
-    enc = dec.enc
-    batch = dec.batch.map_tensors(lambda t: t[scenes])
+def _subset(batch: SceneBatch, enc: Any, rows: torch.Tensor) -> tuple[SceneBatch, Any]:
+    """The scenes ``rows`` of a CTT input and of its encoding."""
+    sub = batch.map_tensors(lambda t: t[rows])
     sub_enc = dataclasses.replace(
-        enc, **{f.name: getattr(enc, f.name)[scenes] for f in dataclasses.fields(enc)}
+        enc, **{f.name: getattr(enc, f.name)[rows] for f in dataclasses.fields(enc)}
     )
-    return batch, sub_enc
+    return sub, sub_enc
 
 
 @torch.no_grad()
@@ -150,7 +149,9 @@ def replan_mode(
     """
     b, k = dec.relevant.shape
     scenes = torch.arange(b) if scenes is None else scenes
-    batch, enc = (dec.batch, dec.enc) if scenes.numel() == b else _subset(dec, scenes)
+    batch, enc = (
+        (dec.batch, dec.enc) if scenes.numel() == b else _subset(dec.batch, dec.enc, scenes)
+    )
     cond = (condition[0][scenes], condition[1][scenes])
     relevant = dec.relevant[scenes]
     prop = model.propose(batch, num_modes=cfg.num_modes, condition=cond, encoded=enc)
@@ -159,10 +160,7 @@ def replan_mode(
 
     def decode(rows: torch.Tensor, pick: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Mode ``pick`` ``(R,)`` of the rows ``rows``, and whether it carries out."""
-        sub = batch.map_tensors(lambda t: t[rows])
-        sub_enc = dataclasses.replace(
-            enc, **{f.name: getattr(enc, f.name)[rows] for f in dataclasses.fields(enc)}
-        )
+        sub, sub_enc = _subset(batch, enc, rows)
         final_lane = prop.final_lane[rows, pick][:, None]
         out = model.decode(sub, sub_enc, final_lane, prop.a2a[rows, pick][:, None])
         xy, hd, sp = out["xy"][:, 0], out["heading"][:, 0], out["speed"][:, 0]
@@ -239,7 +237,7 @@ def mode_plans(
     if rows.numel() > 0:
         if road is not None:
             xy[rows] = road(xy[rows], rows)
-        sub = dec.batch if rows.numel() == b else _subset(dec, rows)[0]
+        sub = dec.batch if rows.numel() == b else dec.batch.map_tensors(lambda t: t[rows])
         cond = (choice.condition[0][rows], choice.condition[1][rows])
         lo, ho = carried_out(sub, dec.relevant[rows], cond, xy[rows], hd[rows], sp[rows])
         lane_ok[rows], h_ok[rows] = lo, ho
