@@ -228,7 +228,7 @@ class EnvConfig:
             decodes only the drawn mode of the chosen actions, as ``"prior"`` does.
         verify_top: ``mode_mask="learned"`` with one controlled agent: where the head
             keeps none of the agent's actions, its ``verify_top`` best-rated ones are
-            decoded in their most likely mode, those realised are kept, and the chosen
+            decoded once each (a drawn mode), those realised are kept, and the chosen
             one executes its decode (0: keep the head's best unverified).
         plan_on_road: in ``mode`` (and for ``plan_prior``), pull the controlled agents'
             decoded waypoints that cut a curve or junction off the road back inside their

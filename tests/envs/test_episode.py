@@ -70,6 +70,8 @@ def test_replace_makes_a_new_state_and_leaves_the_old_one() -> None:
     assert new.hist_xy is ep.hist_xy  # unchanged fields are shared, not copied
     with pytest.raises(dataclasses.FrozenInstanceError):
         ep.ep_t = ep.ep_t + 1  # type: ignore[misc]
+    with pytest.raises(TypeError, match="no field"):
+        ep.replace(ep_time=ep.ep_t)
 
 
 def test_where_takes_each_scene_from_one_of_the_two() -> None:
