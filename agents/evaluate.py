@@ -29,7 +29,9 @@ Wilson intervals instead (:func:`wilson_interval`; the benchmark rows carry them
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import json
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -39,6 +41,8 @@ from tqdm.auto import tqdm
 
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
+from ctt_rl.envs.episode import draw_starts, start_bank_key
+from ctt_rl.envs.scenarios import Start
 
 __all__ = [
     "CI_MEANS",
@@ -213,6 +217,42 @@ def sb3_policy(model: Any, deterministic: bool = True) -> Callable:
     return act
 
 
+class HeldOutStarts:
+    """Held-out episode starts, simulated once and handed out again (repeated evaluations).
+
+    Episode ``i`` of an evaluation with ``seed`` draws its start from the generator
+    ``SeedSequence([seed, i])``, so a training run's periodic evaluations simulate the
+    same warm-ups every time. Passed to :func:`evaluate`, this keeps each start and its
+    generator as they are after the draw, and hands out copies of both: the evaluation
+    is the same bit for bit, without simulating the start again. Entries are keyed by
+    the start settings (:func:`~ctt_rl.envs.episode.start_bank_key`), ``seed`` and ``i``.
+    """
+
+    def __init__(self) -> None:
+        self._memo: dict[tuple[str, int, int], tuple[Start, np.random.Generator]] = {}
+
+    def __len__(self) -> int:
+        return len(self._memo)
+
+    def draw(self, cfg: EnvConfig, seed: int, i: int) -> tuple[Start, np.random.Generator]:
+        """Episode ``i``'s start and its generator after the draw (copies of both).
+
+        Args:
+            cfg: the settings, ``start_bank=0`` (held-out starts are always fresh).
+            seed: the evaluation's seed.
+            i: the episode.
+        """
+        if cfg.start_bank:
+            raise ValueError("held-out starts are drawn fresh: pass cfg with start_bank=0")
+        key = (json.dumps(start_bank_key(cfg), sort_keys=True), int(seed), int(i))
+        if key not in self._memo:
+            rng = np.random.default_rng(np.random.SeedSequence([seed, i]))
+            (start,) = draw_starts(cfg, [rng])
+            self._memo[key] = (start, rng)
+        start, rng = self._memo[key]
+        return copy.deepcopy(start), copy.deepcopy(rng)
+
+
 def evaluate(
     policy: Callable[[DrivingCore, np.random.Generator], np.ndarray],
     cfg: EnvConfig,
@@ -224,6 +264,7 @@ def evaluate(
     ego_plan: Callable[[DrivingCore], Any] | None = None,
     progress: bool | str = False,
     episode_values: bool = False,
+    held_out: HeldOutStarts | None = None,
 ) -> dict[str, Any]:
     """Mean metrics over ``episodes`` held-out episodes (module doc).
 
@@ -236,6 +277,8 @@ def evaluate(
     progress bar of the finished episodes on stderr (a string: its label).
     ``episode_values``: also return the per-episode values behind the intervals (for
     pooling the episodes of several evaluations, as the benchmark does over seeds).
+    ``held_out``: keeps the starts for the next evaluation with the same seed and start
+    settings, and replays those it kept (:class:`HeldOutStarts`; the same results).
 
     Returns:
         :data:`EVAL_KEYS` plus ``episodes`` and ``eval_decisions``: rates in ``[0, 1]``
@@ -263,10 +306,16 @@ def evaluate(
     core = DrivingCore(cfg, b, model=model)  # default: envs.models.shared_model
     rng = np.random.default_rng(seed)
 
-    def start(i: int) -> np.random.Generator:
-        return np.random.default_rng(np.random.SeedSequence([seed, i]))
+    def start(eps: Sequence[int], indices: list[int] | None = None) -> None:
+        """Reset ``indices`` (default all) to the starts of episodes ``eps``."""
+        if held_out is None:
+            rngs = [np.random.default_rng(np.random.SeedSequence([seed, i])) for i in eps]
+            core.reset(rngs, indices)
+            return
+        drawn = [held_out.draw(cfg, seed, i) for i in eps]
+        core.reset([g for _, g in drawn], indices, starts=[s for s, _ in drawn])
 
-    core.reset([start(i) for i in range(b)])
+    start(range(b))
     episode = np.arange(b)  # the episode each scene plays; -1 once it has none left
     next_ep = b
     rows: dict[int, dict[str, float]] = {}
@@ -300,7 +349,7 @@ def evaluate(
         episode[done] = -1
         if reset:
             episode[reset] = np.arange(next_ep, next_ep + len(reset))
-            core.reset([start(int(episode[i])) for i in reset], reset)
+            start([int(episode[i]) for i in reset], reset)
             next_ep += len(reset)
     bar.close()
     assert sorted(rows) == list(range(episodes))

@@ -191,6 +191,10 @@ def polyline_distance(points: torch.Tensor, polyline: torch.Tensor) -> torch.Ten
 def project_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> PolylineProjection:
     """Project points onto polylines.
 
+    Float32 CPU inputs that need no gradient run in one compiled loop (no
+    ``(..., P - 1)`` intermediates), with the same values bit for bit as the torch
+    operations that run otherwise.
+
     Args:
         points: ``(..., 2)`` [m].
         polyline: ``(..., P, 2)`` [m], broadcastable with ``points`` on the leading dims.
@@ -198,6 +202,20 @@ def project_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> Polylin
     Returns:
         :class:`PolylineProjection`, each field of the broadcast leading shape.
     """
+    grad = torch.is_grad_enabled() and (points.requires_grad or polyline.requires_grad)
+    if (
+        not grad
+        and points.dtype == polyline.dtype == torch.float32
+        and points.device.type == polyline.device.type == "cpu"
+        and polyline.dim() >= 2
+        and polyline.shape[-2] >= 2
+    ):
+        return _project_compiled(points, polyline)
+    return _project_torch(points, polyline)
+
+
+def _project_torch(points: torch.Tensor, polyline: torch.Tensor) -> PolylineProjection:
+    """:func:`project_to_polyline` in torch operations (differentiable)."""
     u, seg_len, along, across, dist2 = _segment_distances(points, polyline)
     k = dist2.argmin(-1, keepdim=True)  # (..., 1)
     cum = torch.cat([torch.zeros_like(seg_len[..., :1]), seg_len.cumsum(-1)], -1)
@@ -218,6 +236,111 @@ def project_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> Polylin
         length=cum[..., -1:].expand(shape)[..., 0],
         segment=k.squeeze(-1),
     )
+
+
+def _project_compiled(points: torch.Tensor, polyline: torch.Tensor) -> PolylineProjection:
+    """:func:`project_to_polyline` of float32 CPU tensors in :func:`_project_kernel`.
+
+    Segment lengths, their cumulative sum, the heading's ``atan2`` and the distance's
+    square root stay torch operations, on the polylines (not broadcast) or the outputs.
+    """
+    p = polyline.shape[-2]
+    pts_lead, line_lead = tuple(points.shape[:-1]), tuple(polyline.shape[:-2])
+    lead = np.broadcast_shapes(pts_lead, line_lead)  # torch's rules, faster on tuples
+    points, polyline = points.detach(), polyline.detach()
+    d = polyline[..., 1:, :] - polyline[..., :-1, :]
+    raw_len = d.norm(dim=-1)  # (..., P-1)
+    seg_len = raw_len.clamp_min(1e-6)
+    u = d / seg_len[..., None]  # (..., P-1, 2)
+    cum = torch.cat([torch.zeros_like(seg_len[..., :1]), seg_len.cumsum(-1)], -1)  # (..., P)
+    n = math.prod(lead)
+
+    def rows(shape: tuple[int, ...]) -> np.ndarray:
+        """The row of each broadcast element in a tensor of leading ``shape`` (flattened)."""
+        if shape == lead:
+            return np.arange(n)
+        return np.broadcast_to(np.arange(math.prod(shape)).reshape(shape), lead).ravel()
+
+    seg = np.empty(n, dtype=np.int64)
+    out = np.empty((5, n), dtype=np.float32)  # s, lateral, u_x, u_y, squared distance
+    _project_kernel(
+        points.reshape(-1, 2).contiguous().numpy(),
+        rows(pts_lead),
+        polyline.reshape(-1, p, 2).contiguous().numpy(),
+        u.reshape(-1, p - 1, 2).contiguous().numpy(),
+        raw_len.reshape(-1, p - 1).contiguous().numpy(),
+        cum.reshape(-1, p).contiguous().numpy(),
+        rows(line_lead),
+        seg,
+        out,
+    )
+    s, lateral, ux, uy, dist2 = torch.from_numpy(out).reshape(5, *lead).unbind(0)
+    return PolylineProjection(
+        s=s,
+        lateral=lateral,
+        heading=torch.atan2(uy, ux),
+        distance=dist2.clamp_min(1e-12).sqrt(),
+        length=cum[..., -1].expand(lead),
+        segment=torch.from_numpy(seg).reshape(lead),
+    )
+
+
+@numba.njit(cache=True, nogil=True)
+def _project_kernel(
+    pts: np.ndarray,
+    pt_row: np.ndarray,
+    lines: np.ndarray,
+    u: np.ndarray,
+    raw_len: np.ndarray,
+    cum: np.ndarray,
+    line_row: np.ndarray,
+    seg: np.ndarray,
+    out: np.ndarray,
+) -> None:  # pragma: no cover - compiled; tested against _project_torch
+    """Point ``pts[pt_row[i]]`` onto polyline ``lines[line_row[i]]`` for each ``i``.
+
+    :func:`_segment_distances`'s float32 operations in its order, from its per-segment
+    unit directions ``u``, lengths ``raw_len`` (``torch.norm``) and their cumulative sum
+    ``cum`` (``torch.cumsum``); the nearest segment is the first of the least squared
+    distance, or the first NaN (``torch.argmin``). Writes ``seg[i]`` and ``out[:, i]`` =
+    ``s``, lateral, the segment's unit direction ``(x, y)`` and the squared distance.
+    """
+    p = lines.shape[1]
+    tiny = np.float32(1e-6)
+    zero = np.float32(0.0)
+    for i in range(pt_row.shape[0]):
+        qx, qy = pts[pt_row[i], 0], pts[pt_row[i], 1]
+        li = line_row[i]
+        best = np.float32(np.inf)
+        k = 0
+        for si in range(p - 1):
+            rx, ry = qx - lines[li, si, 0], qy - lines[li, si, 1]
+            raw = raw_len[li, si]
+            if raw <= tiny:  # a repeated point: the distance to it
+                d2 = rx * rx + ry * ry
+            else:
+                ux, uy = u[li, si, 0], u[li, si, 1]
+                along = rx * ux + ry * uy
+                across = ux * ry - uy * rx
+                c = along if along > zero else zero  # clamp_min(0) then minimum(., length)
+                c = c if c < raw else raw  # raw > 1e-6 here: the clamped length
+                e = along - c
+                d2 = e * e + across * across
+            if d2 != d2:  # NaN: torch.argmin's pick
+                k = si
+                best = d2
+                break
+            if d2 < best:
+                best = d2
+                k = si
+        rx, ry = qx - lines[li, k, 0], qy - lines[li, k, 1]
+        ux, uy = u[li, k, 0], u[li, k, 1]
+        seg[i] = k
+        out[0, i] = cum[li, k] + (rx * ux + ry * uy)
+        out[1, i] = ux * ry - uy * rx
+        out[2, i] = ux
+        out[3, i] = uy
+        out[4, i] = best
 
 
 def box_corners(

@@ -93,6 +93,45 @@ def test_polyline_distance_is_the_projections_distance_bit_for_bit():
     assert float(polyline_distance(torch.tensor([5.0, 2.0]), torch.tensor([[0.0, 0], [9, 0]]))) == 2
 
 
+@pytest.mark.parametrize(
+    ("pts_shape", "line_shape"),
+    [
+        ((9, 2), (8, 2)),
+        ((7, 1, 2), (1, 5, 8, 2)),
+        ((3, 4, 1, 2), (3, 1, 6, 5, 2)),
+        ((2,), (4, 6, 2)),
+    ],
+)
+def test_compiled_projection_is_the_torch_one_bit_for_bit(pts_shape, line_shape) -> None:
+    """The compiled loop (float32, no gradient) against the torch operations, with
+    repeated points, a single-point polyline, ties, NaN and infinite points."""
+    from ctt_rl.geometry import _project_torch
+
+    g = torch.Generator().manual_seed(sum(pts_shape) + sum(line_shape))
+    lines = torch.randn(*line_shape, generator=g).cumsum(-2) * 4
+    flat = lines.view(-1, line_shape[-2], 2)
+    flat[0, 3] = flat[0, 2]  # a zero-length segment
+    if flat.shape[0] > 2:
+        flat[1] = 3.0  # a polyline that is one point repeated: every segment ties
+        flat[2, 1, 0] = float("nan")
+    pts = torch.randn(*pts_shape, generator=g) * 10
+    if pts.dim() > 1:
+        flat_pts = pts.view(-1, 2)
+        flat_pts[0] = float("nan")
+        flat_pts[-1, 0] = float("inf")
+        flat_pts[1] = flat[0, 2, :] if line_shape[:-2] == pts_shape[:-1] else flat_pts[1]
+    got = project_to_polyline(pts, lines)
+    want = _project_torch(pts, lines)
+    for name, a, b in zip(got._fields, got, want, strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype, name
+        assert torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0)), name
+        assert torch.equal(a.isnan(), b.isnan()), name
+    # with a gradient asked for, the torch path runs and differentiates
+    q = pts.clone().requires_grad_(True)
+    project_to_polyline(q, lines).lateral.nan_to_num(0.0, 0.0, 0.0).sum().backward()
+    assert q.grad is not None
+
+
 def test_resample_polyline_equal_spacing():
     line = torch.tensor([[0.0, 0.0], [3.0, 0.0], [3.0, 0.0], [3.0, 4.0]])
     r = resample_polyline(line, 8)

@@ -44,7 +44,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
-from ctt_rl.agents.evaluate import evaluate, sb3_policy
+from ctt_rl.agents.evaluate import HeldOutStarts, evaluate, sb3_policy
 from ctt_rl.agents.factory import algo_class, make_model
 from ctt_rl.agents.prior import PRIOR_ENV, is_prior_policy
 from ctt_rl.data.dataset import atomic_write_bytes
@@ -91,6 +91,7 @@ class _Loop(BaseCallback):
         self.next_eval = self.next_ckpt = 0
         self.t0 = time.perf_counter()
         self.eval_wall = args["eval_wall_before"]  # [s] of periodic evaluations so far
+        self.held_out = HeldOutStarts()  # every evaluation plays the same starts
 
     def _on_training_start(self) -> None:
         n = self.model.num_timesteps
@@ -148,6 +149,7 @@ class _Loop(BaseCallback):
             episodes=self.a["eval_episodes"],
             seed=EVAL_SEED,
             num_envs=min(8, self.a["eval_episodes"]),
+            held_out=self.held_out,
         )
         if attached and not final:  # inside learn: part of the training wall time
             self.eval_wall += time.perf_counter() - t0

@@ -133,3 +133,33 @@ def test_evaluate_gives_every_mean_its_bootstrap_interval() -> None:
     plain = evaluate(baseline("constant_speed")[0], cfg, episodes=3, num_envs=3)
     assert "episode_values" not in plain
     np.testing.assert_equal(plain, {k: v for k, v in res.items() if k != "episode_values"})
+
+
+def test_held_out_starts_replay_the_evaluation_bit_for_bit() -> None:
+    """A second evaluation from kept starts (none simulated again) equals one that draws
+    them; the memo holds one entry per episode and refuses a start bank's settings."""
+    import dataclasses
+
+    from ctt_rl.agents.evaluate import HeldOutStarts, evaluate
+    from ctt_rl.envs import episode as episode_mod
+
+    cfg = EnvConfig(
+        scenario="merge", action_type="trajectory", traffic="idm", num_agents=6, episode_sec=3
+    )
+    policy = baseline("constant_speed")[0]
+    memo = HeldOutStarts()
+    drawn = evaluate(policy, cfg, episodes=4, num_envs=2)
+    first = evaluate(policy, cfg, episodes=4, num_envs=2, held_out=memo)
+    assert len(memo) == 4
+    calls = []
+    real = episode_mod.sample_start
+    try:
+        episode_mod.sample_start = lambda *a, **k: calls.append(a) or real(*a, **k)
+        again = evaluate(policy, cfg, episodes=4, num_envs=2, held_out=memo)
+    finally:
+        episode_mod.sample_start = real
+    assert calls == [] and len(memo) == 4
+    np.testing.assert_equal(drawn, first)
+    np.testing.assert_equal(first, again)
+    with pytest.raises(ValueError, match="start_bank=0"):
+        memo.draw(dataclasses.replace(cfg, start_bank=8), 0, 0)
