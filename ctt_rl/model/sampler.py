@@ -7,11 +7,21 @@ how close it is to the ego (and to a lane / to the other agent), enumerates the
 ``cfg.free_factors`` best over their ``cfg.values_per_factor`` most likely values, fixes
 every other factor to its argmax, and keeps the ``K`` combinations with the largest sum
 of marginal log-probabilities. It is deterministic: it enumerates, it does not draw.
+
+Only combinations that can be among the ``K`` best are enumerated (:func:`combinations`):
+each factor's values are sorted by log-probability, so a combination using value index
+``i_f`` of factor ``f`` is beaten by every combination with indices ``<= i_f`` in every
+factor, ``prod(i_f + 1) - 1`` of them; those with ``prod(i_f + 1) > K`` cannot be among
+the ``K`` best but by a tie. With 6 free factors of 5 values and ``K = 3`` that is 13
+combinations instead of ``5^6 = 15 625``.
 """
 
 from __future__ import annotations
 
+import itertools
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import torch
 import torch.nn.functional as F
@@ -22,7 +32,7 @@ from ctt_rl.model.encoder import NEG
 from ctt_rl.modes import Homotopy
 from ctt_rl.scene import LaneRelation, SceneBatch
 
-__all__ = ["Candidates", "sample_modes", "pairs_to_matrix"]
+__all__ = ["Candidates", "combinations", "sample_modes", "pairs_to_matrix"]
 
 EGO_SCALE = 30.0
 """Distance to the ego [m] over which a factor's score falls by ``e``."""
@@ -64,6 +74,30 @@ def pairs_to_matrix(
     out[..., iu, ju] = pairs
     out[..., ju, iu] = pairs
     return out
+
+
+@lru_cache(maxsize=64)
+def combinations(nf: int, w: int, k: int) -> torch.Tensor:
+    """The value indices of the combinations that can be among the ``k`` best (module doc).
+
+    Args:
+        nf: free factors.
+        w: values per factor, sorted by log-probability (index 0 the most likely).
+        k: combinations kept.
+
+    Returns:
+        ``(C, nf)`` int64, every ``i`` in ``[0, w)^nf`` with ``prod(i + 1) <= k``, in
+        ``torch.cartesian_prod``'s order (the last factor fastest); ``(1, 0)`` for
+        ``nf = 0``. Shared: do not modify.
+    """
+    if nf < 0 or w < 1 or k < 1:
+        raise ValueError(f"need nf >= 0, w >= 1, k >= 1; got {nf}, {w}, {k}")
+    keep = [
+        c
+        for c in itertools.product(range(min(w, k)), repeat=nf)
+        if math.prod(i + 1 for i in c) <= k
+    ]
+    return torch.tensor(keep, dtype=torch.int64).reshape(len(keep), nf)
 
 
 @torch.no_grad()
@@ -147,12 +181,8 @@ def sample_modes(
         cp = c_h[:, iu, ju]
         base_h = torch.where(cp >= 0, cp, base_h)
     base = torch.cat([base_l, base_h], 1)  # (B, F_all)
-    # enumerate the free factors' values
-    grid = torch.cartesian_prod(*[torch.arange(w, device=dev)] * nf) if nf else None
-    if grid is None or nf == 0:
-        grid = torch.zeros(1, 0, dtype=torch.int64, device=dev)
-    elif nf == 1:
-        grid = grid[:, None]
+    # enumerate the free factors' values that can make the k best
+    grid = combinations(nf, w, k).to(dev)  # (C, nf)
     fv = vals.gather(1, free[..., None].expand(-1, -1, w))  # (B, nf, w)
     fl = lps.gather(1, free[..., None].expand(-1, -1, w))
     fl = torch.where(

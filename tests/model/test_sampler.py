@@ -178,3 +178,26 @@ def test_pairs_to_matrix_is_symmetric_with_a_zero_diagonal():
     iu, ju = torch.triu_indices(3, 3, 1)
     out = pairs_to_matrix(torch.tensor([1, 2, 3]), 3, iu, ju)
     assert out.tolist() == [[0, 1, 2], [1, 0, 3], [2, 3, 0]]
+
+
+def test_the_enumerated_combinations_hold_the_k_best_of_the_full_grid():
+    """Sorted random factor log-probabilities (no ties): the ``k`` largest sums over the
+    pruned combinations are those over the full ``w^nf`` grid, for several ``k``."""
+    from ctt_rl.model.sampler import combinations
+
+    g = torch.Generator().manual_seed(0)
+    for nf, w, k in [(6, 5, 3), (6, 5, 1), (4, 5, 12), (3, 2, 5), (1, 5, 3), (2, 1, 3)]:
+        lp = torch.rand(20, nf, w, generator=g, dtype=torch.float64).log().sort(-1, True).values
+        full = torch.cartesian_prod(*[torch.arange(w)] * nf).reshape(-1, nf)
+        pruned = combinations(nf, w, k)
+        assert pruned.shape[1] == nf and len(pruned) <= len(full)
+        assert len(pruned) >= min(k, len(full))
+        assert {tuple(c) for c in pruned.tolist()} <= {tuple(c) for c in full.tolist()}
+
+        def best(grid: torch.Tensor, lp: torch.Tensor = lp, k: int = k) -> torch.Tensor:
+            sums = lp[:, torch.arange(grid.shape[1])[None, :], grid].sum(-1)  # (20, C)
+            return sums.topk(min(k, grid.shape[0]), -1).values
+
+        torch.testing.assert_close(best(pruned), best(full), rtol=0, atol=0)
+    assert combinations(6, 5, 3).shape == (13, 6)
+    assert combinations(0, 5, 3).shape == (1, 0)
