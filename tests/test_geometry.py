@@ -105,7 +105,7 @@ def test_polyline_distance_is_the_projections_distance_bit_for_bit():
 def test_compiled_projection_is_the_torch_one_bit_for_bit(pts_shape, line_shape) -> None:
     """The compiled loop (float32, no gradient) against the torch operations, with
     repeated points, a single-point polyline, ties, NaN and infinite points."""
-    from ctt_rl.geometry import _project_torch
+    from ctt_rl.polylines import _project_torch
 
     g = torch.Generator().manual_seed(sum(pts_shape) + sum(line_shape))
     lines = torch.randn(*line_shape, generator=g).cumsum(-2) * 4

@@ -49,6 +49,7 @@ def layer(module: str) -> int:
         "argtypes": "scene",
         "jsonio": "scene",
         "geometry": "geometry",
+        "polylines": "geometry",
         "modes": "modes",
         "language": "data",
         "language_parser": "data",
