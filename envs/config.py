@@ -37,10 +37,20 @@ __all__ = [
     "revision_tag",
 ]
 
-ENV_REVISIONS: dict[str, int] = {"mode": 8, "trajectory": 6, "control": 7, "meta": 6}
+ENV_REVISIONS: dict[str, int] = {"mode": 9, "trajectory": 7, "control": 8, "meta": 7}
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it.
+Revision 9 of ``mode``, 8 of ``control``, 7 of ``trajectory`` and ``meta``: the leaders
+of IDM and of the follow guard see a car by how far its box reaches into the corridor or
+onto the path, not by its centre (:func:`~ctt_rl.envs.idm.box_reach`: a car standing
+across a lane is in it with its nose); plans meet (``guard_conflicts``) when their
+planned boxes come within the margin on every separating axis, not when their centres do
+(two cars crossing at right angles between two 0.2 s plan points were missed); a plan
+that takes another branch of the fork the car has just passed is no lane change
+(:func:`~ctt_rl.envs.lane_topology.lane_branches`; a car past a junction's mouth whose
+nearest lane was the left turn was held to it, steered into the turn, while its plan,
+which the conflict test reads, went straight on).
 Revision 8 of ``mode``: a chosen mode is carried out more often. Where the executed
 decode, one drawn proposed mode, does not carry the chosen factors, another is drawn
 among those not tried and decoded, up to ``num_modes`` tries

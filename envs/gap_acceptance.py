@@ -20,7 +20,7 @@ import math
 import torch
 
 from ctt_rl.envs.idm import IDMParams
-from ctt_rl.envs.lane_topology import lane_continuations
+from ctt_rl.envs.lane_topology import lane_branches
 from ctt_rl.envs.lane_window import aligned_lane
 from ctt_rl.envs.lanes import lane_links
 from ctt_rl.envs.state import SimState
@@ -71,9 +71,13 @@ def _on_a_continuation(
 ) -> torch.Tensor:
     """Whether each candidate's planned point lies on a continuation of its lane.
 
-    Continuations are the lanes up to :data:`CONTINUATION_HOPS` ``NEXT`` links on. A
-    plan that turns onto a junction's connector or into a roundabout's exit leaves the
-    band of the lane the car is in by continuing along the map: no lane change.
+    Continuations are the lanes up to :data:`CONTINUATION_HOPS` ``NEXT`` links on from
+    the car's lane or from the lane before it (:func:`~ctt_rl.envs.lane_topology.lane_branches`).
+    A plan that turns onto a junction's connector or into a roundabout's exit leaves the
+    band of the lane the car is in by continuing along the map: no lane change. Nor does
+    one that takes another branch of the fork the car has just passed: at a junction's
+    mouth the left, straight and right connectors start together, and the car's nearest
+    aligned lane may be a turn its plan does not take.
 
     Args:
         st: the state.
@@ -87,7 +91,7 @@ def _on_a_continuation(
     out = torch.zeros_like(cand)
     bi, ii = cand.nonzero(as_tuple=True)
     # short lanelets: a turn spans several links
-    reach = lane_continuations(st.lane_valid, st.lane_relation, CONTINUATION_HOPS)
+    reach = lane_branches(st.lane_valid, st.lane_relation, CONTINUATION_HOPS)
     succ = reach[bi, lane[bi, ii]]  # (K, M)
     # project onto the S continuations of each candidate only (padded, S << M)
     s_max = int(succ.sum(-1).max()) if len(bi) else 0

@@ -32,6 +32,7 @@ __all__ = [
     "IDMParams",
     "IDMPolicy",
     "Leader",
+    "box_reach",
     "find_conflict_leader",
     "find_leader",
     "find_path_leader",
@@ -93,12 +94,34 @@ class Leader(NamedTuple):
     exists: torch.Tensor
 
 
+def box_reach(
+    dpsi: torch.Tensor, length: torch.Tensor, width: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """How far a box reaches from its centre along and across a direction.
+
+    Args:
+        dpsi: the box's heading relative to the direction [rad].
+        length: box length [m] (along its heading).
+        width: box width [m].
+
+    Returns:
+        ``(along, across)`` [m]: ``|cos| l / 2 + |sin| w / 2`` and
+        ``|sin| l / 2 + |cos| w / 2`` (broadcast shapes).
+    """
+    c, s = dpsi.cos().abs(), dpsi.sin().abs()
+    return c * length / 2 + s * width / 2, s * length / 2 + c * width / 2
+
+
 def find_leader(state: SimState, lateral_margin: float = 0.5) -> Leader:
     """The nearest valid agent ahead in each agent's corridor.
 
     Candidates ``j`` of follower ``i``: valid, ``j != i``, centre ahead (``dx > 0`` in
-    ``i``'s frame) and ``|dy| < (w_i + w_j) / 2 + lateral_margin``; the leader is the one
-    with the smallest ``dx``. Crashed agents are candidates (obstacles).
+    ``i``'s frame) and ``|dy| < w_i / 2 + e_j + lateral_margin``, with ``e_j`` how far
+    ``j``'s box reaches across ``i``'s heading (:func:`box_reach`: ``w_j / 2`` for a car
+    parallel to ``i``, ``l_j / 2`` for one across it, whose nose is in the corridor
+    before its centre is); the leader is the one with the smallest ``dx``, and the gap
+    is ``dx`` less ``l_i / 2`` and the leader's reach along ``i``'s heading. Crashed
+    agents are candidates (obstacles).
 
     Args:
         state: the state.
@@ -107,17 +130,19 @@ def find_leader(state: SimState, lateral_margin: float = 0.5) -> Leader:
     Returns:
         :class:`Leader`; invalid agents have no leader.
     """
-    pf = pairwise_frame(state)
-    wi, wj = state.width[:, :, None], state.width[:, None, :]
-    cand = pf.mask & (pf.dx > 0) & (pf.dy.abs() < (wi + wj) / 2 + lateral_margin)
-    dx = torch.where(cand, pf.dx, math.inf)
     if state.num_agents == 0:
         empty = torch.zeros_like(state.speed)
         return Leader(empty.long(), empty, empty, empty.bool())
+    pf = pairwise_frame(state)
+    dpsi = state.heading[:, None, :] - state.heading[:, :, None]  # j's heading in i's frame
+    along_j, across_j = box_reach(dpsi, state.length[:, None, :], state.width[:, None, :])
+    wi = state.width[:, :, None]
+    cand = pf.mask & (pf.dx > 0) & (pf.dy.abs() < wi / 2 + across_j + lateral_margin)
+    dx = torch.where(cand, pf.dx, math.inf)
     best, index = dx.min(-1)
     exists = cand.any(-1)
-    lj = torch.gather(state.length, 1, index)
-    gap = torch.where(exists, best - (state.length + lj) / 2, math.inf)
+    reach_j = torch.gather(along_j, 2, index[..., None])[..., 0]
+    gap = torch.where(exists, best - state.length / 2 - reach_j, math.inf)
     speed = torch.where(exists, torch.gather(pf.speed_along, 2, index[..., None])[..., 0], 0.0)
     return Leader(torch.where(exists, index, -1), gap, speed, exists)
 
@@ -127,8 +152,10 @@ def find_path_leader(state: SimState, path_xy: torch.Tensor, lateral_margin: flo
 
     Every agent ``j`` is projected onto the path of every agent ``i``
     (:func:`~ctt_rl.geometry.project_to_polyline`), and so is ``i`` itself. Candidates:
-    valid, ``j != i``, within ``(w_i + w_j) / 2 + lateral_margin`` of the path, ahead of
-    ``i`` along it and not past its end by more than ``l_j``. Unlike
+    valid, ``j != i``, within ``w_i / 2 + e_j + lateral_margin`` of the path (``e_j``:
+    how far ``j``'s box reaches across the path there, :func:`box_reach`), ahead of
+    ``i`` along it and not past its end by more than ``l_j``; the gap is the distance
+    along the path less ``l_i / 2`` and ``j``'s reach along it. Unlike
     :func:`find_leader`'s straight corridor this follows a path that turns (a roundabout,
     a junction) and sees a car that has entered the path from the side (a merge, a
     crossing). The leader's speed is its velocity along the path at its projection
@@ -150,20 +177,21 @@ def find_path_leader(state: SimState, path_xy: torch.Tensor, lateral_margin: flo
     proj = project_to_polyline(state.xy[:, None, :, :], path_xy[:, :, None])  # [i, j]: (B, N, N)
     eye = torch.eye(n, dtype=torch.bool, device=state.xy.device)
     s_self = proj.s.diagonal(dim1=1, dim2=2)  # (B, N): i on its own path
-    wi, wj = state.width[:, :, None], state.width[:, None, :]
+    wi = state.width[:, :, None]
     li, lj = state.length[:, :, None], state.length[:, None, :]
     mask = state.valid[:, :, None] & state.valid[:, None, :] & ~eye
     ahead = proj.s - s_self[:, :, None]
+    dpsi = state.heading[:, None, :] - proj.heading  # j's heading against the path at j
+    along_j, across_j = box_reach(dpsi, lj, state.width[:, None, :])
     cand = (
         mask
         & (ahead > 0)
-        & (proj.lateral.abs() < (wi + wj) / 2 + lateral_margin)
+        & (proj.lateral.abs() < wi / 2 + across_j + lateral_margin)
         & (proj.s <= proj.length + lj)
     )
-    gap_all = torch.where(cand, ahead - (li + lj) / 2, math.inf)
+    gap_all = torch.where(cand, ahead - li / 2 - along_j, math.inf)
     gap, index = gap_all.min(-1)
     exists = cand.any(-1)
-    dpsi = state.heading[:, None, :] - proj.heading  # j's heading against the path at j
     along = state.speed[:, None, :] * torch.cos(dpsi)
     speed = torch.where(exists, torch.gather(along, 2, index[..., None])[..., 0], 0.0)
     return Leader(torch.where(exists, index, -1), gap, speed, exists)
@@ -182,12 +210,17 @@ def find_conflict_leader(
 
     The plans of a scene share their start, so their points are at the same times. For
     every pair, the first of the next ``horizon`` plan points at which the two planned
-    centres are closer than ``(w_i + w_j) / 2 + lateral_margin`` is their conflict, at
-    the midpoint ``c`` of the two. Of the two, the one that reaches ``c`` later at its
-    current speed (distance over speed; ties: the higher index) yields: it gets a
-    stopped leader at ``c`` on its path (gap: its path's arc length from it to ``c``,
-    less half of each length; a conflict behind it on its path is not its to yield), so
-    the follow guard stops it short of the conflict while the other goes first. This is
+    boxes (oriented along the plans' headings there) come within ``lateral_margin`` of
+    each other on each of their four axes (the separating-axis test, each box grown by
+    ``lateral_margin``) is their conflict, at the midpoint ``c`` of the two. Cars side
+    by side meet within ``(w_i + w_j) / 2 + lateral_margin``, cars that cross at right
+    angles within ``(l_i + w_j) / 2 + lateral_margin``: two cars that cross between two
+    plan points (0.2 s, 1.4 m each at 7 m/s) still meet. Of the two, the one that
+    reaches ``c`` later at its current speed (distance over speed; ties: the higher
+    index) yields: it gets a stopped leader at ``c`` on its path (gap: its path's arc
+    length from it to ``c``, less half of each length; a conflict behind it on its path
+    is not its to yield), so the follow guard stops it short of the conflict while the
+    other goes first. This is
     gap acceptance and yielding between plans that cross (a merge, a junction, a
     roundabout entry) or run into each other.
 
@@ -212,12 +245,39 @@ def find_conflict_leader(
         return Leader(empty.long() - 1, empty + math.inf, empty, empty.bool())
     t = (now[:, None] + torch.arange(horizon)[None]).clamp_max(tf - 1)  # (B, H)
     rows = torch.arange(b)[:, None, None]
-    pts = plan_xy[rows, torch.arange(n)[None, :, None], t[:, None, :]]  # (B, N, H, 2)
-    d = (pts[:, :, None] - pts[:, None]).norm(dim=-1)  # (B, N, N, H)
+    agents = torch.arange(n)[None, :, None]
+    pts = plan_xy[rows, agents, t[:, None, :]]  # (B, N, H, 2)
+    # planned headings: the step to the next point (the last one's from the one before);
+    # a car that does not move keeps its heading
+    t_next = (t + 1).clamp_max(tf - 1)
+    t_prev = torch.where(t_next > t, t, (t - 1).clamp_min(0))
+    step = plan_xy[rows, agents, t_next[:, None, :]] - plan_xy[rows, agents, t_prev[:, None, :]]
+    norm = step.norm(dim=-1, keepdim=True)
+    now_dir = torch.stack([state.heading.cos(), state.heading.sin()], -1)[:, :, None]
+    hdir = torch.where(norm > 1e-3, step / norm.clamp_min(1e-3), now_dir)  # (B, N, H, 2)
+    diff = pts[:, None] - pts[:, :, None]  # [i, j]: from i to j, (B, N, N, H, 2)
+    h_i, h_j = hdir[:, :, None], hdir[:, None]
+
+    def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return (a * b).sum(-1)
+
+    def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    c, s = dot(h_i, h_j).abs(), cross(h_i, h_j).abs()
+    hl_i, hw_i = state.length[:, :, None, None] / 2, state.width[:, :, None, None] / 2
+    hl_j, hw_j = state.length[:, None, :, None] / 2, state.width[:, None, :, None] / 2
+    m = lateral_margin
+    # separating axes: i's heading and normal, j's heading and normal
+    close = (
+        (dot(diff, h_i).abs() < hl_i + c * hl_j + s * hw_j + m)
+        & (cross(diff, h_i).abs() < hw_i + s * hl_j + c * hw_j + m)
+        & (dot(diff, h_j).abs() < hl_j + c * hl_i + s * hw_i + m)
+        & (cross(diff, h_j).abs() < hw_j + s * hl_i + c * hw_i + m)
+    )  # (B, N, N, H)
     eye = torch.eye(n, dtype=torch.bool)
     pair = state.active[:, :, None] & state.active[:, None, :] & ~eye
-    thr = (state.width[:, :, None] + state.width[:, None, :]) / 2 + lateral_margin
-    close = (d < thr[..., None]) & pair[..., None]
+    close = close & pair[..., None]
     meets = close.any(-1)  # (B, N, N)
     first = close.float().argmax(-1)  # (B, N, N): the first close point
     p_i = torch.gather(

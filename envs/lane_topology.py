@@ -20,6 +20,7 @@ __all__ = [
     "LANE_GAP_M",
     "MAX_BRIDGE_M",
     "junction_ends",
+    "lane_branches",
     "lane_continuations",
     "lane_gap_bridges",
     "yielding_lanes",
@@ -88,6 +89,34 @@ def lane_continuations(
         return reach > 0
 
     return _kept(f"continuations{hops}", (lane_valid, lane_relation), build)
+
+
+def lane_branches(lane_valid: torch.Tensor, lane_relation: torch.Tensor, hops: int) -> torch.Tensor:
+    """Which lanes a car on each lane may be driving into without a lane change.
+
+    The continuations of the lane (:func:`lane_continuations`) and those of its
+    ``PREVIOUS`` lanes: at a fork (a junction's left, straight and right connectors, a
+    roundabout exit) the branches start together, so a car just past the fork on one
+    of them is still choosing between them. Computed once per map.
+
+    Args:
+        lane_valid: ``(B, M)`` bool.
+        lane_relation: ``(B, M, M)`` int64 :class:`~ctt_rl.scene.LaneRelation`.
+        hops: the most links followed from the lane or its predecessor (``>= 1``).
+
+    Returns:
+        ``(B, M, M)`` bool, ``[i, j]``: ``j`` continues ``i`` or one of ``i``'s
+        predecessors within ``hops`` links. Callers must not modify it.
+    """
+
+    def build() -> torch.Tensor:
+        reach = lane_continuations(lane_valid, lane_relation, hops)
+        nxt = ((lane_relation == LaneRelation.NEXT) & lane_valid[:, None]).float()
+        # [i, j]: some p with NEXT[p, i] reaches j
+        from_pred = (nxt.transpose(1, 2) @ reach.float()) > 0
+        return reach | (from_pred & lane_valid[:, :, None])
+
+    return _kept(f"branches{hops}", (lane_valid, lane_relation), build)
 
 
 def yielding_lanes(

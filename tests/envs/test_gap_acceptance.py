@@ -181,3 +181,56 @@ def test_a_plan_along_a_continuation_of_its_lane_is_no_lane_change() -> None:
     # following the lane's successor off its band is a turn; without the link it is a
     # change into the gap beside, refused
     assert held == [[False, False], [True, False]]
+
+
+def test_a_plan_along_another_branch_of_the_fork_just_passed_is_no_lane_change() -> None:
+    """Lane 0 ends at x = 30 m and forks into lane 1 (straight on) and lane 2 (a left turn,
+    up 0.4 m per m). Car 0, just past the fork and angled a little left, is nearest the
+    turn; its plan goes straight on. Car 1 is beside it on the right."""
+    from ctt_rl.envs.lane_topology import lane_branches
+
+    xa = torch.linspace(-100.0, 30.0, 60)
+    xb = torch.linspace(30.0, 130.0, 60)
+    lanes = torch.stack(
+        [
+            torch.stack([xa, torch.zeros_like(xa)], -1),
+            torch.stack([xb, torch.zeros_like(xb)], -1),
+            torch.stack([xb, 0.4 * (xb - 30.0)], -1),
+        ]
+    )[None]
+    rel = torch.zeros(1, 3, 3, dtype=torch.int64)
+    for j in (1, 2):
+        rel[0, 0, j], rel[0, j, 0] = LaneRelation.NEXT, LaneRelation.PREVIOUS
+    branches = lane_branches(torch.ones(1, 3, dtype=torch.bool), rel, 4)
+    # the turn's branches: itself and the straight lane (both continue lane 0), not lane 0
+    assert branches[0, 2].tolist() == [False, True, True]
+    assert branches[0, 0].tolist() == [False, True, True]
+    xy = torch.tensor([[[31.0, 0.35], [31.0, -3.0]]])
+    st = SimState.create(
+        xy,
+        torch.tensor([[0.15, 0.0]]),
+        torch.tensor([[10.0, 10.0]]),
+        lane_xy=lanes,
+        lane_relation=rel,
+    )
+    t = torch.arange(1, 51) * DT
+    plans = torch.stack(
+        [
+            xy[0, 0] * torch.tensor([1.0, 0.0]) + torch.stack([10.0 * t, 0 * t], -1),
+            xy[0, 1] + torch.stack([10.0 * t, 0 * t], -1),
+        ]
+    )[None]
+    now = torch.zeros(1, dtype=torch.int64)
+    # straight on is the other branch of the fork: not a lane change into car 1's gap
+    assert lane_change_held(st, plans, now, GUARD_PARAMS, DT)[0][0].tolist() == [False, False]
+    # without the straight lane's link the same plan is a lane change, refused
+    cut = rel.clone()
+    cut[0, 0, 1] = cut[0, 1, 0] = 0
+    st_cut = SimState.create(
+        xy,
+        torch.tensor([[0.15, 0.0]]),
+        torch.tensor([[10.0, 10.0]]),
+        lane_xy=lanes,
+        lane_relation=cut,
+    )
+    assert lane_change_held(st_cut, plans, now, GUARD_PARAMS, DT)[0][0].tolist() == [True, False]

@@ -126,10 +126,12 @@ def test_path_leader_follows_a_turning_path_and_sees_cars_that_entered_it():
     # agent 3, behind agent 0 on its straight path, has agent 0 as leader; 2 has none
     assert int(lead.index[0, 3]) == 0 and float(lead.gap[0, 3]) == pytest.approx(8.0 - 4.5)
     assert not bool(lead.exists[0, 2]) and float(lead.gap[0, 2]) == math.inf
-    # a car that has entered the path from the side (a merge) is a leader once inside
-    # the corridor ((1.8 + 1.8) / 2 + 0.5 = 2.3 m of the path), not before
+    # a car that has entered the path from the side (a merge) is a leader once its box
+    # is inside the corridor, not before: turned 0.3 rad towards the path, it reaches
+    # sin(0.3) 4.5 / 2 + cos(0.3) 1.8 / 2 = 1.52 m across it, so its centre must be within
+    # 1.8 / 2 + 1.52 + 0.5 = 2.92 m of the path
     straight_path = torch.stack([torch.linspace(0, 60, 21), torch.zeros(21)], -1)
-    for dy, seen in ((2.0, True), (2.6, False)):
+    for dy, seen in ((2.8, True), (3.0, False)):
         m = make([[0.0, 0.0], [25.0, dy]], 10.0, heading=[0.0, -0.3])
         both = torch.stack([straight_path, straight_path + torch.tensor([25.0, dy])])[None]
         assert bool(find_path_leader(m, both).exists[0, 0]) == seen
@@ -137,6 +139,22 @@ def test_path_leader_follows_a_turning_path_and_sees_cars_that_entered_it():
     m = make([[0.0, 0.0], [66.0, 0.0]], 10.0)
     both = torch.stack([straight_path, straight_path + 66.0])[None]
     assert not bool(find_path_leader(m, both).exists[0, 0])
+
+
+def test_a_car_across_the_corridor_is_a_leader_once_its_nose_is_in_it():
+    # agent 1 stands across agent 0's lane 20 m ahead, its centre 3.3 m to the left: its
+    # centre is outside the corridor ((1.8 + 1.8) / 2 + 0.5 = 2.3 m) but, 4.5 m long and
+    # turned 90 deg, its nose reaches 2.25 m towards the lane: 1.05 m from its centreline
+    for heading, seen in ((math.pi / 2, True), (0.0, False)):
+        s = make([[0.0, 0.0], [20.0, 3.3]], [10.0, 0.0], heading=[0.0, heading])
+        lead = find_leader(s)
+        assert bool(lead.exists[0, 0]) == seen
+        path = torch.stack([torch.linspace(0, 60, 21), torch.zeros(21)], -1)
+        paths = torch.stack([path, path + torch.tensor([20.0, 3.3])])[None]
+        assert bool(find_path_leader(s, paths).exists[0, 0]) == seen
+    # the gap is to its side, not to its rear bumper: 20 - 4.5 / 2 - 1.8 / 2
+    across = make([[0.0, 0.0], [20.0, 3.3]], [10.0, 0.0], heading=[0.0, math.pi / 2])
+    assert float(find_leader(across).gap[0, 0]) == pytest.approx(16.85, abs=1e-4)
 
 
 def test_conflict_leader_makes_the_later_car_yield_where_plans_cross():
@@ -178,6 +196,42 @@ def test_conflict_leader_makes_the_later_car_yield_where_plans_cross():
     assert find_conflict_leader(s, paths, plans, now, 30, gives_way=both).exists.tolist() == (
         lead.exists.tolist()
     )
+
+
+def test_conflict_leader_sees_cars_that_cross_between_two_plan_points():
+    # agent 0 heads east, agent 1 north, both at 10 m/s (2 m per 0.2 s point); at every
+    # plan point their centres are at least 3.6 / sqrt(2) = 2.55 m apart, more than
+    # (1.8 + 1.8) / 2 + 0.5 = 2.3 m, but a car is 4.5 m long: at the closest point the
+    # boxes overlap (agent 0 at (-1.8, 0), agent 1 at (0, 1.8))
+    from ctt_rl.geometry import collisions
+
+    t = torch.arange(1, 31, dtype=torch.float32) * 0.2 * 10.0
+    p0 = torch.stack([-20.0 + t, torch.zeros_like(t)], -1)
+    p1 = torch.stack([torch.zeros_like(t), -16.4 + t], -1)
+    assert float((p0 - p1).norm(dim=-1).min()) > 2.3
+    s = make([[-20.0, 0.0], [0.0, -16.4]], 10.0, heading=[0.0, math.pi / 2])
+    plans = torch.stack([p0, p1])[None]
+    paths = torch.cat([s.xy[:, :, None], plans], 2)
+    now = torch.zeros(1, dtype=torch.int64)
+    mid = make([[-1.8, 0.0], [0.0, 1.8]], 10.0, heading=[0.0, math.pi / 2])
+    hit = collisions(mid.xy[:, :, None], mid.heading[:, :, None], mid.length, mid.width, mid.valid)
+    assert hit.all()
+    lead = find_conflict_leader(s, paths, plans, now, horizon=30)
+    # agent 1 is 16.4 m from the crossing, agent 0 20 m: agent 0 yields
+    assert lead.exists.tolist() == [[True, False]] and int(lead.index[0, 0]) == 1
+    # cars side by side (3.5 m apart), diagonally 3 m ahead in the next lane, or following
+    # 8 m apart at one speed do not meet
+    for other in ([0.0, 3.5], [3.0, 3.5], [8.0, 0.0]):
+        s2 = make([[0.0, 0.0], other], 10.0)
+        o = torch.tensor(other)
+        plans2 = torch.stack(
+            [
+                torch.stack([t, torch.zeros_like(t)], -1),
+                o + torch.stack([t, torch.zeros_like(t)], -1),
+            ]
+        )[None]
+        paths2 = torch.cat([s2.xy[:, :, None], plans2], 2)
+        assert not find_conflict_leader(s2, paths2, plans2, now, horizon=30).exists.any()
 
 
 def test_the_lane_that_joins_at_an_angle_gives_way():
