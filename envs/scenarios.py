@@ -22,7 +22,10 @@ inflow (:mod:`ctt_rl.envs.inflow`).
 A highway-env start is kept only if it leaves room to succeed: at least the scenario's
 goal plus :data:`ROAD_MARGIN_M` of road ahead of the ego (:func:`road_ahead`); otherwise
 the next simulation is drawn. :data:`SCENARIO_REVISIONS` records the scenarios whose starts
-this changed.
+this changed. Nor is a start kept whose cars collide within :data:`CLEAR_SEC` if each
+drove on at its speed and heading (:func:`start_in_conflict`): highway-env's own flow
+hands over junction starts with a turning car already across a crossing car's lane, and
+no traffic rule can undo a crash that is 0.4-0.8 s away.
 """
 
 from __future__ import annotations
@@ -39,10 +42,11 @@ import torch
 from ctt_rl.data.highway import SCENARIOS, TrafficConfig, simulate_episode
 from ctt_rl.data.recording import LaneMap, Recording
 from ctt_rl.data.routes import ROUTE_POINTS, Route, route_time_limit
-from ctt_rl.geometry import project_to_polyline
+from ctt_rl.geometry import collisions, project_to_polyline
 from ctt_rl.scene import LaneRelation
 
 __all__ = [
+    "CLEAR_SEC",
     "ENV_SCENARIOS",
     "NGSIM_MIN_EGO_SEC",
     "ROAD_MARGIN_M",
@@ -54,6 +58,7 @@ __all__ = [
     "road_ahead",
     "sample_start",
     "start_from_recording",
+    "start_in_conflict",
 ]
 
 ENV_SCENARIOS: tuple[str, ...] = (*SCENARIOS, "ngsim")
@@ -135,11 +140,15 @@ at least (revision 2 of the ``ngsim`` starts)."""
 ROAD_MARGIN_M = 10.0
 """Road a highway-env start must leave ahead of the ego beyond the goal [m]."""
 
+CLEAR_SEC = 1.0
+"""How long a highway-env start's cars must stay clear of each other at constant
+velocity (:func:`start_in_conflict`) [s]."""
+
 SCENARIO_REVISIONS: dict[str, int] = {
-    "highway": 2,
-    "merge": 3,
-    "roundabout": 2,
-    "intersection": 3,
+    "highway": 3,
+    "merge": 4,
+    "roundabout": 3,
+    "intersection": 4,
     "ngsim": 2,
 }
 """Revision of each scenario's episode starts. Bump a scenario's revision with every
@@ -157,7 +166,11 @@ less than 1.6 s, and one none (its episode ended, won, after one step).
 Revision 2 of ``highway`` and ``roundabout``, 3 of ``merge`` and ``intersection``: every
 start carries the routes of its agents (:mod:`ctt_rl.data.routes`) and its time limits,
 and a start is kept only if its ego has a route (an ego that has missed its roundabout
-exit and circles has none), instead of the room check of :func:`road_ahead`."""
+exit and circles has none), instead of the room check of :func:`road_ahead`.
+Revision 3 of ``highway`` and ``roundabout``, 4 of ``merge`` and ``intersection``: a start
+whose cars collide within :data:`CLEAR_SEC` at constant velocity is not kept
+(:func:`start_in_conflict`). Before, held-out intersection episode 40 and roundabout
+episode 76 (seeds 10 000 on) had traffic crash into traffic 0.8 s and 0.4 s in."""
 
 
 @dataclass(frozen=True)
@@ -326,6 +339,37 @@ def _route_fields(
         on[j] = np.isin(edge, [f"{a}->{b}" for a, b in r.edges])
         limit[j] = route_time_limit(r, scenario)
     return {"route_xy": xy, "route_ok": ok, "route_lane": on, "time_limit": limit}
+
+
+def start_in_conflict(start: Start, horizon: float = CLEAR_SEC, dt: float = 0.1) -> bool:
+    """Whether two cars of ``start`` collide within ``horizon`` at constant velocity.
+
+    Every agent drives on from its last history frame at its speed and heading; the
+    oriented boxes are tested every ``dt`` from the start frame on
+    (:func:`~ctt_rl.geometry.collisions`).
+
+    Args:
+        start: the start.
+        horizon: how far ahead [s].
+        dt: test step [s].
+
+    Returns:
+        ``True`` if some pair overlaps at some tested time.
+    """
+    t = torch.arange(round(horizon / dt) + 1, dtype=torch.float32) * dt  # (T,)
+    xy = torch.from_numpy(start.hist_xy[:, -1])  # (N, 2)
+    heading = torch.from_numpy(start.hist_heading[:, -1])
+    speed = torch.from_numpy(start.hist_speed[:, -1])
+    direction = torch.stack([heading.cos(), heading.sin()], -1)  # (N, 2)
+    path = xy[:, None] + (speed[:, None, None] * t[None, :, None]) * direction[:, None]
+    hit = collisions(
+        path,
+        heading[:, None].expand(-1, len(t)),
+        torch.from_numpy(start.length),
+        torch.from_numpy(start.width),
+        torch.from_numpy(start.hist_valid[:, -1]),
+    )
+    return bool(hit.any())
 
 
 def road_ahead(start: Start, cap: float = math.inf) -> float:
@@ -500,7 +544,7 @@ def sample_start(
             and rec.valid[rec.ego, frame]
             and routes.get(rec.ego) is not None  # a route to finish (module doc)
         ):
-            return start_from_recording(
+            start = start_from_recording(
                 rec,
                 rec.ego,
                 frame,
@@ -512,6 +556,9 @@ def sample_start(
                 routes=routes,
                 scenario=scenario,
             )
+            if not start_in_conflict(start):  # no crash already under way (module doc)
+                return start
     raise RuntimeError(
-        f"{scenario}: no episode kept its ego on a route to finish for {attempts} attempts"
+        f"{scenario}: no episode kept its ego on a route to finish, with its cars clear of "
+        f"each other, for {attempts} attempts"
     )

@@ -64,7 +64,7 @@ def test_merge_starts_give_the_ego_a_route_past_the_merge():
     assert start.route_xy is not None and start.time_limit is not None
     end_x = float(start.route_xy[0, -1, 0])  # 20 m into the road after the merge (c -> d)
     assert end_x > float(start.hist_xy[0, -1, 0])
-    assert SCENARIO_REVISIONS["merge"] == 3
+    assert SCENARIO_REVISIONS["merge"] == 4
 
 
 def test_ngsim_egos_are_logged_for_the_minimum_episode():
@@ -82,3 +82,41 @@ def test_ngsim_egos_are_logged_for_the_minimum_episode():
         logged = start.fut_valid[0].sum() * dt
         assert logged >= NGSIM_MIN_EGO_SEC - 1e-6, (seed, logged)
         assert start.hist_valid[0].all()  # present over its history too
+
+
+def test_a_start_whose_cars_collide_within_a_second_at_constant_velocity_is_in_conflict():
+    from ctt_rl.envs.scenarios import CLEAR_SEC, start_in_conflict
+
+    assert CLEAR_SEC == 1.0
+    # the ego at 20 m/s, 12 m behind a car at 10 m/s: the 7.5 m gap closes in 0.75 s
+    assert start_in_conflict(straight_road_start([(0.0, 0.0, 20.0), (12.0, 0.0, 10.0)]))
+    # 30 m behind: 2.55 s; side by side in two lanes: never
+    assert not start_in_conflict(straight_road_start([(0.0, 0.0, 20.0), (30.0, 0.0, 10.0)]))
+    assert not start_in_conflict(straight_road_start([(0.0, 0.0, 20.0), (0.0, 3.5, 20.0)]))
+    # a car heading north 8 m ahead and 6 m to the right at 8 m/s crosses the ego's lane
+    # as the ego gets there; at 2 m/s it is still 4 m short of it after a second
+    for v, hit in ((8.0, True), (2.0, False)):
+        start = straight_road_start([(0.0, 0.0, 20.0), (8.0, -6.0, v)])
+        heading = start.hist_heading.copy()
+        heading[1] = math.pi / 2
+        assert start_in_conflict(dataclasses.replace(start, hist_heading=heading)) == hit
+
+
+def test_sample_start_draws_again_while_the_cars_are_in_conflict(monkeypatch):
+    import ctt_rl.envs.scenarios as scenarios
+
+    calls = []
+
+    def in_conflict(start):
+        calls.append(start.name)
+        return len(calls) < 3  # the first two drawn starts are in conflict
+
+    monkeypatch.setattr(scenarios, "start_in_conflict", in_conflict)
+    rng = np.random.default_rng(3)
+    start = sample_start("highway", rng, num_agents=6, num_hist=6, dt=0.2, with_future=False)
+    assert len(calls) == 3 and start.name == calls[-1] and len(set(calls)) == 3
+    monkeypatch.setattr(scenarios, "start_in_conflict", lambda start: True)
+    with pytest.raises(RuntimeError, match="clear of each other"):
+        sample_start(
+            "highway", rng, num_agents=6, num_hist=6, dt=0.2, with_future=False, attempts=2
+        )
