@@ -22,14 +22,22 @@ _CAR_Z = 3
 would otherwise draw over patches (zorder 1), hiding every car under its lane."""
 
 
-def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0) -> np.ndarray:
+def render_scene(
+    core: Any,
+    index: int = 0,
+    size: int = 480,
+    view: float = 40.0,
+    center: tuple[float, float] | None = None,
+) -> np.ndarray:
     """Draw scene ``index`` of a :class:`~ctt_rl.envs.core.DrivingCore`.
 
     Args:
         core: the core (after ``reset``).
         index: the scene.
         size: image side [px].
-        view: half-width of the view around the first controlled agent [m].
+        view: half-width of the view [m].
+        center: the view's centre in the world frame [m] (``None``: the first controlled
+            agent).
 
     Returns:
         ``(size, size, 3)`` uint8 RGB.
@@ -49,7 +57,7 @@ def render_scene(core: Any, index: int = 0, size: int = 480, view: float = 40.0)
     valid = st.valid[i].numpy()
     crashed = st.crashed[i].numpy()
     length, width = st.length[i].numpy(), st.width[i].numpy()
-    cx, cy = xy[0]
+    cx, cy = xy[0] if center is None else center
     fig = Figure(figsize=(size / 100, size / 100), dpi=100)
     FigureCanvasAgg(fig)
     ax = fig.add_axes((0, 0, 1, 1))

@@ -79,7 +79,7 @@ from ctt_rl.train.bench_rl import (
 from ctt_rl.train.benchmark_config import parse_env_fields
 from ctt_rl.train.mode_consistency import mode_consistency
 from ctt_rl.train.options import module_main
-from ctt_rl.train.sanity import sanity_gates
+from ctt_rl.train.sanity import SANITY_SCENARIOS, sanity_gates
 from ctt_rl.train.train_rl_config import DEFAULT_START_BANK
 
 __all__ = [
@@ -491,6 +491,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="held-out episodes per scenario of --consistency and --sanity (default: 100)",
     )
     p.add_argument(
+        "--scenarios",
+        nargs="+",
+        choices=list(SANITY_SCENARIOS),
+        default=list(SANITY_SCENARIOS),
+        help="scenarios of --consistency and --sanity (default: all four; several "
+        "processes can split them)",
+    )
+    p.add_argument(
         "--no-oracle",
         action="store_true",
         help="--sanity without the oracle's gates (the slow look-ahead planner)",
@@ -534,12 +542,14 @@ def run_from_args(args: argparse.Namespace) -> int:
     elif args.crop:
         res = crop_speedup(args.seconds)
     elif args.sanity:
-        res = sanity_gates(args.episodes, oracle=not args.no_oracle, **parse_env_fields(args.env))
+        res = sanity_gates(
+            args.episodes,
+            args.scenarios,
+            oracle=not args.no_oracle,
+            **parse_env_fields(args.env),
+        )
     elif args.consistency:
-        res = {
-            s: mode_consistency(s, args.episodes, args.mode_mask)
-            for s in ("highway", "merge", "roundabout", "intersection")
-        }
+        res = {s: mode_consistency(s, args.episodes, args.mode_mask) for s in args.scenarios}
     else:
         res = bench(
             args.seconds,

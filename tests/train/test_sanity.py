@@ -55,6 +55,10 @@ def test_the_command_exits_1_when_a_gate_fails(capsys) -> None:
         "roundabout",
         "intersection",
     }
+    # --scenarios splits the gates between processes
+    args = ["--sanity", "--episodes", "1", "--json", "--no-oracle", "--scenarios", "merge"]
+    assert bench_main([*args, *env]) in (0, 1)
+    assert set(json.loads(capsys.readouterr().out)["scenarios"]) == {"merge"}
 
 
 def test_wilson_interval_known_values() -> None:
