@@ -307,6 +307,15 @@ class EnvConfig:
             finite training set of starts, for RL training (``train-rl --start-bank``).
             Held-out evaluations (:func:`~ctt_rl.agents.evaluate.evaluate`) always
             draw fresh starts.
+        expert_starts: highway-env scenarios draw only starts whose logged expert
+            (highway-env's IDM/MOBIL driver of the ego, in highway-env's own traffic)
+            finishes the ego's route within its time limit and the episode
+            (:func:`~ctt_rl.envs.scenarios.sample_start`'s ``expert_finishes``): no start
+            is scored that the data's own driver cannot finish. Each start then simulates
+            highway-env on to the expert's finish: at the intersection 45 % of the
+            simulated starts are kept and a start costs about 12 times the CPU
+            (docs/BENCHMARK.md), so it is off by default. ``False``: every start with a
+            route.
         checkpoint: CTT checkpoint (``None``: the shipped one).
         realisability_head: the realisability head of ``mode_mask="learned"`` (``None``:
             the one shipped for the shipped checkpoint; another checkpoint needs its
@@ -352,6 +361,7 @@ class EnvConfig:
     infeasible: str = "replace"
     episode_sec: float | None = None
     start_bank: int = 0
+    expert_starts: bool = False
     checkpoint: str | None = None
     realisability_head: str | None = None
     idm_params: IDMParams = field(default_factory=IDMParams)

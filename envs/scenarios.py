@@ -140,6 +140,9 @@ at least (revision 2 of the ``ngsim`` starts)."""
 ROAD_MARGIN_M = 10.0
 """Road a highway-env start must leave ahead of the ego beyond the goal [m]."""
 
+_LOG_DT = 0.1
+"""Step of the highway-env and NGSIM logs [s]."""
+
 CLEAR_SEC = 1.0
 """How long a highway-env start's cars must stay clear of each other at constant
 velocity (:func:`start_in_conflict`) [s]."""
@@ -452,6 +455,15 @@ def _ngsim_logs(min_steps: int) -> list[str]:
     return [f for f in files if _load_log(f).num_steps >= min_steps]
 
 
+def _expert_in_time(
+    info: dict, frame: int, route: Route, scenario: str, episode_sec: float
+) -> bool:
+    """Whether the log's ego finished ``route`` within its time limit and the episode."""
+    finished = info["ego_finish_step"]
+    limit = min(route_time_limit(route, scenario), episode_sec)
+    return 0 <= finished - frame <= math.ceil(limit / _LOG_DT - 1e-9)
+
+
 def sample_start(
     scenario: str,
     rng: np.random.Generator,
@@ -462,6 +474,7 @@ def sample_start(
     with_future: bool,
     attempts: int = 32,
     episode_sec: float | None = None,
+    expert_finishes: bool = False,
 ) -> Start:
     """Draw the initial traffic of one episode.
 
@@ -478,6 +491,10 @@ def sample_start(
             simulations do, so 8 in a row happen every few thousand starts).
         episode_sec: the episode's time limit [s], which the logged future must cover
             (``None``: the scenario's own).
+        expert_finishes: highway-env scenarios: keep a start only if the logged expert,
+            highway-env's own IDM/MOBIL driver of the ego, finishes its route from there
+            within the route's time limit and the episode, in highway-env's traffic (the
+            simulation runs on past the start until it does or the limit passes).
 
     Returns:
         The start.
@@ -489,7 +506,7 @@ def sample_start(
     if scenario not in SCENARIO_SPECS:
         raise ValueError(f"unknown scenario {scenario!r}; valid: {', '.join(ENV_SCENARIOS)}")
     spec = SCENARIO_SPECS[scenario]
-    log_dt = 0.1
+    log_dt = _LOG_DT
     step = round(dt / log_dt)
     if step < 1 or abs(step * log_dt - dt) > 1e-9:
         raise ValueError(f"dt={dt} must be a multiple of the logs' 0.1 s")
@@ -532,17 +549,23 @@ def sample_start(
     for _ in range(attempts):
         seed = int(rng.integers(2**62))
         lead = spec.warmup_sec + (num_hist - 1) * dt
-        duration = lead + (episode_sec + dt if with_future else dt)
+        ahead = episode_sec + dt if with_future or expert_finishes else dt
         frame = round(lead / log_dt)
         rec, info = simulate_episode(
-            scenario, seed, TrafficConfig(duration=duration), route_frame=frame
+            scenario,
+            seed,
+            TrafficConfig(duration=lead + ahead),
+            route_frame=frame,
+            stop_at_finish=expert_finishes and not with_future,
         )
         routes = info["routes"]
+        route = routes.get(rec.ego) if rec.ego is not None else None
         if (
             rec.ego is not None
             and frame < rec.num_steps
             and rec.valid[rec.ego, frame]
-            and routes.get(rec.ego) is not None  # a route to finish (module doc)
+            and route is not None  # a route to finish (module doc)
+            and (not expert_finishes or _expert_in_time(info, frame, route, scenario, episode_sec))
         ):
             start = start_from_recording(
                 rec,
@@ -558,7 +581,8 @@ def sample_start(
             )
             if not start_in_conflict(start):  # no crash already under way (module doc)
                 return start
+    expert = ", finished by the logged expert in time" if expert_finishes else ""
     raise RuntimeError(
-        f"{scenario}: no episode kept its ego on a route to finish, with its cars clear of "
-        f"each other, for {attempts} attempts"
+        f"{scenario}: no episode kept its ego on a route to finish{expert}, with its cars "
+        f"clear of each other, for {attempts} attempts"
     )

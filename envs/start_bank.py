@@ -99,6 +99,7 @@ def bank_key(
     dt: float,
     with_future: bool,
     episode_sec: float | None,
+    expert_finishes: bool = False,
 ) -> dict[str, Any]:
     """What a bank's entries depend on; banks of equal keys are the same bank.
 
@@ -113,6 +114,7 @@ def bank_key(
         "dt": float(dt),
         "with_future": bool(with_future),
         "episode_sec": None if episode_sec is None else float(episode_sec),
+        "expert_finishes": bool(expert_finishes),
         "code": _code_hash(),
     }
 

@@ -17,7 +17,9 @@ is known, on ``episodes`` held-out episodes per scenario with CTT traffic
   look-ahead planner (:mod:`ctt_rl.agents.oracle`) solves the scenario (it is slow:
   about 12 simulator copies per decision; ``oracle=False`` leaves it out).
 
-Every rate comes with its 95 % Wilson interval. A gate passes on its observed rate.
+Every rate comes with its 95 % Wilson interval. A gate passes on its observed rate. The
+baselines of a scenario play the same held-out starts, simulated once
+(:class:`~ctt_rl.agents.evaluate.HeldOutStarts`).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from ctt_rl.agents.baselines import BASELINE_ENV, baseline
-from ctt_rl.agents.evaluate import evaluate, wilson_interval
+from ctt_rl.agents.evaluate import HeldOutStarts, evaluate, wilson_interval
 from ctt_rl.envs.config import EnvConfig
 
 __all__ = ["GATES", "SANITY_SCENARIOS", "sanity_gates"]
@@ -82,6 +84,7 @@ def sanity_gates(
     for sc in scenarios:
         runs: dict[str, dict[str, float]] = {}
         gates: dict[str, Any] = {}
+        held_out = HeldOutStarts()  # the baselines play the same starts: drawn once
         for gate, (name, key, op, threshold) in GATES.items():
             if name == "oracle" and not oracle:
                 continue
@@ -91,7 +94,13 @@ def sanity_gates(
                 cfg = EnvConfig(scenario=sc, action_type=action_type, traffic="ctt", **fields)
                 label = f"{sc} {name}" if progress else False
                 runs[name] = evaluate(
-                    policy, cfg, episodes=episodes, seed=seed, num_envs=num_envs, progress=label
+                    policy,
+                    cfg,
+                    episodes=episodes,
+                    seed=seed,
+                    num_envs=num_envs,
+                    progress=label,
+                    held_out=held_out,
                 )
             value = runs[name][key]
             passed = _OPS[op](value, threshold)

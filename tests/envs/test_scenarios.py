@@ -120,3 +120,30 @@ def test_sample_start_draws_again_while_the_cars_are_in_conflict(monkeypatch):
         sample_start(
             "highway", rng, num_agents=6, num_hist=6, dt=0.2, with_future=False, attempts=2
         )
+
+
+def test_expert_finishes_keeps_only_starts_whose_logged_driver_finishes_in_time(monkeypatch):
+    import ctt_rl.envs.scenarios as scenarios
+    from ctt_rl.data.highway import TrafficConfig, simulate_episode
+    from ctt_rl.data.routes import route_time_limit
+
+    rng = np.random.default_rng(5)
+    args = {"num_agents": 6, "num_hist": 6, "dt": 0.2, "with_future": False}
+    start = sample_start("highway", rng, **args, expert_finishes=True)
+    # the same simulation, run on: its ego finishes the start's route within the limit
+    seed = int(np.random.default_rng(5).integers(2**62))
+    rec, info = simulate_episode(
+        "highway", seed, TrafficConfig(duration=60.0), route_frame=25, stop_at_finish=True
+    )
+    assert rec.name.split("/")[-1] == start.name.split("/")[-1].split("@")[0]
+    route = info["routes"][rec.ego]
+    assert 0 <= (info["ego_finish_step"] - 25) * 0.1 <= route_time_limit(route, "highway")
+    assert float(start.time_limit[0]) == pytest.approx(route_time_limit(route, "highway"))
+    # a start whose expert does not finish is drawn again
+    calls = []
+    monkeypatch.setattr(scenarios, "_expert_in_time", lambda *a: calls.append(1) or len(calls) > 1)
+    again = sample_start("highway", np.random.default_rng(5), **args, expert_finishes=True)
+    assert len(calls) == 2 and again.name != start.name
+    with pytest.raises(RuntimeError, match="finished by the logged expert"):
+        monkeypatch.setattr(scenarios, "_expert_in_time", lambda *a: False)
+        sample_start("highway", np.random.default_rng(5), **args, expert_finishes=True, attempts=2)
