@@ -220,9 +220,8 @@ def find_conflict_leader(
     index) yields: it gets a stopped leader at ``c`` on its path (gap: its path's arc
     length from it to ``c``, less half of each length; a conflict behind it on its path
     is not its to yield), so the follow guard stops it short of the conflict while the
-    other goes first. This is
-    gap acceptance and yielding between plans that cross (a merge, a junction, a
-    roundabout entry) or run into each other.
+    other goes first. This is gap acceptance and yielding between plans that cross (a
+    merge, a junction, a roundabout entry) or run into each other.
 
     Args:
         state: the state.
@@ -256,7 +255,17 @@ def find_conflict_leader(
     now_dir = torch.stack([state.heading.cos(), state.heading.sin()], -1)[:, :, None]
     hdir = torch.where(norm > 1e-3, step / norm.clamp_min(1e-3), now_dir)  # (B, N, H, 2)
     diff = pts[:, None] - pts[:, :, None]  # [i, j]: from i to j, (B, N, N, H, 2)
-    h_i, h_j = hdir[:, :, None], hdir[:, None]
+    eye = torch.eye(n, dtype=torch.bool)
+    pair = state.active[:, :, None] & state.active[:, None, :] & ~eye
+    m = lateral_margin
+    # broad phase: boxes grown by m / 2 on every side overlap only within the sum of
+    # their circumscribed radii; the separating-axis test runs on those few points only
+    grown = torch.hypot(state.length + m, state.width + m) / 2  # (B, N)
+    reach = (grown[:, :, None] + grown[:, None, :])[..., None]  # (B, N, N, 1)
+    near = ((diff * diff).sum(-1) <= reach * reach) & pair[..., None]  # (B, N, N, H)
+    bi, ii, jj, tt = near.nonzero(as_tuple=True)
+    d = diff[bi, ii, jj, tt]  # (K, 2)
+    h_i, h_j = hdir[bi, ii, tt], hdir[bi, jj, tt]
 
     def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         return (a * b).sum(-1)
@@ -265,19 +274,17 @@ def find_conflict_leader(
         return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
     c, s = dot(h_i, h_j).abs(), cross(h_i, h_j).abs()
-    hl_i, hw_i = state.length[:, :, None, None] / 2, state.width[:, :, None, None] / 2
-    hl_j, hw_j = state.length[:, None, :, None] / 2, state.width[:, None, :, None] / 2
-    m = lateral_margin
+    hl_i, hw_i = state.length[bi, ii] / 2, state.width[bi, ii] / 2
+    hl_j, hw_j = state.length[bi, jj] / 2, state.width[bi, jj] / 2
     # separating axes: i's heading and normal, j's heading and normal
-    close = (
-        (dot(diff, h_i).abs() < hl_i + c * hl_j + s * hw_j + m)
-        & (cross(diff, h_i).abs() < hw_i + s * hl_j + c * hw_j + m)
-        & (dot(diff, h_j).abs() < hl_j + c * hl_i + s * hw_i + m)
-        & (cross(diff, h_j).abs() < hw_j + s * hl_i + c * hw_i + m)
-    )  # (B, N, N, H)
-    eye = torch.eye(n, dtype=torch.bool)
-    pair = state.active[:, :, None] & state.active[:, None, :] & ~eye
-    close = close & pair[..., None]
+    overlap = (
+        (dot(d, h_i).abs() < hl_i + c * hl_j + s * hw_j + m)
+        & (cross(d, h_i).abs() < hw_i + s * hl_j + c * hw_j + m)
+        & (dot(d, h_j).abs() < hl_j + c * hl_i + s * hw_i + m)
+        & (cross(d, h_j).abs() < hw_j + s * hl_i + c * hw_i + m)
+    )  # (K,)
+    close = torch.zeros_like(near)
+    close[bi, ii, jj, tt] = overlap  # (B, N, N, H)
     meets = close.any(-1)  # (B, N, N)
     first = close.float().argmax(-1)  # (B, N, N): the first close point
     p_i = torch.gather(
