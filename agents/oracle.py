@@ -30,6 +30,9 @@ of ``1.2 ref_speed``) × keep the lane, one lane right, one lane left."""
 ORACLE_HORIZON = 3
 """Decisions each candidate is held for in its copy."""
 
+ORACLE_SAMPLES = 1
+"""Copies per candidate, each with its own CTT draws; a candidate scores its worst copy."""
+
 
 def oracle_score(metrics: dict[str, np.ndarray]) -> np.ndarray:
     """How good a copy's outcome is: ``(B,)`` from its ``(B, 1)`` metrics.
@@ -49,8 +52,14 @@ def oracle_score(metrics: dict[str, np.ndarray]) -> np.ndarray:
     )
 
 
-def oracle(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
+def oracle(
+    core: DrivingCore, rng: np.random.Generator, samples: int = ORACLE_SAMPLES
+) -> np.ndarray:
     """The best of :data:`ORACLE_ACTIONS` in copies of the simulator (module doc).
+
+    ``samples`` copies of each candidate draw their own traffic (the rows of one batched
+    CTT call); the candidate scores the worst of them, so a candidate that collides in
+    one of the traffic's possible futures loses.
 
     Raises:
         ValueError: not ``trajectory`` actions, or more than one controlled agent.
@@ -65,12 +74,14 @@ def oracle(core: DrivingCore, rng: np.random.Generator) -> np.ndarray:
     live = np.flatnonzero(~(ep.scene_done | ep.done[:, 0]).numpy())
     if live.size == 0:
         return out
+    if samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples}")
     c = len(ORACLE_ACTIONS)
-    fork = core.fork(np.repeat(live, c).tolist())
-    acts = np.tile(ORACLE_ACTIONS, (live.size, 1))[:, None, :]
+    fork = core.fork(np.repeat(live, c * samples).tolist())
+    acts = np.tile(np.repeat(ORACLE_ACTIONS, samples, axis=0), (live.size, 1))[:, None, :]
     with torch.no_grad():
         for _ in range(ORACLE_HORIZON):
             fork.step(acts)
-    score = oracle_score(fork.metrics()).reshape(live.size, c)
+    score = oracle_score(fork.metrics()).reshape(live.size, c, samples).min(-1)
     out[live, 0] = ORACLE_ACTIONS[score.argmax(-1)]
     return out
