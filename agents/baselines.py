@@ -123,9 +123,15 @@ BASELINES: dict[str, tuple[Baseline, str]] = {
 }
 """name -> (policy, action type it needs)."""
 
-BASELINE_ENV: dict[str, dict[str, object]] = {"ctt_plan": {"plan_prior": True}}
+BASELINE_ENV: dict[str, dict[str, object]] = {
+    "ctt_plan": {"plan_prior": True},
+    "oracle": {"follow_guard": "all"},
+}
 """name -> :class:`~ctt_rl.envs.config.EnvConfig` fields a baseline needs besides its action
-type."""
+type. The ``oracle`` drives with the follow guard under its own plan as well (an
+automatic brake, as the traffic has; its copies too): without it, it hit the car ahead
+in 5 of 100 held-out roundabout episodes when the traffic did other than its copy
+foresaw (docs/BENCHMARK.md, "Revision 9")."""
 
 
 def baseline(name: str) -> tuple[Baseline, str]:

@@ -7,7 +7,9 @@ and generator), holds it for :data:`ORACLE_HORIZON` decisions, and takes the one
 copy scores best (:func:`oracle_score`). It sees the simulator's own traffic react, which
 no planner in the benchmark can: what it cannot reach, the scenario does not allow at
 this traffic. The copies' CTT draws are not the real ones (the traffic is stochastic),
-so it can still be surprised.
+so it can still be surprised; as a baseline it therefore drives with the follow guard
+under its own plan (``follow_guard="all"``,
+:data:`~ctt_rl.agents.baselines.BASELINE_ENV`), an automatic brake.
 """
 
 from __future__ import annotations
