@@ -206,13 +206,11 @@ def test_a_plan_along_another_branch_of_the_fork_just_passed_is_no_lane_change()
     assert branches[0, 2].tolist() == [False, True, True]
     assert branches[0, 0].tolist() == [False, True, True]
     xy = torch.tensor([[[31.0, 0.35], [31.0, -3.0]]])
-    st = SimState.create(
-        xy,
-        torch.tensor([[0.15, 0.0]]),
-        torch.tensor([[10.0, 10.0]]),
-        lane_xy=lanes,
-        lane_relation=rel,
-    )
+
+    def fork_state(relation: torch.Tensor) -> SimState:
+        heading, speed = torch.tensor([[0.15, 0.0]]), torch.tensor([[10.0, 10.0]])
+        return SimState.create(xy, heading, speed, lane_xy=lanes, lane_relation=relation)
+
     t = torch.arange(1, 51) * DT
     plans = torch.stack(
         [
@@ -222,15 +220,10 @@ def test_a_plan_along_another_branch_of_the_fork_just_passed_is_no_lane_change()
     )[None]
     now = torch.zeros(1, dtype=torch.int64)
     # straight on is the other branch of the fork: not a lane change into car 1's gap
-    assert lane_change_held(st, plans, now, GUARD_PARAMS, DT)[0][0].tolist() == [False, False]
+    held = lane_change_held(fork_state(rel), plans, now, GUARD_PARAMS, DT)[0][0]
+    assert held.tolist() == [False, False]
     # without the straight lane's link the same plan is a lane change, refused
     cut = rel.clone()
     cut[0, 0, 1] = cut[0, 1, 0] = 0
-    st_cut = SimState.create(
-        xy,
-        torch.tensor([[0.15, 0.0]]),
-        torch.tensor([[10.0, 10.0]]),
-        lane_xy=lanes,
-        lane_relation=cut,
-    )
-    assert lane_change_held(st_cut, plans, now, GUARD_PARAMS, DT)[0][0].tolist() == [True, False]
+    held = lane_change_held(fork_state(cut), plans, now, GUARD_PARAMS, DT)[0][0]
+    assert held.tolist() == [True, False]
