@@ -37,10 +37,16 @@ __all__ = [
     "revision_tag",
 ]
 
-ENV_REVISIONS: dict[str, int] = {"mode": 9, "trajectory": 7, "control": 8, "meta": 7}
+ENV_REVISIONS: dict[str, int] = {"mode": 10, "trajectory": 8, "control": 9, "meta": 8}
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it.
+Revision 10 of ``mode``, 9 of ``control``, 8 of ``trajectory`` and ``meta``: a car that
+tracks a plan starts from standstill (the tracker's feed-forward is reckoned at no less
+than :data:`~ctt_rl.envs.tracking.START_SPEED`; at 0 m/s a plan made at standstill gave
+no acceleration at all), and a standing CTT traffic car whose plan keeps it standing gets
+a lane path at its re-plan (``restart_stalled``), which the follow guard holds while
+anything is in its way.
 Revision 9 of ``mode``, 8 of ``control``, 7 of ``trajectory`` and ``meta``: the leaders
 of IDM and of the follow guard see a car by how far its box reaches into the corridor or
 onto the path, not by its centre (:func:`~ctt_rl.envs.idm.box_reach`: a car standing
@@ -271,6 +277,12 @@ class EnvConfig:
             its plan changes lanes into a gap that MOBIL's safety criterion refuses
             (:mod:`ctt_rl.envs.gap_acceptance`; forced merges near a ramp's end accept
             harder braking).
+        restart_stalled: CTT traffic only: at a re-plan, a standing traffic car whose plan
+            keeps it standing (less than 1 m in its first 2 s) gets a path
+            along its lane instead, which the follow guard holds while anything is in its
+            way (:func:`~ctt_rl.envs.restart.restart_stalled`): the CTT otherwise leaves
+            cars standing at a junction's mouth with a free way ahead, and the queue behind
+            them for the rest of the episode.
         plan_prior: ``trajectory`` actions with ``ctt`` traffic only: the CTT re-plans at
             the observation (the same state as at the start of the next decision) and
             the observation gains ``plan_prior`` ``(2,)``, the agent's trajectory in the
@@ -357,6 +369,7 @@ class EnvConfig:
     guard_params: IDMParams = GUARD_PARAMS
     guard_conflicts: bool = True
     guard_lane_changes: bool = True
+    restart_stalled: bool = True
     right_of_way: bool = False
     infeasible: str = "replace"
     episode_sec: float | None = None

@@ -418,7 +418,7 @@ class DrivingCore:
             return
         batch, _ = self._scene_input()
         out = replan_traffic(self.model, batch, which, self.cfg, self._gen)
-        self.episode = set_traffic_plans(ep, st, out, which)
+        self.episode = set_traffic_plans(ep, st, out, which, self.cfg)
 
     @torch.no_grad()
     def _prepare_plan_prior(self) -> None:
@@ -468,7 +468,7 @@ class DrivingCore:
             choice = choose_modes(dec, actions, ep.done, cfg.infeasible)
             self.episode = ep.replace(replaced=ep.replaced + choice.replaced.float())
             xy, hd, sp, *carried = mode_plans(self.model, dec, choice, st, cfg, self._gen)
-            self.episode = set_plan(self._ep(), st, xy, sp, live)
+            self.episode = set_plan(self._ep(), st, xy, sp, live, cfg)
             assert self.window is not None
             lane_ok, h_ok, self.render_info = plan_consistency(
                 dec, choice, xy, hd, sp, self.window.index, (carried[0], carried[1])

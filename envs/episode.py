@@ -121,6 +121,8 @@ class EpisodeState:
         traffic_steps: ``(B,)`` valid traffic car-steps so far (``× dt``: vehicle-seconds).
         guard_steps: ``(B,)`` car-steps in which the follow guard lowered a plan
             tracker's acceleration.
+        restarts: ``(B,)`` stalled traffic plans replaced by a lane path
+            (:func:`~ctt_rl.envs.restart.restart_stalled`).
         collision_class: ``(B, k)`` int64 the class of the agent's collision
             (:data:`~ctt_rl.envs.fault.COLLISION_CLASSES`; -1 without one).
         at_fault: ``(B, k)`` bool, the agent was at fault in its collision.
@@ -182,6 +184,7 @@ class EpisodeState:
     traffic_crashes: torch.Tensor
     traffic_steps: torch.Tensor
     guard_steps: torch.Tensor
+    restarts: torch.Tensor
     collision_class: torch.Tensor
     at_fault: torch.Tensor
     wrong_way: torch.Tensor
@@ -299,6 +302,7 @@ _PER_CONTROLLED = frozenset(
         "traffic_crashes",
         "traffic_steps",
         "guard_steps",
+        "restarts",
     )
 )
 
@@ -468,6 +472,7 @@ def start_episodes(
         traffic_crashes=z(b),
         traffic_steps=z(b),
         guard_steps=z(b),
+        restarts=z(b),
         collision_class=torch.full((b, k), -1, dtype=torch.int64),
         at_fault=z(b, k, dtype=torch.bool),
         wrong_way=z(b, k),

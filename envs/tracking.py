@@ -16,7 +16,21 @@ from ctt_rl.envs.lanes import along_path
 from ctt_rl.envs.state import SimState
 from ctt_rl.geometry import rotate
 
-__all__ = ["PairFrame", "pairwise_frame", "pure_pursuit_yaw_rate", "track_trajectory", "ttc"]
+__all__ = [
+    "START_SPEED",
+    "PairFrame",
+    "pairwise_frame",
+    "pure_pursuit_yaw_rate",
+    "track_trajectory",
+    "ttc",
+]
+
+START_SPEED = 0.5
+"""The least speed :func:`track_trajectory`'s feed-forward term is reckoned at [m/s]. A
+plan made at standstill starts at the car with speed 0; tracked spatially, the car is at
+arc length 0 where the reference speed is 0, and ``slope * v`` is 0 too: the car never
+started, whatever the plan said (held-out intersection queues stood for the rest of
+their episodes). At ``START_SPEED`` the first point's speed ramp pulls it off."""
 
 
 class PairFrame(NamedTuple):
@@ -112,8 +126,9 @@ def track_trajectory(
     The agent is projected onto its target polyline (arc length ``s``). Yaw rate: pure
     pursuit (:func:`pure_pursuit_yaw_rate`) to the point ``L = max(min_lookahead,
     lookahead_time * |v|)`` further along it (extrapolated past the end). Accel:
-    ``v * d v_ref / ds + (v_ref(s) - v) / speed_time_constant`` (feed-forward of the
-    reference speed profile plus a P term). Tracking is spatial: where the agent is on
+    ``max(v, START_SPEED) * d v_ref / ds + (v_ref(s) - v) / speed_time_constant``
+    (feed-forward of the reference speed profile, at least at :data:`START_SPEED` so
+    that a car starts from standstill, plus a P term). Tracking is spatial: where the agent is on
     the path matters, not when, so a trajectory can be tracked for several steps
     between re-plans.
 
@@ -156,7 +171,9 @@ def track_trajectory(
     # the projection's arc length s, the reference speed there and the pursuit point
     # s + look (project_to_polyline, value_along, point_along_polyline in one loop)
     _, v_ref, slope, aim = along_path(state.xy, target_xy, target_speed, look)
-    accel = slope * v.clamp_min(0) + (v_ref - v) / speed_time_constant
+    # the feed-forward at no less than a walking pace: from standstill at the path's
+    # origin (s = 0, v_ref = v = 0) the plain term is 0 and the car never starts
+    accel = slope * v.clamp_min(START_SPEED) + (v_ref - v) / speed_time_constant
     yaw_rate = pure_pursuit_yaw_rate(state.xy, state.heading, v, aim, min_lookahead)
     valid = state.valid
     return torch.where(valid, accel, 0.0), torch.where(valid, yaw_rate, 0.0)

@@ -37,6 +37,7 @@ from ctt_rl.envs.mode_actions import (
     carried_out,
     sample_mode,
 )
+from ctt_rl.envs.restart import restart_stalled
 from ctt_rl.envs.sim import Scripted
 from ctt_rl.envs.state import SimConfig, SimState
 from ctt_rl.envs.tracking import track_trajectory
@@ -59,15 +60,27 @@ YIELD_HORIZON_SEC = 3.0
 
 
 def set_plan(
-    ep: EpisodeState, st: SimState, xy: torch.Tensor, speed: torch.Tensor, which: torch.Tensor
+    ep: EpisodeState,
+    st: SimState,
+    xy: torch.Tensor,
+    speed: torch.Tensor,
+    which: torch.Tensor,
+    cfg: EnvConfig | None = None,
 ) -> EpisodeState:
     """``ep`` with everyone's plan in scenes ``which`` (``(B, N', Tf, 2)``, ``(B, N', Tf)``).
 
     The agents' poses in ``st`` become the plans' origins, the first point of the path an
     agent tracks until its scene's next plan, and the scenes' re-plan clock restarts.
     Plans of a cropped CTT input (``N' < N``, ``crop_agents``) leave the slots above
-    ``N'`` as they were.
+    ``N'`` as they were. With ``cfg`` (CTT traffic, ``cfg.restart_stalled``) the plans of
+    stalled traffic cars are restarted first (:func:`~ctt_rl.envs.restart.restart_stalled`;
+    counted in ``ep.restarts``).
     """
+    if cfg is not None and cfg.traffic == "ctt" and cfg.restart_stalled:
+        k = ep.done.shape[1]
+        xy, speed, restarted = restart_stalled(st, xy, speed, k, cfg.spec.ref_speed, cfg.dt)
+        restarted = restarted & which[:, None]
+        ep = ep.replace(restarts=ep.restarts + restarted.sum(-1).float())
     n = xy.shape[1]
     if n < st.num_agents:
         xy = torch.cat([xy, ep.plan_xy[:, n:]], 1)
@@ -87,14 +100,16 @@ def set_traffic_plans(
     st: SimState,
     plans: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
     which: torch.Tensor,
+    cfg: EnvConfig,
 ) -> EpisodeState:
     """``ep`` with the plans of a traffic re-plan (:func:`replan_traffic`) in ``which``.
 
-    Everyone gets the drawn mode's plan (:func:`set_plan`); with a second, most likely
-    mode (``plan_prior``) the controlled agents' plans in it become ``ml_plan_*``.
+    Everyone gets the drawn mode's plan (:func:`set_plan`, stalled traffic restarted);
+    with a second, most likely mode (``plan_prior``) the controlled agents' plans in it
+    become ``ml_plan_*``.
     """
     pxy, psp, _ = plans
-    ep = set_plan(ep, st, pxy[:, 0], psp[:, 0], which)
+    ep = set_plan(ep, st, pxy[:, 0], psp[:, 0], which, cfg)
     if pxy.shape[1] > 1:  # the controlled agents' plans in the most likely mode
         k, w = ep.done.shape[1], which[:, None, None]
         ep = ep.replace(

@@ -505,3 +505,36 @@ def test_mark_done_takes_a_mask_as_well_as_indices() -> None:
     assert core.scene_done.tolist() == [False, False, True]
     core.mark_done(np.array([True, True, True]), False)
     assert core.scene_done.tolist() == [False, False, False]
+
+
+def test_standing_traffic_with_a_standing_plan_is_restarted_and_held_by_the_guard() -> None:
+    """A re-plan that keeps standing cars standing: with ``restart_stalled`` the free one
+    (car 2, an empty lane ahead) drives off along its lane, the one 2.5 m behind it
+    (car 1) is restarted too but the follow guard keeps it behind; without it neither
+    moves (the tracker keeps a standing plan standing)."""
+    start = straight_road_start(
+        [(-80.0, 3.5, 0.0), (53.0, 0.0, 0.0), (60.0, 0.0, 0.0)], lanes_y=(0.0, 3.5)
+    )
+    moved = {}
+    for restart in (False, True):
+        cfg = EnvConfig(action_type="control", traffic="ctt", num_agents=3, restart_stalled=restart)
+        core = DrivingCore(cfg, 1, model=shared_model(None))
+        core.reset([np.random.default_rng(0)], starts=[start])
+        core.step(np.zeros((1, 1, 2), np.float32))  # the first re-plan
+        st = core.state.replace(speed=torch.zeros_like(core.state.speed))
+        core.state = st
+        xy = st.xy[:, :, None].expand(-1, -1, core.num_fut, -1).clone()
+        sp = torch.zeros(1, 3, core.num_fut)
+        before = core.episode.restarts.clone()
+        core.episode = set_plan(core.episode, st, xy, sp, torch.tensor([True]), cfg)
+        assert int(core.episode.restarts - before) == (2 if restart else 0)
+        x0 = st.xy[0, :, 0].clone()
+        for _ in range(cfg.replan_steps - 1):
+            core.step(np.zeros((1, 1, 2), np.float32))
+        moved[restart] = (core.state.xy[0, :, 0] - x0).tolist()
+        assert not core.metrics()["collision"].any()
+    assert max(abs(m) for m in moved[False][1:]) < 1e-3
+    assert moved[True][2] > 0.3  # 0.8 s from standstill at up to 2 m/s²
+    assert moved[True][1] < moved[True][2]  # the guard holds the car behind
+    gap = 60.0 + moved[True][2] - (53.0 + moved[True][1]) - 4.5
+    assert gap > 1.0

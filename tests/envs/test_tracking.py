@@ -94,3 +94,20 @@ def test_ttc_known_values():
     # overlapping boxes: zero
     s3 = sim_state([[0.0, 0.0], [3.0, 0.0]], 0.0, 0.0)
     assert float(ttc(s3)[0, 0]) == 0.0
+
+
+def test_track_starts_from_standstill():
+    # a plan made at standstill: it starts at the car with speed 0 and ramps at 2 m/s²;
+    # tracked spatially the car sits at arc length 0 where the reference speed is 0
+    k = torch.arange(1, 21, dtype=torch.float32)
+    v_ref = 2.0 * DT * k
+    x = torch.cumsum(v_ref * DT, 0)
+    ref = torch.cat([torch.zeros(1, 2), torch.stack([x, torch.zeros_like(x)], -1)])
+    speed = torch.cat([torch.zeros(1), v_ref])[None, None]
+    states = follow(ref, torch.zeros(2), 0.0, 0.0, steps=10, target_speed=speed)
+    assert float(states[1].speed[0, 0]) > 0.05
+    assert float(states[-1].speed[0, 0]) == pytest.approx(2.0, abs=0.5)  # 1 s at 2 m/s²
+    # a plan that stands keeps the car standing
+    still = torch.cat([torch.zeros(1, 2), torch.stack([1e-3 * k, torch.zeros_like(k)], -1)])
+    states = follow(still, torch.zeros(2), 0.0, 0.0, steps=10, target_speed=torch.zeros(1, 1, 21))
+    assert max(float(st.speed[0, 0]) for st in states) == 0.0
