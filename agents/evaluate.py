@@ -41,7 +41,8 @@ from tqdm.auto import tqdm
 
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
-from ctt_rl.envs.episode import draw_starts, start_bank_key
+from ctt_rl.envs.episode import start_bank_key
+from ctt_rl.envs.held_out import held_out_start
 from ctt_rl.envs.scenarios import Start
 
 __all__ = [
@@ -52,6 +53,7 @@ __all__ = [
     "bootstrap_interval",
     "closed_loop_score",
     "evaluate",
+    "held_out_expert",
     "sb3_policy",
     "wilson_interval",
 ]
@@ -227,7 +229,9 @@ class HeldOutStarts:
     same warm-ups every time. Passed to :func:`evaluate`, this keeps each start and its
     generator as they are after the draw, and hands out copies of both: the evaluation
     is the same bit for bit, without simulating the start again. Entries are keyed by
-    the start settings (:func:`~ctt_rl.envs.episode.start_bank_key`), ``seed`` and ``i``.
+    the start settings (:func:`~ctt_rl.envs.episode.start_bank_key`), ``seed`` and ``i``,
+    and come from disk where another evaluation on the machine drew them
+    (:func:`~ctt_rl.envs.held_out.held_out_start`).
     """
 
     def __init__(self) -> None:
@@ -246,13 +250,26 @@ class HeldOutStarts:
         """
         if cfg.start_bank:
             raise ValueError("held-out starts are drawn fresh: pass cfg with start_bank=0")
-        key = (json.dumps(start_bank_key(cfg), sort_keys=True), int(seed), int(i))
+        bank = start_bank_key(cfg)
+        key = (json.dumps(bank, sort_keys=True), int(seed), int(i))
         if key not in self._memo:
-            rng = np.random.default_rng(np.random.SeedSequence([seed, i]))
-            (start,) = draw_starts(cfg, [rng])
-            self._memo[key] = (start, rng)
+            self._memo[key] = held_out_start(bank, seed, i)
         start, rng = self._memo[key]
         return copy.deepcopy(start), copy.deepcopy(rng)
+
+
+def held_out_expert(cfg: EnvConfig) -> str:
+    """``"all"`` where ``cfg``'s held-out starts must be finished by the logged expert.
+
+    That is ``cfg.expert_starts == "all"``, and ``"held_out"`` (the default) in episodes
+    of the scenario's length or longer: in a shortened episode (``episode_sec`` below the
+    scenario's, as tests and quick runs have) no route can be finished, so its starts are
+    drawn without the condition. Else ``"off"``.
+    """
+    if cfg.expert_starts == "all":
+        return "all"
+    full = cfg.episode_sec is None or cfg.episode_sec >= cfg.spec.episode_sec
+    return "all" if cfg.expert_starts == "held_out" and full else "off"
 
 
 def evaluate(
@@ -271,7 +288,11 @@ def evaluate(
     """Mean metrics over ``episodes`` held-out episodes (module doc).
 
     The episodes' starts are drawn fresh from ``seed`` whatever ``cfg.start_bank`` says
-    (a start bank is a training set, :mod:`~ctt_rl.envs.start_bank`).
+    (a start bank is a training set, :mod:`~ctt_rl.envs.start_bank`), and they are
+    starts whose logged expert finishes its route in time where :func:`held_out_expert`
+    says so (:func:`~ctt_rl.envs.scenarios.sample_start`'s ``expert_finishes``): a
+    held-out episode is one that can be won. Drawn starts are kept on disk
+    (:func:`~ctt_rl.envs.held_out.held_out_start`), so each is simulated once per machine.
 
     ``ego_plan(core)``, called after ``policy`` at every decision, gives the plan the
     ego executes instead of its action's lane path (:meth:`DrivingCore.step`'s
@@ -305,18 +326,16 @@ def evaluate(
     """
     if cfg.num_controlled != 1:
         raise ValueError("evaluate() scores single-ego environments")
-    cfg = dataclasses.replace(cfg, start_bank=0)  # held out: fresh starts, never a bank's
+    # held out: fresh starts, never a bank's
+    cfg = dataclasses.replace(cfg, start_bank=0, expert_starts=held_out_expert(cfg))
     b = min(num_envs, episodes)
     core = DrivingCore(cfg, b, model=model)  # default: envs.models.shared_model
     rng = np.random.default_rng(seed)
+    held = HeldOutStarts() if held_out is None else held_out
 
     def start(eps: Sequence[int], indices: list[int] | None = None) -> None:
         """Reset ``indices`` (default all) to the starts of episodes ``eps``."""
-        if held_out is None:
-            rngs = [np.random.default_rng(np.random.SeedSequence([seed, i])) for i in eps]
-            core.reset(rngs, indices)
-            return
-        drawn = [held_out.draw(cfg, seed, i) for i in eps]
+        drawn = [held.draw(cfg, seed, i) for i in eps]
         core.reset([g for _, g in drawn], indices, starts=[s for s, _ in drawn])
 
     start(range(b))

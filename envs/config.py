@@ -21,6 +21,7 @@ __all__ = [
     "ACTION_TYPES",
     "ENV_REVISIONS",
     "ROUTE_OBS_REVISIONS",
+    "EXPERT_STARTS",
     "FOLLOW_GUARDS",
     "HOMOTOPY_OPTIONS",
     "MODE_MASKS",
@@ -142,6 +143,9 @@ def revision_tag(scenario: str, action_type: str) -> str:
 
 
 ACTION_TYPES: tuple[str, ...] = ("mode", "trajectory", "control", "meta")
+EXPERT_STARTS: tuple[str, ...] = ("off", "held_out", "all")
+"""Values of ``EnvConfig.expert_starts``: which starts the logged expert must finish."""
+
 FOLLOW_GUARDS: tuple[str, ...] = ("off", "traffic", "all")
 TRAFFIC_POLICIES: tuple[str, ...] = ("ctt", "idm", "replay")
 META_ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
@@ -319,15 +323,20 @@ class EnvConfig:
             finite training set of starts, for RL training (``train-rl --start-bank``).
             Held-out evaluations (:func:`~ctt_rl.agents.evaluate.evaluate`) always
             draw fresh starts.
-        expert_starts: highway-env scenarios draw only starts whose logged expert
+        expert_starts: which highway-env starts must be ones whose logged expert
             (highway-env's IDM/MOBIL driver of the ego, in highway-env's own traffic)
             finishes the ego's route within its time limit and the episode
-            (:func:`~ctt_rl.envs.scenarios.sample_start`'s ``expert_finishes``): no start
-            is scored that the data's own driver cannot finish. Each start then simulates
-            highway-env on to the expert's finish: at the intersection 45 % of the
-            simulated starts are kept and a start costs about 12 times the CPU
-            (docs/BENCHMARK.md), so it is off by default. ``False``: every start with a
-            route.
+            (:func:`~ctt_rl.envs.scenarios.sample_start`'s ``expert_finishes``), so that
+            no start is scored that the data's own driver cannot finish. Such a start
+            simulates highway-env on to the expert's finish: at the intersection 45 % of
+            the simulated starts are kept and a start costs about 12 times the CPU
+            (docs/BENCHMARK.md, "Revision 9"). ``"held_out"`` (default): those of
+            held-out evaluations (:func:`~ctt_rl.agents.evaluate.evaluate`, kept on disk,
+            :mod:`~ctt_rl.envs.held_out`) in episodes of the scenario's length or longer
+            (:func:`~ctt_rl.agents.evaluate.held_out_expert`), not the environment's own
+            (training) starts; ``"all"``: both, in any episode (one shorter than the expert
+            needs has no start it finishes); ``"off"``: neither, every start with a route.
+            ``True`` / ``False`` are read as ``"all"`` / ``"off"``.
         checkpoint: CTT checkpoint (``None``: the shipped one).
         realisability_head: the realisability head of ``mode_mask="learned"`` (``None``:
             the one shipped for the shipped checkpoint; another checkpoint needs its
@@ -374,7 +383,7 @@ class EnvConfig:
     infeasible: str = "replace"
     episode_sec: float | None = None
     start_bank: int = 0
-    expert_starts: bool = False
+    expert_starts: str = "held_out"
     checkpoint: str | None = None
     realisability_head: str | None = None
     idm_params: IDMParams = field(default_factory=IDMParams)
@@ -421,6 +430,12 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.episode_sec must be positive, got {self.episode_sec}")
         if self.infeasible not in ("raise", "replace"):
             raise ValueError(f"infeasible {self.infeasible!r}: choose 'raise' or 'replace'")
+        if isinstance(self.expert_starts, bool):  # the switch it was
+            object.__setattr__(self, "expert_starts", "all" if self.expert_starts else "off")
+        if self.expert_starts not in EXPERT_STARTS:
+            raise ValueError(
+                f"expert_starts {self.expert_starts!r}: choose one of {', '.join(EXPERT_STARTS)}"
+            )
         if self.follow_guard not in FOLLOW_GUARDS:
             raise ValueError(
                 f"follow_guard {self.follow_guard!r}: choose one of {', '.join(FOLLOW_GUARDS)}"

@@ -345,7 +345,7 @@ def _start_args(cfg: EnvConfig) -> dict[str, Any]:
         "dt": cfg.dt,
         "with_future": cfg.traffic == "replay" or cfg.scenario == "ngsim",
         "episode_sec": cfg.episode_sec,
-        "expert_finishes": cfg.expert_starts and cfg.scenario != "ngsim",
+        "expert_finishes": cfg.expert_starts == "all" and cfg.scenario != "ngsim",
     }
 
 

@@ -581,8 +581,14 @@ def sample_start(
             )
             if not start_in_conflict(start):  # no crash already under way (module doc)
                 return start
-    expert = ", finished by the logged expert in time" if expert_finishes else ""
+    expert = ""
+    if expert_finishes:
+        expert = (
+            ", finished by the logged expert in time (an episode of "
+            f"{'the scenario' if episode_sec is None else f'{episode_sec} s'} may be too short "
+            "for it: EnvConfig.expert_starts='off' drops the condition)"
+        )
     raise RuntimeError(
-        f"{scenario}: no episode kept its ego on a route to finish{expert}, with its cars "
-        f"clear of each other, for {attempts} attempts"
+        f"{scenario}: no episode kept its ego on a route to finish, with its cars clear of "
+        f"each other{expert}, for {attempts} attempts"
     )

@@ -135,31 +135,70 @@ def test_evaluate_gives_every_mean_its_bootstrap_interval() -> None:
     np.testing.assert_equal(plain, {k: v for k, v in res.items() if k != "episode_values"})
 
 
-def test_held_out_starts_replay_the_evaluation_bit_for_bit() -> None:
-    """A second evaluation from kept starts (none simulated again) equals one that draws
-    them; the memo holds one entry per episode and refuses a start bank's settings."""
+def test_held_out_starts_replay_the_evaluation_bit_for_bit(tmp_path, monkeypatch) -> None:
+    """Starts are drawn once per machine: a first evaluation draws and writes them, a
+    second (another process, say) reads them from disk, a third from its memo, none
+    simulating a start again, all three the same bit for bit; the memo holds one entry
+    per episode and refuses a start bank's settings; a file of another start is refused."""
     import dataclasses
+    import pickle
 
     from ctt_rl.agents.evaluate import HeldOutStarts, evaluate
-    from ctt_rl.envs import episode as episode_mod
+    from ctt_rl.envs import held_out as held_out_mod
+    from ctt_rl.envs.episode import start_bank_key
 
+    monkeypatch.setenv("CTT_RL_CACHE", str(tmp_path))
     cfg = EnvConfig(
         scenario="merge", action_type="trajectory", traffic="idm", num_agents=6, episode_sec=3
     )
     policy = baseline("constant_speed")[0]
-    memo = HeldOutStarts()
-    drawn = evaluate(policy, cfg, episodes=4, num_envs=2)
-    first = evaluate(policy, cfg, episodes=4, num_envs=2, held_out=memo)
-    assert len(memo) == 4
     calls = []
-    real = episode_mod.sample_start
-    try:
-        episode_mod.sample_start = lambda *a, **k: calls.append(a) or real(*a, **k)
-        again = evaluate(policy, cfg, episodes=4, num_envs=2, held_out=memo)
-    finally:
-        episode_mod.sample_start = real
-    assert calls == [] and len(memo) == 4
-    np.testing.assert_equal(drawn, first)
-    np.testing.assert_equal(first, again)
+    real = held_out_mod.sample_start
+    monkeypatch.setattr(
+        held_out_mod, "sample_start", lambda *a, **k: calls.append(a) or real(*a, **k)
+    )
+    drawn = evaluate(policy, cfg, episodes=4, num_envs=2)
+    assert len(calls) == 4
+    key = start_bank_key(cfg)
+    assert all(held_out_mod.held_out_path(key, 10_000, i).is_file() for i in range(4))
+    memo = HeldOutStarts()
+    from_disk = evaluate(policy, cfg, episodes=4, num_envs=2, held_out=memo)
+    assert len(calls) == 4 and len(memo) == 4
+    again = evaluate(policy, cfg, episodes=4, num_envs=2, held_out=memo)
+    assert len(calls) == 4 and len(memo) == 4
+    np.testing.assert_equal(drawn, from_disk)
+    np.testing.assert_equal(from_disk, again)
+    # the kept generator is the one the draw left: the episode goes on with its draws
+    start, rng = held_out_mod.held_out_start(key, 10_000, 1)
+    fresh_rng = np.random.default_rng(np.random.SeedSequence([10_000, 1]))
+    fresh = real(
+        "merge",
+        fresh_rng,
+        **{k: v for k, v in key.items() if k not in ("format", "scenario", "code")},
+    )
+    assert rng.bit_generator.state == fresh_rng.bit_generator.state
+    np.testing.assert_equal(start.hist_xy, fresh.hist_xy)
     with pytest.raises(ValueError, match="start_bank=0"):
         memo.draw(dataclasses.replace(cfg, start_bank=8), 0, 0)
+    path = held_out_mod.held_out_path(key, 10_000, 2)
+    with open(held_out_mod.held_out_path(key, 10_000, 3), "rb") as f:
+        path.write_bytes(pickle.dumps({**pickle.load(f)}))  # episode 3's start in 2's file
+    with pytest.raises(ValueError, match="another start"):
+        held_out_mod.held_out_start(key, 10_000, 2)
+
+
+def test_held_out_starts_are_the_experts_in_full_length_episodes_only() -> None:
+    from ctt_rl.agents.evaluate import held_out_expert
+
+    assert EnvConfig().expert_starts == "held_out"
+    assert held_out_expert(EnvConfig()) == "all"
+    assert held_out_expert(EnvConfig(episode_sec=60)) == "all"
+    # a shortened episode has no route to finish: its starts are drawn without the test
+    assert held_out_expert(EnvConfig(episode_sec=3)) == "off"
+    assert held_out_expert(EnvConfig(expert_starts="off")) == "off"
+    assert held_out_expert(EnvConfig(expert_starts="all", episode_sec=3)) == "all"
+    # the switch it was
+    assert EnvConfig(expert_starts=True).expert_starts == "all"
+    assert EnvConfig(expert_starts=False).expert_starts == "off"
+    with pytest.raises(ValueError, match="held_out"):
+        EnvConfig(expert_starts="sometimes")
