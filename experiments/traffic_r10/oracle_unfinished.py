@@ -1,0 +1,41 @@
+"""The oracle's held-out episodes that do not finish their route: success and which.
+
+Runs the oracle baseline (with its automatic brake, ``follow_guard="all"``) on the
+sanity gates' 100 held-out episodes of a scenario (CTT traffic, seeds from 10 000, 8
+scenes, the default held-out starts: those the logged expert finishes) and prints the
+rates and the episodes whose progress ratio stays below 1::
+
+    python experiments/traffic_r10/oracle_unfinished.py intersection
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+
+from ctt_rl.agents.evaluate import evaluate
+from ctt_rl.agents.oracle import oracle
+from ctt_rl.envs.config import EnvConfig
+
+
+def main() -> None:
+    """Parse the arguments, evaluate, print."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("scenario")
+    p.add_argument("--episodes", type=int, default=100)
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    cfg = EnvConfig(
+        scenario=a.scenario, action_type="trajectory", traffic="ctt", follow_guard="all"
+    )
+    res = evaluate(oracle, cfg, episodes=a.episodes, episode_values=True, progress=True)
+    keys = ("success_rate", "collision_rate", "at_fault_collision_rate", "progress_ratio")
+    print(json.dumps({k: res[k] for k in keys}))
+    ratios = res["episode_values"]["progress_ratio"]
+    print("unfinished:", [(i, round(r, 2)) for i, r in enumerate(ratios) if r < 0.999])
+
+
+if __name__ == "__main__":
+    main()
