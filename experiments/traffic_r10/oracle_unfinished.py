@@ -6,6 +6,7 @@ scenes, the default held-out starts: those the logged expert finishes) and print
 rates and the episodes whose progress ratio stays below 1::
 
     python experiments/traffic_r10/oracle_unfinished.py intersection
+    python experiments/traffic_r10/oracle_unfinished.py intersection --env restart_stalled=false
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import torch
 from ctt_rl.agents.evaluate import evaluate
 from ctt_rl.agents.oracle import oracle
 from ctt_rl.envs.config import EnvConfig
+from ctt_rl.train.benchmark_config import parse_env_fields
 
 
 def main() -> None:
@@ -25,11 +27,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("scenario")
     p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="EnvConfig fields")
     a = p.parse_args()
     torch.set_num_threads(1)
-    cfg = EnvConfig(
-        scenario=a.scenario, action_type="trajectory", traffic="ctt", follow_guard="all"
-    )
+    fields = {"follow_guard": "all", **parse_env_fields(a.env)}
+    cfg = EnvConfig(scenario=a.scenario, action_type="trajectory", traffic="ctt", **fields)
     res = evaluate(oracle, cfg, episodes=a.episodes, episode_values=True, progress=True)
     keys = ("success_rate", "collision_rate", "at_fault_collision_rate", "progress_ratio")
     print(json.dumps({k: res[k] for k in keys}))
