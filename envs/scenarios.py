@@ -149,7 +149,7 @@ velocity (:func:`start_in_conflict`) [s]."""
 
 SCENARIO_REVISIONS: dict[str, int] = {
     "highway": 3,
-    "merge": 4,
+    "merge": 5,
     "roundabout": 3,
     "intersection": 4,
     "ngsim": 2,
@@ -170,6 +170,8 @@ Revision 2 of ``highway`` and ``roundabout``, 3 of ``merge`` and ``intersection`
 start carries the routes of its agents (:mod:`ctt_rl.data.routes`) and its time limits,
 and a start is kept only if its ego has a route (an ego that has missed its roundabout
 exit and circles has none), instead of the room check of :func:`road_ahead`.
+Revision 5 of ``merge``: its routes' time limit is 1.6 times the route at 20 m/s, no
+slack (it was 2.0 times + 5 s; :data:`~ctt_rl.data.routes.ROUTE_TIME_MARGIN`).
 Revision 3 of ``highway`` and ``roundabout``, 4 of ``merge`` and ``intersection``: a start
 whose cars collide within :data:`CLEAR_SEC` at constant velocity is not kept
 (:func:`start_in_conflict`). Before, held-out intersection episode 40 and roundabout

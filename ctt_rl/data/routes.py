@@ -190,7 +190,7 @@ urban traffic (12 m/s, :class:`~ctt_rl.data.highway.TrafficConfig`)."""
 
 ROUTE_TIME_MARGIN: dict[str, float] = {
     "highway": 1.8,
-    "merge": 2.0,
+    "merge": 1.6,
     "roundabout": 2.0,
     "intersection": 2.0,
 }
@@ -198,11 +198,15 @@ ROUTE_TIME_MARGIN: dict[str, float] = {
 is tighter: on an open road a route is only hard in time, and at 2.0 + 5 s (10.9 m/s
 on average) holding the start speed finished 29 of 30 held-out highway routes; 1.8 and
 no slack asks for 16.7 m/s, which highway-env's own drivers of those starts make in
-18-20 m/s (their finish times were 1.5-1.7 times the time at 30 m/s)."""
+18-20 m/s (their finish times were 1.5-1.7 times the time at 30 m/s). The merge's is
+1.6 and no slack (12.5 m/s on average): highway-env's drivers of 39 merge starts (seeds
+5 000 on) that finished took 1.01-1.53 times the time at 20 m/s (median 1.13, 15-20 m/s),
+and at 2.0 + 5 s (8 m/s) a policy of random modes finished 0.91 of the expert's held-out
+starts (docs/BENCHMARK.md, "Revision 10")."""
 
 ROUTE_TIME_SLACK: dict[str, float] = {
     "highway": 0.0,
-    "merge": 5.0,
+    "merge": 0.0,
     "roundabout": 5.0,
     "intersection": 5.0,
 }

@@ -64,7 +64,11 @@ def test_merge_starts_give_the_ego_a_route_past_the_merge():
     assert start.route_xy is not None and start.time_limit is not None
     end_x = float(start.route_xy[0, -1, 0])  # 20 m into the road after the merge (c -> d)
     assert end_x > float(start.hist_xy[0, -1, 0])
-    assert SCENARIO_REVISIONS["merge"] == 4
+    assert SCENARIO_REVISIONS["merge"] >= 4
+    # revision 5: the route's time limit is 1.6 times it at 20 m/s, no slack
+    length = float(np.linalg.norm(np.diff(start.route_xy[0], axis=0), axis=-1).sum())
+    assert SCENARIO_REVISIONS["merge"] == 5
+    assert float(start.time_limit[0]) == pytest.approx(1.6 * length / 20.0, rel=0.01)
 
 
 def test_ngsim_egos_are_logged_for_the_minimum_episode():
