@@ -4,8 +4,9 @@ Simulates held-out highway-env episodes (seeds from ``--seed``) with the log's e
 against its route from the start frame on (``simulate_episode(route_frame=...,
 stop_at_finish=True)``, with the time limit lifted to ``--horizon`` seconds so that late
 finishers are seen), and prints one JSON line: starts with a route, crashes, finishers,
-and finishers within the environment's time limit
-(:func:`~ctt_rl.data.routes.route_time_limit`)::
+finishers within the environment's time limit
+(:func:`~ctt_rl.data.routes.route_time_limit`), and the finishers' times as multiples of
+the route's time at :data:`~ctt_rl.data.routes.ROUTE_SPEED` (min, median, max)::
 
     python experiments/expert_routes.py merge --starts 40
 """
@@ -16,8 +17,10 @@ import argparse
 import json
 from unittest import mock
 
+import numpy as np
+
 import ctt_rl.data.highway as highway
-from ctt_rl.data.routes import route_time_limit
+from ctt_rl.data.routes import ROUTE_SPEED, route_time_limit
 
 
 def main() -> None:
@@ -41,6 +44,9 @@ def main() -> None:
             rows.append((route, None if done < 0 else (done - frame) * dt, info["ego_crashed"]))
     routed = [r for r in rows if r[0] is not None]
     within = [r for r in routed if r[1] is not None and r[1] <= route_time_limit(r[0], a.scenario)]
+    speed = ROUTE_SPEED[a.scenario]
+    times = [r[1] / (r[0].length / speed) for r in routed if r[1] is not None]
+    ratios = [round(float(q), 2) for q in np.percentile(times, [0, 50, 100])] if times else []
     print(
         json.dumps(
             {
@@ -50,6 +56,7 @@ def main() -> None:
                 "crashed": sum(bool(r[2]) for r in routed),
                 "finished": sum(r[1] is not None for r in routed),
                 "finished_within_limit": len(within),
+                "finish_time_over_route_speed_time": ratios,
             }
         )
     )

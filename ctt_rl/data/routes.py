@@ -200,7 +200,7 @@ on average) holding the start speed finished 29 of 30 held-out highway routes; 1
 no slack asks for 16.7 m/s, which highway-env's own drivers of those starts make in
 18-20 m/s (their finish times were 1.5-1.7 times the time at 30 m/s). The merge's is
 1.6 and no slack (12.5 m/s on average): highway-env's drivers of 39 merge starts (seeds
-5 000 on) that finished took 1.01-1.53 times the time at 20 m/s (median 1.13, 15-20 m/s),
+5 000 on) that finished took 0.99-1.53 times the time at 20 m/s (median 1.13, 15-20 m/s),
 and at 2.0 + 5 s (8 m/s) a policy of random modes finished 0.91 of the expert's held-out
 starts (docs/BENCHMARK.md, "Revision 10")."""
 
