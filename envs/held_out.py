@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 
 from ctt_rl.data.dataset import atomic_write_bytes
-from ctt_rl.envs.scenarios import Start, sample_start
-from ctt_rl.envs.start_bank import cache_dir
+from ctt_rl.envs.scenarios import Start
+from ctt_rl.envs.start_bank import cache_dir, start_of_key
 
 __all__ = ["held_out_path", "held_out_start"]
 
@@ -59,8 +59,7 @@ def held_out_start(key: dict[str, Any], seed: int, i: int) -> tuple[Start, np.ra
         rng.bit_generator.state = data["rng"]
         return data["start"], rng
     rng = np.random.default_rng(np.random.SeedSequence([seed, i]))
-    args = {k: v for k, v in key.items() if k not in ("format", "scenario", "code")}
-    start = sample_start(key["scenario"], rng, **args)
+    start = start_of_key(key, rng)
     blob = {
         "key": key,
         "episode": [int(seed), int(i)],

@@ -1,11 +1,12 @@
 """Restarting stalled traffic: a CTT plan that keeps a standing car standing.
 
-The CTT, trained on highway-env's drivers, plans a car that stands at a junction's mouth
-to go on standing, for every re-plan of an episode, with nothing in front of it: on
-held-out intersection episodes such cars queued the ego up until its route's time ran
-out (docs/BENCHMARK.md, "Revision 10"). :func:`restart_stalled` replaces such a plan,
-at the re-plan, by a path along the car's lane at the scenario's reference speed
-(:func:`~ctt_rl.envs.lane_plans.lane_path`, from standstill at its 2 m/s² ramp). The
+The CTT, trained on highway-env's drivers, often plans a car that stands at a
+junction's mouth with nothing in front of it to stand on or to creep (0.1 m/s after
+1 s), and plans it again from standstill every second: such cars can queue the ego up
+until its route's time runs out (docs/BENCHMARK.md, "Revision 10").
+:func:`restart_stalled` replaces such a plan, at the re-plan, by a path along the car's
+lane at the scenario's reference speed (:func:`~ctt_rl.envs.lane_plans.lane_path`, from
+standstill at its 2 m/s² ramp). The
 follow guard then decides whether it may go: the car ahead, a plan that meets it first
 (a crossing car, the ring, the priority road) and the ego hold it as they hold any plan,
 so only a car with a free way ahead moves.

@@ -61,6 +61,7 @@ __all__ = [
     "bank_starts",
     "cache_dir",
     "ensure_bank",
+    "start_of_key",
 ]
 
 BANK_SEED = 0x5BA4C
@@ -125,11 +126,18 @@ def bank_path(key: dict[str, Any]) -> Path:
     return cache_dir() / f"{key['scenario']}-{digest}.pkl"
 
 
-def bank_entry(key: dict[str, Any], i: int) -> Start:
-    """Entry ``i`` of the bank of ``key``: the start drawn from ``default_rng([BANK_SEED, i])``."""
-    rng = np.random.default_rng([BANK_SEED, int(i)])
+def start_of_key(key: dict[str, Any], rng: np.random.Generator) -> Start:
+    """The start drawn from ``rng`` under the start settings ``key`` (:func:`bank_key`).
+
+    That is :func:`~ctt_rl.envs.scenarios.sample_start` with the key's arguments.
+    """
     args = {k: v for k, v in key.items() if k not in ("format", "scenario", "code")}
     return sample_start(key["scenario"], rng, **args)
+
+
+def bank_entry(key: dict[str, Any], i: int) -> Start:
+    """Entry ``i`` of the bank of ``key``: the start drawn from ``default_rng([BANK_SEED, i])``."""
+    return start_of_key(key, np.random.default_rng([BANK_SEED, int(i)]))
 
 
 def _entry_job(job: tuple[dict[str, Any], int]) -> Start:

@@ -153,9 +153,9 @@ def test_held_out_starts_replay_the_evaluation_bit_for_bit(tmp_path, monkeypatch
     )
     policy = baseline("constant_speed")[0]
     calls = []
-    real = held_out_mod.sample_start
+    real = held_out_mod.start_of_key
     monkeypatch.setattr(
-        held_out_mod, "sample_start", lambda *a, **k: calls.append(a) or real(*a, **k)
+        held_out_mod, "start_of_key", lambda *a, **k: calls.append(a) or real(*a, **k)
     )
     drawn = evaluate(policy, cfg, episodes=4, num_envs=2)
     assert len(calls) == 4
@@ -171,11 +171,7 @@ def test_held_out_starts_replay_the_evaluation_bit_for_bit(tmp_path, monkeypatch
     # the kept generator is the one the draw left: the episode goes on with its draws
     start, rng = held_out_mod.held_out_start(key, 10_000, 1)
     fresh_rng = np.random.default_rng(np.random.SeedSequence([10_000, 1]))
-    fresh = real(
-        "merge",
-        fresh_rng,
-        **{k: v for k, v in key.items() if k not in ("format", "scenario", "code")},
-    )
+    fresh = real(key, fresh_rng)
     assert rng.bit_generator.state == fresh_rng.bit_generator.state
     np.testing.assert_equal(start.hist_xy, fresh.hist_xy)
     with pytest.raises(ValueError, match="start_bank=0"):
