@@ -312,8 +312,8 @@ def evaluate(
         ``traffic_collision_rate`` the episodes in which traffic crashed into traffic,
         ``traffic_collisions_per_1000_vs`` such crashes per 1 000 traffic vehicle-seconds,
         ``guard_rate`` the follow guard's interventions per traffic car-step,
-        ``restarts_per_1000_vs`` stalled traffic plans restarted
-        (:func:`~ctt_rl.envs.restart.restart_stalled`) per 1 000 traffic vehicle-seconds;
+        ``restarts_per_1000_vs`` stalled and wrong-way traffic plans restarted
+        (:func:`~ctt_rl.envs.restart.restart_plans`) per 1 000 traffic vehicle-seconds;
         ``progress_ratio``, ``driving_direction_compliance``, ``ttc_compliance`` and
         ``cls``: means over the episodes (:func:`closed_loop_score`).
         For each key of :data:`CI_MEANS`, ``KEY_ci95``: ``[low, high]`` (a list of two

@@ -38,10 +38,16 @@ __all__ = [
     "revision_tag",
 ]
 
-ENV_REVISIONS: dict[str, int] = {"mode": 10, "trajectory": 8, "control": 9, "meta": 8}
+ENV_REVISIONS: dict[str, int] = {"mode": 11, "trajectory": 9, "control": 10, "meta": 9}
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it.
+Revision 11 of ``mode``, 10 of ``control``, 9 of ``trajectory`` and ``meta``: a CTT
+traffic plan that drives against the lanes within 3 s (a turn that swings into the
+oncoming lanes) is replaced by the car's lane path at its re-plan
+(``restart_wrong_way``), and the follow guard's straight corridor ends where the car's
+path leaves it (:func:`~ctt_rl.envs.idm.path_corridor_reach`): a car turned across its
+lane whose path goes on no longer waits for the oncoming car its nose points at.
 Revision 10 of ``mode``, 9 of ``control``, 8 of ``trajectory`` and ``meta``: a car that
 tracks a plan starts from standstill (the tracker's feed-forward is reckoned at no less
 than :data:`~ctt_rl.envs.tracking.START_SPEED`; at 0 m/s a plan made at standstill gave
@@ -287,6 +293,12 @@ class EnvConfig:
             way (:func:`~ctt_rl.envs.restart.restart_stalled`): the CTT otherwise leaves
             cars standing at a junction's mouth with a free way ahead, and the queue behind
             them for the rest of the episode.
+        restart_wrong_way: CTT traffic only: at a re-plan, a traffic car whose plan drives
+            against the lanes within 3 s (:func:`~ctt_rl.envs.restart.wrong_way_plans`:
+            a turn that swings into the oncoming lanes) gets a path along its lane
+            instead, like a stalled one: the CTT's wide turns otherwise left cars nose to
+            nose with oncoming traffic, each the other's leader, for the rest of the
+            episode.
         plan_prior: ``trajectory`` actions with ``ctt`` traffic only: the CTT re-plans at
             the observation (the same state as at the start of the next decision) and
             the observation gains ``plan_prior`` ``(2,)``, the agent's trajectory in the
@@ -379,6 +391,7 @@ class EnvConfig:
     guard_conflicts: bool = True
     guard_lane_changes: bool = True
     restart_stalled: bool = True
+    restart_wrong_way: bool = True
     right_of_way: bool = False
     infeasible: str = "replace"
     episode_sec: float | None = None

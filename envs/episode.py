@@ -121,8 +121,8 @@ class EpisodeState:
         traffic_steps: ``(B,)`` valid traffic car-steps so far (``× dt``: vehicle-seconds).
         guard_steps: ``(B,)`` car-steps in which the follow guard lowered a plan
             tracker's acceleration.
-        restarts: ``(B,)`` stalled traffic plans replaced by a lane path
-            (:func:`~ctt_rl.envs.restart.restart_stalled`).
+        restarts: ``(B,)`` stalled and wrong-way traffic plans replaced by a lane path
+            (:func:`~ctt_rl.envs.restart.restart_plans`).
         collision_class: ``(B, k)`` int64 the class of the agent's collision
             (:data:`~ctt_rl.envs.fault.COLLISION_CLASSES`; -1 without one).
         at_fault: ``(B, k)`` bool, the agent was at fault in its collision.

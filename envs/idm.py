@@ -24,7 +24,7 @@ import torch
 from ctt_rl.envs.lanes import ROUTE_BAND_M, aim_along_lanes, lane_links
 from ctt_rl.envs.state import SimState, lane_candidates
 from ctt_rl.envs.tracking import pairwise_frame, pure_pursuit_yaw_rate
-from ctt_rl.geometry import project_to_polyline, wrap_angle
+from ctt_rl.geometry import project_to_polyline, rotate, wrap_angle
 from ctt_rl.scene import LaneRelation
 
 __all__ = [
@@ -36,6 +36,7 @@ __all__ = [
     "find_conflict_leader",
     "find_leader",
     "find_path_leader",
+    "path_corridor_reach",
     "guard_accel",
     "idm_accel",
     "idm_equilibrium_gap",
@@ -112,11 +113,14 @@ def box_reach(
     return c * length / 2 + s * width / 2, s * length / 2 + c * width / 2
 
 
-def find_leader(state: SimState, lateral_margin: float = 0.5) -> Leader:
+def find_leader(
+    state: SimState, lateral_margin: float = 0.5, reach: torch.Tensor | None = None
+) -> Leader:
     """The nearest valid agent ahead in each agent's corridor.
 
-    Candidates ``j`` of follower ``i``: valid, ``j != i``, centre ahead (``dx > 0`` in
-    ``i``'s frame) and ``|dy| < w_i / 2 + e_j + lateral_margin``, with ``e_j`` how far
+    Candidates ``j`` of follower ``i``: valid, ``j != i``, centre ahead (``0 < dx``,
+    and ``dx < reach_i`` with ``reach``, in ``i``'s frame) and
+    ``|dy| < w_i / 2 + e_j + lateral_margin``, with ``e_j`` how far
     ``j``'s box reaches across ``i``'s heading (:func:`box_reach`: ``w_j / 2`` for a car
     parallel to ``i``, ``l_j / 2`` for one across it, whose nose is in the corridor
     before its centre is); the leader is the one with the smallest ``dx``, and the gap
@@ -126,6 +130,8 @@ def find_leader(state: SimState, lateral_margin: float = 0.5) -> Leader:
     Args:
         state: the state.
         lateral_margin: corridor margin [m].
+        reach: ``(B, N)`` how far ahead each agent's corridor goes [m] (``None``: without
+            end; :func:`path_corridor_reach` ends it where a plan tracker's path leaves it).
 
     Returns:
         :class:`Leader`; invalid agents have no leader.
@@ -138,6 +144,8 @@ def find_leader(state: SimState, lateral_margin: float = 0.5) -> Leader:
     along_j, across_j = box_reach(dpsi, state.length[:, None, :], state.width[:, None, :])
     wi = state.width[:, :, None]
     cand = pf.mask & (pf.dx > 0) & (pf.dy.abs() < wi / 2 + across_j + lateral_margin)
+    if reach is not None:
+        cand = cand & (pf.dx < reach[:, :, None])
     dx = torch.where(cand, pf.dx, math.inf)
     best, index = dx.min(-1)
     exists = cand.any(-1)
@@ -145,6 +153,35 @@ def find_leader(state: SimState, lateral_margin: float = 0.5) -> Leader:
     gap = torch.where(exists, best - state.length / 2 - reach_j, math.inf)
     speed = torch.where(exists, torch.gather(pf.speed_along, 2, index[..., None])[..., 0], 0.0)
     return Leader(torch.where(exists, index, -1), gap, speed, exists)
+
+
+def path_corridor_reach(
+    state: SimState, path_xy: torch.Tensor, lateral_margin: float = 0.5
+) -> torch.Tensor:
+    """How far ahead each agent's path stays in its straight corridor.
+
+    The distance ahead (along the agent's heading) of the first point of its path that
+    lies ahead of it and more than ``w_i + lateral_margin`` to its side: beyond it the
+    car, following the path, is a car's width out of the corridor, and a car there is no
+    leader of the corridor (:func:`find_leader` with ``reach``) but of the path
+    (:func:`find_path_leader`). A car that stands turned across its own lane at a
+    junction's mouth, its plan going straight on, would otherwise wait for a car in the
+    oncoming lane its nose points at, which waits for it.
+
+    Args:
+        state: the state.
+        path_xy: ``(B, N, P, 2)`` each agent's path [m].
+        lateral_margin: corridor margin [m].
+
+    Returns:
+        ``(B, N)`` [m], ``inf`` where the path never leaves the corridor.
+    """
+    local = rotate(path_xy - state.xy[:, :, None], -state.heading[:, :, None])  # (B, N, P, 2)
+    wide = state.width[:, :, None] + lateral_margin
+    out = (local[..., 0] > 0) & (local[..., 1].abs() > wide)
+    first = out.float().argmax(-1, keepdim=True)
+    dx = torch.gather(local[..., 0], 2, first)[..., 0]
+    return torch.where(out.any(-1), dx, math.inf)
 
 
 def find_path_leader(state: SimState, path_xy: torch.Tensor, lateral_margin: float = 0.5) -> Leader:

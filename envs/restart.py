@@ -1,27 +1,45 @@
-"""Restarting stalled traffic: a CTT plan that keeps a standing car standing.
+"""Restarting traffic plans the rules reject: stalled plans and wrong-way plans.
 
 The CTT, trained on highway-env's drivers, often plans a car that stands at a
 junction's mouth with nothing in front of it to stand on or to creep (0.1 m/s after
 1 s), and plans it again from standstill every second: such cars can queue the ego up
 until its route's time runs out (docs/BENCHMARK.md, "Revision 10").
-:func:`restart_stalled` replaces such a plan, at the re-plan, by a path along the car's
+:func:`restart_plans` replaces such a plan, at the re-plan, by a path along the car's
 lane at the scenario's reference speed (:func:`~ctt_rl.envs.lane_plans.lane_path`, from
 standstill at its 2 m/s² ramp). The
 follow guard then decides whether it may go: the car ahead, a plan that meets it first
 (a crossing car, the ring, the priority road) and the ego hold it as they hold any plan,
 so only a car with a free way ahead moves.
+
+The CTT also plans turns that swing into the oncoming lanes: a right turn taken at
+10 m/s that ends in the far lane of the road it turns into, a left turn that cuts the
+corner through the opposite lane. The car then stands nose to nose with oncoming
+traffic, each the other's leader, until the episode ends (docs/BENCHMARK.md,
+"Revision 11"). :func:`wrong_way_plans` finds such plans, and :func:`restart_plans`
+gives those cars their lane path too.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
 from ctt_rl.envs.lane_plans import lane_path, next_lanes
 from ctt_rl.envs.lane_window import aligned_lane
+from ctt_rl.envs.lanes import near_lane_projection
 from ctt_rl.envs.state import SimState
-from ctt_rl.geometry import project_to_polyline
+from ctt_rl.geometry import project_to_polyline, wrap_angle
 
-__all__ = ["STALL_DIST", "STALL_SEC", "STALL_SPEED", "restart_stalled"]
+__all__ = [
+    "STALL_DIST",
+    "STALL_SEC",
+    "STALL_SPEED",
+    "WRONG_WAY_SEC",
+    "WRONG_WAY_STRIDE_SEC",
+    "restart_plans",
+    "wrong_way_plans",
+]
 
 STALL_SPEED = 1.0
 """A car below this speed [m/s] may be stalled."""
@@ -35,23 +53,78 @@ STALL_SEC = 2.0
 standing car often creep (0.1 m/s after 1 s, 0.7 m/s after 2.4 s) and are re-planned
 from standstill every second, so the car never moves."""
 
+WRONG_WAY_SEC = 3.0
+"""How much of a plan :func:`wrong_way_plans` checks [s] (the follow guard's look-ahead
+for plans that meet)."""
 
-def restart_stalled(
+WRONG_WAY_STRIDE_SEC = 0.5
+"""Time between the plan points it checks [s]."""
+
+
+def wrong_way_plans(st: SimState, xy: torch.Tensor, first: int, dt: float) -> torch.Tensor:
+    """Which traffic plans drive against the lanes within :data:`WRONG_WAY_SEC`.
+
+    The plan's points every :data:`WRONG_WAY_STRIDE_SEC` up to :data:`WRONG_WAY_SEC`
+    are checked as :func:`~ctt_rl.envs.rewards.against_lane` checks a car: a point is
+    wrong-way when lanes' bands (half a lane width) hold it and none of them runs within
+    90° of the plan's direction there (from the point checked before it; the car's
+    position before the first). A point less than 0.5 m on from the one before has no
+    direction and is not checked; nor is a point on no lane (that is off the road, which
+    the drivable-area metrics see). Inside a junction the connectors of every turn
+    overlap, so only a plan that ends up in an approach or exit lane the wrong way is
+    caught.
+
+    Args:
+        st: the state the plans start from.
+        xy: ``(B, N', Tf, 2)`` the plans' points, one per ``dt`` after their origin [m].
+        first: agents below this index (the controlled ones) are never flagged.
+        dt: time between plan points [s].
+
+    Returns:
+        ``(B, N')`` bool: a valid, active traffic car whose plan has a wrong-way point.
+    """
+    b, n, tf = xy.shape[:3]
+    stride = max(1, round(WRONG_WAY_STRIDE_SEC / dt))
+    at = torch.arange(stride - 1, min(tf, round(WRONG_WAY_SEC / dt)), stride)
+    if n <= first or len(at) == 0 or st.num_lanes == 0:
+        return torch.zeros(b, n, dtype=torch.bool)
+    pts = xy[:, :, at]  # (B, N', T, 2)
+    prev = torch.cat([st.xy[:, :n, None], pts[:, :, :-1]], 2)
+    step = pts - prev
+    moves = step.norm(dim=-1) >= 0.5
+    heading = torch.atan2(step[..., 1], step[..., 0])  # (B, N', T)
+    t = len(at)
+    proj, lane, ok = near_lane_projection(pts.reshape(b, n * t, 2), st.lane_xy, st.lane_valid)
+    rows = torch.arange(b)[:, None, None]
+    on = ok & (proj.distance <= st.lane_width[rows, lane] / 2)  # (B, N'T, C)
+    along = wrap_angle(proj.heading - heading.reshape(b, n * t)[..., None]).abs() <= math.pi / 2
+    wrong = (on.any(-1) & ~(on & along).any(-1)).reshape(b, n, t) & moves
+    out = wrong.any(-1) & st.valid[:, :n] & st.active[:, :n]
+    out[:, :first] = False
+    return out
+
+
+def restart_plans(
     st: SimState,
     xy: torch.Tensor,
     speed: torch.Tensor,
     first: int,
     ref_speed: float,
     dt: float,
+    *,
+    stalled: bool = True,
+    wrong_way: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Traffic plans with every stalled car's plan replaced by its lane path (module doc).
+    """Traffic plans with stalled and wrong-way plans replaced by lane paths (module doc).
 
-    A car is stalled when it is a valid, active traffic car (index ``first`` and up)
-    slower than :data:`STALL_SPEED` whose plan is within :data:`STALL_DIST` of it after
-    :data:`STALL_SEC`. It is
+    With ``stalled``, a valid, active traffic car (index ``first`` and up) slower than
+    :data:`STALL_SPEED` whose plan is within :data:`STALL_DIST` of it after
+    :data:`STALL_SEC` is a candidate; with ``wrong_way``, one whose plan drives against
+    the lanes (:func:`wrong_way_plans`). A candidate is
     restarted when it has an aligned lane (:func:`~ctt_rl.envs.lane_window.aligned_lane`)
     that goes on (a ``NEXT`` lane, or at least the new plan's length left): a car at the
-    end of a lane that ends is left standing.
+    end of a lane that ends is left standing. The new plan ramps from the car's speed to
+    ``ref_speed`` at 2 m/s².
 
     Args:
         st: the state the plans start from.
@@ -60,21 +133,26 @@ def restart_stalled(
         first: agents below this index (the controlled ones) are never restarted.
         ref_speed: the new plans' target speed [m/s].
         dt: time between plan points [s].
+        stalled: restart stalled plans.
+        wrong_way: restart wrong-way plans.
 
     Returns:
         ``(xy, speed, restarted (B, N') bool)``.
     """
     b, n, tf = speed.shape
     at = min(tf, max(1, round(STALL_SEC / dt))) - 1
-    stalled = (
+    cand = (
         st.valid[:, :n]
         & st.active[:, :n]
         & (st.speed[:, :n] < STALL_SPEED)
         & ((xy[:, :, at] - st.xy[:, :n]).norm(dim=-1) < STALL_DIST)
+        & stalled
     )
-    stalled[:, :first] = False
-    if not bool(stalled.any()):
-        return xy, speed, stalled
+    cand[:, :first] = False
+    if wrong_way:
+        cand = cand | wrong_way_plans(st, xy, first, dt)
+    if not bool(cand.any()):
+        return xy, speed, cand
     lane, has_lane = aligned_lane(st, n)
     new_xy, new_speed = lane_path(
         st,
@@ -90,7 +168,7 @@ def restart_stalled(
     length = (poly[:, :, 1:] - poly[:, :, :-1]).norm(dim=-1).sum(-1)
     left = length - project_to_polyline(st.xy[:, :n], poly).s
     goes_on = has_next[rows, lane] | (left >= (new_speed * dt).sum(-1))
-    restarted = stalled & has_lane & goes_on
+    restarted = cand & has_lane & goes_on
     r = restarted[..., None]
     return (
         torch.where(r[..., None], new_xy, xy),

@@ -207,8 +207,8 @@ def metrics(ep: EpisodeState, st: SimState, cfg: EnvConfig) -> dict[str, np.ndar
     ``traffic_collisions`` traffic cars that crashed into traffic and
     ``traffic_vehicle_s`` traffic vehicle-seconds so far [s]
     (:func:`traffic_collisions`), ``guard_rate`` the follow guard's interventions per
-    traffic car-step, ``restarts`` stalled traffic plans restarted so far
-    (:func:`~ctt_rl.envs.restart.restart_stalled`).
+    traffic car-step, ``restarts`` stalled and wrong-way traffic plans restarted so far
+    (:func:`~ctt_rl.envs.restart.restart_plans`).
     """
     k = ep.done.shape[1]
     steps = ep.ep_t[:, None].clamp_min(1).float()

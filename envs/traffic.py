@@ -27,6 +27,7 @@ from ctt_rl.envs.idm import (
     find_path_leader,
     guard_accel,
     idm_accel,
+    path_corridor_reach,
 )
 from ctt_rl.envs.lane_topology import yielding_lanes
 from ctt_rl.envs.lane_window import aligned_lane
@@ -37,7 +38,7 @@ from ctt_rl.envs.mode_actions import (
     carried_out,
     sample_mode,
 )
-from ctt_rl.envs.restart import restart_stalled
+from ctt_rl.envs.restart import restart_plans
 from ctt_rl.envs.sim import Scripted
 from ctt_rl.envs.state import SimConfig, SimState
 from ctt_rl.envs.tracking import track_trajectory
@@ -72,13 +73,23 @@ def set_plan(
     The agents' poses in ``st`` become the plans' origins, the first point of the path an
     agent tracks until its scene's next plan, and the scenes' re-plan clock restarts.
     Plans of a cropped CTT input (``N' < N``, ``crop_agents``) leave the slots above
-    ``N'`` as they were. With ``cfg`` (CTT traffic, ``cfg.restart_stalled``) the plans of
-    stalled traffic cars are restarted first (:func:`~ctt_rl.envs.restart.restart_stalled`;
-    counted in ``ep.restarts``).
+    ``N'`` as they were. With ``cfg`` (CTT traffic, ``cfg.restart_stalled``,
+    ``cfg.restart_wrong_way``) the plans of stalled traffic cars and wrong-way plans are
+    restarted first (:func:`~ctt_rl.envs.restart.restart_plans`; counted in
+    ``ep.restarts``).
     """
-    if cfg is not None and cfg.traffic == "ctt" and cfg.restart_stalled:
+    if cfg is not None and cfg.traffic == "ctt" and (cfg.restart_stalled or cfg.restart_wrong_way):
         k = ep.done.shape[1]
-        xy, speed, restarted = restart_stalled(st, xy, speed, k, cfg.spec.ref_speed, cfg.dt)
+        xy, speed, restarted = restart_plans(
+            st,
+            xy,
+            speed,
+            k,
+            cfg.spec.ref_speed,
+            cfg.dt,
+            stalled=cfg.restart_stalled,
+            wrong_way=cfg.restart_wrong_way,
+        )
         restarted = restarted & which[:, None]
         ep = ep.replace(restarts=ep.restarts + restarted.sum(-1).float())
     n = xy.shape[1]
@@ -362,7 +373,8 @@ def traffic_controls(
     Plan trackers never reverse: their braking is floored at ``-max(v, 0) / dt``. The
     follow guard (``cfg.follow_guard``) caps a guarded plan tracker's acceleration
     by :func:`~ctt_rl.envs.idm.guard_accel` behind its leaders: the nearest car in its
-    straight corridor (:func:`~ctt_rl.envs.idm.find_leader`), the nearest car on its
+    straight corridor (:func:`~ctt_rl.envs.idm.find_leader`) up to where its path leaves
+    the corridor (:func:`~ctt_rl.envs.idm.path_corridor_reach`), the nearest car on its
     planned path (:func:`~ctt_rl.envs.idm.find_path_leader`) and, with
     ``cfg.guard_conflicts``, a stopped virtual leader where its plan meets another car's
     within :data:`YIELD_HORIZON_SEC` when it would get there later
@@ -391,10 +403,9 @@ def traffic_controls(
     others[:, :k] = False
     # finished controlled agents are driven like traffic
     others[:, :k] = ep.done
-    lead = None  # IDM's leaders, shared with the follow guard when they agree
     if cfg.traffic == "idm":
         params = dataclasses.replace(cfg.idm_params, desired_speed=ep.idm_speed)
-        lead = find_leader(st, params.lateral_margin)
+        lead = find_leader(st, params.lateral_margin)  # IDM's leaders
         ia = idm_accel(st, params, cfg.dt, lead)
         iy = idm.lane_keep_yaw_rate(st)
         accel = torch.where(others, ia, accel)
@@ -419,9 +430,11 @@ def traffic_controls(
     else:
         guarded = torch.zeros_like(others)
     if bool(guarded.any()):  # IDM traffic with an unguarded ego: nothing to cap
-        same = cfg.guard_params.lateral_margin == cfg.idm_params.lateral_margin
-        cap = guard_accel(st, cfg.guard_params, cfg.dt, lead if same else None)
-        on_path = find_path_leader(st, target, cfg.guard_params.lateral_margin)
+        margin = cfg.guard_params.lateral_margin
+        # the corridor ends where the car's path leaves it: beyond, the path leader counts
+        corridor = find_leader(st, margin, path_corridor_reach(st, target, margin))
+        cap = guard_accel(st, cfg.guard_params, cfg.dt, corridor)
+        on_path = find_path_leader(st, target, margin)
         cap = torch.minimum(cap, guard_accel(st, cfg.guard_params, cfg.dt, on_path))
         if cfg.guard_conflicts:
             horizon = max(1, round(YIELD_HORIZON_SEC / cfg.dt))

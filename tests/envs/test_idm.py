@@ -15,6 +15,7 @@ from ctt_rl.envs.idm import (  # noqa: E402
     guard_accel,
     idm_accel,
     idm_equilibrium_gap,
+    path_corridor_reach,
 )
 from ctt_rl.envs.sim import step  # noqa: E402
 from ctt_rl.envs.state import SimState  # noqa: E402
@@ -101,6 +102,26 @@ def test_leader_corridor_and_direction():
     assert int(find_leader(s).index[0, 0]) == 2
     p = IDMParams(desired_speed=10.0)
     assert float(idm_accel(s, p)[0, 3]) == 0.0  # invalid agents get no control
+
+
+def test_the_corridor_ends_where_the_path_leaves_it():
+    # car 0 stands turned 30° left across its lane, its path going straight east; car 1
+    # stands nose to nose with it 10 m up its heading, in the oncoming lane
+    h = math.pi / 6
+    st = make([[0.0, 0.0], [10 * math.cos(h), 10 * math.sin(h)]], 0.0, [h, h + math.pi])
+    x = torch.linspace(0.0, 40.0, 41)
+    east = torch.stack([x, torch.zeros_like(x)], -1)
+    path = torch.stack([east, st.xy[0, 1] + 0 * east])[None]  # car 1's path: it stays
+    reach = path_corridor_reach(st, path)
+    # the first path point more than w + 0.5 = 2.3 m to the side: x = 5 m (x sin 30° > 2.3)
+    assert reach[0, 0].item() == pytest.approx(5 * math.cos(h), abs=1e-5)
+    assert int(find_leader(st).index[0, 0]) == 1
+    assert not bool(find_leader(st, reach=reach).exists[0, 0])
+    # a path along the heading never leaves the corridor: the leader stays
+    ahead = torch.stack([x * math.cos(h), x * math.sin(h)], -1)
+    reach = path_corridor_reach(st, torch.stack([ahead, ahead])[None])
+    assert math.isinf(reach[0, 0].item())
+    assert int(find_leader(st, reach=reach).index[0, 0]) == 1
 
 
 def test_path_leader_follows_a_turning_path_and_sees_cars_that_entered_it():
