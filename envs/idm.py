@@ -242,6 +242,7 @@ def find_conflict_leader(
     horizon: int,
     lateral_margin: float = 0.5,
     gives_way: torch.Tensor | None = None,
+    ignore: torch.Tensor | None = None,
 ) -> Leader:
     """A stopped virtual leader where an agent's plan meets another's, for the later one.
 
@@ -270,6 +271,8 @@ def find_conflict_leader(
         gives_way: ``(B, N, N)`` bool, ``[i, j]``: ``i`` gives way to ``j`` (right of
             way, :func:`~ctt_rl.envs.lane_topology.yielding_lanes`): where their plans meet,
             ``i`` yields whoever gets there first; ``None``: by arrival only.
+        ignore: ``(B, N, N)`` bool, ``[i, j]``: ``i`` does not yield to ``j`` whatever
+            their plans (``None``: no such pair).
 
     Returns:
         :class:`Leader` (speed 0); ``index`` is the agent yielded to.
@@ -339,6 +342,8 @@ def find_conflict_leader(
     if gives_way is not None:
         gw, gw_t = gives_way, gives_way.transpose(1, 2)
         later = torch.where(gw & ~gw_t, True, torch.where(gw_t & ~gw, False, later))
+    if ignore is not None:
+        later = later & ~ignore
     s_self = project_to_polyline(state.xy, path_xy).s  # (B, N)
     # c on i's path, for the pairs where i is the later one only (few of the N^2)
     bi, ii, jj = (meets & later).nonzero(as_tuple=True)

@@ -53,6 +53,7 @@ __all__ = [
     "set_plan",
     "set_traffic_plans",
     "traffic_controls",
+    "SQUEEZE_SPEED",
     "YIELD_HORIZON_SEC",
 ]
 
@@ -365,6 +366,53 @@ def _gives_way(st: SimState) -> torch.Tensor | None:
     return gw[:, :, None] & pair & has[:, None, :] & ~gw[:, None, :]
 
 
+SQUEEZE_SPEED = 0.5
+"""A guarded car whose leader stands (below this speed [m/s]) and has it as its own leader
+squeezes past it (at any speed of its own: the margin would stop it again as it starts)."""
+
+
+def _guard_cap(
+    st: SimState,
+    ep: EpisodeState,
+    target: torch.Tensor,
+    cfg: EnvConfig,
+    margin: float,
+    ignore: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The follow guard's cap on every agent's acceleration, and who its leaders are.
+
+    The leaders are :func:`traffic_controls`' (corridor, path and, with
+    ``cfg.guard_conflicts``, conflict), found with ``margin`` as the lateral margin;
+    ``ignore`` ``(B, N, N)``: pairs ``[i, j]`` where ``i`` does not yield to ``j`` where
+    their plans meet.
+
+    Returns:
+        ``(cap (B, N) [m/s²], blocks (B, N, N) bool)``; ``blocks[b, i, j]``: ``j`` is one
+        of ``i``'s leaders.
+    """
+    b, n = st.valid.shape
+    # the corridor ends where the car's path leaves it: beyond, the path leader counts
+    leaders = [
+        find_leader(st, margin, path_corridor_reach(st, target, margin)),
+        find_path_leader(st, target, margin),
+    ]
+    if cfg.guard_conflicts:
+        horizon = max(1, round(YIELD_HORIZON_SEC / cfg.dt))
+        gives_way = _gives_way(st) if cfg.right_of_way else None
+        leaders.append(
+            find_conflict_leader(
+                st, target, ep.plan_xy, ep.since_replan, horizon, margin, gives_way, ignore
+            )
+        )
+    cap = torch.full_like(st.speed, math.inf)
+    blocks = torch.zeros(b, n, n + 1, dtype=torch.bool)
+    rows, cols = torch.arange(b)[:, None], torch.arange(n)[None]
+    for lead in leaders:
+        cap = torch.minimum(cap, guard_accel(st, cfg.guard_params, cfg.dt, lead))
+        blocks[rows, cols, torch.where(lead.exists, lead.index, n)] = True
+    return cap, blocks[..., :n]
+
+
 def traffic_controls(
     st: SimState, ep: EpisodeState, cfg: EnvConfig, idm: IDMPolicy
 ) -> tuple[torch.Tensor, torch.Tensor, Scripted | None, torch.Tensor]:
@@ -380,7 +428,12 @@ def traffic_controls(
     within :data:`YIELD_HORIZON_SEC` when it would get there later
     (:func:`~ctt_rl.envs.idm.find_conflict_leader`; with ``cfg.right_of_way`` a car on
     a lane that joins another less smoothly, :func:`~ctt_rl.envs.lane_topology.yielding_lanes`,
-    yields whoever gets there first), whichever brakes hardest. With
+    yields whoever gets there first), whichever brakes hardest. A guarded car whose
+    leader stands (below :data:`SQUEEZE_SPEED`) and has it for its own leader (a
+    gridlock: a car turning through the junction and one waiting at its mouth whose nose
+    comes within the margin of the turning car's path) has its leaders found with no
+    lateral margin instead, and does not yield to that car where their plans meet: the
+    one whose way is clear of the other's box squeezes past, the other waits. With
     ``cfg.guard_lane_changes``, a guarded car whose plan changes lanes into a gap that
     :func:`~ctt_rl.envs.gap_acceptance.lane_change_held` refuses keeps its lane (IDM's
     lane keeping steers it, and it stops before the end of a lane that ends) until the
@@ -431,26 +484,14 @@ def traffic_controls(
         guarded = torch.zeros_like(others)
     if bool(guarded.any()):  # IDM traffic with an unguarded ego: nothing to cap
         margin = cfg.guard_params.lateral_margin
-        # the corridor ends where the car's path leaves it: beyond, the path leader counts
-        corridor = find_leader(st, margin, path_corridor_reach(st, target, margin))
-        cap = guard_accel(st, cfg.guard_params, cfg.dt, corridor)
-        on_path = find_path_leader(st, target, margin)
-        cap = torch.minimum(cap, guard_accel(st, cfg.guard_params, cfg.dt, on_path))
-        if cfg.guard_conflicts:
-            horizon = max(1, round(YIELD_HORIZON_SEC / cfg.dt))
-            gives_way = None
-            if cfg.right_of_way:
-                gives_way = _gives_way(st)
-            conflict = find_conflict_leader(
-                st,
-                target,
-                ep.plan_xy,
-                ep.since_replan,
-                horizon,
-                cfg.guard_params.lateral_margin,
-                gives_way,
-            )
-            cap = torch.minimum(cap, guard_accel(st, cfg.guard_params, cfg.dt, conflict))
+        cap, blocks = _guard_cap(st, ep, target, cfg, margin)
+        # gridlock: cars that are each other's leaders, one standing: squeeze at no margin
+        standing = st.active & (st.speed < SQUEEZE_SPEED)
+        pair = blocks & blocks.transpose(1, 2) & standing[:, None, :]
+        squeeze = guarded & pair.any(-1)
+        if bool(squeeze.any()):
+            tight, _ = _guard_cap(st, ep, target, cfg, 0.0, pair)
+            cap = torch.where(squeeze, tight, cap)
         lowered = guarded & st.active & (cap < accel)
         accel = torch.where(guarded, torch.minimum(accel, cap), accel)
         if cfg.guard_lane_changes:

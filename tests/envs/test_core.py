@@ -6,6 +6,7 @@ consistently and on the road, the plan prior, the generator state and scenes hel
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -538,3 +539,41 @@ def test_standing_traffic_with_a_standing_plan_is_restarted_and_held_by_the_guar
     assert moved[True][1] < moved[True][2]  # the guard holds the car behind
     gap = 60.0 + moved[True][2] - (53.0 + moved[True][1]) - 4.5
     assert gap > 1.0
+
+
+def test_a_gridlocked_pair_squeezes_past_and_the_waiting_car_stays() -> None:
+    """Two standing cars, each the other's leader under the guard's 0.5 m margin: car 1 on
+    its lane with a plan straight on, car 2 turned towards it 8 m ahead, 0.26 m beside
+    car 1's path (car 1 is in car 2's corridor, car 2 within the margin of car 1's path).
+    Found again with no margin, car 1's way is clear: it drives past, car 2 waits."""
+    from ctt_rl.envs.idm import find_leader, find_path_leader
+
+    start = straight_road_start(
+        [(-80.0, 3.5, 0.0), (50.0, 0.0, 0.0), (58.0, 2.9, 0.0)], lanes_y=(0.0, 3.5)
+    )
+    cfg = EnvConfig(action_type="control", traffic="ctt", num_agents=3)
+    core = DrivingCore(cfg, 1, model=shared_model(None))
+    core.reset([np.random.default_rng(0)], starts=[start])
+    core.step(np.zeros((1, 1, 2), np.float32))  # the first re-plan
+    xy0 = torch.tensor([[[-80.0, 3.5], [50.0, 0.0], [58.0, 2.9]]])
+    heading = torch.tensor([[0.0, 0.0, math.radians(200.0)]])
+    st = core.state.replace(xy=xy0, heading=heading, speed=torch.zeros(1, 3))
+    core.state = st
+    tf = core.num_fut
+    xy = st.xy[:, :, None].expand(-1, -1, tf, -1).clone()
+    sp = torch.zeros(1, 3, tf)
+    t = torch.arange(1, tf + 1) * cfg.dt
+    xy[0, 1, :, 0] += 0.5 * 2.0 * t**2  # car 1: from standstill at 2 m/s² along y = 0
+    sp[0, 1] = 2.0 * t
+    core.episode = set_plan(core.episode, st, xy, sp, torch.tensor([True]))
+    path = torch.cat([core.episode.plan_origin_xy[:, :, None], core.episode.plan_xy], 2)
+    # the deadlock the margin makes: each is the other's leader
+    assert int(find_path_leader(st, path).index[0, 1]) == 2
+    assert int(find_leader(st).index[0, 2]) == 1
+    assert not bool(find_path_leader(st, path, 0.0).exists[0, 1])
+    for _ in range(cfg.replan_steps - 1):
+        core.step(np.zeros((1, 1, 2), np.float32))
+    moved = (core.state.xy[0] - xy0[0]).norm(dim=-1)
+    assert moved[1] > 0.6  # along its plan (0.94 m); held by the margin: 0.21 m
+    assert moved[2] < 1e-3
+    assert not core.metrics()["collision"].any() and not core.state.crashed.any()
