@@ -72,6 +72,7 @@ EVAL_KEYS = (
     "traffic_collisions_per_1000_vs",
     "guard_rate",
     "restarts_per_1000_vs",
+    "removed_per_1000_vs",
     "progress_ratio",
     "driving_direction_compliance",
     "ttc_compliance",
@@ -93,9 +94,9 @@ CI_MEANS = (
 :func:`evaluate` gives each a 95 % percentile-bootstrap interval ``KEY_ci95`` over the
 episodes (:func:`bootstrap_interval`). Not here: the rates of episodes with an event
 (``success_rate``, ``collision_rate``, ``hit_rate``, ``ttc_compliance``, ...; Wilson
-intervals, :func:`wilson_interval`), ``traffic_collisions_per_1000_vs`` and
-``restarts_per_1000_vs`` (ratios of sums over the episodes, not means of per-episode
-values).
+intervals, :func:`wilson_interval`), ``traffic_collisions_per_1000_vs``,
+``restarts_per_1000_vs`` and ``removed_per_1000_vs`` (ratios of sums over the episodes,
+not means of per-episode values).
 """
 
 
@@ -313,7 +314,9 @@ def evaluate(
         ``traffic_collisions_per_1000_vs`` such crashes per 1 000 traffic vehicle-seconds,
         ``guard_rate`` the follow guard's interventions per traffic car-step,
         ``restarts_per_1000_vs`` stalled and wrong-way traffic plans restarted
-        (:func:`~ctt_rl.envs.restart.restart_plans`) per 1 000 traffic vehicle-seconds;
+        (:func:`~ctt_rl.envs.restart.restart_plans`) per 1 000 traffic vehicle-seconds,
+        ``removed_per_1000_vs`` gridlocked traffic cars taken off the road
+        (:func:`~ctt_rl.envs.inflow.remove_gridlocked`) per 1 000 traffic vehicle-seconds;
         ``progress_ratio``, ``driving_direction_compliance``, ``ttc_compliance`` and
         ``cls``: means over the episodes (:func:`closed_loop_score`).
         For each key of :data:`CI_MEANS`, ``KEY_ci95``: ``[low, high]`` (a list of two
@@ -401,6 +404,9 @@ def evaluate(
         "guard_rate": mean("guard_rate"),
         "restarts_per_1000_vs": 1000.0
         * sum(r["restarts"] for r in rows)
+        / max(sum(r["traffic_vehicle_s"] for r in rows), 1e-9),
+        "removed_per_1000_vs": 1000.0
+        * sum(r["removed"] for r in rows)
         / max(sum(r["traffic_vehicle_s"] for r in rows), 1e-9),
         "progress_ratio": mean("progress_ratio"),
         "driving_direction_compliance": mean("driving_direction_compliance"),

@@ -299,6 +299,11 @@ class EnvConfig:
             instead, like a stalled one: the CTT's wide turns otherwise left cars nose to
             nose with oncoming traffic, each the other's leader, for the rest of the
             episode.
+        gridlock_sec: a traffic car that stands this long [s] in a gridlock (it and a
+            car it holds hold each other, at no margin too:
+            :func:`~ctt_rl.envs.traffic.traffic_controls`)
+            leaves the road (:func:`~ctt_rl.envs.inflow.remove_gridlocked`, counted as
+            ``removed``), as SUMO teleports a car stuck in a jam; ``None``: never.
         plan_prior: ``trajectory`` actions with ``ctt`` traffic only: the CTT re-plans at
             the observation (the same state as at the start of the next decision) and
             the observation gains ``plan_prior`` ``(2,)``, the agent's trajectory in the
@@ -392,6 +397,7 @@ class EnvConfig:
     guard_lane_changes: bool = True
     restart_stalled: bool = True
     restart_wrong_way: bool = True
+    gridlock_sec: float | None = 2.0
     right_of_way: bool = False
     infeasible: str = "replace"
     episode_sec: float | None = None
@@ -439,6 +445,10 @@ class EnvConfig:
             isinstance(self.start_bank, int) and self.start_bank >= 0
         ):
             raise ValueError(f"EnvConfig.start_bank must be an int >= 0, got {self.start_bank!r}")
+        if self.gridlock_sec is not None and not self.gridlock_sec > 0:
+            raise ValueError(
+                f"EnvConfig.gridlock_sec must be positive or None, got {self.gridlock_sec}"
+            )
         if self.episode_sec is not None and not self.episode_sec > 0:
             raise ValueError(f"EnvConfig.episode_sec must be positive, got {self.episode_sec}")
         if self.infeasible not in ("raise", "replace"):

@@ -48,7 +48,14 @@ from ctt_rl.envs.episode import (
     window_route,
 )
 from ctt_rl.envs.idm import IDMPolicy
-from ctt_rl.envs.inflow import INFLOW_RATE, Entries, entry_lanes, inflow_generator, inflow_step
+from ctt_rl.envs.inflow import (
+    INFLOW_RATE,
+    Entries,
+    entry_lanes,
+    inflow_generator,
+    inflow_step,
+    remove_gridlocked,
+)
 from ctt_rl.envs.lane_plans import (
     action_plan,
     check_ego_plan,
@@ -490,7 +497,7 @@ class DrivingCore:
             if cfg.action_type == "control" and cfg.traffic == "ctt":
                 self.replan_traffic(self._ep().since_replan >= cfg.replan_steps)
             ep = self._ep()
-            accel, yaw, scripted, guarded = traffic_controls(st, ep, cfg, self.idm)
+            accel, yaw, scripted, guarded, gridlocked = traffic_controls(st, ep, cfg, self.idm)
             if cfg.action_type == "control":
                 accel, yaw = control_actions(st, ep, actions, accel, yaw, cfg.dt, self.sim_cfg)
             nxt = step(st, accel, yaw, cfg.dt, self.sim_cfg, scripted)
@@ -510,6 +517,8 @@ class DrivingCore:
                     rate=self._inflow_rate,
                     ref_speed=self.spec.ref_speed,
                 )
+            if cfg.gridlock_sec is not None:
+                nxt, ep = remove_gridlocked(nxt, ep, gridlocked, live, cfg.dt, cfg.gridlock_sec)
             self.state = nxt
             ep = push_history(ep, nxt, live)
             ep = ep.replace(

@@ -123,6 +123,10 @@ class EpisodeState:
             tracker's acceleration.
         restarts: ``(B,)`` stalled and wrong-way traffic plans replaced by a lane path
             (:func:`~ctt_rl.envs.restart.restart_plans`).
+        stuck_sec: ``(B, N)`` how long each car has stood in a gridlock so far, without a
+            break [s] (:func:`~ctt_rl.envs.traffic.traffic_controls`' ``gridlocked``).
+        removed: ``(B,)`` gridlocked traffic cars taken off the road
+            (:func:`~ctt_rl.envs.inflow.remove_gridlocked`).
         collision_class: ``(B, k)`` int64 the class of the agent's collision
             (:data:`~ctt_rl.envs.fault.COLLISION_CLASSES`; -1 without one).
         at_fault: ``(B, k)`` bool, the agent was at fault in its collision.
@@ -185,6 +189,8 @@ class EpisodeState:
     traffic_steps: torch.Tensor
     guard_steps: torch.Tensor
     restarts: torch.Tensor
+    stuck_sec: torch.Tensor
+    removed: torch.Tensor
     collision_class: torch.Tensor
     at_fault: torch.Tensor
     wrong_way: torch.Tensor
@@ -283,6 +289,7 @@ _PER_AGENT = frozenset(
         "plan_origin_xy",
         "plan_origin_speed",
         "idm_speed",
+        "stuck_sec",
     }
 )
 _FIELD_NAMES = tuple(f.name for f in dataclasses.fields(EpisodeState))
@@ -303,6 +310,7 @@ _PER_CONTROLLED = frozenset(
         "traffic_steps",
         "guard_steps",
         "restarts",
+        "removed",
     )
 )
 
@@ -473,6 +481,8 @@ def start_episodes(
         traffic_steps=z(b),
         guard_steps=z(b),
         restarts=z(b),
+        stuck_sec=z(b, st.num_agents),
+        removed=z(b),
         collision_class=torch.full((b, k), -1, dtype=torch.int64),
         at_fault=z(b, k, dtype=torch.bool),
         wrong_way=z(b, k),

@@ -5,7 +5,12 @@ off. Every simulation step (:func:`inflow_step`):
 
 * **Leaving**: a traffic car (agents ``k ..``) not crashed and farther than
   :data:`LEAVE_RADIUS_M` from every controlled agent is removed (its slot becomes free),
-  as highway-env's own simulation prunes vehicles far from its ego.
+  as highway-env's own simulation prunes vehicles far from its ego. So is a traffic car
+  that has stood in a gridlock (held by a car it holds: ``gridlocked`` of
+  :func:`~ctt_rl.envs.traffic.traffic_controls`) for ``EnvConfig.gridlock_sec`` without a break
+  (:func:`remove_gridlocked`, whatever the inflow), as SUMO "teleports" a car stuck in
+  a jam (its ``time-to-teleport``): the traffic cannot reverse out of a gridlock, and
+  a gridlocked junction would hold the ego for the rest of the episode.
 * **Entering**: each entry lane of the map (:func:`entry_lanes`: a lane no other lane
   continues into, whose start lies within :data:`ENTRY_RADIUS_M` of a controlled agent),
   and each lane segment starting :data:`UPSTREAM_BAND_M` upstream of one, draws a car
@@ -49,6 +54,7 @@ __all__ = [
     "entry_lanes",
     "inflow_generator",
     "inflow_step",
+    "remove_gridlocked",
 ]
 
 LEAVE_RADIUS_M = 300.0
@@ -126,6 +132,61 @@ def entry_lanes(lanes: LaneMap) -> Entries:
         start_h=torch.atan2(first[..., 2], first[..., 3]),
         start_dir=first[..., 2:].flip(-1),
     )
+
+
+def remove_gridlocked(
+    st: SimState,
+    ep: EpisodeState,
+    gridlocked: torch.Tensor,
+    live: torch.Tensor,
+    dt: float,
+    after_sec: float,
+) -> tuple[SimState, EpisodeState]:
+    """Take traffic cars that have stood in a gridlock for ``after_sec`` off the road.
+
+    Each car's ``ep.stuck_sec`` grows by ``dt`` in a step of a live scene in which it is
+    ``gridlocked`` and is 0 otherwise; a traffic car (agents ``k ..``) whose time reaches
+    ``after_sec`` leaves (its slot becomes free, as for a car that drove away), and
+    ``ep.removed`` counts it. Controlled agents are never removed.
+
+    Args:
+        st: the state after a simulation step.
+        ep: the episode.
+        gridlocked: ``(B, N)`` bool, the cars held in a gridlock in this step.
+        live: ``(B,)`` bool, scenes stepped.
+        dt: the simulation step [s].
+        after_sec: how long a car stands in a gridlock before it leaves [s].
+
+    Returns:
+        ``(st, ep)``.
+    """
+    k = ep.done.shape[1]
+    live2 = live[:, None]
+    stuck = torch.where(live2, torch.where(gridlocked, ep.stuck_sec + dt, 0.0), ep.stuck_sec)
+    traffic = st.valid.clone()
+    traffic[:, :k] = False
+    gone = traffic & live2 & (stuck >= after_sec - 1e-6)
+    ep = ep.replace(
+        stuck_sec=torch.where(gone, 0.0, stuck), removed=ep.removed + gone.sum(-1).float()
+    )
+    if not bool(gone.any()):
+        return st, ep
+    valid = st.valid & ~gone
+    z = torch.zeros_like(st.speed)
+    st = st.replace(
+        valid=valid,
+        xy=torch.where(valid[..., None], st.xy, 0.0),
+        heading=torch.where(valid, st.heading, z),
+        speed=torch.where(valid, st.speed, z),
+        accel=torch.where(valid, st.accel, z),
+        crashed=st.crashed & valid,
+        off_road=st.off_road & valid,
+        progress=torch.where(valid, st.progress, z),
+    )
+    ep = ep.replace(
+        hist_valid=ep.hist_valid & ~gone[..., None], fut_valid=ep.fut_valid & ~gone[..., None]
+    )
+    return st, ep
 
 
 def inflow_step(

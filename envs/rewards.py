@@ -208,7 +208,8 @@ def metrics(ep: EpisodeState, st: SimState, cfg: EnvConfig) -> dict[str, np.ndar
     ``traffic_vehicle_s`` traffic vehicle-seconds so far [s]
     (:func:`traffic_collisions`), ``guard_rate`` the follow guard's interventions per
     traffic car-step, ``restarts`` stalled and wrong-way traffic plans restarted so far
-    (:func:`~ctt_rl.envs.restart.restart_plans`).
+    (:func:`~ctt_rl.envs.restart.restart_plans`), ``removed`` gridlocked traffic cars
+    taken off the road so far (:func:`~ctt_rl.envs.inflow.remove_gridlocked`).
     """
     k = ep.done.shape[1]
     steps = ep.ep_t[:, None].clamp_min(1).float()
@@ -230,6 +231,7 @@ def metrics(ep: EpisodeState, st: SimState, cfg: EnvConfig) -> dict[str, np.ndar
         "traffic_collisions": ep.traffic_crashes[:, None].expand(-1, k).numpy().copy(),
         "traffic_vehicle_s": (ep.traffic_steps * cfg.dt)[:, None].expand(-1, k).numpy().copy(),
         "restarts": ep.restarts[:, None].expand(-1, k).numpy().copy(),
+        "removed": ep.removed[:, None].expand(-1, k).numpy().copy(),
         "guard_rate": (ep.guard_steps / ep.traffic_steps.clamp_min(1))[:, None]
         .expand(-1, k)
         .numpy()

@@ -413,9 +413,31 @@ def _guard_cap(
     return cap, blocks[..., :n]
 
 
+def _gridlock_edges(blocks: torch.Tensor, standing: torch.Tensor) -> torch.Tensor:
+    """The leader edges of gridlocks: cycles of leaders whose cars stand.
+
+    Args:
+        blocks: ``(B, N, N)`` bool, ``[i, j]``: ``j`` is one of ``i``'s leaders.
+        standing: ``(B, N)`` bool.
+
+    Returns:
+        ``(B, N, N)`` bool, ``[i, j]``: ``j`` is a standing leader of ``i`` from which a
+        chain of leaders through standing cars leads back to ``i`` (``i`` itself may
+        move: a car squeezing past stays in the gridlock until it is past).
+    """
+    n = blocks.shape[-1]
+    edges = blocks & standing[:, None, :]
+    reach = edges | torch.eye(n, dtype=torch.bool)  # reach[i, j]: j from i via standing cars
+    for _ in range(max(1, math.ceil(math.log2(max(n, 2))))):
+        r = reach.float()
+        reach = reach | (r @ r > 0)
+    back = (reach.float() @ blocks.float()) > 0  # back[j, i]: from j, through standing cars, to i
+    return edges & back.transpose(1, 2)
+
+
 def traffic_controls(
     st: SimState, ep: EpisodeState, cfg: EnvConfig, idm: IDMPolicy
-) -> tuple[torch.Tensor, torch.Tensor, Scripted | None, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, Scripted | None, torch.Tensor, torch.Tensor]:
     """Controls of every agent from its plan or traffic policy (controlled agents: plan).
 
     Plan trackers never reverse: their braking is floored at ``-max(v, 0) / dt``. The
@@ -428,22 +450,26 @@ def traffic_controls(
     within :data:`YIELD_HORIZON_SEC` when it would get there later
     (:func:`~ctt_rl.envs.idm.find_conflict_leader`; with ``cfg.right_of_way`` a car on
     a lane that joins another less smoothly, :func:`~ctt_rl.envs.lane_topology.yielding_lanes`,
-    yields whoever gets there first), whichever brakes hardest. A guarded car whose
-    leader stands (below :data:`SQUEEZE_SPEED`) and has it for its own leader (a
-    gridlock: a car turning through the junction and one waiting at its mouth whose nose
-    comes within the margin of the turning car's path) has its leaders found with no
-    lateral margin instead, and does not yield to that car where their plans meet: the
-    one whose way is clear of the other's box squeezes past, the other waits. With
+    yields whoever gets there first), whichever brakes hardest. A guarded car in a
+    cycle of leaders through cars that stand (below :data:`SQUEEZE_SPEED`; the car
+    itself may move), a gridlock (a car turning through the junction and one waiting at
+    its mouth whose nose comes within the margin of the turning car's path, each the
+    other's leader), has its leaders found with no lateral margin instead, and does not
+    yield to its leaders of the cycle where their plans meet: a car whose way is clear
+    of the others' boxes squeezes past, the others wait; cars of a cycle that hold each
+    other even so stand in a gridlock (``gridlocked``, which
+    :func:`~ctt_rl.envs.inflow.remove_gridlocked` ends). With
     ``cfg.guard_lane_changes``, a guarded car whose plan changes lanes into a gap that
     :func:`~ctt_rl.envs.gap_acceptance.lane_change_held` refuses keeps its lane (IDM's
     lane keeping steers it, and it stops before the end of a lane that ends) until the
     gap opens or it re-plans.
 
     Returns:
-        ``(accel (B, N) [m/s²], yaw rate (B, N) [rad/s], scripted, guarded)``;
-        ``scripted``: the logged poses replay traffic is set to, else ``None``;
-        ``guarded``: ``(B, N)`` bool, the guard lowered the agent's acceleration or held
-        its lane change.
+        ``(accel (B, N) [m/s²], yaw rate (B, N) [rad/s], scripted, guarded,
+        gridlocked)``; ``scripted``: the logged poses replay traffic is set to, else
+        ``None``; ``guarded``: ``(B, N)`` bool, the guard lowered the agent's
+        acceleration or held its lane change; ``gridlocked``: ``(B, N)`` bool, the
+        agent and a car that holds it stand, each held by the other at no margin too.
     """
     k = ep.done.shape[1]
     target = torch.cat([ep.plan_origin_xy[:, :, None], ep.plan_xy], 2)
@@ -482,16 +508,20 @@ def traffic_controls(
             guarded = guarded | ~others
     else:
         guarded = torch.zeros_like(others)
+    gridlocked = torch.zeros_like(st.valid)
     if bool(guarded.any()):  # IDM traffic with an unguarded ego: nothing to cap
         margin = cfg.guard_params.lateral_margin
         cap, blocks = _guard_cap(st, ep, target, cfg, margin)
-        # gridlock: cars that are each other's leaders, one standing: squeeze at no margin
+        # gridlock: a cycle of leaders through standing cars: squeeze at no margin
         standing = st.active & (st.speed < SQUEEZE_SPEED)
-        pair = blocks & blocks.transpose(1, 2) & standing[:, None, :]
+        pair = _gridlock_edges(blocks, standing)
         squeeze = guarded & pair.any(-1)
         if bool(squeeze.any()):
             tight, _ = _guard_cap(st, ep, target, cfg, 0.0, pair)
             cap = torch.where(squeeze, tight, cap)
+            # both still held at no margin: a gridlock that only a car leaving undoes
+            held = squeeze & standing & (tight <= 0)
+            gridlocked = held & (pair & held[:, None, :]).any(-1)
         lowered = guarded & st.active & (cap < accel)
         accel = torch.where(guarded, torch.minimum(accel, cap), accel)
         if cfg.guard_lane_changes:
@@ -510,8 +540,8 @@ def traffic_controls(
                 )
                 accel = torch.minimum(accel, guard_accel(st, cfg.guard_params, cfg.dt, end))
                 lowered = lowered | held
-        return accel, yaw, scripted, lowered
-    return accel, yaw, scripted, torch.zeros_like(st.valid)
+        return accel, yaw, scripted, lowered, gridlocked
+    return accel, yaw, scripted, torch.zeros_like(st.valid), gridlocked
 
 
 def control_actions(

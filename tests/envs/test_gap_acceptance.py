@@ -139,7 +139,7 @@ def test_traffic_controls_hold_the_lane_change_and_stop_none_on_an_open_lane() -
             plan_origin_speed=st.speed.clone(),
             since_replan=torch.zeros_like(ep.since_replan),
         )
-        accel, yaw, _, guarded = traffic_controls(st, ep, cfg, core.idm)
+        accel, yaw, _, guarded, _ = traffic_controls(st, ep, cfg, core.idm)
         out[on] = (float(accel[0, 1]), float(yaw[0, 1]), bool(guarded[0, 1]))
     # unguarded, car 1 steers left into the gap; guarded, it keeps its lane (the lane
     # keeping yaw on a straight lane is ~0) and counts as guarded; its lane goes on, so
