@@ -47,7 +47,11 @@ traffic plan that drives against the lanes within 3 s (a turn that swings into t
 oncoming lanes) is replaced by the car's lane path at its re-plan
 (``restart_wrong_way``), and the follow guard's straight corridor ends where the car's
 path leaves it (:func:`~ctt_rl.envs.idm.path_corridor_reach`): a car turned across its
-lane whose path goes on no longer waits for the oncoming car its nose points at.
+lane whose path goes on no longer waits for the oncoming car its nose points at. Guarded
+cars in a cycle of leaders through standing cars (a gridlock) find their leaders with no
+lateral margin and do not yield to each other where plans meet, so a car with room
+squeezes past; traffic cars of a cycle that hold each other even so for ``gridlock_sec``
+leave the road (:func:`~ctt_rl.envs.inflow.remove_gridlocked`, the ``removed`` metric).
 Revision 10 of ``mode``, 9 of ``control``, 8 of ``trajectory`` and ``meta``: a car that
 tracks a plan starts from standstill (the tracker's feed-forward is reckoned at no less
 than :data:`~ctt_rl.envs.tracking.START_SPEED`; at 0 m/s a plan made at standstill gave

@@ -577,3 +577,24 @@ def test_a_gridlocked_pair_squeezes_past_and_the_waiting_car_stays() -> None:
     assert moved[1] > 0.6  # along its plan (0.94 m); held by the margin: 0.21 m
     assert moved[2] < 1e-3
     assert not core.metrics()["collision"].any() and not core.state.crashed.any()
+
+
+def test_gridlock_edges_are_the_cycles_of_leaders_through_standing_cars() -> None:
+    from ctt_rl.envs.traffic import _gridlock_edges
+
+    blocks = torch.zeros(1, 5, 5, dtype=torch.bool)
+    for i, j in [(0, 1), (1, 2), (2, 0), (3, 0), (4, 3)]:  # a 3-cycle, a queue behind it
+        blocks[0, i, j] = True
+    standing = torch.ones(1, 5, dtype=torch.bool)
+    cycle = _gridlock_edges(blocks, standing)
+    assert sorted(map(tuple, cycle[0].nonzero().tolist())) == [(0, 1), (1, 2), (2, 0)]
+    # the car squeezing past (0) may move: it keeps squeezing until it is past (the
+    # others, whose leader now drives, wait at the usual margin)
+    moving = standing.clone()
+    moving[0, 0] = False
+    assert _gridlock_edges(blocks, moving)[0].nonzero().tolist() == [[0, 1]]
+    # two cars of the cycle that drive break it; a queue alone is no gridlock
+    moving[0, 1] = False
+    assert not _gridlock_edges(blocks, moving).any()
+    blocks[0, 2, 0] = False
+    assert not _gridlock_edges(blocks, standing).any()

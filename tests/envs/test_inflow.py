@@ -15,7 +15,7 @@ from helpers import straight_road_start
 
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
-from ctt_rl.envs.inflow import ENTRY_SPEED, LEAVE_RADIUS_M
+from ctt_rl.envs.inflow import ENTRY_SPEED, LEAVE_RADIUS_M, remove_gridlocked
 
 _BRAKE = np.array([[[-1.0, 0.0]]], dtype=np.float32)
 
@@ -87,3 +87,25 @@ def test_replay_traffic_gets_no_inflow(traffic: str) -> None:
     cfg = EnvConfig(scenario="highway", action_type="trajectory", traffic=traffic, num_agents=6)
     core = DrivingCore(cfg, 1)
     assert core._inflow_rate == 0.0
+
+
+def test_a_gridlocked_traffic_car_leaves_after_gridlock_sec_and_the_ego_never() -> None:
+    cfg = EnvConfig(scenario="highway", action_type="trajectory", traffic="idm", num_agents=4)
+    start = straight_road_start([(0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (20.0, 3.5, 0.0)])
+    core = DrivingCore(cfg, 1)
+    core.reset([np.random.default_rng(0)], starts=[start])
+    st, ep = core.state, core.episode
+    live = torch.tensor([True])
+    locked = torch.tensor([[True, True, True, False]])
+    steps = round(1.0 / cfg.dt)  # 1 s of gridlock, then a step free of it: the clock restarts
+    for _ in range(steps):
+        st, ep = remove_gridlocked(st, ep, locked, live, cfg.dt, 1.5)
+    st, ep = remove_gridlocked(st, ep, torch.zeros_like(locked), live, cfg.dt, 1.5)
+    assert st.valid[0, :3].all() and float(ep.stuck_sec.abs().max()) == 0.0
+    for i in range(round(1.5 / cfg.dt)):
+        assert st.valid[0, 1], f"left after {i} steps"
+        st, ep = remove_gridlocked(st, ep, locked, live, cfg.dt, 1.5)
+    assert st.valid[0].tolist()[:3] == [True, False, False]  # the ego stays
+    assert float(ep.removed[0]) == 2.0
+    assert not ep.hist_valid[0, 1:3].any()  # the CTT no longer sees them
+    assert float(st.speed[0, 1]) == 0.0 and st.xy[0, 1].abs().sum() == 0.0
