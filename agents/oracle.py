@@ -29,8 +29,12 @@ ORACLE_ACTIONS = np.array(
 """``(C, 2)`` the candidate ``trajectory`` actions: 4 target speeds (0, 35, 70 and 100 %
 of ``1.2 ref_speed``) × keep the lane, one lane right, one lane left."""
 
-ORACLE_HORIZON = 3
-"""Decisions each candidate is held for in its copy."""
+ORACLE_HORIZON = 5
+"""Decisions each candidate is held for in its copy. Held 3 decisions, the candidates of
+an ego waiting at a junction's mouth for crossing traffic all scored alike (none got far
+in 3 s) and the first, standing, won; held 5, the intersection oracle finished 0.96
+against 0.93 of the sanity gates' 100 held-out episodes (docs/BENCHMARK.md, "Revision
+11"), at 5/3 of the cost."""
 
 ORACLE_SAMPLES = 1
 """Copies per candidate, each with its own CTT draws; a candidate scores its worst copy."""

@@ -42,12 +42,10 @@ ENV_REVISIONS: dict[str, int] = {"mode": 11, "trajectory": 9, "control": 10, "me
 """Revision of the transition, rewards and metrics per action type. Bump an action
 type's revision with every change that can alter its episodes; training runs record it
 and cached benchmark runs and evaluations are keyed by it.
-Revision 11 of ``mode``, 10 of ``control``, 9 of ``trajectory`` and ``meta``: a CTT
-traffic plan that drives against the lanes within 3 s (a turn that swings into the
-oncoming lanes) is replaced by the car's lane path at its re-plan
-(``restart_wrong_way``), and the follow guard's straight corridor ends where the car's
-path leaves it (:func:`~ctt_rl.envs.idm.path_corridor_reach`): a car turned across its
-lane whose path goes on no longer waits for the oncoming car its nose points at. Guarded
+Revision 11 of ``mode``, 10 of ``control``, 9 of ``trajectory`` and ``meta``: the follow
+guard's straight corridor ends where the car's path leaves it
+(:func:`~ctt_rl.envs.idm.path_corridor_reach`): a car turned across its lane whose path
+goes on no longer waits for the oncoming car its nose points at. Guarded
 cars in a cycle of leaders through standing cars (a gridlock) find their leaders with no
 lateral margin and do not yield to each other where plans meet, so a car with room
 squeezes past; traffic cars of a cycle that hold each other even so for ``gridlock_sec``
@@ -300,9 +298,11 @@ class EnvConfig:
         restart_wrong_way: CTT traffic only: at a re-plan, a traffic car whose plan drives
             against the lanes within 3 s (:func:`~ctt_rl.envs.restart.wrong_way_plans`:
             a turn that swings into the oncoming lanes) gets a path along its lane
-            instead, like a stalled one: the CTT's wide turns otherwise left cars nose to
-            nose with oncoming traffic, each the other's leader, for the rest of the
-            episode.
+            instead, like a stalled one (the CTT's wide turns leave cars nose to nose
+            with oncoming traffic). Off by default: at the roundabout, traffic crashed
+            into traffic in 2 of 100 held-out episodes with it (IDM ego), 0 without; the
+            gridlock squeeze and removal free those cars instead (docs/BENCHMARK.md,
+            "Revision 11").
         gridlock_sec: a traffic car that stands this long [s] in a gridlock (it and a
             car it holds hold each other, at no margin too:
             :func:`~ctt_rl.envs.traffic.traffic_controls`)
@@ -400,7 +400,7 @@ class EnvConfig:
     guard_conflicts: bool = True
     guard_lane_changes: bool = True
     restart_stalled: bool = True
-    restart_wrong_way: bool = True
+    restart_wrong_way: bool = False
     gridlock_sec: float | None = 2.0
     right_of_way: bool = False
     infeasible: str = "replace"

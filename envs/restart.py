@@ -61,6 +61,43 @@ WRONG_WAY_STRIDE_SEC = 0.5
 """Time between the plan points it checks [s]."""
 
 
+def _plan_on_lanes(
+    st: SimState, xy: torch.Tensor, dt: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Which of a plan's points, every :data:`WRONG_WAY_STRIDE_SEC`, drive against the lanes.
+
+    A point is wrong-way when lanes' bands (half a lane width) hold it and none of them
+    runs within 90° of the plan's direction there (from the point before it; the car's
+    position before the first). A point less than 0.5 m on from the one before has no
+    direction and is not checked; nor is a point on no lane (that is off the road).
+
+    Returns:
+        ``(wrong (B, N', T) bool, t (T,) int64 plan indices of the points, along
+        (B, N', M) bool)``: ``along``, the lanes whose band holds a point of the plan
+        that runs along them (within 90°): the lanes the plan means to take.
+    """
+    b, n, tf = xy.shape[:3]
+    stride = max(1, round(WRONG_WAY_STRIDE_SEC / dt))
+    at = torch.arange(stride - 1, tf, stride)
+    pts = xy[:, :, at]  # (B, N', T, 2)
+    prev = torch.cat([st.xy[:, :n, None], pts[:, :, :-1]], 2)
+    step = pts - prev
+    moves = step.norm(dim=-1) >= 0.5
+    heading = torch.atan2(step[..., 1], step[..., 0])  # (B, N', T)
+    t = len(at)
+    proj, lane, ok = near_lane_projection(pts.reshape(b, n * t, 2), st.lane_xy, st.lane_valid)
+    rows = torch.arange(b)[:, None, None]
+    on = ok & (proj.distance <= st.lane_width[rows, lane] / 2)  # (B, N'T, C)
+    dpsi = wrap_angle(proj.heading - heading.reshape(b, n * t)[..., None])
+    along = dpsi.abs() <= math.pi / 2
+    wrong = (on.any(-1) & ~(on & along).any(-1)).reshape(b, n, t) & moves
+    hit = (on & along & moves.reshape(b, n * t)[..., None]).reshape(b, n, -1)  # (B, N', T C)
+    lanes = torch.zeros(b, n, st.num_lanes + 1, dtype=torch.bool)
+    idx = torch.where(hit, lane.reshape(b, n, -1), st.num_lanes)
+    lanes.scatter_(2, idx, True)
+    return wrong, at, lanes[..., : st.num_lanes]
+
+
 def wrong_way_plans(st: SimState, xy: torch.Tensor, first: int, dt: float) -> torch.Tensor:
     """Which traffic plans drive against the lanes within :data:`WRONG_WAY_SEC`.
 
@@ -83,23 +120,12 @@ def wrong_way_plans(st: SimState, xy: torch.Tensor, first: int, dt: float) -> to
     Returns:
         ``(B, N')`` bool: a valid, active traffic car whose plan has a wrong-way point.
     """
-    b, n, tf = xy.shape[:3]
-    stride = max(1, round(WRONG_WAY_STRIDE_SEC / dt))
-    at = torch.arange(stride - 1, min(tf, round(WRONG_WAY_SEC / dt)), stride)
-    if n <= first or len(at) == 0 or st.num_lanes == 0:
+    b, n = xy.shape[:2]
+    if n <= first or st.num_lanes == 0:
         return torch.zeros(b, n, dtype=torch.bool)
-    pts = xy[:, :, at]  # (B, N', T, 2)
-    prev = torch.cat([st.xy[:, :n, None], pts[:, :, :-1]], 2)
-    step = pts - prev
-    moves = step.norm(dim=-1) >= 0.5
-    heading = torch.atan2(step[..., 1], step[..., 0])  # (B, N', T)
-    t = len(at)
-    proj, lane, ok = near_lane_projection(pts.reshape(b, n * t, 2), st.lane_xy, st.lane_valid)
-    rows = torch.arange(b)[:, None, None]
-    on = ok & (proj.distance <= st.lane_width[rows, lane] / 2)  # (B, N'T, C)
-    along = wrap_angle(proj.heading - heading.reshape(b, n * t)[..., None]).abs() <= math.pi / 2
-    wrong = (on.any(-1) & ~(on & along).any(-1)).reshape(b, n, t) & moves
-    out = wrong.any(-1) & st.valid[:, :n] & st.active[:, :n]
+    wrong, at, _ = _plan_on_lanes(st, xy, dt)
+    soon = at < round(WRONG_WAY_SEC / dt)
+    out = (wrong & soon).any(-1) & st.valid[:, :n] & st.active[:, :n]
     out[:, :first] = False
     return out
 
@@ -124,7 +150,9 @@ def restart_plans(
     restarted when it has an aligned lane (:func:`~ctt_rl.envs.lane_window.aligned_lane`)
     that goes on (a ``NEXT`` lane, or at least the new plan's length left): a car at the
     end of a lane that ends is left standing. The new plan ramps from the car's speed to
-    ``ref_speed`` at 2 m/s².
+    ``ref_speed`` at 2 m/s², and with ``wrong_way`` takes at a fork a lane that the old
+    plan ran along (the way it meant to go: out of the ring at the exit it took, not
+    round again).
 
     Args:
         st: the state the plans start from.
@@ -149,8 +177,13 @@ def restart_plans(
         & stalled
     )
     cand[:, :first] = False
-    if wrong_way:
-        cand = cand | wrong_way_plans(st, xy, first, dt)
+    prefer = None
+    if wrong_way and n > first and st.num_lanes > 0:
+        wrong, at, prefer = _plan_on_lanes(st, xy, dt)
+        soon = at < round(WRONG_WAY_SEC / dt)
+        flagged = (wrong & soon).any(-1) & st.valid[:, :n] & st.active[:, :n]
+        flagged[:, :first] = False
+        cand = cand | flagged
     if not bool(cand.any()):
         return xy, speed, cand
     lane, has_lane = aligned_lane(st, n)
@@ -161,9 +194,10 @@ def restart_plans(
         torch.full((b, n), float(ref_speed)),
         num_fut=tf,
         dt=dt,
+        prefer=prefer,
     )
     rows = torch.arange(b)[:, None]
-    has_next, _ = next_lanes(st, n)
+    has_next, _ = next_lanes(st, n, prefer)
     poly = st.lane_xy[rows, lane]  # (B, N', P, 2)
     length = (poly[:, :, 1:] - poly[:, :, :-1]).norm(dim=-1).sum(-1)
     left = length - project_to_polyline(st.xy[:, :n], poly).s
