@@ -59,16 +59,21 @@ def oracle_score(metrics: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def oracle(
-    core: DrivingCore, rng: np.random.Generator, samples: int = ORACLE_SAMPLES
+    core: DrivingCore,
+    rng: np.random.Generator,
+    samples: int = ORACLE_SAMPLES,
+    horizon: int = ORACLE_HORIZON,
 ) -> np.ndarray:
     """The best of :data:`ORACLE_ACTIONS` in copies of the simulator (module doc).
 
     ``samples`` copies of each candidate draw their own traffic (the rows of one batched
     CTT call); the candidate scores the worst of them, so a candidate that collides in
-    one of the traffic's possible futures loses.
+    one of the traffic's possible futures loses. Each copy holds its candidate for
+    ``horizon`` decisions.
 
     Raises:
-        ValueError: not ``trajectory`` actions, or more than one controlled agent.
+        ValueError: not ``trajectory`` actions, more than one controlled agent, or
+            ``samples`` or ``horizon`` below 1.
     """
     if core.cfg.action_type != "trajectory":
         raise ValueError("oracle needs action_type='trajectory'")
@@ -82,11 +87,13 @@ def oracle(
         return out
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
     c = len(ORACLE_ACTIONS)
     fork = core.fork(np.repeat(live, c * samples).tolist())
     acts = np.tile(np.repeat(ORACLE_ACTIONS, samples, axis=0), (live.size, 1))[:, None, :]
     with torch.no_grad():
-        for _ in range(ORACLE_HORIZON):
+        for _ in range(horizon):
             fork.step(acts)
     score = oracle_score(fork.metrics()).reshape(live.size, c, samples).min(-1)
     out[live, 0] = ORACLE_ACTIONS[score.argmax(-1)]

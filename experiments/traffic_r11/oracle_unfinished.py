@@ -5,19 +5,23 @@ sanity gates' 100 held-out episodes of a scenario (CTT traffic, seeds from 10 00
 scenes, the default held-out starts: those the logged expert finishes) and prints the
 rates and the episodes whose progress ratio stays below 1::
 
-    python experiments/traffic_r10/oracle_unfinished.py intersection
-    python experiments/traffic_r10/oracle_unfinished.py intersection --env restart_stalled=false
+    python experiments/traffic_r11/oracle_unfinished.py intersection
+    python experiments/traffic_r11/oracle_unfinished.py intersection --horizon 3
+    python experiments/traffic_r11/oracle_unfinished.py intersection --env restart_wrong_way=true
+
+(``experiments/traffic_r10/`` cites it there; it moved here.)
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 
 import torch
 
 from ctt_rl.agents.evaluate import evaluate
-from ctt_rl.agents.oracle import oracle
+from ctt_rl.agents.oracle import ORACLE_HORIZON, oracle
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.train.benchmark_config import parse_env_fields
 
@@ -28,11 +32,13 @@ def main() -> None:
     p.add_argument("scenario")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="EnvConfig fields")
+    p.add_argument("--horizon", type=int, default=ORACLE_HORIZON, help="decisions per copy")
     a = p.parse_args()
     torch.set_num_threads(1)
     fields = {"follow_guard": "all", **parse_env_fields(a.env)}
     cfg = EnvConfig(scenario=a.scenario, action_type="trajectory", traffic="ctt", **fields)
-    res = evaluate(oracle, cfg, episodes=a.episodes, episode_values=True, progress=True)
+    policy = functools.partial(oracle, horizon=a.horizon)
+    res = evaluate(policy, cfg, episodes=a.episodes, episode_values=True, progress=True)
     keys = ("success_rate", "collision_rate", "at_fault_collision_rate", "progress_ratio")
     print(json.dumps({k: res[k] for k in keys}))
     ratios = res["episode_values"]["progress_ratio"]
