@@ -367,8 +367,8 @@ def _gives_way(st: SimState) -> torch.Tensor | None:
 
 
 SQUEEZE_SPEED = 0.5
-"""A guarded car whose leader stands (below this speed [m/s]) and has it as its own leader
-squeezes past it (at any speed of its own: the margin would stop it again as it starts)."""
+"""Cars below this speed [m/s] stand: a cycle of guard leaders through standing cars is a
+gridlock, whose cars find their leaders with no margin (:func:`traffic_controls`)."""
 
 
 def _guard_cap(
@@ -469,7 +469,8 @@ def traffic_controls(
         gridlocked)``; ``scripted``: the logged poses replay traffic is set to, else
         ``None``; ``guarded``: ``(B, N)`` bool, the guard lowered the agent's
         acceleration or held its lane change; ``gridlocked``: ``(B, N)`` bool, the
-        agent and a car that holds it stand, each held by the other at no margin too.
+        agent stands in a gridlock, held at no margin too, by a car of its cycle that
+        is held so as well.
     """
     k = ep.done.shape[1]
     target = torch.cat([ep.plan_origin_xy[:, :, None], ep.plan_xy], 2)
