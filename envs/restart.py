@@ -120,14 +120,21 @@ def wrong_way_plans(st: SimState, xy: torch.Tensor, first: int, dt: float) -> to
     Returns:
         ``(B, N')`` bool: a valid, active traffic car whose plan has a wrong-way point.
     """
+    return _wrong_way(st, xy, first, dt)[0]
+
+
+def _wrong_way(
+    st: SimState, xy: torch.Tensor, first: int, dt: float
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """:func:`wrong_way_plans`, and the lanes each plan runs along (``None`` without lanes)."""
     b, n = xy.shape[:2]
     if n <= first or st.num_lanes == 0:
-        return torch.zeros(b, n, dtype=torch.bool)
-    wrong, at, _ = _plan_on_lanes(st, xy, dt)
+        return torch.zeros(b, n, dtype=torch.bool), None
+    wrong, at, along = _plan_on_lanes(st, xy, dt)
     soon = at < round(WRONG_WAY_SEC / dt)
     out = (wrong & soon).any(-1) & st.valid[:, :n] & st.active[:, :n]
     out[:, :first] = False
-    return out
+    return out, along
 
 
 def restart_plans(
@@ -178,11 +185,8 @@ def restart_plans(
     )
     cand[:, :first] = False
     prefer = None
-    if wrong_way and n > first and st.num_lanes > 0:
-        wrong, at, prefer = _plan_on_lanes(st, xy, dt)
-        soon = at < round(WRONG_WAY_SEC / dt)
-        flagged = (wrong & soon).any(-1) & st.valid[:, :n] & st.active[:, :n]
-        flagged[:, :first] = False
+    if wrong_way:
+        flagged, prefer = _wrong_way(st, xy, first, dt)
         cand = cand | flagged
     if not bool(cand.any()):
         return xy, speed, cand
