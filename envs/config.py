@@ -449,9 +449,11 @@ class EnvConfig:
             isinstance(self.start_bank, int) and self.start_bank >= 0
         ):
             raise ValueError(f"EnvConfig.start_bank must be an int >= 0, got {self.start_bank!r}")
-        if self.gridlock_sec is not None and not self.gridlock_sec > 0:
+        g = self.gridlock_sec
+        if g is not None and not (isinstance(g, int | float) and not isinstance(g, bool) and g > 0):
             raise ValueError(
-                f"EnvConfig.gridlock_sec must be positive or None, got {self.gridlock_sec}"
+                f"EnvConfig.gridlock_sec must be a positive number of seconds or None "
+                f"(null in --env), got {g!r}"
             )
         if self.episode_sec is not None and not self.episode_sec > 0:
             raise ValueError(f"EnvConfig.episode_sec must be positive, got {self.episode_sec}")

@@ -74,6 +74,8 @@ def test_revisions_and_reward_weights() -> None:
         ({"dt": 0.0}, "EnvConfig.dt must be positive"),
         ({"obs_agents": 0}, "EnvConfig.obs_agents must be >= 1"),
         ({"episode_sec": -1.0}, "episode_sec must be positive"),
+        ({"gridlock_sec": 0.0}, "gridlock_sec must be a positive number"),
+        ({"gridlock_sec": "none"}, r"or None \(null in --env\), got 'none'"),
         ({"infeasible": "skip"}, "choose 'raise' or 'replace'"),
         ({"follow_guard": "ego"}, "follow_guard 'ego'"),
         ({"mode_mask": "all"}, "mode_mask 'all'"),
