@@ -285,6 +285,7 @@ def evaluate(
     progress: bool | str = False,
     episode_values: bool = False,
     held_out: HeldOutStarts | None = None,
+    watch: Callable[[DrivingCore, np.ndarray, np.ndarray, dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Mean metrics over ``episodes`` held-out episodes (module doc).
 
@@ -303,6 +304,10 @@ def evaluate(
     pooling the episodes of several evaluations, as the benchmark does over seeds).
     ``held_out``: keeps the starts for the next evaluation with the same seed and start
     settings, and replays those it kept (:class:`HeldOutStarts`; the same results).
+    ``watch(core, episode, done, info)``, called after every step (for diagnostics:
+    ``experiments/traffic_r11/replay_episodes.py``), sees the core, each scene's episode
+    ``(B,)`` int (-1: none left), the scenes whose episode ended in the step and the
+    step's ``info``; it must not change the core.
 
     Returns:
         :data:`EVAL_KEYS` plus ``episodes`` and ``eval_decisions``: rates in ``[0, 1]``
@@ -360,6 +365,8 @@ def evaluate(
         _, _, term, trunc, info = core.step(actions, ego_plan=plan)
         decisions += int(active.sum())
         done = np.flatnonzero((term[:, 0] | trunc) & active)
+        if watch is not None:
+            watch(core, episode.copy(), done, info)
         for i in done:
             m = {k: float(v[i, 0]) for k, v in info["metrics"].items()}
             t = max(float(core.ep_t[i]) * cfg.dt, cfg.dt)

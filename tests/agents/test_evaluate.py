@@ -42,6 +42,28 @@ def test_evaluate_progress_bar_goes_to_stderr_and_changes_nothing(capsys) -> Non
     np.testing.assert_equal(quiet, shown)
 
 
+def test_watch_sees_every_episode_end_once_and_changes_nothing() -> None:
+    from ctt_rl.agents.evaluate import evaluate
+
+    cfg = EnvConfig(
+        scenario="highway", action_type="trajectory", traffic="idm", num_agents=6, episode_sec=2
+    )
+    policy = baseline("constant_speed")[0]
+    ended: list[int] = []
+    steps = []
+
+    def watch(core, episode, done, info) -> None:
+        steps.append(int((episode >= 0).sum()))
+        ended.extend(int(episode[i]) for i in done)
+        assert set(info["metrics"]) >= {"success", "collision"}
+
+    quiet = evaluate(policy, cfg, episodes=5, num_envs=2)
+    watched = evaluate(policy, cfg, episodes=5, num_envs=2, watch=watch)
+    assert sorted(ended) == list(range(5))
+    assert sum(steps) == watched["eval_decisions"]
+    np.testing.assert_equal(quiet, watched)
+
+
 def test_closed_loop_score_known_values() -> None:
     from ctt_rl.agents.evaluate import closed_loop_score
 
