@@ -16,7 +16,8 @@ The CTT also plans turns that swing into the oncoming lanes: a right turn taken 
 corner through the opposite lane. The car then stands nose to nose with oncoming
 traffic, each the other's leader, until the episode ends (docs/BENCHMARK.md,
 "Revision 11"). :func:`wrong_way_plans` finds such plans, and :func:`restart_plans`
-gives those cars their lane path too.
+with ``wrong_way`` gives those cars their lane path too (``EnvConfig.restart_wrong_way``,
+off by default: it raised the roundabout's traffic-traffic crashes).
 """
 
 from __future__ import annotations

@@ -427,6 +427,8 @@ def _gridlock_edges(blocks: torch.Tensor, standing: torch.Tensor) -> torch.Tenso
     """
     n = blocks.shape[-1]
     edges = blocks & standing[:, None, :]
+    if not bool(edges.any()):  # no car has a standing leader: no cycle (most steps)
+        return edges
     reach = edges | torch.eye(n, dtype=torch.bool)  # reach[i, j]: j from i via standing cars
     for _ in range(max(1, math.ceil(math.log2(max(n, 2))))):
         r = reach.float()
