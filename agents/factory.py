@@ -98,17 +98,29 @@ def make_model(
         "net_arch": [64, 64],
     }
     defaults: dict[str, Any] = {}
+    # off-policy updates per collected transition stay those of one scene whatever the
+    # number of scenes: SB3 counts gradient steps per vector step (of num_envs
+    # transitions), so without this 64 scenes would train 64x less per decision
+    num_envs = max(1, int(getattr(env, "num_envs", 1)))
     if algo in ("PPO", "MaskablePPO"):
         defaults = {"n_steps": 128, "batch_size": 64, "n_epochs": 4, "learning_rate": 3e-4}
-    elif algo == "SAC":
-        defaults = {"learning_starts": 200, "batch_size": 64, "buffer_size": 50_000}
-    elif algo == "DQN":
+    elif algo == "SAC":  # one gradient step per transition (SB3's default for one env)
+        defaults = {
+            "learning_starts": 200,
+            "batch_size": 64,
+            "buffer_size": 50_000,
+            "train_freq": 1,
+            "gradient_steps": num_envs,
+        }
+    elif algo == "DQN":  # one gradient step per 4 transitions (SB3's default for one env)
         defaults = {
             "learning_starts": 200,
             "batch_size": 32,
             "buffer_size": 20_000,
             "target_update_interval": 50,
             "exploration_fraction": 0.3,
+            "train_freq": 4,
+            "gradient_steps": num_envs,
         }
     cls = algo_class(algo)
     return cls(

@@ -23,10 +23,11 @@ traffic on the env defaults otherwise (12 agents, 3 modes), ``B = 8`` and ``B = 
 RL (``rl``; ``--no-rl`` skips it): training throughput with updates included.
 ``"mode_ppo"``: scene-decisions per wall second of ``MaskablePPO`` on ``mode`` actions
 through ``train-rl``'s own :func:`~ctt_rl.train.train_rl.train_rl` (``--rl-num-envs``
-scenes, default 16, in ``--rl-num-procs`` worker processes of one torch thread each,
-default 2: both cores of a 2-core machine, the ``train-rl --num-envs 16 --num-procs 2``
-of docs/CLI.md; training episodes from a bank of ``--rl-start-bank`` starts, train-rl's
-default, built before the timing if missing; ``n_steps`` 128; ``--rl-rollouts``
+scenes, default 64, in ``--rl-num-procs`` worker processes of one torch thread each,
+default 2: both cores of a 2-core machine, with rollouts of ``--rl-n-steps`` decisions
+per scene, default 32: the benchmark's recipe, ``train-rl --num-envs 64 --num-procs 2
+--n-steps 32`` of docs/CLI.md; training episodes from a bank of ``--rl-start-bank``
+starts, train-rl's default, built before the timing if missing; ``--rl-rollouts``
 rollouts, the wall of ``learn``)
 (:func:`~ctt_rl.train.bench_rl.mode_ppo_rate`); ``"highway_env_dqn"``: environment
 steps per wall second of highway-env's documented SB3 DQN recipe on ``highway-fast-v0``
@@ -243,8 +244,9 @@ def bench(
     rl: bool = True,
     rl_rollouts: int = 2,
     rl_dqn_steps: int = 800,
-    rl_num_envs: int = 16,
+    rl_num_envs: int = 64,
     rl_num_procs: int = 2,
+    rl_n_steps: int = 32,
     rl_start_bank: int = DEFAULT_START_BANK,
     progress: bool = True,
 ) -> dict:
@@ -261,6 +263,7 @@ def bench(
         rl_dqn_steps: DQN steps past ``learning_starts`` of ``highway_env_dqn``.
         rl_num_envs: scenes of ``mode_ppo``.
         rl_num_procs: worker processes of ``mode_ppo``'s scenes.
+        rl_n_steps: PPO rollout length per scene of ``mode_ppo``.
         rl_start_bank: starts in ``mode_ppo``'s start bank (``train-rl --start-bank``).
         progress: progress bars (stderr) of the mode decisions and RL runs.
     """
@@ -293,6 +296,7 @@ def bench(
             rollouts=rl_rollouts,
             num_envs=rl_num_envs,
             num_procs=rl_num_procs,
+            n_steps=rl_n_steps,
             start_bank=rl_start_bank,
             progress=progress,
         )
@@ -434,13 +438,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--rl-rollouts",
         type=positive_int,
         default=2,
-        help="PPO rollouts of the mode MaskablePPO run (scenes x 128 decisions each; default: 2)",
+        help="PPO rollouts of the mode MaskablePPO run (scenes x --rl-n-steps decisions each; "
+        "default: 2)",
     )
     p.add_argument(
         "--rl-num-envs",
         type=positive_int,
-        default=16,
-        help="scenes of the mode MaskablePPO run (default: 16)",
+        default=64,
+        help="scenes of the mode MaskablePPO run (default: 64)",
+    )
+    p.add_argument(
+        "--rl-n-steps",
+        type=positive_int,
+        default=32,
+        help="PPO rollout length per scene of the mode MaskablePPO run (default: 32)",
     )
     p.add_argument(
         "--rl-num-procs",
@@ -561,6 +572,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             rl_dqn_steps=args.rl_dqn_steps,
             rl_num_envs=args.rl_num_envs,
             rl_num_procs=args.rl_num_procs,
+            rl_n_steps=args.rl_n_steps,
             rl_start_bank=args.rl_start_bank,
         )
     if args.json:

@@ -164,8 +164,10 @@ class BenchmarkConfig:
             (:mod:`~ctt_rl.envs.procs`).
         traffic: traffic policy of our environments.
         anchor_steps: training steps of highway-env's DQN recipe.
-        n_steps: PPO rollout length per scene (unset: the algorithm's, 128 for PPO); small
-            budgets need short rollouts to get more than a handful of updates.
+        n_steps: PPO rollout length per scene (``None``: the algorithm's, 128 for PPO).
+            The default recipe, 64 scenes of 32-decision rollouts in 2 workers (2 048
+            decisions per update, as 16 x 128), steps 32 scenes per worker's batch and
+            trains 1.8x faster than 16 x 128 on 2 cores (docs/PERFORMANCE.md).
         gifs: write a GIF per scenario and planner.
         use_shipped: evaluate the package's shipped policy (:mod:`ctt_rl.agents.shipped`)
             of an RL planner instead of training one, where it ships one (``--quick``).
@@ -193,12 +195,12 @@ class BenchmarkConfig:
     budget: int = option(100_000, type=positive_int)
     episodes: int = option(100, type=positive_int)
     eval_every: int = option(5_000, type=positive_int)
-    eval_episodes: int = option(20, type=positive_int)
-    num_envs: int = option(8, type=positive_int)
-    num_procs: int = option(1, type=positive_int)
+    eval_episodes: int = option(50, type=positive_int)
+    num_envs: int = option(64, type=positive_int)
+    num_procs: int = option(2, type=positive_int)
     traffic: str = option("ctt", choices=TRAFFIC_POLICIES)
     anchor_steps: int = option(20_000, type=positive_int)
-    n_steps: int | None = option(None, type=positive_int)
+    n_steps: int | None = option(32, type=positive_int)
     gifs: bool = option(True, flag="--no-gifs", help="write no GIF of an episode per planner")
     use_shipped: bool = option(False, flag=None)
     policies_dir: str | None = option(None, flag=None)

@@ -37,6 +37,8 @@ QUICK = {
     "eval_every": 128,
     "eval_episodes": 4,
     "num_envs": 4,
+    "num_procs": 1,
+    "n_steps": None,
     "anchor_steps": 500,
     "use_shipped": True,
 }

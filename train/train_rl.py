@@ -64,6 +64,9 @@ BUFFER = "replay_buffer.pkl"
 PROGRESS = "progress.json"  # decisions and wall time at the last checkpoint
 RNG = "rng.pt"  # random states at the last checkpoint: scene starts, torch, numpy, random
 EVAL_SEED = 10_000  # held-out episode starts; training uses seeds from --seed
+EVAL_BATCH = 64
+"""Scenes per batch of a periodic evaluation (fewer when it has fewer episodes): a
+64-scene batch makes twice the decisions per second of an 8-scene one."""
 EVAL_LOG = "eval.jsonl"
 TB_DIR = "tb"
 SETTINGS = (
@@ -148,7 +151,7 @@ class _Loop(BaseCallback):
             self.cfg,
             episodes=self.a["eval_episodes"],
             seed=EVAL_SEED,
-            num_envs=min(8, self.a["eval_episodes"]),
+            num_envs=min(EVAL_BATCH, self.a["eval_episodes"]),
             held_out=self.held_out,
         )
         if attached and not final:  # inside learn: part of the training wall time

@@ -21,3 +21,19 @@ def test_prior_logits_need_mode_actions_and_ppo() -> None:
     venv = CTTVecEnv(num_envs=1, seed=0, scenario="merge", action_type="meta", traffic="idm")
     with pytest.raises(ValueError, match="prior_logits needs mode actions"):
         make_model("DQN", venv, "meta", prior_logits=True)
+
+
+@pytest.mark.parametrize(
+    ("algo", "action_type", "per_transition"), [("SAC", "trajectory", 1.0), ("DQN", "meta", 0.25)]
+)
+@pytest.mark.parametrize("num_envs", [1, 3])
+def test_off_policy_updates_per_transition_do_not_depend_on_num_envs(
+    algo: str, action_type: str, per_transition: float, num_envs: int
+) -> None:
+    """SB3 counts gradient steps per vector step: the factory scales them with the scenes."""
+    venv = CTTVecEnv(
+        num_envs=num_envs, seed=0, scenario="merge", action_type=action_type, traffic="idm"
+    )
+    model = make_model(algo, venv, action_type)
+    transitions_per_train = model.train_freq.frequency * num_envs
+    assert model.gradient_steps / transitions_per_train == per_transition
