@@ -43,6 +43,8 @@ runs into the package with their budget, wall time and held-out result.
 from __future__ import annotations
 
 import argparse
+import contextvars
+import dataclasses
 import hashlib
 import json
 import sys
@@ -82,14 +84,21 @@ from ctt_rl.train.benchmark_config import (
     run_lock,
 )
 from ctt_rl.train.benchmark_options import add_arguments, config_from_args
-from ctt_rl.train.benchmark_outputs import ship_policies, write_outputs
+from ctt_rl.train.benchmark_outputs import ship_policies, table_markdown, write_outputs
+from ctt_rl.train.benchmark_ray import run_units_ray
 from ctt_rl.train.options import module_main
 from ctt_rl.train.train_rl import MODEL, ppo_kwargs, train_rl
 
-__all__ = ["main", "run_benchmark", "run_from_args"]
+__all__ = ["EXECUTORS", "NotCached", "main", "results", "run_benchmark", "run_from_args"]
 
 
 SETTINGS = "settings.json"
+RESULTS_DIR = Path(__file__).resolve().parents[1] / "experiments" / "benchmark_r11"
+"""The committed full-budget benchmark of a source checkout (its runs' small files, no
+checkpoints): what ``ctt-rl benchmark --results`` reads without ``--out``."""
+EXECUTORS = ("local", "ray")
+"""``run_benchmark``'s executors: this process (with the lock-based split between
+processes on one ``--out``), or Ray tasks."""
 
 
 def _check_settings(cfg: BenchmarkConfig) -> None:
@@ -121,9 +130,19 @@ def _check_settings(cfg: BenchmarkConfig) -> None:
     atomic_write_bytes(path, json.dumps(want, indent=2).encode())
 
 
+class NotCached(LookupError):
+    """A run that :func:`results` finds unbuilt (it builds nothing)."""
+
+
+_CACHED_ONLY = contextvars.ContextVar("cached_only", default=False)
+"""Set by :func:`results`: a run missing from the cache raises :class:`NotCached`."""
+
+
 def _cached(path: Path, make: Any) -> dict:
     if path.is_file():
         return json.loads(path.read_text())
+    if _CACHED_ONLY.get():
+        raise NotCached(str(path))
     res = make()
     atomic_write_bytes(path, json.dumps(res, default=float).encode())
     return res
@@ -213,6 +232,8 @@ def _rl_run(
                 f"which is not {planner}'s policy; choose another --out"
             )
         done = True
+    if not done and _CACHED_ONLY.get():
+        raise NotCached(str(meta))
     if not done:
         train_rl(
             SCENARIO_IDS[scenario],
@@ -381,15 +402,23 @@ def _pooled_interval(key: str, runs: list[dict[str, Any]]) -> list[float] | None
     return [low, high] if np.isfinite(low) and np.isfinite(high) else None
 
 
-def _mean_rows(scenario: str, planner: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
+def _mean_rows(
+    scenario: str, planner: str, runs: list[dict[str, Any]], budget: int
+) -> dict[str, Any]:
     """One table row: the mean over ``runs`` (the seeds) of each key, with its intervals.
 
     A rate of :data:`CI_RATES` gets its 95 % Wilson interval, a mean of
     :data:`~ctt_rl.agents.evaluate.CI_MEANS` its 95 % percentile-bootstrap interval
     (:func:`_pooled_interval`), both over the episodes of every seed pooled
-    (``KEY_ci95``: ``[low, high]`` or ``None``).
+    (``KEY_ci95``: ``[low, high]`` or ``None``). ``budget``: training decisions per
+    seed (0 for a rule baseline).
     """
-    row: dict[str, Any] = {"scenario": scenario, "planner": planner, "seeds": len(runs)}
+    row: dict[str, Any] = {
+        "scenario": scenario,
+        "planner": planner,
+        "seeds": len(runs),
+        "budget": budget,
+    }
     for key in (*EVAL_KEYS, "train_wall_s", "episodes"):
         vals = [r[key] for r in runs if r.get(key) is not None and np.isfinite(r[key])]
         row[key] = float(np.mean(vals)) if vals else None
@@ -408,23 +437,16 @@ def _mean_rows(scenario: str, planner: str, runs: list[dict[str, Any]]) -> dict[
     return row
 
 
-def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]:
-    """Build (or complete) the benchmark table: ``{"rows": [...], "files": {...}, "table": md}``.
+Units = dict[tuple[str, str], list[tuple[str, Any]]]
+"""``(scenario, planner) -> [(lock key, build function), ...]``: a table's runs."""
 
-    Each run (a training seed with its evaluation, or a baseline's evaluation) is built
-    under a lock (:func:`run_lock`): a run another process is building is put off and
-    waited for once everything free is done, so processes started on the same ``--out``
-    share the work and each ends with the whole table.
-    """
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    with run_lock(cfg, "settings", wait=True):  # two first starts: one writes, one checks
-        _check_settings(cfg)
+
+def _units(cfg: BenchmarkConfig, progress: bool) -> Units:
+    """The runs of ``cfg``'s table, each with the function that builds (or reads) it."""
     shipped: dict[str, dict[str, Any]] = {}
     if cfg.use_shipped:
         shipped = shipped_policies(cfg.policies_dir)
-    # (scenario, planner) -> its runs, each (lock key, build function)
-    units: dict[tuple[str, str], list[tuple[str, Any]]] = {}
+    units: Units = {}
     for scenario in cfg.scenarios:
         for planner in cfg.planners:
             kind = PLANNERS[planner][0]
@@ -449,6 +471,86 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
             else:
                 todo = [(f"{key}_seed{s}", partial(_anchor_run, cfg, s)) for s in range(cfg.seeds)]
             units[(scenario, planner)] = todo
+    return units
+
+
+def _budget(cfg: BenchmarkConfig, planner: str) -> int:
+    """Training decisions (steps of the anchor) per seed of ``planner``; 0 for rules."""
+    kind = PLANNERS[planner][0]
+    return {"rl": cfg.budget, "anchor": cfg.anchor_steps}.get(kind, 0)
+
+
+def results(cfg: BenchmarkConfig) -> dict[str, Any]:
+    """The table of the runs already in ``cfg.out``'s cache, building nothing.
+
+    ``cfg.out``'s ``settings.json`` sets the traffic, extra env fields and scenes per
+    batch (its runs were built with them). Every other setting is ``cfg``'s and must be
+    the runs' (budget, episodes, periodic evaluations), as when building.
+
+    Returns:
+        ``{"rows": [...], "missing": [lock keys of the runs not built], "out": str}``; a
+        row pools the seeds that are built (its ``seeds``), with its ``budget``.
+
+    Raises:
+        FileNotFoundError: if ``cfg.out`` holds no benchmark (no ``settings.json``).
+        ValueError: if a cached run was built with other settings.
+    """
+    path = Path(cfg.out) / SETTINGS
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no benchmark there (ctt-rl benchmark --out builds one)")
+    have = json.loads(path.read_text())
+    cfg = dataclasses.replace(
+        cfg,
+        traffic=have["traffic"],
+        env_kwargs=tuple(sorted(have["env_kwargs"].items())),
+        num_envs=have.get("num_envs", cfg.num_envs),
+    )
+    rows, missing = [], []
+    token = _CACHED_ONLY.set(True)
+    try:
+        for (scenario, planner), todo in _units(cfg, progress=False).items():
+            runs = []
+            for key, build in todo:
+                try:
+                    runs.append(build())
+                except NotCached:
+                    missing.append(key)
+            if runs:
+                rows.append(_mean_rows(scenario, planner, runs, _budget(cfg, planner)))
+    finally:
+        _CACHED_ONLY.reset(token)
+    return {"rows": rows, "missing": missing, "out": str(cfg.out)}
+
+
+def run_benchmark(
+    cfg: BenchmarkConfig,
+    progress: bool = True,
+    executor: str = "local",
+    address: str | None = None,
+    ray_cpus: int | None = None,
+) -> dict[str, Any]:
+    """Build (or complete) the benchmark table: ``{"rows": [...], "files": {...}, "table": md}``.
+
+    Each run (a training seed with its evaluation, or a baseline's evaluation) is built
+    under a lock (:func:`run_lock`). ``executor="local"`` builds them one after another in
+    this process: a run another process is building is put off and waited for once
+    everything free is done, so processes started on the same ``--out`` share the work
+    and each ends with the whole table. ``executor="ray"`` builds every run as a Ray task
+    (:func:`~ctt_rl.train.benchmark_ray.run_units_ray`; a local instance of ``ray_cpus``
+    CPUs, or the cluster at ``address``) on the same cache.
+
+    Raises:
+        ValueError: for an unknown ``executor``, or Ray settings without it.
+    """
+    if executor not in EXECUTORS:
+        raise ValueError(f"unknown executor {executor!r}; choose one of {', '.join(EXECUTORS)}")
+    if executor == "local" and (address is not None or ray_cpus is not None):
+        raise ValueError("address and ray_cpus are settings of executor='ray'")
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with run_lock(cfg, "settings", wait=True):  # two first starts: one writes, one checks
+        _check_settings(cfg)
+    units = _units(cfg, progress)
     done: dict[str, dict[str, Any]] = {}
     total = sum(len(todo) for todo in units.values())
 
@@ -456,6 +558,15 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
         if progress:  # stderr: ``--json`` keeps stdout for the rows
             print(f"[benchmark {len(done)}/{total}] {msg}", file=sys.stderr, flush=True)
 
+    if executor == "ray":
+        # a training run's workers take --num-procs CPUs; shipped and rule runs one
+        grid = [
+            (key, build, cfg.num_procs if PLANNERS[p][0] == "rl" and "shipped" not in key else 1)
+            for (_, p), todo in units.items()
+            for key, build in todo
+        ]
+        say(f"{total} runs as Ray tasks")
+        done.update(run_units_ray(cfg, grid, say, address=address, num_cpus=ray_cpus))
     for wait in (False, True):  # first every free run, then those other processes held
         for todo in units.values():
             for key, build in todo:
@@ -480,7 +591,7 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
         runs = [done[key] for key, _ in todo]
         if "model" in runs[0] and PLANNERS[planner][0] == "rl":
             models[(scenario, planner)] = runs[0]["model"]
-        rows.append(_mean_rows(scenario, planner, runs))
+        rows.append(_mean_rows(scenario, planner, runs, _budget(cfg, planner)))
     files, table = write_outputs(cfg, rows, models)
     # "table": this invocation's rows as markdown (benchmark.md may be another process's)
     return {"rows": rows, "files": files, "table": table}
@@ -489,7 +600,19 @@ def run_benchmark(cfg: BenchmarkConfig, progress: bool = True) -> dict[str, Any]
 def run_from_args(args: argparse.Namespace) -> int:
     """Run as parsed; print the rows (``--json``) or the markdown table."""
     cfg = config_from_args(args)
-    res = run_benchmark(cfg, progress=True)
+    if args.results:
+        if "out" not in getattr(args, "given", frozenset()):
+            cfg = dataclasses.replace(cfg, out=str(RESULTS_DIR))
+        table = results(cfg)
+        if args.json:
+            print(strict_json(table))
+        else:
+            print(table_markdown(table["rows"]))
+            print(f"missing runs: {', '.join(table['missing']) or 'none'}")
+        return 0
+    res = run_benchmark(
+        cfg, progress=True, executor=args.executor, address=args.address, ray_cpus=args.ray_cpus
+    )
     if args.ship:
         ship_policies(cfg, "ctt-rl " + " ".join(sys.argv[1:]))
     if args.json:

@@ -97,6 +97,7 @@ ROW_KEYS = (
     "decisions_to_80",
     "decisions_to_90",
     "train_wall_s",
+    "budget",
     "seeds",
     "episodes",
 )

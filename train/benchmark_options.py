@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 
+from ctt_rl.argtypes import positive_int
 from ctt_rl.train.benchmark_config import SHIP, BenchmarkConfig
 from ctt_rl.train.options import add_options, config_kwargs
 
@@ -27,6 +28,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help=f"copy the finished {' / '.join(SHIP)} policies into the package (ctt_rl/policies)",
     )
     p.add_argument("--json", action="store_true", help='print {"rows": [...]} as one JSON object')
+    p.add_argument(
+        "--results",
+        action="store_true",
+        help="print the table of the runs already built (default --out: the committed "
+        "full-budget benchmark, experiments/benchmark_r11), building nothing",
+    )
+    p.add_argument(
+        "--executor",
+        choices=("local", "ray"),
+        default="local",
+        help="local: the runs one after another in this process (processes started on one "
+        "--out split them); ray: every run a Ray task (pip install 'ctt-rl[cluster]')",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="with --executor ray: a running Ray cluster (default: a local instance); its "
+        "nodes need ctt-rl and --out on a shared file system",
+    )
+    p.add_argument(
+        "--ray-cpus",
+        type=positive_int,
+        default=None,
+        help="with --executor ray and no --address: CPUs of the local instance (default: all)",
+    )
 
 
 QUICK = {

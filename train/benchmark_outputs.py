@@ -38,7 +38,7 @@ from ctt_rl.train.benchmark_config import (
 )
 from ctt_rl.train.render_env import render_episode
 
-__all__ = ["TABLE_KEYS", "ship_policies", "write_outputs"]
+__all__ = ["TABLE_KEYS", "ship_policies", "table_markdown", "write_outputs"]
 
 
 def _table_keys() -> tuple[str, ...]:
@@ -59,6 +59,23 @@ TABLE_KEYS = _table_keys()
 """The columns of ``benchmark.csv`` and ``benchmark.md``, in order."""
 
 
+def table_markdown(rows: list[dict[str, Any]]) -> str:
+    """``rows`` as a markdown table of :data:`TABLE_KEYS` (intervals as ``[low, high]``)."""
+
+    def fmt(v: Any) -> str:
+        if v is None:
+            return "–"
+        if isinstance(v, float):
+            return f"{v:.3g}"
+        if isinstance(v, list):  # an interval
+            return "[" + ", ".join(f"{x:.2f}" for x in v) + "]"
+        return str(v)
+
+    md = ["| " + " | ".join(TABLE_KEYS) + " |", "|" + "---|" * len(TABLE_KEYS)]
+    md += ["| " + " | ".join(fmt(r.get(k)) for k in TABLE_KEYS) + " |" for r in rows]
+    return "\n".join(md) + "\n"
+
+
 def write_outputs(
     cfg: BenchmarkConfig, rows: list[dict[str, Any]], models: dict[tuple[str, str], str]
 ) -> tuple[dict[str, Any], str]:
@@ -75,19 +92,7 @@ def write_outputs(
         w.writerow({k: r.get(k) for k in TABLE_KEYS})
     # whole files at once: another process on the same --out may write them too
     atomic_write_bytes(out / "benchmark.csv", buf.getvalue().encode())
-
-    def fmt(v: Any) -> str:
-        if v is None:
-            return "–"
-        if isinstance(v, float):
-            return f"{v:.3g}"
-        if isinstance(v, list):  # an interval
-            return "[" + ", ".join(f"{x:.2f}" for x in v) + "]"
-        return str(v)
-
-    md = ["| " + " | ".join(TABLE_KEYS) + " |", "|" + "---|" * len(TABLE_KEYS)]
-    md += ["| " + " | ".join(fmt(r.get(k)) for k in TABLE_KEYS) + " |" for r in rows]
-    table = "\n".join(md) + "\n"
+    table = table_markdown(rows)
     atomic_write_bytes(out / "benchmark.md", table.encode())
     files: dict[str, Any] = {"csv": str(out / "benchmark.csv"), "md": str(out / "benchmark.md")}
     files["curves"] = _curves(cfg)

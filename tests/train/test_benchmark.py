@@ -33,6 +33,7 @@ def tiny(out: Path, **kw) -> BenchmarkConfig:
         eval_every=16,
         eval_episodes=2,
         num_envs=2,
+        num_procs=1,
         traffic="idm",
         env_kwargs=SMALL,
     )
@@ -435,11 +436,66 @@ def test_row_intervals_of_the_means_pool_the_episodes_of_every_seed() -> None:
         }
 
     a, b = run([10.0, 20.0, 30.0, 40.0]), run([50.0, 60.0, 70.0, 80.0])
-    row = _mean_rows("highway", "idm", [a, b])
+    row = _mean_rows("highway", "idm", [a, b], budget=0)
     assert row["progress_m"] == 45.0
     assert row["progress_m_ci95"] == list(bootstrap_interval([10.0 * i for i in range(1, 9)]))
     assert row["jerk_ci95"] == [1.0, 1.0]
     assert row["mode_consistency_ci95"] is None and row["cls_ci95"] is None
     assert row["success_rate_ci95"] == list(wilson_interval(0.5, 8))
     old = {k: v for k, v in b.items() if k != "episode_values"}
-    assert _mean_rows("highway", "idm", [a, old])["progress_m_ci95"] is None
+    assert _mean_rows("highway", "idm", [a, old], budget=0)["progress_m_ci95"] is None
+
+
+def test_ray_executor_builds_the_same_rows_on_a_local_two_cpu_instance(tmp_path: Path) -> None:
+    """The grid as Ray tasks (a local 2-CPU instance) gives the local executor's rows, and
+    its runs are cached: the local executor then reads them back instead of rebuilding."""
+    pytest.importorskip("ray")  # the cluster extra; `make venv` installs it
+    planners = ("constant_speed", "brake")
+    ray_cfg = tiny(tmp_path / "ray", scenarios=("highway", "merge"), planners=planners)
+    res = run_benchmark(ray_cfg, progress=False, executor="ray", ray_cpus=2)
+    local = run_benchmark(
+        tiny(tmp_path / "local", scenarios=("highway", "merge"), planners=planners), progress=False
+    )
+    key = lambda r: (r["scenario"], r["planner"])  # noqa: E731
+    by_ray, by_local = {key(r): r for r in res["rows"]}, {key(r): r for r in local["rows"]}
+    assert set(by_ray) == {(s, p) for s in ("highway", "merge") for p in planners}
+    for k, r in by_ray.items():  # same seeded episodes, same computation: equal
+        for m in ("success_rate", "collision_rate", "progress_m", "mean_speed"):
+            assert r[m] == by_local[k][m], (k, m)
+    cached = list((tmp_path / "ray").rglob("eval_*.json"))
+    assert len(cached) == 4
+    stamps = {p: p.stat().st_mtime_ns for p in cached}
+    again = run_benchmark(ray_cfg, progress=False)  # local executor on the Ray-built cache
+    assert [key(r) for r in again["rows"]] == [key(r) for r in res["rows"]]
+    assert {p: p.stat().st_mtime_ns for p in cached} == stamps
+
+
+def test_executor_settings_are_checked(tmp_path: Path) -> None:
+    cfg = tiny(tmp_path / "bm", scenarios=("highway",), planners=("brake",))
+    with pytest.raises(ValueError, match="unknown executor 'dask'"):
+        run_benchmark(cfg, progress=False, executor="dask")
+    with pytest.raises(ValueError, match="settings of executor='ray'"):
+        run_benchmark(cfg, progress=False, address="ray://head:10001")
+
+
+def test_results_reads_the_built_runs_and_builds_nothing(tmp_path: Path) -> None:
+    from ctt_rl.train.benchmark import results
+
+    built = run_benchmark(
+        tiny(tmp_path / "bm", scenarios=("highway",), planners=("brake",)), progress=False
+    )
+    files = {p: p.stat().st_mtime_ns for p in (tmp_path / "bm").rglob("*") if p.is_file()}
+    # another planner and scenario asked for: reported missing, not built
+    ask = tiny(tmp_path / "bm", scenarios=("highway", "merge"), planners=("brake", "meta_dqn"))
+    table = results(ask)
+    assert [(r["scenario"], r["planner"]) for r in table["rows"]] == [("highway", "brake")]
+    assert table["rows"][0]["success_rate"] == built["rows"][0]["success_rate"]
+    assert table["rows"][0]["budget"] == 0 and table["rows"][0]["seeds"] == 1
+    assert set(table["missing"]) == {
+        "highway_meta_dqn_seed0",
+        "merge_brake",
+        "merge_meta_dqn_seed0",
+    }
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "bm").rglob("*") if p.is_file()} == files
+    with pytest.raises(FileNotFoundError, match="no benchmark there"):
+        results(tiny(tmp_path / "empty", planners=("brake",)))
