@@ -16,6 +16,8 @@ controlled agents of a :class:`~ctt_rl.envs.core.DrivingCore` (``(B, k)`` ints o
 * ``oracle`` (``trajectory``): the privileged look-ahead planner
   (:mod:`ctt_rl.agents.oracle`: candidate actions tried in copies of the simulator), an
   upper bound;
+* ``mode_oracle`` (``mode``): the same look-ahead over the feasible mode actions (each
+  followed by the most likely mode), the upper bound of mode-level planning;
 * ``pdm_closed`` (``trajectory``): PDM-Closed (Dauner et al. 2023, the nuPlan challenge's
   winner; :mod:`ctt_rl.agents.pdm`): IDM proposals at several speed factors and lateral
   offsets, scored over a 4 s constant-velocity forecast of the other cars; not
@@ -32,7 +34,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from ctt_rl.agents.oracle import oracle
+from ctt_rl.agents.oracle import mode_oracle, oracle
 from ctt_rl.agents.pdm import pdm_closed
 from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.idm import idm_accel
@@ -118,6 +120,7 @@ BASELINES: dict[str, tuple[Baseline, str]] = {
     "constant_speed": (constant_speed, "trajectory"),
     "brake": (brake, "trajectory"),
     "oracle": (oracle, "trajectory"),
+    "mode_oracle": (mode_oracle, "mode"),
     "pdm_closed": (pdm_closed, "trajectory"),
     "idm": (idm, "control"),
 }

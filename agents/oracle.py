@@ -19,7 +19,7 @@ import torch
 
 from ctt_rl.envs.core import DrivingCore
 
-__all__ = ["ORACLE_ACTIONS", "ORACLE_HORIZON", "oracle", "oracle_score"]
+__all__ = ["ORACLE_ACTIONS", "ORACLE_HORIZON", "mode_oracle", "oracle", "oracle_score"]
 
 _SPEEDS = (0.0, 0.35, 0.7, 1.0)  # fractions of the action space's top speed
 _LATERALS = (0.0, -1.0, 1.0)  # lane widths; keeping the lane first (it wins ties)
@@ -98,3 +98,64 @@ def oracle(
     score = oracle_score(fork.metrics()).reshape(live.size, c, samples).min(-1)
     out[live, 0] = ORACLE_ACTIONS[score.argmax(-1)]
     return out
+
+
+def mode_oracle(
+    core: DrivingCore,
+    rng: np.random.Generator,
+    horizon: int = ORACLE_HORIZON,
+) -> np.ndarray:
+    """The best feasible ``mode`` action, tried in copies of the simulator.
+
+    The mode-level counterpart of :func:`oracle`, and the upper bound of mode-level
+    planning: each feasible action of a scene is taken in a copy
+    (:meth:`~ctt_rl.envs.core.DrivingCore.fork`) and followed by the copy's most likely
+    feasible mode (``ctt_greedy``) for ``horizon - 1`` decisions; the action whose copy
+    scores best (:func:`oracle_score`) is chosen. A scene with one feasible action takes
+    it without a copy. Ties go to the most likely action.
+
+    Raises:
+        ValueError: not ``mode`` actions, more than one controlled agent, or ``horizon``
+            below 1.
+    """
+    if core.cfg.action_type != "mode":
+        raise ValueError("mode_oracle needs action_type='mode'")
+    if core.k != 1:
+        raise ValueError("mode_oracle plans for one controlled agent")
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    ep = core.episode
+    assert ep is not None
+    out = _most_likely(core)
+    mask = core.action_masks()[:, 0]  # (B, A)
+    live = ~(ep.scene_done | ep.done[:, 0]).numpy()
+    # candidates, most likely first (so that a tie keeps the likelier action)
+    prior = core.decision.prior[:, 0].numpy()
+    scenes, acts = [], []
+    for i in np.flatnonzero(live & (mask.sum(-1) > 1)):
+        for a in sorted(np.flatnonzero(mask[i]), key=lambda a: -prior[i, a]):
+            scenes.append(int(i))
+            acts.append(int(a))
+    if not scenes:
+        return out
+    fork = core.fork(scenes)
+    with torch.no_grad():
+        fork.step(np.array(acts)[:, None])
+        for _ in range(horizon - 1):
+            fork.step(_most_likely(fork))
+    score = oracle_score(fork.metrics())
+    best: dict[int, tuple[float, int]] = {}
+    for i, a, s in zip(scenes, acts, score.tolist(), strict=True):
+        if i not in best or s > best[i][0]:
+            best[i] = (s, a)
+    for i, (_, a) in best.items():
+        out[i, 0] = a
+    return out
+
+
+def _most_likely(core: DrivingCore) -> np.ndarray:
+    """``(B, k)`` the feasible mode action with the highest CTT prior (``ctt_greedy``)."""
+    dec = core.decision
+    if dec is None:
+        raise ValueError("needs action_type='mode'")
+    return torch.where(dec.mask, dec.prior, -1.0).argmax(-1).numpy()

@@ -64,6 +64,7 @@ PLANNERS: dict[str, tuple[str, str, str]] = {
     "constant_speed": ("rule", "trajectory", ""),
     "brake": ("rule", "trajectory", ""),
     "oracle": ("rule", "trajectory", ""),
+    "mode_oracle": ("rule", "mode", ""),
     "pdm_closed": ("rule", "trajectory", ""),
     "highway_env_dqn": ("anchor", "meta", "DQN"),
 }

@@ -10,8 +10,8 @@ import pytest
 import torch
 from helpers import straight_road_start
 
-from ctt_rl.agents.baselines import constant_speed
-from ctt_rl.agents.oracle import ORACLE_ACTIONS, oracle
+from ctt_rl.agents.baselines import constant_speed, ctt_greedy
+from ctt_rl.agents.oracle import ORACLE_ACTIONS, mode_oracle, oracle
 from ctt_rl.envs.config import EnvConfig
 from ctt_rl.envs.core import DrivingCore
 
@@ -74,3 +74,28 @@ def test_the_oracle_needs_trajectory_actions_and_one_ego() -> None:
     core.reset([np.random.default_rng(0)], starts=[straight_road_start(STOPPED_AHEAD)])
     with pytest.raises(ValueError, match="trajectory"):
         oracle(core, np.random.default_rng(0))
+
+
+def test_the_mode_oracle_takes_feasible_modes_and_gets_at_least_as_far_as_greedy() -> None:
+    """Each of its choices is a feasible mode; in the seeded scene it passes the stopped
+    car as the most likely mode does, and further (its choices are greedy's or better
+    in copies that replay the real draws)."""
+    out = {}
+    for name, policy in (("greedy", ctt_greedy), ("mode_oracle", mode_oracle)):
+        cfg = EnvConfig(action_type="mode", traffic="replay", num_agents=2)
+        core = DrivingCore(cfg, 1)
+        core.reset([np.random.default_rng(0)], starts=[straight_road_start(STOPPED_AHEAD)])
+        rng = np.random.default_rng(0)
+        for _ in range(6):
+            a = policy(core, rng)
+            assert core.action_masks()[0, 0, a[0, 0]]
+            core.step(a)
+        out[name] = core.metrics()
+    assert not out["mode_oracle"]["collision"][0, 0] and not out["mode_oracle"]["off_road"][0, 0]
+    assert out["mode_oracle"]["progress_m"][0, 0] >= out["greedy"]["progress_m"][0, 0] > 80.0
+
+
+def test_the_mode_oracle_needs_mode_actions() -> None:
+    core = _core()
+    with pytest.raises(ValueError, match="mode_oracle needs action_type='mode'"):
+        mode_oracle(core, np.random.default_rng(0))
