@@ -94,7 +94,7 @@ class LanguagePlanner:
         ego_lane = pred.final_lane[rows, ml, 0]  # (B,)
         rel = dec.relevant[:, 0]
         ego_h = pred.a2a[rows, ml, 0, rel.clamp_min(0)]
-        na = core.cfg.num_mode_actions
+        na = core.cfg.num_scene_modes  # at the first pace
         a = torch.arange(na)
         lane_of = dec.lane_idx[:, 0].gather(1, (a // len(HOMOTOPY_OPTIONS)).expand(b, -1))
         hom_of = torch.tensor([int(h) for h in HOMOTOPY_OPTIONS])[a % len(HOMOTOPY_OPTIONS)]

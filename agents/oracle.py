@@ -130,7 +130,7 @@ def mode_oracle(
     mask = core.action_masks()[:, 0]  # (B, A)
     live = ~(ep.scene_done | ep.done[:, 0]).numpy()
     # candidates, most likely first (so that a tie keeps the likelier action)
-    prior = core.decision.prior[:, 0].numpy()
+    prior = np.tile(core.decision.prior[:, 0].numpy(), len(core.cfg.mode_paces))
     scenes, acts = [], []
     for i in np.flatnonzero(live & (mask.sum(-1) > 1)):
         for a in sorted(np.flatnonzero(mask[i]), key=lambda a: -prior[i, a]):

@@ -224,6 +224,12 @@ class EnvConfig:
         replan_sec: CTT re-plan period for the non-``mode`` action types [s].
         num_modes: scene modes the CTT proposes per prediction (``K``).
         lane_options: final-lane choices per controlled agent in ``mode``.
+        mode_paces: ``mode`` only: the paces a controlled agent can drive its decoded
+            plan at, as factors on its time (``1.0``: as decoded; ``1.2``: the same path,
+            20 % sooner, :func:`~ctt_rl.envs.lane_plans.retime_plan`). Action
+            ``a = pace_slot * lane_options * 3 + scene-mode action``: the mask and prior
+            of a scene mode hold for each of its paces (the prior split evenly). ``(1.0,)``
+            (the default): the scene modes alone, as the CTT decodes them.
         relevant_radius: the most relevant agent is the nearest within this [m].
         mode_temperature: traffic scene modes are drawn with probability
             ``softmax(log p / T)``; ``0`` takes the most likely one.
@@ -378,6 +384,7 @@ class EnvConfig:
     replan_sec: float = 1.0
     num_modes: int = 3
     lane_options: int = 3
+    mode_paces: tuple[float, ...] = (1.0,)
     relevant_radius: float = 40.0
     mode_temperature: float = 1.0
     max_lanes: int = 32
@@ -441,6 +448,13 @@ class EnvConfig:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"EnvConfig.{name} must be >= 1")
+        paces = tuple(float(p) for p in self.mode_paces)  # a JSON list of --env too
+        if not paces or not all(0.5 <= p <= 2.0 for p in paces) or len(set(paces)) < len(paces):
+            raise ValueError(
+                "EnvConfig.mode_paces must be distinct factors in [0.5, 2], got "
+                f"{self.mode_paces!r}"
+            )
+        object.__setattr__(self, "mode_paces", paces)
         if not self.drivable_tolerance >= 0:
             raise ValueError(
                 f"EnvConfig.drivable_tolerance must be >= 0, got {self.drivable_tolerance}"
@@ -517,7 +531,12 @@ class EnvConfig:
 
     @property
     def num_mode_actions(self) -> int:
-        """Size of the ``mode`` action space."""
+        """Size of the ``mode`` action space (scene modes × ``mode_paces``)."""
+        return self.num_scene_modes * len(self.mode_paces)
+
+    @property
+    def num_scene_modes(self) -> int:
+        """Scene-mode actions per pace: final-lane options × homotopies."""
         return self.lane_options * len(HOMOTOPY_OPTIONS)
 
     @property

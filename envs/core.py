@@ -61,6 +61,7 @@ from ctt_rl.envs.lane_plans import (
     check_ego_plan,
     fit_plan_prior,
     plan_action,
+    retime_plan,
     set_controlled_plan,
 )
 from ctt_rl.envs.lane_window import (
@@ -400,7 +401,8 @@ class DrivingCore:
         if self.decision is None:
             n = self.cfg.num_mode_actions if self.cfg.action_type == "mode" else 5
             return np.ones((self.num_envs, self.k, n), dtype=bool)
-        return self.decision.mask.numpy().copy()
+        # a scene mode's feasibility holds for each of its paces
+        return np.tile(self.decision.mask.numpy(), (1, 1, len(self.cfg.mode_paces)))
 
     def plan_action(self, xy: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
         """``(B, k, 2)``: the ``trajectory`` actions closest to the controlled agents' plans.
@@ -472,9 +474,17 @@ class DrivingCore:
         if cfg.action_type == "mode":
             dec = self.decision
             assert dec is not None and self.model is not None
-            choice = choose_modes(dec, actions, ep.done, cfg.infeasible)
+            scene_modes, pace = actions % cfg.num_scene_modes, actions // cfg.num_scene_modes
+            choice = choose_modes(dec, scene_modes, ep.done, cfg.infeasible)
             self.episode = ep.replace(replaced=ep.replaced + choice.replaced.float())
             xy, hd, sp, *carried = mode_plans(self.model, dec, choice, st, cfg, self._gen)
+            if len(cfg.mode_paces) > 1:  # the controlled agents drive their plans at a pace
+                f = torch.tensor(cfg.mode_paces, dtype=xy.dtype)[torch.as_tensor(pace)]
+                f = torch.where(ep.done, 1.0, f)  # finished agents drive like traffic
+                xy, hd, sp = (x.clone() for x in (xy, hd, sp))
+                xy[:, :k], hd[:, :k], sp[:, :k] = retime_plan(
+                    st.xy[:, :k], xy[:, :k], hd[:, :k], sp[:, :k], f
+                )
             self.episode = set_plan(self._ep(), st, xy, sp, live, cfg)
             assert self.window is not None
             lane_ok, h_ok, self.render_info = plan_consistency(
@@ -573,5 +583,8 @@ class DrivingCore:
     def observe(self) -> dict[str, np.ndarray]:
         """Observations, ``{key: (B, k, ...)}`` (:func:`~ctt_rl.envs.observe.observe`)."""
         assert self.state is not None and self.window is not None
-        prior = self.decision.prior if self.decision is not None else None
+        prior = None
+        if self.decision is not None:  # split evenly over a scene mode's paces
+            p = len(self.cfg.mode_paces)
+            prior = self.decision.prior if p == 1 else self.decision.prior.repeat(1, 1, p) / p
         return observe(self.state, self._ep(), self.window, self.cfg, prior)

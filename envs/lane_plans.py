@@ -33,6 +33,7 @@ __all__ = [
     "lane_path",
     "next_lanes",
     "plan_action",
+    "retime_plan",
     "set_controlled_plan",
 ]
 
@@ -354,3 +355,49 @@ def check_ego_plan(
         raise ValueError(f"ego_plan xy must be {(*shape, 2)}, got {tuple(xy.shape)}")
     if speed is not None and tuple(speed.shape) != shape:
         raise ValueError(f"ego_plan speed must be {shape}, got {tuple(speed.shape)}")
+
+
+def retime_plan(
+    origin: torch.Tensor,
+    xy: torch.Tensor,
+    heading: torch.Tensor,
+    speed: torch.Tensor,
+    pace: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The same paths driven ``pace`` times as fast (``mode_paces``).
+
+    Frame ``t`` of the new plan is the old plan at time ``pace * t`` (linear between its
+    frames, the origin being frame 0); past the old plan's end it goes on at the
+    velocity of its last frame. Speeds are ``pace`` times the old ones there.
+
+    Args:
+        origin: ``(B, k, 2)`` the agents' positions now (the plans' frame 0) [m].
+        xy: ``(B, k, Tf, 2)`` plan positions at frames ``1 .. Tf`` [m].
+        heading: ``(B, k, Tf)`` [rad].
+        speed: ``(B, k, Tf)`` [m/s].
+        pace: ``(B, k)`` factors, > 0 (``1``: the plan as it is, bit for bit).
+
+    Returns:
+        ``(xy, heading, speed)``, shaped as given.
+    """
+    tf = xy.shape[-2]
+    pts = torch.cat([origin[..., None, :], xy], -2)  # (B, k, Tf + 1, 2)
+    sp = torch.cat([speed[..., :1], speed], -1)
+    hd = torch.cat([heading[..., :1], heading], -1)
+    tau = pace[..., None] * torch.arange(1, tf + 1, dtype=xy.dtype)  # (B, k, Tf)
+    i0 = tau.floor().clamp(0, tf - 1).long()
+    w = tau - i0  # > 1 past the end: the last frame's velocity, extrapolated
+    gather2 = lambda x, i: x.gather(-2, i[..., None].expand(*i.shape, 2))  # noqa: E731
+    p0, p1 = gather2(pts, i0), gather2(pts, i0 + 1)
+    new_xy = p0 + w[..., None] * (p1 - p0)
+    s0, s1 = sp.gather(-1, i0), sp.gather(-1, i0 + 1)
+    new_sp = pace[..., None] * (s0 + w.clamp(max=1.0) * (s1 - s0))
+    h0, h1 = hd.gather(-1, i0), hd.gather(-1, i0 + 1)
+    dh = torch.atan2(torch.sin(h1 - h0), torch.cos(h1 - h0))
+    new_hd = h0 + w.clamp(max=1.0) * dh
+    same = (pace == 1.0)[..., None]
+    return (
+        torch.where(same[..., None], xy, new_xy),
+        torch.where(same, heading, new_hd),
+        torch.where(same, speed, new_sp),
+    )

@@ -41,6 +41,14 @@ def _random_action(env, obs, rng: np.random.Generator):
     return rng.uniform(-1, 1, size=2).astype(np.float32)
 
 
+def test_check_env_with_mode_paces() -> None:
+    env = gym.make(
+        "ctt_rl/Highway-v0", action_type="mode", traffic="idm", mode_paces=[1.0, 1.25], **FAST
+    )
+    check_env(env.unwrapped)
+    assert env.action_space.n == 18 and env.observation_space["mode_prior"].shape == (18,)
+
+
 @pytest.mark.parametrize("action_type", ACTION_TYPES)
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
 def test_check_env_every_id_and_action_type(env_id: str, action_type: str) -> None:

@@ -18,6 +18,7 @@ from ctt_rl.envs.lane_plans import (
     check_ego_plan,
     lane_path,
     plan_action,
+    retime_plan,
     set_controlled_plan,
 )
 from ctt_rl.envs.lane_window import aligned_lane
@@ -183,3 +184,20 @@ def test_plan_action_recovers_the_action_of_an_expressible_path() -> None:
     act = core.plan_action(xy, sp)
     torch.testing.assert_close(act[..., 0], 2 * v_target / top - 1, atol=1e-5, rtol=0)
     torch.testing.assert_close(act[..., 1], lateral, atol=1e-6, rtol=0)
+
+
+def test_retime_plan_drives_the_same_path_at_a_pace() -> None:
+    """A straight 10 m/s plan at 0.2 s frames (x = 2 t): at pace 1.5 frame t is at x = 3 t,
+    past the plan's end too, at 15 m/s; at pace 1 it is the plan, bit for bit."""
+    tf = 20
+    t = torch.arange(1, tf + 1, dtype=torch.float32)
+    xy = torch.stack([2.0 * t, torch.zeros(tf)], -1)[None, None].repeat(1, 2, 1, 1)
+    hd = torch.zeros(1, 2, tf)
+    sp = torch.full((1, 2, tf), 10.0)
+    origin = torch.zeros(1, 2, 2)
+    new_xy, new_hd, new_sp = retime_plan(origin, xy, hd, sp, torch.tensor([[1.5, 1.0]]))
+    torch.testing.assert_close(new_xy[0, 0, :, 0], 3.0 * t)
+    assert torch.equal(new_xy[0, 0, :, 1], torch.zeros(tf))
+    torch.testing.assert_close(new_sp[0, 0], torch.full((tf,), 15.0))
+    assert torch.equal(new_xy[0, 1], xy[0, 1]) and torch.equal(new_sp[0, 1], sp[0, 1])
+    assert torch.equal(new_hd, hd)

@@ -241,3 +241,29 @@ def test_the_learned_mask_keeps_only_verified_actions_where_the_head_is_unsure()
     # where unsure: the kept ones were decoded (several where more than one is realised)
     assert bool((~verified.mask[:, 0] | decoded)[unsure].all())
     assert torch.equal(verified.mask[~unsure], plain.mask[~unsure])
+
+
+def test_mode_paces_drive_a_scene_mode_sooner() -> None:
+    """With ``mode_paces=(1.0, 1.5)`` the space doubles, a scene mode's mask and prior hold
+    for both of its paces, and its faster copy takes the ego further in a decision."""
+    cfg = EnvConfig(action_type="mode", traffic="replay", num_agents=2, mode_paces=(1.0, 1.5))
+    assert cfg.num_mode_actions == 2 * cfg.num_scene_modes == 18
+    start = straight_road_start([(0.0, 0.0, 15.0), (80.0, 3.5, 15.0)])
+    far = {}
+    for pace in (0, 1):
+        core = DrivingCore(cfg, 1)
+        core.reset([np.random.default_rng(0)], starts=[start])
+        m = core.action_masks()[0, 0]
+        assert m.shape == (18,) and np.array_equal(m[:9], m[9:])
+        prior = core.observe()["mode_prior"][0, 0]
+        np.testing.assert_allclose(prior[:9], prior[9:])
+        a = int(np.flatnonzero(m[:9])[0]) + 9 * pace
+        core.step(np.array([[a]]))
+        far[pace] = float(core.state.xy[0, 0, 0])
+    assert far[1] > far[0] + 2.0  # about 15 m/s x 0.5 more in the decision's second
+
+
+@pytest.mark.parametrize("paces", [(), (1.0, 1.0), (0.2,), (1.0, 3.0)])
+def test_mode_paces_are_checked(paces: tuple[float, ...]) -> None:
+    with pytest.raises(ValueError, match="mode_paces must be distinct factors"):
+        EnvConfig(mode_paces=paces)
