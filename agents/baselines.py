@@ -18,6 +18,7 @@ controlled agents of a :class:`~ctt_rl.envs.core.DrivingCore` (``(B, k)`` ints o
   upper bound;
 * ``mode_oracle`` (``mode``): the same look-ahead over the feasible mode actions (each
   followed by the most likely mode), the upper bound of mode-level planning;
+  ``mode_pace_oracle`` the same on the paced mode actions (:data:`PACED_MODE_ENV`);
 * ``pdm_closed`` (``trajectory``): PDM-Closed (Dauner et al. 2023, the nuPlan challenge's
   winner; :mod:`ctt_rl.agents.pdm`): IDM proposals at several speed factors and lateral
   offsets, scored over a 4 s constant-velocity forecast of the other cars; not
@@ -40,7 +41,7 @@ from ctt_rl.envs.core import DrivingCore
 from ctt_rl.envs.idm import idm_accel
 from ctt_rl.model.dynamics import yaw_rate_limit
 
-__all__ = ["BASELINES", "BASELINE_ENV", "Baseline", "baseline"]
+__all__ = ["BASELINES", "BASELINE_ENV", "PACED_MODE_ENV", "Baseline", "baseline"]
 
 Baseline = Callable[[DrivingCore, np.random.Generator], np.ndarray]
 
@@ -121,14 +122,23 @@ BASELINES: dict[str, tuple[Baseline, str]] = {
     "brake": (brake, "trajectory"),
     "oracle": (oracle, "trajectory"),
     "mode_oracle": (mode_oracle, "mode"),
+    "mode_pace_oracle": (mode_oracle, "mode"),
     "pdm_closed": (pdm_closed, "trajectory"),
     "idm": (idm, "control"),
 }
 """name -> (policy, action type it needs)."""
 
+PACED_MODE_ENV: dict[str, object] = {"mode_paces": (1.0, 1.25), "follow_guard": "all"}
+"""The paced mode actions: each scene mode at its decoded pace or 25 % sooner
+(``EnvConfig.mode_paces``), with the follow guard as the ego's automatic brake. On 100
+held-out highway episodes the ``mode_oracle`` finished 0.86 of them (0.02 collisions) on
+the plain scene modes, 0.88 (0.12 collisions) with the paces alone, 0.86 (none) with the
+guard alone and 1.00 (none) with both (docs/BENCHMARK.md, "Mode-level planning")."""
+
 BASELINE_ENV: dict[str, dict[str, object]] = {
     "ctt_plan": {"plan_prior": True},
     "oracle": {"follow_guard": "all"},
+    "mode_pace_oracle": PACED_MODE_ENV,
 }
 """name -> :class:`~ctt_rl.envs.config.EnvConfig` fields a baseline needs besides its action
 type. The ``oracle`` drives with the follow guard under its own plan as well (an

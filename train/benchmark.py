@@ -23,12 +23,17 @@ planner, ``TAG`` the env revision tag :func:`~ctt_rl.envs.config.revision_tag`);
 ``--json`` prints ``{"rows": [...]}``.
 
 Planners: ``mode_ppo`` (MaskablePPO on ``mode``), ``mode_ppo_prior`` (the same with its
-logits anchored on the CTT's prior, so it starts as CTT-greedy), ``trajectory_ppo``,
+logits anchored on the CTT's prior, so it starts as CTT-greedy), ``mode_pace_ppo`` (the
+same on the paced mode actions, :data:`~ctt_rl.agents.baselines.PACED_MODE_ENV`: each
+scene mode at its decoded pace or 25 % sooner, the follow guard braking the ego),
+``trajectory_ppo``,
 ``trajectory_ppo_prior`` (PPO on ``trajectory`` with its mean anchored on the CTT's plan
 for the ego, so it starts as ``ctt_plan``: the fair counterpart of ``mode_ppo_prior``),
 ``trajectory_sac``, ``control_ppo``, ``meta_dqn``, the rule baselines ``ctt_greedy``,
-``ctt_plan``, ``idm``, ``random_mode``, ``constant_speed``, ``pdm_closed`` (PDM-Closed,
-:mod:`ctt_rl.agents.pdm`), and ``highway_env_dqn``:
+``ctt_plan``, ``idm``, ``random_mode``, ``constant_speed``, ``brake``, ``pdm_closed``
+(PDM-Closed, :mod:`ctt_rl.agents.pdm`), the privileged look-ahead ``oracle``,
+``mode_oracle`` and ``mode_pace_oracle`` (the upper bounds of trajectory-level, scene-mode
+and paced scene-mode planning, :mod:`ctt_rl.agents.oracle`), and ``highway_env_dqn``:
 highway-env's documented recipe (SB3 DQN with an MLP, 20k steps on ``highway-fast-v0``),
 trained and evaluated on highway-env's own environment, in the ``highway`` rows only, so
 readers can place our numbers.

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ctt_rl.agents.baselines import BASELINE_ENV
+from ctt_rl.agents.baselines import BASELINE_ENV, PACED_MODE_ENV
 from ctt_rl.agents.evaluate import EVAL_KEYS
 from ctt_rl.agents.prior import PRIOR_ENV
 from ctt_rl.argtypes import positive_int
@@ -52,6 +52,7 @@ SCENARIO_IDS = {
 PLANNERS: dict[str, tuple[str, str, str]] = {
     "mode_ppo": ("rl", "mode", "MaskablePPO"),
     "mode_ppo_prior": ("rl", "mode", "MaskablePPO"),
+    "mode_pace_ppo": ("rl", "mode", "MaskablePPO"),
     "trajectory_ppo": ("rl", "trajectory", "PPO"),
     "trajectory_ppo_prior": ("rl", "trajectory", "PPO"),
     "trajectory_sac": ("rl", "trajectory", "SAC"),
@@ -65,6 +66,7 @@ PLANNERS: dict[str, tuple[str, str, str]] = {
     "brake": ("rule", "trajectory", ""),
     "oracle": ("rule", "trajectory", ""),
     "mode_oracle": ("rule", "mode", ""),
+    "mode_pace_oracle": ("rule", "mode", ""),
     "pdm_closed": ("rule", "trajectory", ""),
     "highway_env_dqn": ("anchor", "meta", "DQN"),
 }
@@ -78,6 +80,7 @@ PRIOR_PLANNERS = frozenset({"mode_ppo_prior", "trajectory_ppo_prior"})
 PLANNER_ENV: dict[str, dict[str, Any]] = {
     **{p: PRIOR_ENV[PLANNERS[p][1]] for p in PRIOR_PLANNERS if PLANNERS[p][1] in PRIOR_ENV},
     **BASELINE_ENV,
+    "mode_pace_ppo": PACED_MODE_ENV,
 }
 """planner -> :class:`EnvConfig` fields it needs (trained and evaluated with them)."""
 
