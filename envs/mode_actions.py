@@ -464,8 +464,8 @@ def choose_modes(
 ) -> ModeChoice:
     """The CTT condition of the agents' mode ``actions`` (``(B, k)``, in the space).
 
-    Finished agents (``done`` ``(B, k)``) are driven like traffic: their factors stay
-    free.
+    Finished agents (``done`` ``(B, k)``) are driven like traffic, and agents absent at
+    the current frame have nothing to drive: their factors stay free.
 
     Raises:
         InvalidActionError: a masked action, unless ``infeasible="replace"`` replaces it
@@ -488,8 +488,11 @@ def choose_modes(
             "feasible modes"
         )
     lane_slot, h_slot = a // len(HOMOTOPY_OPTIONS), a % len(HOMOTOPY_OPTIONS)
+    # a controlled car absent at the current frame (not yet entered, or gone) has no
+    # factors to clamp
+    present = dec.enc.valid_now[:, :k]
     final, a2a, _ = conditions(
-        dec.lane_idx, dec.relevant, dec.batch.num_agents, lane_slot, h_slot, ~done
+        dec.lane_idx, dec.relevant, dec.batch.num_agents, lane_slot, h_slot, ~done & present
     )
     return ModeChoice(a, replaced, lane_slot, h_slot, final, a2a)
 

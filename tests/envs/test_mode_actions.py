@@ -267,3 +267,30 @@ def test_mode_paces_drive_a_scene_mode_sooner() -> None:
 def test_mode_paces_are_checked(paces: tuple[float, ...]) -> None:
     with pytest.raises(ValueError, match="mode_paces must be distinct factors"):
         EnvConfig(mode_paces=paces)
+
+
+def test_a_controlled_car_absent_now_keeps_its_factors_free() -> None:
+    """A controlled car that is not on the road at the decision (not yet entered, or gone)
+    has nothing to clamp: its final lane and homotopies stay free (-1), the others'
+    are clamped."""
+    cfg = EnvConfig(
+        scenario="highway",
+        action_type="mode",
+        traffic="idm",
+        num_agents=3,
+        num_controlled=2,
+        num_modes=2,
+        mode_mask="prior",
+    )
+    core = DrivingCore(cfg, 1, model=shared_model(None))
+    core.reset(
+        [np.random.default_rng(0)],
+        starts=[straight_road_start([(0.0, 0.0, 10.0), (20.0, 3.5, 10.0), (40.0, 0.0, 10.0)])],
+    )
+    dec = core.decision
+    dec.enc.valid_now[0, 1] = False  # car 1 gone at this frame
+    a = np.array([[int(np.flatnonzero(m)[0]) for m in core.action_masks()[0]]])
+    choice = choose_modes(dec, a, torch.zeros(1, 2, dtype=torch.bool), "raise")
+    assert int(choice.final[0, 1]) == -1 and int(choice.final[0, 0]) >= 0
+    rel = int(dec.relevant[0, 1])  # car 1's own homotopy choice is not clamped either
+    assert int(choice.a2a[0, 1, rel]) == -1 or int(dec.relevant[0, 0]) == 1
