@@ -7,6 +7,7 @@ the same held-out starts (:func:`~ctt_rl.agents.evaluate_cars.evaluate_cars`)::
 
     python experiments/multi_agent/merge4.py --steps 100000 --out runs/multi_agent
     python experiments/multi_agent/merge4.py --eval-only --out runs/multi_agent
+    python experiments/multi_agent/merge4.py --paced --steps 100000 --out runs/multi_agent_paced
 
 ``--steps`` counts car-decisions (4 per scene step). Writes ``OUT/model.zip`` and
 ``OUT/results.json``.
@@ -23,7 +24,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm import tqdm
 
-from ctt_rl.agents.baselines import BASELINES
+from ctt_rl.agents.baselines import BASELINES, PACED_MODE_ENV
 from ctt_rl.agents.evaluate_cars import evaluate_cars, shared_policy
 from ctt_rl.agents.factory import algo_class, make_model
 from ctt_rl.envs.config import EnvConfig
@@ -55,8 +56,15 @@ def main() -> None:
     p.add_argument("--start-bank", type=int, default=512)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-only", action="store_true")
+    p.add_argument(
+        "--paced",
+        action="store_true",
+        help="the paced mode actions for every car (agents.baselines.PACED_MODE_ENV: paces "
+        "1.0 / 1.25, the follow guard braking the controlled cars too)",
+    )
     a = p.parse_args()
     torch.set_num_threads(1)
+    extra = dict(PACED_MODE_ENV) if a.paced else {}
     a.out.mkdir(parents=True, exist_ok=True)
     model_path = a.out / "model.zip"
     train = {}
@@ -76,14 +84,20 @@ def main() -> None:
         train = {"car_decisions": int(model.num_timesteps), "wall_s": time.perf_counter() - t0}
         model.save(str(model_path))
     model = algo_class("MaskablePPO").load(str(model_path), device="cpu")
-    res = {"train": train, "k": K, "scenario": "merge", "episodes": a.episodes}
+    res = {"train": train, "k": K, "scenario": "merge", "episodes": a.episodes, "env": extra}
     planners = {
         "mode_ppo_shared": (shared_policy(model), "mode"),
         "ctt_greedy": BASELINES["ctt_greedy"],
         "idm": BASELINES["idm"],
     }
     for name, (policy, action_type) in planners.items():
-        cfg = EnvConfig(action_type=action_type, **ENV)
+        # idm cars have no mode actions to pace; they get the follow guard alike
+        env = (
+            extra
+            if action_type == "mode"
+            else {"follow_guard": extra.get("follow_guard", "traffic")}
+        )
+        cfg = EnvConfig(action_type=action_type, **ENV, **env)
         res[name] = evaluate_cars(policy, cfg, episodes=a.episodes, progress=name)
         print(name, {k: v for k, v in res[name].items() if not k.endswith("ci95")}, flush=True)
     (a.out / "results.json").write_text(json.dumps(res, indent=2))
