@@ -76,6 +76,7 @@ def main() -> None:
             action_type="mode",
             start_bank=a.start_bank,
             **{k: v for k, v in ENV.items() if k != "num_controlled"},
+            **extra,
         )
         model = make_model("MaskablePPO", env, "mode", seed=a.seed, n_steps=32, batch_size=64)
         t0 = time.perf_counter()
