@@ -56,6 +56,7 @@ def main() -> None:
             title=sc,
             xlabel="training decisions [thousands]",
             ylabel="held-out success",
+            xlim=(0, 105),
             ylim=(0, 1.02),
         )
         ax.grid(alpha=0.3)
