@@ -5,10 +5,11 @@
 ``mode_paces=PACES`` and further ``EnvConfig`` fields as JSON; prints one JSON line.
 The table "Paced scene modes" of docs/BENCHMARK.md::
 
-    python experiments/benchmark_r11/pace_oracle.py highway mode_oracle 1.0
-    python experiments/benchmark_r11/pace_oracle.py highway mode_oracle 1.0 100 '{"follow_guard": "all"}'
-    python experiments/benchmark_r11/pace_oracle.py highway mode_oracle 1.0,1.25
-    python experiments/benchmark_r11/pace_oracle.py highway mode_oracle 1.0,1.25 100 '{"follow_guard": "all"}'
+    PY=experiments/benchmark_r11/pace_oracle.py
+    python $PY highway mode_oracle 1.0
+    python $PY highway mode_oracle 1.0 100 '{"follow_guard": "all"}'
+    python $PY highway mode_oracle 1.0,1.25
+    python $PY highway mode_oracle 1.0,1.25 100 '{"follow_guard": "all"}'
 """
 
 from __future__ import annotations
