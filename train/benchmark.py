@@ -48,13 +48,11 @@ runs into the package with their budget, wall time and held-out result.
 from __future__ import annotations
 
 import argparse
-import contextvars
 import dataclasses
 import hashlib
 import json
 import sys
 import time
-import warnings
 from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
@@ -76,6 +74,8 @@ from ctt_rl.agents.shipped import load_policy, shipped_policies
 from ctt_rl.data.dataset import atomic_write_bytes
 from ctt_rl.envs.config import EnvConfig, revision_record
 from ctt_rl.jsonio import strict_json
+from ctt_rl.train.benchmark_anchor import anchor_run
+from ctt_rl.train.benchmark_cache import CACHED_ONLY, NotCached, cached
 from ctt_rl.train.benchmark_config import (
     CI_RATES,
     PLANNERS,
@@ -133,24 +133,6 @@ def _check_settings(cfg: BenchmarkConfig) -> None:
             )
         return
     atomic_write_bytes(path, json.dumps(want, indent=2).encode())
-
-
-class NotCached(LookupError):
-    """A run that :func:`results` finds unbuilt (it builds nothing)."""
-
-
-_CACHED_ONLY = contextvars.ContextVar("cached_only", default=False)
-"""Set by :func:`results`: a run missing from the cache raises :class:`NotCached`."""
-
-
-def _cached(path: Path, make: Any) -> dict:
-    if path.is_file():
-        return json.loads(path.read_text())
-    if _CACHED_ONLY.get():
-        raise NotCached(str(path))
-    res = make()
-    atomic_write_bytes(path, json.dumps(res, default=float).encode())
-    return res
 
 
 def _check_training(run: Path, info: dict[str, Any], cfg: BenchmarkConfig, algo: str) -> None:
@@ -237,7 +219,7 @@ def _rl_run(
                 f"which is not {planner}'s policy; choose another --out"
             )
         done = True
-    if not done and _CACHED_ONLY.get():
+    if not done and CACHED_ONLY.get():
         raise NotCached(str(meta))
     if not done:
         train_rl(
@@ -267,7 +249,7 @@ def _rl_run(
         label = f"{scenario} {planner} seed {seed}"
         return _held_out(cfg, scenario, planner, action_type, sb3_policy(model), progress, label)
 
-    res = _cached(run / eval_file(cfg, scenario, action_type), final_eval)
+    res = cached(run / eval_file(cfg, scenario, action_type), final_eval)
     return {
         **res,
         "train_wall_s": info["train_wall_s"],
@@ -291,7 +273,7 @@ def _shipped_run(
             cfg, scenario, planner, meta["action_type"], policy, progress, label, meta.get("env")
         )
 
-    res = _cached(path / eval_file(cfg, scenario, meta["action_type"]), final_eval)
+    res = cached(path / eval_file(cfg, scenario, meta["action_type"]), final_eval)
     keys = ("train_wall_s", "decisions_to_80", "decisions_to_90")
     return {**res, **{k: meta.get(k) for k in keys}, "model": meta["file"]}
 
@@ -302,96 +284,10 @@ def _rule_run(
     policy, action_type = BASELINES[planner]
     path = Path(cfg.out) / "runs" / scenario / planner / eval_file(cfg, scenario, action_type)
     label = f"{scenario} {planner}"
-    res = _cached(
+    res = cached(
         path, lambda: _held_out(cfg, scenario, planner, action_type, policy, progress, label)
     )
     return {**res, "train_wall_s": 0.0, "decisions_to_80": None, "decisions_to_90": None}
-
-
-def _anchor_run(cfg: BenchmarkConfig, seed: int) -> dict[str, Any]:
-    """highway-env's recipe: DQN (MLP [256, 256]) on highway-fast-v0, evaluated there."""
-    import gymnasium as gym
-    import highway_env  # noqa: F401
-    from stable_baselines3 import DQN
-
-    run = Path(cfg.out) / "runs" / "highway" / "highway_env_dqn" / f"seed{seed}"
-    model_path = run / "model.zip"
-
-    def train() -> dict:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            env = gym.make("highway-fast-v0")
-            model = DQN(
-                "MlpPolicy",
-                env,
-                policy_kwargs={"net_arch": [256, 256]},
-                learning_rate=5e-4,
-                buffer_size=15000,
-                learning_starts=200,
-                batch_size=32,
-                gamma=0.8,
-                train_freq=1,
-                gradient_steps=1,
-                target_update_interval=50,
-                seed=seed,
-                verbose=0,
-                device="cpu",
-            )
-            t = time.perf_counter()
-            model.learn(cfg.anchor_steps)
-            wall = time.perf_counter() - t
-            run.mkdir(parents=True, exist_ok=True)
-            model.save(str(model_path))
-        return {"train_wall_s": wall, "decisions": cfg.anchor_steps}
-
-    info = _cached(run / "run.json", train)
-    if info["decisions"] != cfg.anchor_steps:
-        raise ValueError(
-            f"{run} holds a {info['decisions']}-step highway-env DQN, this benchmark asks "
-            f"for {cfg.anchor_steps} (--anchor-steps); choose another --out"
-        )
-
-    def final_eval() -> dict:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            env = gym.make("highway-fast-v0")
-            model = DQN.load(str(model_path), device="cpu")
-            crashed, prog, speed = [], [], []
-            for ep in range(cfg.episodes):
-                obs, _ = env.reset(seed=10_000 + ep)
-                done = False
-                x0 = env.unwrapped.vehicle.position[0]
-                t = 0
-                while not done:
-                    a, _ = model.predict(obs, deterministic=True)
-                    obs, _, term, trunc, info = env.step(int(a))
-                    done = term or trunc
-                    t += 1
-                crashed.append(bool(info.get("crashed", False)))
-                prog.append(float(env.unwrapped.vehicle.position[0] - x0))
-                speed.append(prog[-1] / max(t / env.unwrapped.config["policy_frequency"], 1e-6))
-        per_episode = {"progress_m": prog, "mean_speed": speed}
-        return {
-            # highway-env's task: survive the episode; success = no crash by its time limit
-            "success_rate": 1 - float(np.mean(crashed)),
-            "collision_rate": float(np.mean(crashed)),
-            "offroad_rate": 0.0,
-            "progress_m": float(np.mean(prog)),
-            "mean_speed": float(np.mean(speed)),
-            "jerk": float("nan"),
-            "mode_consistency": float("nan"),
-            "episodes": float(cfg.episodes),
-            **{f"{k}_ci95": list(bootstrap_interval(v)) for k, v in per_episode.items()},
-            "episode_values": per_episode,
-        }
-
-    res = _cached(run / f"eval_{cfg.episodes}.json", final_eval)
-    return {
-        **res,
-        "train_wall_s": info["train_wall_s"],
-        "decisions_to_80": None,
-        "decisions_to_90": None,
-    }
 
 
 def _pooled_interval(key: str, runs: list[dict[str, Any]]) -> list[float] | None:
@@ -474,7 +370,7 @@ def _units(cfg: BenchmarkConfig, progress: bool) -> Units:
             elif kind == "rule":
                 todo = [(key, partial(_rule_run, cfg, scenario, planner, progress))]
             else:
-                todo = [(f"{key}_seed{s}", partial(_anchor_run, cfg, s)) for s in range(cfg.seeds)]
+                todo = [(f"{key}_seed{s}", partial(anchor_run, cfg, s)) for s in range(cfg.seeds)]
             units[(scenario, planner)] = todo
     return units
 
@@ -511,7 +407,7 @@ def results(cfg: BenchmarkConfig) -> dict[str, Any]:
         num_envs=have.get("num_envs", cfg.num_envs),
     )
     rows, missing = [], []
-    token = _CACHED_ONLY.set(True)
+    token = CACHED_ONLY.set(True)
     try:
         for (scenario, planner), todo in _units(cfg, progress=False).items():
             runs = []
@@ -523,7 +419,7 @@ def results(cfg: BenchmarkConfig) -> dict[str, Any]:
             if runs:
                 rows.append(_mean_rows(scenario, planner, runs, _budget(cfg, planner)))
     finally:
-        _CACHED_ONLY.reset(token)
+        CACHED_ONLY.reset(token)
     return {"rows": rows, "missing": missing, "out": str(cfg.out)}
 
 
